@@ -1,0 +1,1 @@
+"""Optics core: Zernike polynomials, pupils, focal-plane propagation, metrics (numpy/torch only)."""

@@ -1,0 +1,162 @@
+"""Phase-diversity imaging model: Noll coefficients -> focal images on K diversity planes.
+
+Plane k has the pupil field A exp(2 pi i (W + alpha_k Z_4)), with W and alpha_k in waves,
+propagated to the focal grid.  `amplitude` = |E| (what the network and the objective
+take), `intensity` = |E|^2 (what a camera records).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from .propagation import Method, Propagator, SymmetricMft, fold_order
+from .pupil import Pupil, PupilSpec
+
+DEFOCUS_INDEX = 4  # Noll j of the diversity mode
+
+
+class _FastAmplitude(torch.autograd.Function):
+    """|MFT(exp(2 pi i W) * factor)| with a hand-written backward (the hot path of L-BFGS).
+
+    W: (N, S, 1, N) waves; factor: planar (N, 2, 1, K, N); both in the MFT's fold order.
+    Output (H, S*K, W).  Backward: G_E = dA E / |E|, G_u = MFT^T G_E,
+    dL/dW = 2 pi sum_k Im(G_u conj(u)).
+    """
+
+    @staticmethod
+    def forward(ctx, w, factor, mft):  # noqa: D102
+        phase = (2 * math.pi) * w
+        c, s = torch.cos(phase), torch.sin(phase)
+        fr, fi = factor[:, 0], factor[:, 1]
+        u = torch.stack([c * fr - s * fi, c * fi + s * fr], dim=1)  # (N, 2, S, K, N)
+        n, _, n_s, n_k, _ = u.shape
+        u = u.view(n, 2, n_s * n_k, n)
+        e = mft.forward(u)  # (H, 2, B, W)
+        amp = torch.hypot(e[:, 0], e[:, 1])
+        ctx.save_for_backward(u, e, amp)
+        ctx.mft, ctx.sk = mft, (n_s, n_k)
+        return amp
+
+    @staticmethod
+    def backward(ctx, grad_amp):  # noqa: D102
+        u, e, amp = ctx.saved_tensors
+        g_e = e * (grad_amp / amp.clamp_min(torch.finfo(amp.dtype).tiny))[:, None]
+        g_u = ctx.mft.adjoint(g_e)
+        g_w = g_u[:, 1] * u[:, 0]
+        g_w -= g_u[:, 0] * u[:, 1]  # Im(G_u conj(u)), (N, B, N)
+        n = g_w.shape[0]
+        return (2 * math.pi) * g_w.view(n, *ctx.sk, n).sum(dim=2, keepdim=True), None, None
+
+
+class PhaseDiversityModel:
+    """Batched, differentiable images of a Zernike wavefront on several defocus planes."""
+
+    def __init__(
+        self,
+        n_modes: int,
+        pupil: Pupil | PupilSpec | int = 128,
+        shape: tuple[int, int] = (128, 128),
+        pixel_scale: float = 0.25,
+        method: Method = "mft",
+        dtype: torch.dtype = torch.float32,
+        device: str | torch.device = "cpu",
+    ) -> None:
+        if n_modes < 1:
+            raise ValueError(f"n_modes must be >= 1, got {n_modes}")
+        if isinstance(pupil, int):
+            pupil = Pupil(PupilSpec(n_pixels=pupil))
+        elif isinstance(pupil, PupilSpec):
+            pupil = Pupil(pupil)
+        self.pupil, self.n_modes = pupil, int(n_modes)
+        self.dtype, self.device = dtype, torch.device(device)
+        self.propagator = Propagator(pupil.n_pixels, shape, pixel_scale, method, dtype, device)
+        n = pupil.n_pixels
+        # Full-grid bases (zero outside the aperture): no scatter in the hot path.
+        basis = pupil.basis(max(self.n_modes, DEFOCUS_INDEX)).reshape(-1, n * n)
+        self._basis = torch.as_tensor(basis[: self.n_modes], dtype=dtype, device=self.device)
+        self._defocus = torch.as_tensor(basis[DEFOCUS_INDEX - 1], dtype=dtype, device=self.device)
+        self._amplitude = torch.as_tensor(pupil.amplitude.reshape(-1), dtype=dtype, device=self.device)
+        self._fast = None
+        if method == "mft" and n % 2 == 0:
+            self._fast = SymmetricMft(n, self.shape, pixel_scale, dtype, self.device)
+            order = torch.as_tensor(fold_order(n), device=self.device)
+            folded = self._basis.view(-1, n, n)[:, order][:, :, order]
+            self._fold_order = order
+            self._basis_folded = folded.reshape(self.n_modes, n * n)  # (M, N*N)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.propagator.shape
+
+    @property
+    def pixel_scale(self) -> float:
+        return self.propagator.pixel_scale
+
+    def diversity_factor(self, diversity: torch.Tensor | np.ndarray | list[float]) -> torch.Tensor:
+        """A exp(2 pi i alpha_k Z_4) on the pupil grid, (K, N*N) complex; reuse it across calls."""
+        alpha = torch.as_tensor(np.asarray(diversity, float), dtype=self.dtype, device=self.device)
+        if alpha.ndim != 1:
+            raise ValueError("diversity must be a 1-D sequence of waves of Z_4")
+        phase = 2 * math.pi * alpha[:, None] * self._defocus[None, :]
+        return torch.polar(self._amplitude.expand_as(phase), phase)
+
+    def focal_field(self, coefficients: torch.Tensor, diversity: torch.Tensor) -> torch.Tensor:
+        """Complex focal fields (S, K, H, W) for coefficients (S, n_modes) in waves.
+
+        `diversity` is either alpha (K,) in waves or a precomputed `diversity_factor`.
+        """
+        a = self._coefficients(coefficients)
+        factor = self._factor(diversity)
+        w = a @ self._basis  # (S, N*N) waves
+        u = torch.polar(torch.ones_like(w), 2 * math.pi * w)[:, None, :] * factor[None]
+        n = self.pupil.n_pixels
+        return self.propagator(u.view(u.shape[:2] + (n, n)))
+
+    def intensity(self, coefficients: torch.Tensor, diversity: torch.Tensor) -> torch.Tensor:
+        e = self.focal_field(coefficients, diversity)
+        return e.real**2 + e.imag**2
+
+    def amplitude(self, coefficients: torch.Tensor, diversity: torch.Tensor) -> torch.Tensor:
+        """|E| (S, K, H, W); its gradient is finite everywhere (0 where E = 0).
+
+        With the MFT and an even pupil sampling this runs a fused forward and backward
+        (`_FastAmplitude`); the result is then a (S, K, H, W) view of an (H, S*K, W) array.
+        """
+        if self._fast is None:
+            return self.focal_field(coefficients, diversity).abs()
+        a = self._coefficients(coefficients)
+        factor = self._factor(diversity)
+        n = self.pupil.n_pixels
+        s, k = a.shape[0], factor.shape[0]
+        w = (a @ self._basis_folded).view(s, n, n).permute(1, 0, 2).unsqueeze(2)  # (N, S, 1, N)
+        amp = _FastAmplitude.apply(w, self.planar_factor(factor), self._fast)  # (H, S*K, W)
+        h, wd = self.shape
+        return amp.view(h, s, k, wd).permute(1, 2, 0, 3)
+
+    def planar_factor(self, factor: torch.Tensor) -> torch.Tensor:
+        """A complex diversity factor (K, N*N) as the fast path's planar (N, 2, 1, K, N), fold order."""
+        cached = getattr(self, "_planar_cache", None)
+        if cached is not None and cached[0] is factor:
+            return cached[1]
+        n, k = self.pupil.n_pixels, factor.shape[0]
+        o = self._fold_order
+        f = factor.view(k, n, n)[:, o][:, :, o]
+        planar = torch.stack([f.real, f.imag]).permute(2, 0, 1, 3).unsqueeze(2).contiguous()
+        self._planar_cache = (factor, planar)
+        return planar
+
+    def _coefficients(self, coefficients: torch.Tensor) -> torch.Tensor:
+        a = torch.as_tensor(coefficients, dtype=self.dtype, device=self.device)
+        if a.ndim == 1:
+            a = a[None]
+        if a.ndim != 2 or a.shape[-1] != self.n_modes:
+            raise ValueError(f"expected coefficients (S, {self.n_modes}), got {tuple(a.shape)}")
+        return a
+
+    def _factor(self, diversity: torch.Tensor) -> torch.Tensor:
+        if torch.is_tensor(diversity) and diversity.is_complex():
+            return diversity
+        return self.diversity_factor(diversity)

@@ -1,0 +1,105 @@
+"""Wavefront and image quality metrics: residual RMS, efficiency, Strehl ratio.
+
+Coefficients are Noll (index 0 = j=1) in waves; piston and tip/tilt (indices 0..2)
+are not sensed by focal images and are excluded from every RMS here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .imaging import PhaseDiversityModel
+from .pupil import Pupil
+
+PISTON_TILT = 3  # number of leading Noll modes removed (j = 1, 2, 3)
+
+
+def _pad_to_same(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(a.shape[-1], b.shape[-1])
+    pad = lambda c: np.concatenate([c, np.zeros(c.shape[:-1] + (n - c.shape[-1],))], axis=-1)  # noqa: E731
+    return pad(a), pad(b)
+
+
+def wavefront_rms(coefficients: np.ndarray) -> np.ndarray:
+    """RMS over the unit pupil (waves) of a Noll expansion, piston and tilt removed."""
+    c = np.asarray(coefficients, float)
+    return np.sqrt(np.sum(c[..., PISTON_TILT:] ** 2, axis=-1))
+
+
+def residual_rms(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """RMS (waves) of estimate - truth over the pupil, piston and tilt removed.
+
+    Exact for orthonormal Noll modes; vectors of different lengths are zero-padded.
+    """
+    e, t = _pad_to_same(estimate, truth)
+    return wavefront_rms(e - t)
+
+
+def map_rms(wavefront: np.ndarray, pupil: Pupil) -> np.ndarray:
+    """RMS (waves) of a sampled wavefront map over the aperture, piston and tilt removed."""
+    w = np.asarray(wavefront, float)
+    mask = pupil.mask & (pupil.aperture >= 0.5)
+    tilt = pupil.fit(w, PISTON_TILT)
+    rest = w - np.tensordot(tilt, pupil.basis(PISTON_TILT), axes=(-1, 0))
+    return np.sqrt(np.mean(rest[..., mask] ** 2, axis=-1))
+
+
+def efficiency(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """The paper's efficiency 1 - RMS(estimate - truth) / RMS(truth); nan where RMS(truth) = 0."""
+    r = residual_rms(estimate, truth)
+    t = wavefront_rms(truth)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(t > 0, 1.0 - r / np.where(t > 0, t, 1.0), np.nan)
+
+
+def strehl_from_field(pupil_field: np.ndarray, amplitude: np.ndarray) -> np.ndarray:
+    """Strehl ratio |sum U|^2 / (sum |A|)^2 of a pupil field against its unaberrated amplitude.
+
+    This is the on-axis intensity ratio; tip/tilt in the field counts as an aberration.
+    """
+    u = np.asarray(pupil_field)
+    a = np.asarray(amplitude, float)
+    return np.abs(u.sum(axis=(-2, -1))) ** 2 / np.abs(a.sum()) ** 2 * (np.sum(a**2) / np.sum(np.abs(u) ** 2, axis=(-2, -1)))
+
+
+def _subpixel_peak(image: np.ndarray) -> tuple[float, float]:
+    """Peak position (row, col) of an image by a separable parabola through the 3 x 3 maximum."""
+    r, c = np.unravel_index(int(np.argmax(image)), image.shape)
+
+    def vertex(m1: float, m0: float, p1: float) -> float:
+        den = m1 - 2 * m0 + p1
+        return 0.0 if den >= 0 else float(np.clip(0.5 * (m1 - p1) / den, -0.5, 0.5))
+
+    h, w = image.shape
+    dr = vertex(image[r - 1, c], image[r, c], image[r + 1, c]) if 0 < r < h - 1 else 0.0
+    dc = vertex(image[r, c - 1], image[r, c], image[r, c + 1]) if 0 < c < w - 1 else 0.0
+    return r + dr, c + dc
+
+
+def strehl_from_image(image: np.ndarray, model: PhaseDiversityModel, background: float = 0.0) -> float:
+    """Strehl ratio of a focal intensity image: its peak against the diffraction-limited peak.
+
+    The reference is the model's unaberrated image with its peak moved (by a tilt) to the
+    measured sub-pixel peak position and scaled to the same flux in the frame, so that
+    sampling, centring and flux match.  `image` is (H, W) intensity at the model's pixel scale.
+    """
+    img = np.asarray(image, float) - background
+    if img.shape != model.shape:
+        raise ValueError(f"image is {img.shape}, the model expects {model.shape}")
+    if not np.all(np.isfinite(img)):
+        raise ValueError("image holds NaN or inf")
+    flux = img.sum()
+    if not flux > 0:
+        raise ValueError("image has no light above the background")
+    h, w = img.shape
+    pr, pc = _subpixel_peak(img)
+    # Noll Z2 = 2 x (radius 1) = 4 x / D: a coefficient t moves the spot by 4 t lambda F/D.
+    if model.n_modes < 3:
+        raise ValueError("the Strehl reference model needs at least 3 modes (tip/tilt)")
+    coeffs = np.zeros(model.n_modes)
+    coeffs[1] = (pc - w // 2) * model.pixel_scale / 4.0
+    coeffs[2] = (pr - h // 2) * model.pixel_scale / 4.0
+    ref = model.intensity(coeffs[None], [0.0])[0, 0].detach().cpu().double().numpy()
+    ref *= flux / ref.sum()
+    return float(img.max() / ref.max())

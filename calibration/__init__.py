@@ -1,0 +1,1 @@
+"""Wavefront reconstruction: L-BFGS on phase-diversity images, synthetic data, preprocessing."""

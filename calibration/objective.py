@@ -1,0 +1,83 @@
+"""The paper's objective f(a) = -sum_k NCCmax(model_k(a), image_k) (paper 3.4), batched in torch.
+
+NCCmax is the maximum over circular shifts of the normalised cross-correlation, found by
+FFT.  With `shared_shift` the planes are matched at one common shift (they come from one
+camera, so the spot moves with the beam): the maximum is taken of the sum over planes.
+
+The gradient of a maximum is the gradient at the maximising shift, so the correlation
+maps are computed without autograd and only the correlation at that shift is
+differentiated: same value, same gradient, no FFT in the backward pass.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from aoctl.optics.imaging import PhaseDiversityModel
+
+
+def standardise(images: torch.Tensor) -> torch.Tensor:
+    """(x - mean) / std over the last two axes (population std)."""
+    centred = images - images.mean(dim=(-2, -1), keepdim=True)
+    std = torch.sqrt((centred**2).mean(dim=(-2, -1), keepdim=True))
+    return centred / std.clamp_min(torch.finfo(images.dtype).tiny)
+
+
+class NCCObjective:
+    """f(a) for one set of measured field amplitudes (K, H, W) on the given diversity planes."""
+
+    def __init__(
+        self,
+        model: PhaseDiversityModel,
+        amplitudes: torch.Tensor,
+        diversity: list[float] | torch.Tensor,
+        shared_shift: bool = True,
+    ) -> None:
+        t = torch.as_tensor(amplitudes, dtype=model.dtype, device=model.device)
+        if t.ndim != 3 or tuple(t.shape[-2:]) != model.shape:
+            raise ValueError(f"amplitudes must be (K, {model.shape[0]}, {model.shape[1]}), got {tuple(t.shape)}")
+        self.model, self.shared_shift = model, shared_shift
+        self.factor = model.diversity_factor(diversity)
+        if self.factor.shape[0] != t.shape[0]:
+            raise ValueError(f"{self.factor.shape[0]} diversities for {t.shape[0]} planes")
+        truth = standardise(t)
+        self._truth_spectrum = torch.conj(torch.fft.rfft2(truth))
+        # tiled 2 x 2, so every circular shift of the data is a view (no copy per evaluation)
+        self._tiled = truth.repeat(1, 2, 2)
+
+    @property
+    def n_planes(self) -> int:
+        return self._tiled.shape[0]
+
+    def best_shifts(self, amplitudes: torch.Tensor, sigma: torch.Tensor) -> list[list[tuple[int, int]]]:
+        """Circular shift (rows, cols) maximising the NCC, per sample and plane."""
+        h, w = self.model.shape
+        with torch.no_grad():
+            # c[s] = sum_x P[x + s] T[x]: the correlation of every circular shift
+            maps = torch.fft.irfft2(torch.fft.rfft2(amplitudes) * self._truth_spectrum, s=(h, w))
+            if self.shared_shift:
+                total = (maps / sigma[..., None, None]).sum(dim=1).flatten(1)
+                best = total.argmax(dim=1)[:, None].expand(-1, self.n_planes)
+            else:
+                best = maps.flatten(2).argmax(dim=2)  # sigma_k > 0 does not move a plane's maximum
+        return [[divmod(i, w) for i in row] for row in best.tolist()]
+
+    def ncc(self, amplitudes: torch.Tensor) -> torch.Tensor:
+        """NCC at the best shift, (S, K), of model amplitudes (S, K, H, W) against the data."""
+        h, w = self.model.shape
+        n = h * w
+        s1 = amplitudes.sum(dim=(-2, -1))
+        s2 = (amplitudes * amplitudes).sum(dim=(-2, -1))
+        sigma = torch.sqrt((s2 / n - (s1 / n) ** 2).clamp_min(torch.finfo(amplitudes.dtype).tiny))
+        shifts = self.best_shifts(amplitudes.detach(), sigma.detach())
+        # the data are zero-mean, so sum(P~ T~) = sum(P T~) / sigma_P; roll by s = view at (H-r, W-c)
+        dots = [
+            (amplitudes[i, k] * self._tiled[k, h - r : 2 * h - r, w - c : 2 * w - c]).sum()
+            for i, row in enumerate(shifts)
+            for k, (r, c) in enumerate(row)
+        ]
+        return torch.stack(dots).view(sigma.shape) / (n * sigma)
+
+    def __call__(self, coefficients: torch.Tensor) -> torch.Tensor:
+        """Objective per sample, (S,), for coefficients (S, n_modes); minimum -K at a perfect match."""
+        return -self.ncc(self.model.amplitude(coefficients, self.factor)).sum(dim=1)

@@ -1,0 +1,1 @@
+"""Device interfaces and hardware drivers (the device-layer issue builds them)."""

@@ -1,0 +1,1 @@
+"""Simulated bench behind the driver interfaces (the device-layer issue builds it)."""
