@@ -11,7 +11,8 @@ class CameraModel(BaseModel):
 
     `photons` is the total signal in the frame (photo-electrons, quantum efficiency folded
     in); `background` and `read_noise` are per pixel in electrons; `gain` in electrons per
-    ADU; the output is clipped at 2**bit_depth - 1 (saturation) and rounded.
+    ADU (unless `peak_fraction` sets it); the output is clipped at 2**bit_depth - 1
+    (saturation) and rounded.
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -23,7 +24,10 @@ class CameraModel(BaseModel):
     bit_depth: int = Field(8, ge=1, le=32)
     photon_noise: bool = True
     peak_fraction: float | None = Field(
-        None, gt=0, description="if set, scale the gain so the noiseless peak sits at this fraction of full scale"
+        0.8,
+        gt=0,
+        description="auto exposure: gain set so the noiseless peak sits at this fraction of "
+        "full scale (above 1 saturates); None uses `gain`",
     )
 
     @property

@@ -31,8 +31,10 @@ class _FastAmplitude(torch.autograd.Function):
         phase = (2 * math.pi) * w
         c, s = torch.cos(phase), torch.sin(phase)
         fr, fi = factor[:, 0], factor[:, 1]
-        u = torch.stack([c * fr - s * fi, c * fi + s * fr], dim=1)  # (N, 2, S, K, N)
-        n, _, n_s, n_k, _ = u.shape
+        n, n_s, n_k = w.shape[0], w.shape[1], factor.shape[3]
+        u = w.new_empty((n, 2, n_s, n_k, n))
+        torch.mul(c, fr, out=u[:, 0]).addcmul_(s, fi, value=-1.0)
+        torch.mul(c, fi, out=u[:, 1]).addcmul_(s, fr)
         u = u.view(n, 2, n_s * n_k, n)
         e = mft.forward(u)  # (H, 2, B, W)
         amp = torch.hypot(e[:, 0], e[:, 1])

@@ -7,6 +7,7 @@ are not sensed by focal images and are excluded from every RMS here.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from .imaging import PhaseDiversityModel
 from .pupil import Pupil
@@ -54,13 +55,14 @@ def efficiency(estimate: np.ndarray, truth: np.ndarray) -> np.ndarray:
 
 
 def strehl_from_field(pupil_field: np.ndarray, amplitude: np.ndarray) -> np.ndarray:
-    """Strehl ratio |sum U|^2 / (sum |A|)^2 of a pupil field against its unaberrated amplitude.
+    """Strehl ratio of a pupil field: on-axis intensity against the unaberrated field's, same energy.
 
-    This is the on-axis intensity ratio; tip/tilt in the field counts as an aberration.
+    S = |sum U|^2 / (sum A)^2 * sum A^2 / sum |U|^2; tip/tilt in the field counts as an aberration.
     """
     u = np.asarray(pupil_field)
     a = np.asarray(amplitude, float)
-    return np.abs(u.sum(axis=(-2, -1))) ** 2 / np.abs(a.sum()) ** 2 * (np.sum(a**2) / np.sum(np.abs(u) ** 2, axis=(-2, -1)))
+    energy_ratio = np.sum(a**2) / np.sum(np.abs(u) ** 2, axis=(-2, -1))
+    return np.abs(u.sum(axis=(-2, -1))) ** 2 / a.sum() ** 2 * energy_ratio
 
 
 def _subpixel_peak(image: np.ndarray) -> tuple[float, float]:
@@ -77,12 +79,26 @@ def _subpixel_peak(image: np.ndarray) -> tuple[float, float]:
     return r + dr, c + dc
 
 
+def _diffraction_limited(model: PhaseDiversityModel, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Unaberrated images (len(rows), H, W) with the spot at the given pixel positions.
+
+    Noll Z2 = 2 x (radius 1) = 4 x / D, so a coefficient t moves the spot 4 t lambda F/D.
+    """
+    h, w = model.shape
+    c = np.zeros((len(rows), model.n_modes))
+    c[:, 1] = (np.asarray(cols) - w // 2) * model.pixel_scale / 4.0
+    c[:, 2] = (np.asarray(rows) - h // 2) * model.pixel_scale / 4.0
+    with torch.no_grad():
+        return model.intensity(c, [0.0])[:, 0].double().cpu().numpy()
+
+
 def strehl_from_image(image: np.ndarray, model: PhaseDiversityModel, background: float = 0.0) -> float:
     """Strehl ratio of a focal intensity image: its peak against the diffraction-limited peak.
 
-    The reference is the model's unaberrated image with its peak moved (by a tilt) to the
-    measured sub-pixel peak position and scaled to the same flux in the frame, so that
-    sampling, centring and flux match.  `image` is (H, W) intensity at the model's pixel scale.
+    The reference is the model's unaberrated image, placed (by a tilt, to a fiftieth of a
+    pixel) where it best matches the image and scaled to the same flux in the frame, so
+    that sampling, sub-pixel centring and flux are the same for both peaks.  `image` is
+    (H, W) intensity at the model's pixel scale; light outside the frame is not counted.
     """
     img = np.asarray(image, float) - background
     if img.shape != model.shape:
@@ -92,14 +108,15 @@ def strehl_from_image(image: np.ndarray, model: PhaseDiversityModel, background:
     flux = img.sum()
     if not flux > 0:
         raise ValueError("image has no light above the background")
-    h, w = img.shape
-    pr, pc = _subpixel_peak(img)
-    # Noll Z2 = 2 x (radius 1) = 4 x / D: a coefficient t moves the spot by 4 t lambda F/D.
     if model.n_modes < 3:
         raise ValueError("the Strehl reference model needs at least 3 modes (tip/tilt)")
-    coeffs = np.zeros(model.n_modes)
-    coeffs[1] = (pc - w // 2) * model.pixel_scale / 4.0
-    coeffs[2] = (pr - h // 2) * model.pixel_scale / 4.0
-    ref = model.intensity(coeffs[None], [0.0])[0, 0].detach().cpu().double().numpy()
-    ref *= flux / ref.sum()
+    row, col = _subpixel_peak(img)
+    for half, step in ((0.6, 0.1), (0.1, 0.02)):
+        offsets = np.arange(-half, half + step / 2, step)
+        rr, cc = np.meshgrid(row + offsets, col + offsets, indexing="ij")
+        refs = _diffraction_limited(model, rr.ravel(), cc.ravel())
+        match = np.einsum("hw,khw->k", img, refs) / np.sqrt(np.einsum("khw,khw->k", refs, refs))
+        best = int(np.argmax(match))
+        row, col = rr.ravel()[best], cc.ravel()[best]
+    ref = refs[best] * flux / refs[best].sum()
     return float(img.max() / ref.max())

@@ -101,8 +101,7 @@ class Propagator:
     def __call__(self, pupil_field: torch.Tensor) -> torch.Tensor:
         if pupil_field.shape[-2:] != (self.n_pupil, self.n_pupil):
             raise ValueError(
-                f"pupil field is {tuple(pupil_field.shape[-2:])}, propagator expects "
-                f"{self.n_pupil} x {self.n_pupil}"
+                f"pupil field is {tuple(pupil_field.shape[-2:])}, propagator expects {self.n_pupil} x {self.n_pupil}"
             )
         u = pupil_field.to(self.cdtype)
         if self.method == "mft":

@@ -8,7 +8,7 @@ conversions at the edges only.
 
 from __future__ import annotations
 
-from functools import lru_cache
+from functools import cache
 from math import factorial, isqrt, sqrt
 
 import numpy as np
@@ -94,7 +94,7 @@ def fringe_to_nm(j: int) -> tuple[int, int]:
     q = isqrt(j1 - 1)
     for m_abs in range(q, -1, -1):
         n = 2 * q - m_abs
-        for m in ((m_abs, -m_abs) if m_abs else (0,)):
+        for m in (m_abs, -m_abs) if m_abs else (0,):
             if nm_to_fringe(n, m) == j:
                 return n, m
     raise AssertionError("unreachable")  # pragma: no cover
@@ -179,13 +179,15 @@ def fringe_to_noll(coefficients: np.ndarray) -> np.ndarray:
 # --- evaluation -----------------------------------------------------------------------
 
 
-@lru_cache(maxsize=None)
+@cache
 def _radial_terms(n: int, m_abs: int) -> tuple[tuple[float, int], ...]:
     """(coefficient, power) pairs of the radial polynomial R_n^|m|(rho)."""
     terms = []
     for k in range((n - m_abs) // 2 + 1):
-        c = (-1) ** k * factorial(n - k) / (
-            factorial(k) * factorial((n + m_abs) // 2 - k) * factorial((n - m_abs) // 2 - k)
+        c = (
+            (-1) ** k
+            * factorial(n - k)
+            / (factorial(k) * factorial((n + m_abs) // 2 - k) * factorial((n - m_abs) // 2 - k))
         )
         terms.append((float(c), n - 2 * k))
     return tuple(terms)
@@ -249,9 +251,7 @@ def zernike_basis(n_modes: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return np.stack([zernike(j, x, y) for j in range(1, n_modes + 1)])
 
 
-def fit_zernike(
-    wavefront: np.ndarray, mask: np.ndarray, n_modes: int, x: np.ndarray, y: np.ndarray
-) -> np.ndarray:
+def fit_zernike(wavefront: np.ndarray, mask: np.ndarray, n_modes: int, x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Least-squares Noll coefficients (waves) of `wavefront` over the pixels where mask is true.
 
     `wavefront` may carry leading batch axes (..., H, W); x, y are the normalised

@@ -1,0 +1,292 @@
+"""`aoctl` command line: demo, dataset generation and offline reconstruction.
+
+Errors the user can fix print one line on stderr and exit non-zero (2: bad input or
+usage, 3: a feature not built yet); `--debug` shows the traceback of unexpected ones.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Sequence
+
+from pydantic import ValidationError
+
+from aoctl import __version__
+from aoctl.config import Config, ReconstructionConfig, load_config
+from aoctl.errors import AoctlError, InputError, NotBuiltError
+
+EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
+
+
+def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: bool = False) -> None:
+    p.add_argument("--modes", type=int, required=with_modes_required, help="Noll modes j = 1..N")
+    p.add_argument("--method", choices=["lbfgs", "nn", "hybrid"], help="reconstruction method")
+    p.add_argument("--init", choices=["zero", "random"], help="L-BFGS starting point")
+    p.add_argument("--starts", type=int, help="best of K L-BFGS starts")
+    shift = p.add_mutually_exclusive_group()
+    shift.add_argument(
+        "--shared-shift",
+        dest="shared_shift",
+        action="store_true",
+        default=None,
+        help="match all planes at one focal shift (default)",
+    )
+    shift.add_argument(
+        "--per-plane-shift",
+        dest="shared_shift",
+        action="store_false",
+        help="the paper's objective: each plane at its own best shift",
+    )
+    p.add_argument("--pupil-pixels", type=int, help="model pupil sampling (default: by mode count)")
+    p.add_argument("--fourier", dest="method_fourier", choices=["mft", "fft"], help="propagation path")
+    p.add_argument("--dtype", choices=["float32", "float64"])
+    p.add_argument("--device", help="cpu, cuda or cuda:N")
+    p.add_argument("--max-iter", type=int, help="L-BFGS iterations per start")
+    p.add_argument("--seed", type=int, help="seed of random starts")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="aoctl", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"aoctl {__version__}")
+    parser.add_argument("--config", help="configuration file (default: $AOCTL_CONFIG, else built-in defaults)")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks of unexpected errors")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    demo = sub.add_parser("demo", help="make one phase-diversity triplet on the simulated bench and reconstruct it")
+    _add_reconstruction_flags(demo)
+    demo.add_argument(
+        "--scale", type=float, default=0.3, help="the protocol's s (0..1): strength of the aberration (default 0.3)"
+    )
+    demo.add_argument("--sample-seed", type=int, default=1, help="seed of the aberration")
+    demo.add_argument("--json", action="store_true")
+
+    ds = sub.add_parser("dataset", help="synthetic data sets")
+    ds_sub = ds.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    gen = ds_sub.add_parser("generate", help="generate a paper-protocol set into an .npz")
+    gen.add_argument("out", metavar="OUT.npz")
+    gen.add_argument("--modes", type=int, required=True)
+    gen.add_argument("--count", type=int, required=True)
+    gen.add_argument("--seed", type=int, required=True)
+    gen.add_argument("--pupil-pixels", type=int, help="pupil sampling of the generator (default 512)")
+    gen.add_argument("--size", type=int, help="focal image side in pixels (default 128)")
+    gen.add_argument("--pixel-scale", type=float, help="lambda F/D per pixel (default 0.25)")
+    gen.add_argument("--diversity", type=float, nargs="+", help="waves of Z_4 per plane (default -0.5 0 0.5)")
+    gen.add_argument("--augment", type=float, metavar="R", help="paper 3.2.1 augmentations at strength R (0..1)")
+    cam = gen.add_argument_group("camera model (any of these writes intensity frames in ADU)")
+    cam.add_argument("--photons", type=float, help="total photo-electrons per frame")
+    cam.add_argument("--read-noise", type=float, help="electrons RMS per pixel")
+    cam.add_argument("--background", type=float, help="electrons per pixel")
+    cam.add_argument("--bits", type=int, help="bit depth")
+    cam.add_argument("--peak-fraction", type=float, help="noiseless peak / full scale (above 1 saturates)")
+
+    rec = sub.add_parser("reconstruct", help="reconstruct Noll coefficients from recorded or synthetic frames")
+    rec.add_argument(
+        "inputs",
+        nargs="+",
+        metavar="INPUT",
+        help="an .npz (images, diversity, pixel_scale[, kind]) or one TIFF/PNG per plane",
+    )
+    _add_reconstruction_flags(rec, with_modes_required=True)
+    rec.add_argument("--diversity", type=float, nargs="+", help="waves of Z_4 per image file")
+    rec.add_argument("--pixel-scale", type=float, help="lambda F/D per pixel, for image files")
+    rec.add_argument("--kind", choices=["intensity", "amplitude"], help="what image files hold (default intensity)")
+    rec.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    return parser
+
+
+def _reconstruction_settings(args: argparse.Namespace, config: Config) -> ReconstructionConfig:
+    keys = (
+        "modes",
+        "method",
+        "init",
+        "starts",
+        "shared_shift",
+        "pupil_pixels",
+        "method_fourier",
+        "dtype",
+        "device",
+        "max_iter",
+        "seed",
+    )
+    overrides = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
+    try:
+        return ReconstructionConfig.model_validate({**config.reconstruction.model_dump(), **overrides})
+    except ValidationError as e:
+        raise InputError(_first_error(e, flag=True)) from None
+
+
+def _first_error(e: ValidationError, flag: bool = False) -> str:
+    first = e.errors()[0]
+    where = ".".join(str(x) for x in first["loc"])
+    return f"{'--' + where.replace('_', '-') if flag else where}: {first['msg']}"
+
+
+def _status(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
+    from calibration.dataset import from_image_files, load_npz
+    from calibration.reconstruct import reconstruct_set
+
+    settings = _reconstruction_settings(args, config)
+    if len(args.inputs) == 1 and args.inputs[0].lower().endswith(".npz"):
+        if args.diversity is not None or args.pixel_scale is not None or args.kind is not None:
+            raise InputError("--diversity, --pixel-scale and --kind are for image files; an .npz carries its own")
+        data = load_npz(args.inputs[0])
+    else:
+        if any(p.lower().endswith(".npz") for p in args.inputs):
+            raise InputError("give one .npz, or one image file per plane, not both")
+        if args.diversity is None or args.pixel_scale is None:
+            raise InputError("image files need --diversity (one value per file) and --pixel-scale")
+        data = from_image_files(args.inputs, args.diversity, args.pixel_scale, args.kind or "intensity")
+    report = reconstruct_set(
+        data, settings, progress=None if args.json else lambda i, n: _status(f"sample {i}/{n} done")
+    )
+    if args.json:
+        print(report.model_dump_json(exclude_none=True))
+        return 0
+    print(f"{'sample':>6} {'rms/waves':>10} {'residual':>10} {'efficiency':>10} {'objective':>10} {'s':>7}")
+    for i, r in enumerate(report.results):
+        res = f"{r.residual_rms:10.2e}" if r.residual_rms is not None else f"{'-':>10}"
+        eff = f"{r.efficiency:10.4f}" if r.efficiency is not None else f"{'-':>10}"
+        print(f"{i:>6} {r.rms:10.4f} {res} {eff} {r.objective:10.5f} {r.seconds:7.2f}")
+    print("coefficients (Noll, waves, index 0 = j=1): use --json for the full vectors")
+    return 0
+
+
+def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
+    from aoctl.optics.camera import CameraModel
+    from calibration.dataset import save_npz
+    from calibration.synthetic import SyntheticSpec, generate
+
+    if not args.out.endswith(".npz"):
+        raise InputError(f"{args.out}: the output file must end in .npz")
+    d = config.dataset
+    camera_flags = {
+        "photons": args.photons,
+        "read_noise": args.read_noise,
+        "background": args.background,
+        "bit_depth": args.bits,
+        "peak_fraction": args.peak_fraction,
+    }
+    camera_set = {k: v for k, v in camera_flags.items() if v is not None}
+    try:
+        camera = CameraModel(**camera_set) if camera_set else None
+        spec = SyntheticSpec(
+            n_modes=args.modes,
+            count=args.count,
+            seed=args.seed,
+            diversity=tuple(args.diversity) if args.diversity else d.diversity,
+            pixel_scale=args.pixel_scale if args.pixel_scale is not None else d.pixel_scale,
+            size=args.size if args.size is not None else d.size,
+            pupil_pixels=args.pupil_pixels if args.pupil_pixels is not None else d.pupil_pixels,
+            augment_strength=args.augment,
+            camera=camera,
+        )
+    except ValidationError as e:
+        raise InputError(_first_error(e)) from None
+    if camera is not None and args.augment is not None:
+        raise InputError("--augment applies to amplitude data; it cannot be combined with a camera model")
+    t0 = time.perf_counter()
+    data = generate(spec, progress=lambda i, n: _status(f"generated {i}/{n}") if i == n or i % 64 == 0 else None)
+    path = save_npz(args.out, data)
+    _status(
+        f"wrote {path}: {data.n_samples} samples x {len(spec.diversity)} planes of {spec.size}^2 "
+        f"({data.kind}) in {time.perf_counter() - t0:.1f} s"
+    )
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace, config: Config) -> int:
+    import numpy as np
+
+    from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
+    from aoctl.optics.zernike import noll_to_nm
+    from calibration.dataset import PhaseDiversitySet
+    from calibration.protocol import sample_coefficients
+    from calibration.reconstruct import reconstruct_set
+    from calibration.synthetic import SyntheticSpec, render
+
+    settings = _reconstruction_settings(args, config)
+    if not 0 < args.scale <= 1:
+        raise InputError(f"--scale must lie in (0, 1], got {args.scale}")
+    d = config.dataset
+    spec = SyntheticSpec(
+        n_modes=settings.modes,
+        count=1,
+        seed=args.sample_seed,
+        diversity=d.diversity,
+        pixel_scale=d.pixel_scale,
+        size=d.size,
+        pupil_pixels=d.pupil_pixels,
+    )
+    truth = sample_coefficients(settings.modes, 1, np.random.default_rng(args.sample_seed), scale=args.scale)
+    _status(
+        f"simulated bench: {settings.modes} Noll modes, planes at {list(spec.diversity)} waves of Z4, "
+        f"{spec.size}x{spec.size} px at {spec.pixel_scale} lambda F/D, made at {spec.pupil_pixels} px "
+        f"across the pupil; reconstructing with {settings.method} ({settings.init} init, "
+        f"{settings.starts} start(s))"
+    )
+    data = PhaseDiversitySet(
+        images=render(spec, truth),
+        diversity=np.asarray(spec.diversity),
+        pixel_scale=spec.pixel_scale,
+        kind="amplitude",
+        coefficients=truth,
+    )
+    report = reconstruct_set(data, settings)
+    result, truth = report.results[0], truth[0]
+    found = np.asarray(result.coefficients)
+    if args.json:
+        print(json.dumps({"truth": truth.tolist(), **report.model_dump(exclude_none=True)}))
+        return 0
+    print(f"{'j':>3} {'(n, m)':>8} {'true':>9} {'found':>9} {'error':>9}")
+    for j in range(4, settings.modes + 1):
+        n, m = noll_to_nm(j)
+        print(f"{j:>3} {f'({n}, {m})':>8} {truth[j - 1]:9.4f} {found[j - 1]:9.4f} {found[j - 1] - truth[j - 1]:9.1e}")
+    print(
+        f"input RMS {wavefront_rms(truth):.4f} waves; residual RMS {residual_rms(found, truth):.2e} waves; "
+        f"efficiency {efficiency(found, truth):.4f}; {result.seconds:.2f} s "
+        f"({result.evaluations} objective evaluations)"
+    )
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        config = load_config(args.config)
+        if args.command == "reconstruct":
+            return cmd_reconstruct(args, config)
+        if args.command == "dataset":
+            return cmd_dataset_generate(args, config)
+        if args.command == "demo":
+            return cmd_demo(args, config)
+        parser.error(f"unknown command {args.command}")  # pragma: no cover
+    except NotBuiltError as e:
+        print(f"aoctl: not built yet: {e}", file=sys.stderr)
+        return EXIT_NOT_BUILT
+    except AoctlError as e:
+        print(f"aoctl: error: {e}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("aoctl: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # noqa: BLE001 - one line for the user, traceback on request
+        if args.debug:
+            raise
+        print(
+            f"aoctl: internal error: {e.__class__.__name__}: {e} (rerun with --debug for the traceback)",
+            file=sys.stderr,
+        )
+        return EXIT_INTERNAL
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,74 @@
+"""The configuration file (config.toml): pydantic models, loading and defaults.
+
+Sections not built yet (devices, loop, daemon) are absent rather than stubbed; unknown
+keys are refused so a typo never silently falls back to a default.
+"""
+
+from __future__ import annotations
+
+import os
+import tomllib
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from .errors import InputError
+
+ENV_VAR = "AOCTL_CONFIG"
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ReconstructionConfig(_Section):
+    """Defaults of `aoctl reconstruct` and of the calibration's reconstruction step."""
+
+    modes: int = Field(25, ge=4, le=1000, description="Noll modes j = 1..modes (piston/tilt reported 0)")
+    method: Literal["lbfgs", "nn", "hybrid"] = "lbfgs"
+    init: Literal["zero", "random"] = "zero"
+    starts: int = Field(1, ge=1, le=1000)
+    shared_shift: bool = Field(True, description="one focal shift for all planes (False: the paper's per plane)")
+    pupil_pixels: int | None = Field(None, ge=16, le=4096, description="model sampling; None: by mode count")
+    method_fourier: Literal["mft", "fft"] = "mft"
+    dtype: Literal["float32", "float64"] = "float32"
+    device: str = "cpu"
+    max_iter: int = Field(500, ge=1)
+    seed: int = Field(0, ge=0)
+
+
+class DatasetConfig(_Section):
+    """Defaults of `aoctl dataset generate` (the paper protocol)."""
+
+    pupil_pixels: int = Field(512, ge=16, le=4096, description="finer than any reconstruction model")
+    size: int = Field(128, ge=8, le=4096)
+    pixel_scale: float = Field(0.25, gt=0, description="lambda F/D per pixel")
+    diversity: tuple[float, ...] = (-0.5, 0.0, 0.5)
+
+
+class Config(_Section):
+    reconstruction: ReconstructionConfig = ReconstructionConfig()
+    dataset: DatasetConfig = DatasetConfig()
+
+
+def load_config(path: str | os.PathLike | None = None) -> Config:
+    """`path`, else $AOCTL_CONFIG, else the built-in defaults (which the shipped config.toml repeats)."""
+    path = path if path is not None else os.environ.get(ENV_VAR)
+    if path is None:
+        return Config()
+    p = Path(path)
+    try:
+        raw = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{p}: no such configuration file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise InputError(f"{p}: unreadable ({e})") from None
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(f"{p}: not valid TOML ({e})") from None
+    try:
+        return Config.model_validate(raw)
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(x) for x in first["loc"])
+        raise InputError(f"{p}: {where}: {first['msg']}") from None

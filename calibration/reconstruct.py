@@ -1,0 +1,87 @@
+"""Reconstruct Noll coefficients from a phase-diversity set with a chosen method.
+
+The result is the JSON document of `aoctl reconstruct --json`:
+{"convention": "noll", "units": "waves", "results": [{"coefficients": [...], "rms": ..., "seconds": ...}]}
+with, where the input carries true coefficients, each result's residual RMS and efficiency.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal
+
+import numpy as np
+import torch
+from pydantic import BaseModel, ConfigDict
+
+from aoctl.config import ReconstructionConfig
+from aoctl.errors import NotBuiltError
+from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
+
+from .dataset import PhaseDiversitySet
+from .lbfgs import LbfgsReconstructor, LbfgsSettings
+
+
+class SampleResult(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    coefficients: list[float]
+    rms: float
+    seconds: float
+    objective: float
+    evaluations: int
+    residual_rms: float | None = None
+    efficiency: float | None = None
+
+
+class ReconstructionReport(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    convention: Literal["noll"] = "noll"
+    units: Literal["waves"] = "waves"
+    method: str
+    modes: int
+    results: list[SampleResult]
+
+
+def reconstruct_set(
+    data: PhaseDiversitySet,
+    settings: ReconstructionConfig,
+    progress: Callable[[int, int], None] | None = None,
+) -> ReconstructionReport:
+    """Reconstruct every sample of `data` with `settings` (method, modes, init, starts, ...)."""
+    if settings.method in ("nn", "hybrid"):
+        raise NotBuiltError(
+            f"--method {settings.method} needs the trained network, which is not built yet; use --method lbfgs"
+        )
+    amplitudes = data.amplitudes()
+    rec = LbfgsReconstructor(
+        settings.modes,
+        shape=data.shape,
+        pixel_scale=data.pixel_scale,
+        pupil_pixels=settings.pupil_pixels,
+        method=settings.method_fourier,
+        shared_shift=settings.shared_shift,
+        dtype=getattr(torch, settings.dtype),
+        device=settings.device,
+        settings=LbfgsSettings(max_iter=settings.max_iter),
+    )
+    results = []
+    for i in range(data.n_samples):
+        r = rec.reconstruct(amplitudes[i], data.diversity, settings.init, settings.starts, settings.seed + i)
+        item = SampleResult(
+            coefficients=[float(c) for c in r.coefficients],
+            rms=float(wavefront_rms(r.coefficients)),
+            seconds=r.seconds,
+            objective=r.objective,
+            evaluations=r.evaluations,
+        )
+        if data.coefficients is not None:
+            truth = data.coefficients[i]
+            item.residual_rms = float(residual_rms(r.coefficients, truth))
+            eff = float(efficiency(r.coefficients, truth))
+            item.efficiency = eff if np.isfinite(eff) else None
+        results.append(item)
+        if progress is not None:
+            progress(i + 1, data.n_samples)
+    return ReconstructionReport(method=settings.method, modes=settings.modes, results=results)
