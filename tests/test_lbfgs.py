@@ -1,0 +1,100 @@
+"""Classical reconstruction: NCC objective and L-BFGS."""
+
+import numpy as np
+import pytest
+import torch
+
+from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.optics.metrics import residual_rms
+from calibration.lbfgs import LbfgsReconstructor, default_pupil_pixels
+from calibration.objective import NCCObjective
+
+from .conftest import DIV, make_amplitudes
+
+
+def test_objective_is_minus_k_at_the_truth_and_shift_invariant():
+    m = PhaseDiversityModel(10, 64, (64, 64), 0.25, dtype=torch.float64)
+    a = torch.zeros(1, 10, dtype=torch.float64)
+    a[0, 3:] = torch.linspace(-0.1, 0.1, 7)
+    data = m.amplitude(a, DIV)[0]
+    for shared in (True, False):
+        obj = NCCObjective(m, data, DIV, shared_shift=shared)
+        assert obj(a).item() == pytest.approx(-3.0, abs=1e-9)
+        rolled = NCCObjective(m, torch.roll(data, (3, -5), dims=(-2, -1)), DIV, shared_shift=shared)
+        assert rolled(a).item() == pytest.approx(-3.0, abs=1e-9)
+        assert obj(a * 0.5).item() > -3.0 + 1e-4
+
+
+def test_per_plane_shift_matches_planes_the_shared_shift_cannot():
+    m = PhaseDiversityModel(10, 64, (64, 64), 0.25, dtype=torch.float64)
+    a = torch.zeros(1, 10, dtype=torch.float64)
+    a[0, 3:] = torch.linspace(-0.1, 0.1, 7)
+    data = m.amplitude(a, DIV)[0].clone()
+    data[0] = torch.roll(data[0], (4, 0), dims=(-2, -1))  # one plane moved on its own
+    assert NCCObjective(m, data, DIV, shared_shift=False)(a).item() == pytest.approx(-3.0, abs=1e-9)
+    assert NCCObjective(m, data, DIV, shared_shift=True)(a).item() > -2.99
+
+
+def test_zero_init_recovers_a_small_aberration_below_1e_3(small_aberrations):
+    truth, amps = small_aberrations
+    rec = LbfgsReconstructor(25)
+    for a, x in zip(truth, amps, strict=True):
+        r = rec.reconstruct(x, DIV)
+        assert residual_rms(r.coefficients, a) < 1e-3
+        assert np.all(r.coefficients[:3] == 0)  # piston and tilt are not sensed: reported 0
+        assert r.objective == pytest.approx(-3.0, abs=1e-4)
+
+
+def test_paper_objective_and_float64_fft_path_also_converge(small_aberrations):
+    truth, amps = small_aberrations
+    per_plane = LbfgsReconstructor(25, shared_shift=False)
+    assert residual_rms(per_plane.reconstruct(amps[0], DIV).coefficients, truth[0]) < 1e-3
+    fft64 = LbfgsReconstructor(25, method="fft", dtype=torch.float64)
+    assert residual_rms(fft64.reconstruct(amps[1], DIV).coefficients, truth[1]) < 1e-3
+
+
+@pytest.mark.parametrize("diversity", [(-0.5, 0.5), (-0.75, -0.25, 0.25, 0.75)])
+def test_any_set_of_planes(small_aberrations, diversity):
+    truth, _ = small_aberrations
+    x = make_amplitudes(truth[2], diversity=diversity)[0]
+    r = LbfgsReconstructor(25).reconstruct(x, diversity)
+    assert residual_rms(r.coefficients, truth[2]) < 1e-3
+
+
+def test_reconstruction_survives_a_shifted_frame(small_aberrations):
+    truth, amps = small_aberrations
+    shifted = np.roll(amps[0], (2, -3), axis=(-2, -1))
+    r = LbfgsReconstructor(25).reconstruct(shifted, DIV)
+    assert residual_rms(r.coefficients, truth[0]) < 2e-3
+
+
+def test_best_of_k_random_starts_is_reproducible_and_picks_the_lowest(small_aberrations):
+    _, amps = small_aberrations
+    rec = LbfgsReconstructor(25, settings=None)
+    r1 = rec.reconstruct(amps[0], DIV, init="random", n_starts=3, seed=7)
+    r2 = rec.reconstruct(amps[0], DIV, init="random", n_starts=3, seed=7)
+    assert np.array_equal(r1.coefficients, r2.coefficients)
+    assert len(r1.all_objectives) == 3
+    assert r1.objective == min(r1.all_objectives) == r1.all_objectives[r1.start]
+
+
+def test_batch_and_explicit_start(small_aberrations):
+    truth, amps = small_aberrations
+    rec = LbfgsReconstructor(25)
+    results = rec.reconstruct_batch(amps[:2], DIV, init=truth[:2] + 0.01)
+    assert len(results) == 2
+    for r, a in zip(results, truth[:2], strict=True):
+        assert residual_rms(r.coefficients, a) < 1e-3
+
+
+def test_bad_arguments_raise():
+    with pytest.raises(ValueError):
+        LbfgsReconstructor(3)
+    rec = LbfgsReconstructor(10, shape=(32, 32), pupil_pixels=32)
+    with pytest.raises(ValueError, match="diversities"):
+        rec.reconstruct(np.ones((3, 32, 32)), [0.0, 0.5])
+    with pytest.raises(ValueError, match="amplitudes"):
+        rec.reconstruct(np.ones((3, 16, 16)), DIV)
+    with pytest.raises(ValueError, match="starts"):
+        rec.reconstruct(np.ones((3, 32, 32)), DIV, n_starts=0)
+    assert default_pupil_pixels(25) < default_pupil_pixels(100)
