@@ -67,7 +67,7 @@ class LbfgsReconstructor:
         method: Literal["mft", "fft"] = "mft",
         shared_shift: bool = True,
         dtype: torch.dtype = torch.float32,
-        device: str = "cpu",
+        device: str | torch.device = "cpu",
         settings: LbfgsSettings | None = None,
     ) -> None:
         if n_modes < 4:

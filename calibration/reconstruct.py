@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict
 from aoctl.config import ReconstructionConfig
 from aoctl.errors import NotBuiltError
 from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
+from aoctl.optics.torch_device import resolve_device
 
 from .dataset import PhaseDiversitySet
 from .lbfgs import LbfgsReconstructor, LbfgsSettings
@@ -54,6 +55,7 @@ def reconstruct_set(
         raise NotBuiltError(
             f"--method {settings.method} needs the trained network, which is not built yet; use --method lbfgs"
         )
+    device = resolve_device(settings.device)
     amplitudes = data.amplitudes()
     rec = LbfgsReconstructor(
         settings.modes,
@@ -63,7 +65,7 @@ def reconstruct_set(
         method=settings.method_fourier,
         shared_shift=settings.shared_shift,
         dtype=getattr(torch, settings.dtype),
-        device=settings.device,
+        device=device,
         settings=LbfgsSettings(max_iter=settings.max_iter),
     )
     results = []

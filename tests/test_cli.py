@@ -1,0 +1,171 @@
+"""The `aoctl` command line: dataset generation, reconstruction, and every error path."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from aoctl.cli.main import main
+from calibration.dataset import load_npz
+
+SMALL = ["--pupil-pixels", "128", "--size", "64", "--pixel-scale", "0.5"]
+MODEL = ["--pupil-pixels", "64"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "set.npz"
+    assert main(["dataset", "generate", "--modes", "10", "--count", "2", "--seed", "3", *SMALL, str(out)]) == 0
+    return out
+
+
+def run(args, capsys):
+    code = main(args)
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def write_npz(path, **arrays):
+    base = {"images": np.ones((3, 32, 32)), "diversity": np.array([-0.5, 0.0, 0.5]), "pixel_scale": 0.5}
+    base.update(arrays)
+    np.savez(path, **{k: v for k, v in base.items() if v is not None})
+    return str(path)
+
+
+def test_generate_and_reconstruct_json(dataset, capsys):
+    d = load_npz(dataset)
+    assert d.images.shape == (2, 3, 64, 64) and d.coefficients.shape == (2, 10)
+    code, out, _ = run(["reconstruct", str(dataset), "--modes", "10", *MODEL, "--json"], capsys)
+    assert code == 0
+    doc = json.loads(out)
+    assert doc["convention"] == "noll" and doc["units"] == "waves"
+    assert len(doc["results"]) == 2
+    for r, truth in zip(doc["results"], d.coefficients, strict=True):
+        assert len(r["coefficients"]) == 10 and r["coefficients"][:3] == [0.0, 0.0, 0.0]
+        assert r["seconds"] > 0 and r["rms"] >= 0
+        assert r["rms"] == pytest.approx(np.sqrt(np.sum(np.asarray(r["coefficients"])[3:] ** 2)))
+        assert r["residual_rms"] >= 0
+
+
+def test_readable_table(dataset, capsys):
+    code, out, _ = run(["reconstruct", str(dataset), "--modes", "10", *MODEL, "--starts", "2", "--init", "random"],
+                       capsys)
+    assert code == 0 and "residual" in out and len(out.strip().splitlines()) == 4
+
+
+def test_image_files_png16_and_tiff(tmp_path, capsys):
+    import cv2
+    import tifffile
+
+    d = load_npz(_intensity_set(tmp_path))
+    frames = d.images[0]
+    paths = []
+    for k, f in enumerate(frames):
+        p = tmp_path / (f"plane{k}.png" if k != 1 else f"plane{k}.tif")
+        cv2.imwrite(str(p), f.astype(np.uint16)) if p.suffix == ".png" else tifffile.imwrite(p, f.astype(np.uint16))
+        paths.append(str(p))
+    code, out, err = run(["reconstruct", *paths, "--diversity", "-0.5", "0", "0.5", "--pixel-scale", "0.5",
+                          "--modes", "10", *MODEL, "--json"], capsys)
+    assert code == 0, err
+    found = np.asarray(json.loads(out)["results"][0]["coefficients"])
+    assert np.sqrt(np.sum((found - d.coefficients[0])[3:] ** 2)) < 0.05
+
+
+def _intensity_set(tmp_path):
+    out = tmp_path / "cam.npz"
+    assert main(["dataset", "generate", "--modes", "10", "--count", "1", "--seed", "9", *SMALL,
+                 "--photons", "1e7", "--bits", "16", str(out)]) == 0
+    return out
+
+
+@pytest.mark.parametrize(
+    "arrays,match",
+    [
+        ({"images": np.ones((32, 32))}, "shape"),
+        ({"images": np.full((3, 32, 32), np.nan)}, "NaN"),
+        ({"diversity": np.array([0.0, 0.5])}, "2 diversity values for 3 planes"),
+        ({"pixel_scale": None}, "missing key"),
+        ({"images": np.ones((0, 3, 32, 32))}, "empty"),
+        ({"images": np.zeros((3, 32, 32))}, "flat"),
+        ({"images": np.array(["a"] * 3)}, "numeric"),
+        ({"pixel_scale": np.array([0.5, 0.5])}, "scalar"),
+    ],
+)
+def test_bad_npz_gives_one_line_and_exit_2(tmp_path, capsys, arrays, match):
+    path = write_npz(tmp_path / "bad.npz", **arrays)
+    code, out, err = run(["reconstruct", path, "--modes", "10"], capsys)
+    assert code == 2 and out == ""
+    assert match in err and err.count("\n") == 1 and "Traceback" not in err
+
+
+def test_saturated_frames_are_refused(tmp_path, capsys):
+    img = np.zeros((3, 32, 32), dtype=np.uint8)
+    img[:, 14:18, 14:18] = 255
+    img[:, 10, 10] = 3
+    code, _, err = run(["reconstruct", write_npz(tmp_path / "sat.npz", images=img), "--modes", "10"], capsys)
+    assert code == 2 and "saturated" in err
+
+
+@pytest.mark.parametrize("content", [b"", b"not a zip file at all", b"PK\x03\x04garbage"])
+def test_unreadable_files(tmp_path, capsys, content):
+    p = tmp_path / "broken.npz"
+    p.write_bytes(content)
+    code, _, err = run(["reconstruct", str(p), "--modes", "10"], capsys)
+    assert code == 2 and "not a readable .npz" in err
+    png = tmp_path / "broken.png"
+    png.write_bytes(content)
+    code, _, err = run(["reconstruct", str(png), str(png), str(png), "--diversity", "-0.5", "0", "0.5",
+                        "--pixel-scale", "0.25", "--modes", "10"], capsys)
+    assert code == 2 and "unreadable image" in err
+
+
+def test_usage_errors(tmp_path, dataset, capsys):
+    code, _, err = run(["reconstruct", str(tmp_path / "missing.npz"), "--modes", "10"], capsys)
+    assert code == 2 and "no such file" in err
+    code, _, err = run(["reconstruct", str(dataset), "--modes", "2"], capsys)
+    assert code == 2 and "--modes" in err
+    code, _, err = run(["reconstruct", "a.png", "b.png", "--modes", "10"], capsys)
+    assert code == 2 and "--diversity" in err
+    code, _, err = run(["reconstruct", str(dataset), "--modes", "10", "--diversity", "0"], capsys)
+    assert code == 2 and "an .npz carries its own" in err
+    code, _, err = run(["reconstruct", str(dataset), "--modes", "10", "--device", "cuda:7"], capsys)
+    assert code == 2 and "cuda" in err
+
+
+def test_methods_not_built_answer_clearly(dataset, capsys):
+    for method in ("nn", "hybrid"):
+        code, out, err = run(["reconstruct", str(dataset), "--modes", "10", "--method", method], capsys)
+        assert code == 3 and out == "" and "not built yet" in err
+
+
+def test_bad_config_file(tmp_path, dataset, capsys):
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[reconstruction]\nmodez = 3\n")
+    code, _, err = run(["--config", str(cfg), "reconstruct", str(dataset), "--modes", "10"], capsys)
+    assert code == 2 and "modez" in err
+    cfg.write_text("not toml [")
+    code, _, err = run(["--config", str(cfg), "reconstruct", str(dataset), "--modes", "10"], capsys)
+    assert code == 2 and "TOML" in err
+
+
+def test_shipped_config_is_the_default():
+    from pathlib import Path
+
+    from aoctl.config import Config, load_config
+
+    assert load_config(Path(__file__).parents[1] / "config.toml") == Config()
+
+
+def test_console_script_end_to_end(tmp_path):
+    """The installed entry point: real process, real exit code, no traceback on bad input."""
+    bad = write_npz(tmp_path / "bad.npz", images=np.full((3, 32, 32), np.inf))
+    proc = subprocess.run([sys.executable, "-m", "aoctl", "reconstruct", bad, "--modes", "10"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "NaN or inf" in proc.stderr and "Traceback" not in proc.stderr
+    proc = subprocess.run([sys.executable, "-m", "aoctl", "demo", "--modes", "10", "--json"],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    doc = json.loads(proc.stdout)
+    assert doc["results"][0]["residual_rms"] < 1e-3
