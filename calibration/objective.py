@@ -71,12 +71,10 @@ class NCCObjective:
         sigma = torch.sqrt((s2 / n - (s1 / n) ** 2).clamp_min(torch.finfo(amplitudes.dtype).tiny))
         shifts = self.best_shifts(amplitudes.detach(), sigma.detach())
         # the data are zero-mean, so sum(P~ T~) = sum(P T~) / sigma_P; roll by s = view at (H-r, W-c)
-        dots = [
-            (amplitudes[i, k] * self._tiled[k, h - r : 2 * h - r, w - c : 2 * w - c]).sum()
-            for i, row in enumerate(shifts)
-            for k, (r, c) in enumerate(row)
-        ]
-        return torch.stack(dots).view(sigma.shape) / (n * sigma)
+        rolled = torch.stack(
+            [self._tiled[k, h - r : 2 * h - r, w - c : 2 * w - c] for row in shifts for k, (r, c) in enumerate(row)]
+        ).view(amplitudes.shape)
+        return (amplitudes * rolled).sum(dim=(-2, -1)) / (n * sigma)
 
     def __call__(self, coefficients: torch.Tensor) -> torch.Tensor:
         """Objective per sample, (S,), for coefficients (S, n_modes); minimum -K at a perfect match."""

@@ -46,7 +46,8 @@ def test_generate_and_reconstruct_json(dataset, capsys):
         assert len(r["coefficients"]) == 10 and r["coefficients"][:3] == [0.0, 0.0, 0.0]
         assert r["seconds"] > 0 and r["rms"] >= 0
         assert r["rms"] == pytest.approx(np.sqrt(np.sum(np.asarray(r["coefficients"])[3:] ** 2)))
-        assert r["residual_rms"] >= 0
+        found = np.asarray(r["coefficients"])
+        assert r["residual_rms"] == pytest.approx(np.sqrt(np.sum((found - truth)[3:] ** 2)))
 
 
 def test_readable_table(dataset, capsys):
