@@ -104,15 +104,15 @@ class LbfgsReconstructor:
         def closure() -> torch.Tensor:
             nonlocal evaluations
             evaluations += 1
-            opt.zero_grad()
-            value = objective(torch.cat([fixed, free])[None])[0]
-            value.backward()
-            return value
+            value, grad = objective.value_and_grad(torch.cat([fixed, free.detach()])[None])
+            free.grad = grad[0, FIRST_FREE:].to(free.dtype)
+            return value[0]
 
         opt.step(closure)
         with torch.no_grad():
-            value = float(objective(torch.cat([fixed, free])[None])[0])
-            coefficients = torch.cat([fixed, free]).double().cpu().numpy()
+            final = torch.cat([fixed, free])
+            value = float(objective(final[None])[0])
+            coefficients = final.double().cpu().numpy()
         return coefficients, value, evaluations
 
     def starts(self, init: Init | np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:

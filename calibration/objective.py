@@ -62,19 +62,38 @@ class NCCObjective:
                 best = maps.flatten(2).argmax(dim=2)  # sigma_k > 0 does not move a plane's maximum
         return [[divmod(i, w) for i in row] for row in best.tolist()]
 
-    def ncc(self, amplitudes: torch.Tensor) -> torch.Tensor:
-        """NCC at the best shift, (S, K), of model amplitudes (S, K, H, W) against the data."""
+    def _terms(self, amplitudes: torch.Tensor):
+        """sigma_P (S, K), the data at each plane's best shift (S, K, H, W), and NCC (S, K)."""
         h, w = self.model.shape
         n = h * w
         s1 = amplitudes.sum(dim=(-2, -1))
         s2 = (amplitudes * amplitudes).sum(dim=(-2, -1))
         sigma = torch.sqrt((s2 / n - (s1 / n) ** 2).clamp_min(torch.finfo(amplitudes.dtype).tiny))
         shifts = self.best_shifts(amplitudes.detach(), sigma.detach())
-        # the data are zero-mean, so sum(P~ T~) = sum(P T~) / sigma_P; roll by s = view at (H-r, W-c)
+        # roll by s = the tiled data viewed at (H - r, W - c)
         rolled = torch.stack(
             [self._tiled[k, h - r : 2 * h - r, w - c : 2 * w - c] for row in shifts for k, (r, c) in enumerate(row)]
         ).view(amplitudes.shape)
-        return (amplitudes * rolled).sum(dim=(-2, -1)) / (n * sigma)
+        # the data are zero-mean, so sum(P~ T~) = sum(P T~) / sigma_P
+        return s1 / n, sigma, rolled, (amplitudes * rolled).sum(dim=(-2, -1)) / (n * sigma)
+
+    def ncc(self, amplitudes: torch.Tensor) -> torch.Tensor:
+        """NCC at the best shift, (S, K), of model amplitudes (S, K, H, W) against the data."""
+        return self._terms(amplitudes)[3]
+
+    def value_and_grad(self, coefficients: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """f (S,) and df/da (S, n_modes), computed directly (no autograd graph).
+
+        With f_k = sum(P T) / (n sigma): df_k/dP = T / (n sigma) - f_k (P - mu) / (n sigma^2).
+        """
+        amplitudes, vjp = self.model.amplitude_vjp(coefficients, self.factor)
+        with torch.no_grad():
+            mu, sigma, rolled, f = self._terms(amplitudes)
+            n = amplitudes.shape[-2] * amplitudes.shape[-1]
+            scale = (1.0 / (n * sigma))[..., None, None]
+            grad_p = (f[..., None, None] / sigma[..., None, None]) * (amplitudes - mu[..., None, None])
+            grad_p = scale * (grad_p - rolled)  # d(-sum_k f_k)/dP
+        return -f.sum(dim=1), vjp(grad_p)
 
     def __call__(self, coefficients: torch.Tensor) -> torch.Tensor:
         """Objective per sample, (S,), for coefficients (S, n_modes); minimum -K at a perfect match."""

@@ -51,8 +51,9 @@ def test_generate_and_reconstruct_json(dataset, capsys):
 
 
 def test_readable_table(dataset, capsys):
-    code, out, _ = run(["reconstruct", str(dataset), "--modes", "10", *MODEL, "--starts", "2", "--init", "random"],
-                       capsys)
+    code, out, _ = run(
+        ["reconstruct", str(dataset), "--modes", "10", *MODEL, "--starts", "2", "--init", "random"], capsys
+    )
     assert code == 0 and "residual" in out and len(out.strip().splitlines()) == 4
 
 
@@ -67,8 +68,23 @@ def test_image_files_png16_and_tiff(tmp_path, capsys):
         p = tmp_path / (f"plane{k}.png" if k != 1 else f"plane{k}.tif")
         cv2.imwrite(str(p), f.astype(np.uint16)) if p.suffix == ".png" else tifffile.imwrite(p, f.astype(np.uint16))
         paths.append(str(p))
-    code, out, err = run(["reconstruct", *paths, "--diversity", "-0.5", "0", "0.5", "--pixel-scale", "0.5",
-                          "--modes", "10", *MODEL, "--json"], capsys)
+    code, out, err = run(
+        [
+            "reconstruct",
+            *paths,
+            "--diversity",
+            "-0.5",
+            "0",
+            "0.5",
+            "--pixel-scale",
+            "0.5",
+            "--modes",
+            "10",
+            *MODEL,
+            "--json",
+        ],
+        capsys,
+    )
     assert code == 0, err
     found = np.asarray(json.loads(out)["results"][0]["coefficients"])
     assert np.sqrt(np.sum((found - d.coefficients[0])[3:] ** 2)) < 0.05
@@ -76,8 +92,27 @@ def test_image_files_png16_and_tiff(tmp_path, capsys):
 
 def _intensity_set(tmp_path):
     out = tmp_path / "cam.npz"
-    assert main(["dataset", "generate", "--modes", "10", "--count", "1", "--seed", "9", *SMALL,
-                 "--photons", "1e7", "--bits", "16", str(out)]) == 0
+    assert (
+        main(
+            [
+                "dataset",
+                "generate",
+                "--modes",
+                "10",
+                "--count",
+                "1",
+                "--seed",
+                "9",
+                *SMALL,
+                "--photons",
+                "1e7",
+                "--bits",
+                "16",
+                str(out),
+            ]
+        )
+        == 0
+    )
     return out
 
 
@@ -117,8 +152,23 @@ def test_unreadable_files(tmp_path, capsys, content):
     assert code == 2 and "not a readable .npz" in err
     png = tmp_path / "broken.png"
     png.write_bytes(content)
-    code, _, err = run(["reconstruct", str(png), str(png), str(png), "--diversity", "-0.5", "0", "0.5",
-                        "--pixel-scale", "0.25", "--modes", "10"], capsys)
+    code, _, err = run(
+        [
+            "reconstruct",
+            str(png),
+            str(png),
+            str(png),
+            "--diversity",
+            "-0.5",
+            "0",
+            "0.5",
+            "--pixel-scale",
+            "0.25",
+            "--modes",
+            "10",
+        ],
+        capsys,
+    )
     assert code == 2 and "unreadable image" in err
 
 
@@ -162,11 +212,16 @@ def test_shipped_config_is_the_default():
 def test_console_script_end_to_end(tmp_path):
     """The installed entry point: real process, real exit code, no traceback on bad input."""
     bad = write_npz(tmp_path / "bad.npz", images=np.full((3, 32, 32), np.inf))
-    proc = subprocess.run([sys.executable, "-m", "aoctl", "reconstruct", bad, "--modes", "10"],
-                          capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "aoctl", "reconstruct", bad, "--modes", "10"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and "NaN or inf" in proc.stderr and "Traceback" not in proc.stderr
-    proc = subprocess.run([sys.executable, "-m", "aoctl", "demo", "--modes", "10", "--json"],
-                          capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", "aoctl", "demo", "--modes", "10", "--json"], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["results"][0]["residual_rms"] < 1e-3

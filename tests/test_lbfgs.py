@@ -98,3 +98,23 @@ def test_bad_arguments_raise():
     with pytest.raises(ValueError, match="starts"):
         rec.reconstruct(np.ones((3, 32, 32)), DIV, n_starts=0)
     assert default_pupil_pixels(25) < default_pupil_pixels(100)
+
+
+@pytest.mark.parametrize("n_pupil", [32, 31])  # even: the fused MFT path; odd: generic autograd
+@pytest.mark.parametrize("shared", [True, False])
+def test_direct_gradient_matches_autograd(n_pupil, shared):
+    m = PhaseDiversityModel(12, n_pupil, (24, 24), 0.5, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(n_pupil)
+    data = m.amplitude(torch.randn(1, 12, generator=gen, dtype=torch.float64) * 0.2, DIV)[0]
+    obj = NCCObjective(m, data, DIV, shared_shift=shared)
+    a = (torch.randn(2, 12, generator=gen, dtype=torch.float64) * 0.2).requires_grad_()
+    value = obj(a)
+    (grad,) = torch.autograd.grad(value.sum(), a)
+    value2, grad2 = obj.value_and_grad(a)
+    assert torch.allclose(value, value2, atol=1e-12)
+    assert torch.allclose(grad, grad2, atol=1e-10)
+    # and both are the derivative: a central difference along a random direction
+    d = torch.randn(2, 12, generator=gen, dtype=torch.float64)
+    h = 1e-6
+    fd = (obj(a.detach() + h * d) - obj(a.detach() - h * d)) / (2 * h)
+    assert torch.allclose(fd, (grad2 * d).sum(dim=1), rtol=1e-4, atol=1e-7)

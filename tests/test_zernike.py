@@ -136,3 +136,18 @@ def test_fit_recovers_coefficients_and_ignores_outside():
     assert np.allclose(p.fit(w, 21), c, atol=1e-3)
     with pytest.raises(ValueError):
         p.fit(np.full((128, 128), np.nan), 5)
+
+
+def test_pupil_obscuration_and_amplitude_profiles():
+    p = Pupil(PupilSpec(n_pixels=200, obscuration=0.3, antialias=1))
+    assert not p.mask[100, 100] and p.mask[100, 10]
+    area = p.mask.sum() / (np.pi * 100**2)
+    assert area == pytest.approx(1 - 0.3**2, rel=0.02)
+    smooth = Pupil(PupilSpec(n_pixels=200))  # antialiased edge: the area is exact to a pixel
+    assert smooth.aperture.sum() == pytest.approx(np.pi * 100**2, rel=2e-4)
+    g = Pupil(PupilSpec(n_pixels=200, amplitude="gaussian", waist=0.8))
+    r_edge = np.abs(g.rho - 0.8).argmin()
+    assert g.amplitude.flat[r_edge] ** 2 == pytest.approx(np.exp(-2), rel=0.05)  # 1/e^2 intensity at the waist
+    sg = Pupil(PupilSpec(n_pixels=200, amplitude="supergaussian", waist=0.9, order=8))
+    assert sg.amplitude[100, 100] == pytest.approx(1.0, abs=1e-6)
+    assert sg.amplitude[100, 100 + 45] > 0.99 > sg.amplitude[100, 199]

@@ -18,39 +18,50 @@ from .pupil import Pupil, PupilSpec
 DEFOCUS_INDEX = 4  # Noll j of the diversity mode
 
 
-class _FastAmplitude(torch.autograd.Function):
-    """|MFT(exp(2 pi i W) * factor)| with a hand-written backward (the hot path of L-BFGS).
+def _fast_forward(w: torch.Tensor, factor: torch.Tensor, mft: SymmetricMft):
+    """|MFT(exp(2 pi i W) * factor)|: (H, S*K, W), and what the backward needs.
 
     W: (N, S, 1, N) waves; factor: planar (N, 2, 1, K, N); both in the MFT's fold order.
-    Output (H, S*K, W).  Backward: G_E = dA E / |E|, G_u = MFT^T G_E,
-    dL/dW = 2 pi sum_k Im(G_u conj(u)).
     """
+    phase = (2 * math.pi) * w
+    c, s = torch.cos(phase), torch.sin(phase)
+    fr, fi = factor[:, 0], factor[:, 1]
+    n, n_s, n_k = w.shape[0], w.shape[1], factor.shape[3]
+    u = w.new_empty((n, 2, n_s, n_k, n))
+    torch.mul(c, fr, out=u[:, 0]).addcmul_(s, fi, value=-1.0)
+    torch.mul(c, fi, out=u[:, 1]).addcmul_(s, fr)
+    u = u.view(n, 2, n_s * n_k, n)
+    e = mft.forward(u)  # (H, 2, B, W)
+    amp = torch.hypot(e[:, 0], e[:, 1])
+    return amp, (u, e, amp, (n_s, n_k))
+
+
+def _fast_backward(grad_amp: torch.Tensor, saved, mft: SymmetricMft) -> torch.Tensor:
+    """dL/dW (N, S, 1, N) from dL/dA (H, S*K, W).
+
+    G_E = dA E / |E|, G_u = MFT^T G_E, dL/dW = 2 pi sum_k Im(G_u conj(u)).
+    """
+    u, e, amp, sk = saved
+    g_e = e * (grad_amp / amp.clamp_min(torch.finfo(amp.dtype).tiny))[:, None]
+    g_u = mft.adjoint(g_e)
+    g_w = g_u[:, 1] * u[:, 0]
+    g_w -= g_u[:, 0] * u[:, 1]  # Im(G_u conj(u)), (N, B, N)
+    n = g_w.shape[0]
+    return (2 * math.pi) * g_w.view(n, *sk, n).sum(dim=2, keepdim=True)
+
+
+class _FastAmplitude(torch.autograd.Function):
+    """Autograd wrapper of the fused amplitude path (forward and backward written by hand)."""
 
     @staticmethod
     def forward(ctx, w, factor, mft):  # noqa: D102
-        phase = (2 * math.pi) * w
-        c, s = torch.cos(phase), torch.sin(phase)
-        fr, fi = factor[:, 0], factor[:, 1]
-        n, n_s, n_k = w.shape[0], w.shape[1], factor.shape[3]
-        u = w.new_empty((n, 2, n_s, n_k, n))
-        torch.mul(c, fr, out=u[:, 0]).addcmul_(s, fi, value=-1.0)
-        torch.mul(c, fi, out=u[:, 1]).addcmul_(s, fr)
-        u = u.view(n, 2, n_s * n_k, n)
-        e = mft.forward(u)  # (H, 2, B, W)
-        amp = torch.hypot(e[:, 0], e[:, 1])
-        ctx.save_for_backward(u, e, amp)
-        ctx.mft, ctx.sk = mft, (n_s, n_k)
+        amp, saved = _fast_forward(w, factor, mft)
+        ctx.saved, ctx.mft = saved, mft
         return amp
 
     @staticmethod
     def backward(ctx, grad_amp):  # noqa: D102
-        u, e, amp = ctx.saved_tensors
-        g_e = e * (grad_amp / amp.clamp_min(torch.finfo(amp.dtype).tiny))[:, None]
-        g_u = ctx.mft.adjoint(g_e)
-        g_w = g_u[:, 1] * u[:, 0]
-        g_w -= g_u[:, 0] * u[:, 1]  # Im(G_u conj(u)), (N, B, N)
-        n = g_w.shape[0]
-        return (2 * math.pi) * g_w.view(n, *ctx.sk, n).sum(dim=2, keepdim=True), None, None
+        return _fast_backward(grad_amp, ctx.saved, ctx.mft), None, None
 
 
 class PhaseDiversityModel:
@@ -129,14 +140,46 @@ class PhaseDiversityModel:
         """
         if self._fast is None:
             return self.focal_field(coefficients, diversity).abs()
+        w, factor, shape = self._fast_inputs(coefficients, diversity)
+        return _FastAmplitude.apply(w, factor, self._fast).view(shape).permute(1, 2, 0, 3)
+
+    def amplitude_vjp(self, coefficients: torch.Tensor, diversity: torch.Tensor):
+        """|E| (S, K, H, W) without autograd, and a function g -> g^T d|E|/da, (S, n_modes).
+
+        The L-BFGS objective uses this to get its gradient without building a graph.
+        """
+        a = self._coefficients(coefficients).detach()
+        if self._fast is None:
+            a = a.clone().requires_grad_(True)
+            with torch.enable_grad():
+                amp = self.focal_field(a, diversity).abs()
+
+            def vjp(grad: torch.Tensor) -> torch.Tensor:
+                return torch.autograd.grad(amp, a, grad)[0]
+
+            return amp.detach(), vjp
+        with torch.no_grad():
+            w, factor, shape = self._fast_inputs(a, diversity)
+            amp, saved = _fast_forward(w, factor, self._fast)
+        n = self.pupil.n_pixels
+        h, s, k, wd = shape
+
+        def vjp(grad: torch.Tensor) -> torch.Tensor:
+            with torch.no_grad():
+                g_amp = grad.permute(2, 0, 1, 3).reshape(h, s * k, wd)
+                g_w = _fast_backward(g_amp, saved, self._fast)  # (N, S, 1, N)
+                return g_w.view(n, s, n).permute(1, 0, 2).reshape(s, n * n) @ self._basis_folded.T
+
+        return amp.view(shape).permute(1, 2, 0, 3), vjp
+
+    def _fast_inputs(self, coefficients: torch.Tensor, diversity: torch.Tensor):
         a = self._coefficients(coefficients)
         factor = self._factor(diversity)
         n = self.pupil.n_pixels
         s, k = a.shape[0], factor.shape[0]
         w = (a @ self._basis_folded).view(s, n, n).permute(1, 0, 2).unsqueeze(2)  # (N, S, 1, N)
-        amp = _FastAmplitude.apply(w, self.planar_factor(factor), self._fast)  # (H, S*K, W)
         h, wd = self.shape
-        return amp.view(h, s, k, wd).permute(1, 2, 0, 3)
+        return w, self.planar_factor(factor), (h, s, k, wd)
 
     def planar_factor(self, factor: torch.Tensor) -> torch.Tensor:
         """A complex diversity factor (K, N*N) as the fast path's planar (N, 2, 1, K, N), fold order."""
