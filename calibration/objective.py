@@ -53,13 +53,15 @@ class NCCObjective:
         """Circular shift (rows, cols) maximising the NCC, per sample and plane."""
         h, w = self.model.shape
         with torch.no_grad():
-            # c[s] = sum_x P[x + s] T[x]: the correlation of every circular shift
-            maps = torch.fft.irfft2(torch.fft.rfft2(amplitudes) * self._truth_spectrum, s=(h, w))
+            # c[s] = sum_x P[x + s] T[x]: the correlation of every circular shift, by FFT
+            spectra = torch.fft.rfft2(amplitudes) * self._truth_spectrum
             if self.shared_shift:
-                total = (maps / sigma[..., None, None]).sum(dim=1).flatten(1)
-                best = total.argmax(dim=1)[:, None].expand(-1, self.n_planes)
+                # the sum over planes of NCC_k = c_k / (n sigma_k) is linear: one inverse FFT
+                total = torch.fft.irfft2((spectra / sigma[..., None, None]).sum(dim=1), s=(h, w))
+                best = total.flatten(1).argmax(dim=1)[:, None].expand(-1, self.n_planes)
             else:
-                best = maps.flatten(2).argmax(dim=2)  # sigma_k > 0 does not move a plane's maximum
+                # sigma_k > 0 does not move a plane's maximum
+                best = torch.fft.irfft2(spectra, s=(h, w)).flatten(2).argmax(dim=2)
         return [[divmod(i, w) for i in row] for row in best.tolist()]
 
     def _terms(self, amplitudes: torch.Tensor):
@@ -70,10 +72,12 @@ class NCCObjective:
         s2 = (amplitudes * amplitudes).sum(dim=(-2, -1))
         sigma = torch.sqrt((s2 / n - (s1 / n) ** 2).clamp_min(torch.finfo(amplitudes.dtype).tiny))
         shifts = self.best_shifts(amplitudes.detach(), sigma.detach())
-        # roll by s = the tiled data viewed at (H - r, W - c)
-        rolled = torch.stack(
-            [self._tiled[k, h - r : 2 * h - r, w - c : 2 * w - c] for row in shifts for k, (r, c) in enumerate(row)]
-        ).view(amplitudes.shape)
+        # roll by s = the tiled data viewed at (H - r, W - c); same memory layout as the model's
+        # amplitudes, so everything downstream (and the gradient) keeps it without copies
+        rolled = torch.empty_like(amplitudes)
+        for i, row in enumerate(shifts):
+            for k, (r, c) in enumerate(row):
+                rolled[i, k].copy_(self._tiled[k, h - r : 2 * h - r, w - c : 2 * w - c])
         # the data are zero-mean, so sum(P~ T~) = sum(P T~) / sigma_P
         return s1 / n, sigma, rolled, (amplitudes * rolled).sum(dim=(-2, -1)) / (n * sigma)
 
@@ -90,9 +94,11 @@ class NCCObjective:
         with torch.no_grad():
             mu, sigma, rolled, f = self._terms(amplitudes)
             n = amplitudes.shape[-2] * amplitudes.shape[-1]
-            scale = (1.0 / (n * sigma))[..., None, None]
-            grad_p = (f[..., None, None] / sigma[..., None, None]) * (amplitudes - mu[..., None, None])
-            grad_p = scale * (grad_p - rolled)  # d(-sum_k f_k)/dP
+            # d(-sum_k f_k)/dP = c1 P - c1 mu - T / (n sigma), c1 = f / (n sigma^2)
+            c1 = (f / (n * sigma * sigma))[..., None, None]
+            grad_p = amplitudes * c1
+            grad_p.sub_(c1 * mu[..., None, None])
+            grad_p.addcmul_(rolled, (-1.0 / (n * sigma))[..., None, None])
         return -f.sum(dim=1), vjp(grad_p)
 
     def __call__(self, coefficients: torch.Tensor) -> torch.Tensor:
