@@ -1,4 +1,7 @@
-"""Classical phase-diversity reconstruction: torch L-BFGS on the NCC objective (paper 3.4).
+"""Classical phase-diversity reconstruction: L-BFGS on the NCC objective (paper 3.4).
+
+All samples and starts run as one batch of independent L-BFGS problems
+(`batched_lbfgs`), whose objective evaluations are batched through the imaging model.
 
 Only Noll modes j >= 4 are optimised; piston and tip/tilt are not sensed by the
 shift-invariant objective and are reported as 0.
@@ -17,6 +20,7 @@ from aoctl.optics.allocator import keep_freed_memory
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.pupil import PupilSpec
 
+from .batched_lbfgs import LbfgsOptions, minimise_batch
 from .objective import NCCObjective
 from .protocol import sample_coefficients
 
@@ -31,16 +35,6 @@ def default_pupil_pixels(n_modes: int) -> int:
     suffice up to radial order 6 (28 modes); higher orders need 256.
     """
     return 128 if n_modes <= 28 else 256
-
-
-@dataclass(frozen=True)
-class LbfgsSettings:
-    """Paper 3.4 stopping criteria; strong-Wolfe line search; `max_iter` bounds the work."""
-
-    max_iter: int = 500
-    tolerance_grad: float = 1e-7
-    tolerance_change: float = 1e-9
-    history_size: int = 100
 
 
 @dataclass
@@ -68,52 +62,39 @@ class LbfgsReconstructor:
         shared_shift: bool = True,
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
-        settings: LbfgsSettings | None = None,
+        settings: LbfgsOptions | None = None,
+        chunk: int = 32,
     ) -> None:
         if n_modes < 4:
             raise ValueError(f"reconstruction needs at least 4 modes (defocus and up), got {n_modes}")
         keep_freed_memory()
         self.n_modes = n_modes
         self.shared_shift = shared_shift
-        self.settings = settings or LbfgsSettings()
+        self.settings = settings or LbfgsOptions()
+        self.chunk = int(chunk)
         pupil = PupilSpec(n_pixels=pupil_pixels or default_pupil_pixels(n_modes))
         self.model = PhaseDiversityModel(n_modes, pupil, shape, pixel_scale, method, dtype, device)
 
     def objective(self, amplitudes: np.ndarray, diversity: np.ndarray) -> NCCObjective:
         return NCCObjective(self.model, torch.as_tensor(amplitudes), diversity, self.shared_shift)
 
-    def refine(self, objective: NCCObjective, start: np.ndarray) -> tuple[np.ndarray, float, int]:
-        """L-BFGS from `start` (n_modes,); returns (coefficients, objective, evaluations)."""
+    def _evaluator(self, objective: NCCObjective, sample_of: np.ndarray):
+        """The batched objective over free coefficients (j >= 4) for minimise_batch."""
         m = self.model
-        fixed = torch.zeros(FIRST_FREE, dtype=m.dtype, device=m.device)
-        free = torch.tensor(np.asarray(start, float)[FIRST_FREE:], dtype=m.dtype, device=m.device)
-        free.requires_grad_(True)
-        s = self.settings
-        opt = torch.optim.LBFGS(
-            [free],
-            lr=1.0,
-            max_iter=s.max_iter,
-            max_eval=int(s.max_iter * 1.25),
-            tolerance_grad=s.tolerance_grad,
-            tolerance_change=s.tolerance_change,
-            history_size=s.history_size,
-            line_search_fn="strong_wolfe",
-        )
-        evaluations = 0
 
-        def closure() -> torch.Tensor:
-            nonlocal evaluations
-            evaluations += 1
-            value, grad = objective.value_and_grad(torch.cat([fixed, free.detach()])[None])
-            free.grad = grad[0, FIRST_FREE:].to(free.dtype)
-            return value[0]
+        def evaluate(problems: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            f = np.empty(len(problems))
+            g = np.empty((len(problems), self.n_modes - FIRST_FREE))
+            for lo in range(0, len(problems), self.chunk):
+                hi = min(lo + self.chunk, len(problems))
+                a = torch.zeros(hi - lo, self.n_modes, dtype=m.dtype, device=m.device)
+                a[:, FIRST_FREE:] = torch.as_tensor(free[lo:hi], dtype=m.dtype, device=m.device)
+                value, grad = objective.value_and_grad(a, rows=sample_of[problems[lo:hi]].tolist())
+                f[lo:hi] = value.double().cpu().numpy()
+                g[lo:hi] = grad[:, FIRST_FREE:].double().cpu().numpy()
+            return f, g
 
-        opt.step(closure)
-        with torch.no_grad():
-            final = torch.cat([fixed, free])
-            value = float(objective(final[None])[0])
-            coefficients = final.double().cpu().numpy()
-        return coefficients, value, evaluations
+        return evaluate
 
     def starts(self, init: Init | np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
         """(count, n_modes) starting points: zeros, protocol samples, or a given vector."""
@@ -137,28 +118,8 @@ class LbfgsReconstructor:
         seed: int = 0,
     ) -> Reconstruction:
         """Best of `n_starts` L-BFGS runs on one sample of amplitudes (K, H, W)."""
-        if n_starts < 1:
-            raise ValueError(f"starts must be >= 1, got {n_starts}")
-        t0 = time.perf_counter()
-        objective = self.objective(amplitudes, diversity)
-        rng = np.random.default_rng(seed)
-        best: tuple[np.ndarray, float, int] | None = None
-        values, evaluations, best_start = [], 0, 0
-        for i, start in enumerate(self.starts(init, n_starts, rng)):
-            coefficients, value, n_eval = self.refine(objective, start)
-            values.append(value)
-            evaluations += n_eval
-            if best is None or value < best[1]:
-                best, best_start = (coefficients, value, n_eval), i
-        assert best is not None
-        return Reconstruction(
-            coefficients=best[0],
-            objective=best[1],
-            seconds=time.perf_counter() - t0,
-            evaluations=evaluations,
-            start=best_start,
-            all_objectives=values,
-        )
+        init = init if isinstance(init, str) else np.asarray(init, float)[None]
+        return self.reconstruct_batch(np.asarray(amplitudes)[None], diversity, init, n_starts, seed)[0]
 
     def reconstruct_batch(
         self,
@@ -168,12 +129,43 @@ class LbfgsReconstructor:
         n_starts: int = 1,
         seed: int = 0,
     ) -> list[Reconstruction]:
-        """Each sample of (S, K, H, W) amplitudes in turn; sample i uses seed + i for its starts."""
+        """Best of `n_starts` runs for each sample of (S, K, H, W) amplitudes, all run as one batch.
+
+        Sample i draws its random starts from seed + i.  `seconds` is the batch's wall time
+        divided by S.
+        """
         a = np.asarray(amplitudes)
         if a.ndim != 4:
             raise ValueError(f"a batch of amplitudes must be (S, K, H, W), got {a.shape}")
-        inits = np.asarray(init) if not isinstance(init, str) else None
-        return [
-            self.reconstruct(a[i], diversity, init if inits is None else inits[i], n_starts, seed + i)
-            for i in range(a.shape[0])
-        ]
+        if n_starts < 1:
+            raise ValueError(f"starts must be >= 1, got {n_starts}")
+        t0 = time.perf_counter()
+        n_samples = a.shape[0]
+        objective = self.objective(a, diversity)
+        inits = np.asarray(init, float) if not isinstance(init, str) else None
+        starts = np.concatenate(
+            [
+                self.starts(init if inits is None else inits[i], n_starts, np.random.default_rng(seed + i))
+                for i in range(n_samples)
+            ]
+        )
+        sample_of = np.repeat(np.arange(n_samples), n_starts)
+        solutions = minimise_batch(self._evaluator(objective, sample_of), starts[:, FIRST_FREE:], self.settings)
+        seconds = (time.perf_counter() - t0) / n_samples
+        results = []
+        for i in range(n_samples):
+            mine = solutions[i * n_starts : (i + 1) * n_starts]
+            best = int(np.argmin([sol.f for sol in mine]))
+            coefficients = np.zeros(self.n_modes)
+            coefficients[FIRST_FREE:] = mine[best].x
+            results.append(
+                Reconstruction(
+                    coefficients=coefficients,
+                    objective=mine[best].f,
+                    seconds=seconds,
+                    evaluations=sum(sol.evaluations for sol in mine),
+                    start=best,
+                    all_objectives=[sol.f for sol in mine],
+                )
+            )
+        return results

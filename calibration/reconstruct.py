@@ -19,8 +19,9 @@ from aoctl.errors import NotBuiltError
 from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
 from aoctl.optics.torch_device import resolve_device
 
+from .batched_lbfgs import LbfgsOptions
 from .dataset import PhaseDiversitySet
-from .lbfgs import LbfgsReconstructor, LbfgsSettings
+from .lbfgs import LbfgsReconstructor
 
 
 class SampleResult(BaseModel):
@@ -45,12 +46,32 @@ class ReconstructionReport(BaseModel):
     results: list[SampleResult]
 
 
+def _result(r, truth: np.ndarray | None) -> SampleResult:
+    item = SampleResult(
+        coefficients=[float(c) for c in r.coefficients],
+        rms=float(wavefront_rms(r.coefficients)),
+        seconds=r.seconds,
+        objective=r.objective,
+        evaluations=r.evaluations,
+    )
+    if truth is not None:
+        item.residual_rms = float(residual_rms(r.coefficients, truth))
+        eff = float(efficiency(r.coefficients, truth))
+        item.efficiency = eff if np.isfinite(eff) else None
+    return item
+
+
 def reconstruct_set(
     data: PhaseDiversitySet,
     settings: ReconstructionConfig,
     progress: Callable[[int, int], None] | None = None,
+    batch_size: int = 16,
 ) -> ReconstructionReport:
-    """Reconstruct every sample of `data` with `settings` (method, modes, init, starts, ...)."""
+    """Reconstruct every sample of `data` with `settings` (method, modes, init, starts, ...).
+
+    Samples run in batches of `batch_size` (all their starts at once); sample i draws its
+    random starts from seed + i whatever the batch size.
+    """
     if settings.method in ("nn", "hybrid"):
         raise NotBuiltError(
             f"--method {settings.method} needs the trained network, which is not built yet; use --method lbfgs"
@@ -66,24 +87,16 @@ def reconstruct_set(
         shared_shift=settings.shared_shift,
         dtype=getattr(torch, settings.dtype),
         device=device,
-        settings=LbfgsSettings(max_iter=settings.max_iter),
+        settings=LbfgsOptions(max_iter=settings.max_iter),
     )
     results = []
-    for i in range(data.n_samples):
-        r = rec.reconstruct(amplitudes[i], data.diversity, settings.init, settings.starts, settings.seed + i)
-        item = SampleResult(
-            coefficients=[float(c) for c in r.coefficients],
-            rms=float(wavefront_rms(r.coefficients)),
-            seconds=r.seconds,
-            objective=r.objective,
-            evaluations=r.evaluations,
+    for lo in range(0, data.n_samples, batch_size):
+        hi = min(lo + batch_size, data.n_samples)
+        batch = rec.reconstruct_batch(
+            amplitudes[lo:hi], data.diversity, settings.init, settings.starts, settings.seed + lo
         )
-        if data.coefficients is not None:
-            truth = data.coefficients[i]
-            item.residual_rms = float(residual_rms(r.coefficients, truth))
-            eff = float(efficiency(r.coefficients, truth))
-            item.efficiency = eff if np.isfinite(eff) else None
-        results.append(item)
+        for i, r in zip(range(lo, hi), batch, strict=True):
+            results.append(_result(r, None if data.coefficients is None else data.coefficients[i]))
         if progress is not None:
-            progress(i + 1, data.n_samples)
+            progress(hi, data.n_samples)
     return ReconstructionReport(method=settings.method, modes=settings.modes, results=results)

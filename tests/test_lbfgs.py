@@ -118,3 +118,64 @@ def test_direct_gradient_matches_autograd(n_pupil, shared):
     h = 1e-6
     fd = (obj(a.detach() + h * d) - obj(a.detach() - h * d)) / (2 * h)
     assert torch.allclose(fd, (grad2 * d).sum(dim=1), rtol=1e-4, atol=1e-7)
+
+
+def _rosenbrock(x):
+    f = np.sum(100 * (x[:, 1:] - x[:, :-1] ** 2) ** 2 + (1 - x[:, :-1]) ** 2, axis=1)
+    g = np.zeros_like(x)
+    g[:, :-1] += -400 * x[:, :-1] * (x[:, 1:] - x[:, :-1] ** 2) - 2 * (1 - x[:, :-1])
+    g[:, 1:] += 200 * (x[:, 1:] - x[:, :-1] ** 2)
+    return f, g
+
+
+def _torch_lbfgs_rosenbrock(start):
+    p = torch.tensor(start, requires_grad=True)
+    opt = torch.optim.LBFGS(
+        [p],
+        lr=1,
+        max_iter=200,
+        tolerance_grad=1e-7,
+        tolerance_change=1e-9,
+        history_size=100,
+        line_search_fn="strong_wolfe",
+    )
+    n = 0
+
+    def closure():
+        nonlocal n
+        n += 1
+        f, g = _rosenbrock(p.detach().numpy()[None])
+        p.grad = torch.tensor(g[0])
+        return torch.tensor(f[0])
+
+    opt.step(closure)
+    return n, p
+
+
+def test_batched_lbfgs_follows_torch_lbfgs_problem_by_problem():
+    from calibration.batched_lbfgs import LbfgsOptions, minimise_batch
+
+    x0 = np.random.default_rng(0).normal(size=(5, 6))
+    calls = []
+
+    def evaluate(idx, x):
+        calls.append(len(idx))
+        return _rosenbrock(x)
+
+    solutions = minimise_batch(evaluate, x0, LbfgsOptions(max_iter=200))
+    assert calls[0] == 5 and max(calls) == 5  # one batched call per round
+    for start, sol in zip(x0, solutions, strict=True):
+        n, p = _torch_lbfgs_rosenbrock(start)
+        assert sol.evaluations == n
+        assert np.allclose(sol.x, p.detach().numpy(), atol=1e-7)
+        assert np.allclose(sol.x, 1.0, atol=1e-4)
+
+
+def test_a_batch_of_samples_gives_what_each_gives_alone(small_aberrations):
+    truth, amps = small_aberrations
+    rec = LbfgsReconstructor(25)
+    together = rec.reconstruct_batch(amps, DIV, init="random", n_starts=2, seed=3)
+    for i, r in enumerate(together):
+        alone = rec.reconstruct(amps[i], DIV, init="random", n_starts=2, seed=3 + i)
+        assert residual_rms(r.coefficients, truth[i]) < 1e-3
+        assert residual_rms(r.coefficients, alone.coefficients) < 5e-4  # float32 rounding differs in a batch
