@@ -61,18 +61,20 @@ def _run(task: dict) -> dict:
             rec=LbfgsReconstructor(task["modes"], shared_shift=task["objective"] == "shared"),
         )
     data, amps, rec = _worker["data"], _worker["amps"], _worker["rec"]
-    i = task["sample"]
+    lo, hi = task["samples"]
     init, starts = ("zero", 1) if task["method"] == "zero" else ("random", task["starts"])
-    r = rec.reconstruct(amps[i], data.diversity, init, starts, seed=10_000 + i)
-    truth = data.coefficients[i]
-    return {
-        **{k: task[k] for k in ("modes", "method", "objective", "sample", "starts", "seed")},
-        "residual_rms": float(residual_rms(r.coefficients, truth)),
-        "efficiency": float(efficiency(r.coefficients, truth)),
-        "rms_true": float(wavefront_rms(truth)),
-        "seconds": r.seconds,
-        "evaluations": r.evaluations,
-    }
+    # sample i draws its random starts from seed 10000 + i, whatever the batch
+    results = rec.reconstruct_batch(amps[lo:hi], data.diversity, init, starts, seed=10_000 + lo)
+    out = []
+    for i, r in zip(range(lo, hi), results, strict=True):
+        truth = data.coefficients[i]
+        out.append({**{k: task[k] for k in ("modes", "method", "objective", "starts", "seed")}, "sample": i,
+                    "batch": hi - lo,
+                    "residual_rms": float(residual_rms(r.coefficients, truth)),
+                    "efficiency": float(efficiency(r.coefficients, truth)),
+                    "rms_true": float(wavefront_rms(truth)),
+                    "seconds": r.seconds, "evaluations": r.evaluations})
+    return out
 
 
 def _done(out: Path) -> set[tuple]:
@@ -86,6 +88,17 @@ def _done(out: Path) -> set[tuple]:
     return keys
 
 
+def _batches(indices: list[int], size: int) -> list[tuple[int, int]]:
+    """Split sorted sample indices into [lo, hi) ranges of consecutive samples, at most `size` long."""
+    out: list[tuple[int, int]] = []
+    for i in indices:
+        if out and out[-1][1] == i and i - out[-1][0] < size:
+            out[-1] = (out[-1][0], i + 1)
+        else:
+            out.append((i, i + 1))
+    return out
+
+
 def run(args: argparse.Namespace) -> None:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -96,27 +109,18 @@ def run(args: argparse.Namespace) -> None:
         for objective in args.objectives:
             for method in args.methods:
                 starts = 1 if method == "zero" else args.starts
-                for i in range(args.count):
-                    if (modes, method, objective, i, args.seed, starts) not in done:
-                        tasks.append(
-                            {
-                                "path": path,
-                                "modes": modes,
-                                "method": method,
-                                "objective": objective,
-                                "sample": i,
-                                "starts": starts,
-                                "seed": args.seed,
-                            }
-                        )
-    print(f"{len(tasks)} reconstructions to run ({len(done)} already in {out})", file=sys.stderr)
+                todo = [i for i in range(args.count) if (modes, method, objective, i, args.seed, starts) not in done]
+                for lo, hi in _batches(todo, args.batch):
+                    tasks.append({"path": path, "modes": modes, "method": method, "objective": objective,
+                                  "samples": (lo, hi), "starts": starts, "seed": args.seed})
+    print(f"{len(tasks)} batches to run ({len(done)} samples already in {out})", file=sys.stderr)
     t0 = time.time()
     ctx = get_context("spawn")
     with ctx.Pool(args.workers, initializer=_init_worker, initargs=(args.threads,)) as pool, out.open("a") as f:
-        for n, rec in enumerate(pool.imap(_run, tasks, chunksize=1), 1):
-            f.write(json.dumps(rec) + "\n")
+        for n, records in enumerate(pool.imap(_run, tasks, chunksize=1), 1):
+            f.writelines(json.dumps(rec) + "\n" for rec in records)
             f.flush()
-            if n % 20 == 0 or n == len(tasks):
+            if n % 10 == 0 or n == len(tasks):
                 print(f"{n}/{len(tasks)} in {time.time() - t0:.0f} s", file=sys.stderr)
 
 
@@ -163,6 +167,7 @@ def main() -> None:
     p.add_argument("--methods", nargs="+", default=["zero", "random"], choices=["zero", "random"])
     p.add_argument("--objectives", nargs="+", default=["shared", "per-plane"], choices=["shared", "per-plane"])
     p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--batch", type=int, default=4, help="samples per batch (all their starts at once)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
     p.add_argument("--out", default=str(DEFAULT_OUT))
     p.add_argument("--summary", action="store_true")
