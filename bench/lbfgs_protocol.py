@@ -68,12 +68,18 @@ def _run(task: dict) -> dict:
     out = []
     for i, r in zip(range(lo, hi), results, strict=True):
         truth = data.coefficients[i]
-        out.append({**{k: task[k] for k in ("modes", "method", "objective", "starts", "seed")}, "sample": i,
-                    "batch": hi - lo,
-                    "residual_rms": float(residual_rms(r.coefficients, truth)),
-                    "efficiency": float(efficiency(r.coefficients, truth)),
-                    "rms_true": float(wavefront_rms(truth)),
-                    "seconds": r.seconds, "evaluations": r.evaluations})
+        out.append(
+            {
+                **{k: task[k] for k in ("modes", "method", "objective", "starts", "seed")},
+                "sample": i,
+                "batch": hi - lo,
+                "residual_rms": float(residual_rms(r.coefficients, truth)),
+                "efficiency": float(efficiency(r.coefficients, truth)),
+                "rms_true": float(wavefront_rms(truth)),
+                "seconds": r.seconds,
+                "evaluations": r.evaluations,
+            }
+        )
     return out
 
 
@@ -111,8 +117,17 @@ def run(args: argparse.Namespace) -> None:
                 starts = 1 if method == "zero" else args.starts
                 todo = [i for i in range(args.count) if (modes, method, objective, i, args.seed, starts) not in done]
                 for lo, hi in _batches(todo, args.batch):
-                    tasks.append({"path": path, "modes": modes, "method": method, "objective": objective,
-                                  "samples": (lo, hi), "starts": starts, "seed": args.seed})
+                    tasks.append(
+                        {
+                            "path": path,
+                            "modes": modes,
+                            "method": method,
+                            "objective": objective,
+                            "samples": (lo, hi),
+                            "starts": starts,
+                            "seed": args.seed,
+                        }
+                    )
     print(f"{len(tasks)} batches to run ({len(done)} samples already in {out})", file=sys.stderr)
     t0 = time.time()
     ctx = get_context("spawn")
