@@ -24,14 +24,20 @@ from calibration.synthetic import SyntheticSpec, render
 DIV = (-0.5, 0.0, 0.5)
 
 
-def time_objective(modes: int, pupil: int, method: str, dtype: torch.dtype, data: np.ndarray, repeats: int) -> float:
+def time_objective(
+    modes: int, pupil: int, method: str, dtype: torch.dtype, data: np.ndarray, repeats: int, direct: bool
+) -> float:
+    """Median seconds of one value + gradient: `direct` is what L-BFGS calls, else torch autograd."""
     rec = LbfgsReconstructor(modes, pupil_pixels=pupil, method=method, dtype=dtype)
     objective = rec.objective(data, DIV)
     a = torch.zeros(1, modes, dtype=dtype)
     a[0, 3:] = 0.01
-    a.requires_grad_(True)
+    a.requires_grad_(not direct)
 
     def once() -> None:
+        if direct:
+            objective.value_and_grad(a)
+            return
         a.grad = None
         objective(a).sum().backward()
 
@@ -57,8 +63,8 @@ def main() -> None:
         f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads"
     )
-    print("| modes | pupil px | path | dtype | objective+gradient, ms (median) |")
-    print("|---|---|---|---|---|")
+    print("| modes | pupil px | path | dtype | objective+gradient, ms: direct (L-BFGS) | via autograd |")
+    print("|---|---|---|---|---|---|")
     for modes in args.modes:
         truth = sample_coefficients(modes, 1, np.random.default_rng(0))
         data = render(SyntheticSpec(n_modes=modes, count=1, pupil_pixels=512), truth)[0]
@@ -66,10 +72,12 @@ def main() -> None:
         for pupil in pupils:
             for method in ("mft", "fft"):
                 for dtype in (torch.float32, torch.float64):
-                    ms = 1e3 * time_objective(modes, pupil, method, dtype, data, args.repeats)
-                    print(
-                        f"| {modes} | {pupil} | {method} | {str(dtype).removeprefix('torch.')} | {ms:.2f} |", flush=True
-                    )
+                    ms = [
+                        1e3 * time_objective(modes, pupil, method, dtype, data, args.repeats, direct)
+                        for direct in (True, False)
+                    ]
+                    name = str(dtype).removeprefix("torch.")
+                    print(f"| {modes} | {pupil} | {method} | {name} | {ms[0]:.2f} | {ms[1]:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

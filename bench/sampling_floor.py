@@ -37,8 +37,10 @@ def main() -> None:
         amps, truth = data.amplitudes()[: args.count], data.coefficients[: args.count]
         for pupil in args.pupils:
             rec = LbfgsReconstructor(modes, pupil_pixels=pupil, dtype=torch.float64)
-            res = [residual_rms(r.coefficients, t)
-                   for r, t in zip(rec.reconstruct_batch(amps, data.diversity, init=truth), truth, strict=True)]
+            res = [
+                residual_rms(r.coefficients, t)
+                for r, t in zip(rec.reconstruct_batch(amps, data.diversity, init=truth), truth, strict=True)
+            ]
             print(f"| {modes} | {pupil} | {np.median(res):.1e} | {np.max(res):.1e} |", flush=True)
 
 
