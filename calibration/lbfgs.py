@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from aoctl.errors import AoctlError
 from aoctl.optics.allocator import keep_freed_memory
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.pupil import PupilSpec
@@ -25,14 +26,18 @@ from .objective import NCCObjective
 from .protocol import sample_coefficients
 
 FIRST_FREE = 3  # coefficient index of Noll j = 4
+
+
+class ReconstructionError(AoctlError):
+    """The optimisation itself failed (never returned as a value)."""
 Init = Literal["zero", "random"]
 
 
 def default_pupil_pixels(n_modes: int) -> int:
     """Model pupil sampling that keeps the sampling floor well under the method's accuracy.
 
-    Measured on data made at 512 pixels (tests/test_sampling.py, BENCHMARKS.md): 128 pixels
-    suffice up to radial order 6 (28 modes); higher orders need 256.
+    Measured on data made at 512 pixels (bench/sampling_floor.py, BENCHMARKS.md): 128 pixels
+    floor at 1e-4 waves up to radial order 6 (28 modes); higher orders need 256.
     """
     return 128 if n_modes <= 28 else 256
 
@@ -155,6 +160,8 @@ class LbfgsReconstructor:
         results = []
         for i in range(n_samples):
             mine = solutions[i * n_starts : (i + 1) * n_starts]
+            if not all(np.isfinite(sol.f) and np.all(np.isfinite(sol.x)) for sol in mine):
+                raise ReconstructionError(f"L-BFGS produced a non-finite result for sample {i}")
             best = int(np.argmin([sol.f for sol in mine]))
             coefficients = np.zeros(self.n_modes)
             coefficients[FIRST_FREE:] = mine[best].x
