@@ -99,6 +99,10 @@ class NCCObjective:
         # amplitudes, so everything downstream (and the gradient) keeps it without copies
         rolled = torch.empty_like(amplitudes)
         for i, (sample, row) in enumerate(zip(rows, shifts, strict=True)):
+            if self.shared_shift:  # one shift for every plane: one view, one copy
+                r, c = row[0]
+                rolled[i].copy_(self._tiled[sample, :, h - r : 2 * h - r, w - c : 2 * w - c])
+                continue
             for k, (r, c) in enumerate(row):
                 rolled[i, k].copy_(self._tiled[sample, k, h - r : 2 * h - r, w - c : 2 * w - c])
         # the data are zero-mean, so sum(P~ T~) = sum(P T~) / sigma_P
