@@ -30,6 +30,8 @@ FIRST_FREE = 3  # coefficient index of Noll j = 4
 
 class ReconstructionError(AoctlError):
     """The optimisation itself failed (never returned as a value)."""
+
+
 Init = Literal["zero", "random"]
 
 

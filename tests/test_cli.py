@@ -225,3 +225,21 @@ def test_console_script_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr
     doc = json.loads(proc.stdout)
     assert doc["results"][0]["residual_rms"] < 1e-3
+
+
+def test_dataset_generate_errors_and_augmented_sets(tmp_path, capsys):
+    base = ["dataset", "generate", "--modes", "10", "--count", "2", "--seed", "1", *SMALL]
+    code, _, err = run([*base, str(tmp_path / "out.txt")], capsys)
+    assert code == 2 and ".npz" in err
+    code, _, err = run([*base, "--augment", "0.5", "--photons", "1e5", str(tmp_path / "a.npz")], capsys)
+    assert code == 2 and "--augment" in err
+    code, _, err = run([*base, "--augment", "1.5", str(tmp_path / "a.npz")], capsys)
+    assert code == 2 and "augment_strength" in err
+    code, _, err = run([*base, "--bits", "0", str(tmp_path / "a.npz")], capsys)
+    assert code == 2 and "bit_depth" in err
+    assert not (tmp_path / "a.npz").exists()  # nothing half-written on refusal
+    out = tmp_path / "aug.npz"
+    assert run([*base, "--augment", "1.0", str(out)], capsys)[0] == 0
+    d = load_npz(out)
+    assert d.kind == "amplitude" and d.metadata["augment_strength"] == 1.0
+    assert np.allclose(d.images.max(axis=(-2, -1)), 1.0)
