@@ -58,17 +58,28 @@ def _model(spec: SyntheticSpec) -> PhaseDiversityModel:
     )
 
 
-def render(spec: SyntheticSpec, coefficients: np.ndarray, chunk: int = 8) -> np.ndarray:
-    """Noiseless field amplitudes (S, K, H, W) of given coefficients, each normalised by its maximum."""
+def _amplitude_chunks(spec: SyntheticSpec, coefficients: np.ndarray, chunk: int):
+    """(start, |E| of coefficients[start : start + chunk]) in float64, unnormalised, chunk by chunk."""
     keep_freed_memory()
     model = _model(spec)
     factor = model.diversity_factor(spec.diversity)
     c = np.asarray(coefficients, float)
-    out = np.empty((c.shape[0], len(spec.diversity), spec.size, spec.size), dtype=np.float32)
     for start in range(0, c.shape[0], chunk):
         with torch.no_grad():
-            a = model.amplitude(torch.as_tensor(c[start : start + chunk]), factor)
-        out[start : start + chunk] = (a / a.flatten(2).max(dim=2).values[..., None, None]).numpy()
+            yield start, model.amplitude(torch.as_tensor(c[start : start + chunk]), factor)
+
+
+def _normalised(amplitudes: torch.Tensor) -> torch.Tensor:
+    """Each image (..., H, W) divided by its maximum."""
+    return amplitudes / amplitudes.flatten(-2).max(dim=-1).values[..., None, None]
+
+
+def render(spec: SyntheticSpec, coefficients: np.ndarray, chunk: int = 8) -> np.ndarray:
+    """Noiseless field amplitudes (S, K, H, W) of given coefficients, each normalised by its maximum."""
+    c = np.asarray(coefficients, float)
+    out = np.empty((c.shape[0], len(spec.diversity), spec.size, spec.size), dtype=np.float32)
+    for start, amp in _amplitude_chunks(spec, c, chunk):
+        out[start : start + len(amp)] = _normalised(amp).numpy()
     return out
 
 
@@ -76,32 +87,26 @@ def generate(
     spec: SyntheticSpec, chunk: int = 8, progress: Callable[[int, int], None] | None = None
 ) -> PhaseDiversitySet:
     """Make the set; the result does not depend on `chunk` (per-sample noise streams)."""
-    keep_freed_memory()
     coeff_rng, noise_seq = _streams(spec.seed)
     coefficients = sample_coefficients(spec.n_modes, spec.count, coeff_rng)
-    model = _model(spec)
-    factor = model.diversity_factor(spec.diversity)
     k = len(spec.diversity)
     out_dtype = np.float32 if spec.camera is None else np.uint16 if spec.camera.bit_depth <= 16 else np.uint32
     images = np.empty((spec.count, k, spec.size, spec.size), dtype=out_dtype)
     sample_seqs = noise_seq.spawn(spec.count)
-    for start in range(0, spec.count, chunk):
-        stop = min(start + chunk, spec.count)
-        with torch.no_grad():
-            amp = model.amplitude(torch.as_tensor(coefficients[start:stop]), factor)
-        for i in range(start, stop):
+    for start, amp in _amplitude_chunks(spec, coefficients, chunk):
+        for i in range(start, start + len(amp)):
             a = amp[i - start]
             rng = np.random.default_rng(sample_seqs[i])
             if spec.camera is not None:
                 images[i] = spec.camera.expose((a**2).numpy(), rng)
                 continue
-            a = a / a.flatten(1).max(dim=1).values[:, None, None]
+            a = _normalised(a)
             if spec.augment_strength is not None:
                 g = torch.Generator().manual_seed(int(rng.integers(2**63)))
                 a = augment(a[None], spec.augment_strength, g)[0]
             images[i] = a.numpy()
         if progress is not None:
-            progress(stop, spec.count)
+            progress(start + len(amp), spec.count)
     return PhaseDiversitySet(
         images=images,
         diversity=np.asarray(spec.diversity),
