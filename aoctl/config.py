@@ -13,7 +13,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from .errors import InputError
+from .errors import InputError, describe_validation_error
 
 ENV_VAR = "AOCTL_CONFIG"
 
@@ -69,6 +69,4 @@ def load_config(path: str | os.PathLike | None = None) -> Config:
     try:
         return Config.model_validate(raw)
     except ValidationError as e:
-        first = e.errors()[0]
-        where = ".".join(str(x) for x in first["loc"])
-        raise InputError(f"{p}: {where}: {first['msg']}") from None
+        raise InputError(f"{p}: {describe_validation_error(e)}") from None

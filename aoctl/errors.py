@@ -11,3 +11,15 @@ class InputError(AoctlError, ValueError):
 
 class NotBuiltError(AoctlError):
     """A feature that is not built yet: it answers with this, never with a stand-in value."""
+
+
+def describe_validation_error(error, flag: bool = False) -> str:
+    """One line for the first problem of a pydantic ValidationError: 'where: what'.
+
+    With `flag` the location is written as the command-line flag (`--max-iter`).
+    """
+    first = error.errors()[0]
+    where = ".".join(str(x) for x in first.get("loc", ())) or "input"
+    if flag:
+        where = "--" + where.replace("_", "-")
+    return f"{where}: {first['msg'].removeprefix('Value error, ')}"

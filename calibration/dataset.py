@@ -20,9 +20,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from aoctl.errors import InputError
+from aoctl.errors import InputError, describe_validation_error
 
 from .preprocess import intensity_to_amplitude, normalise_amplitude
 
@@ -135,13 +135,8 @@ class PhaseDiversitySet(BaseModel):
 def _validated(**fields: Any) -> PhaseDiversitySet:
     try:
         return PhaseDiversitySet(**fields)
-    except ValueError as e:  # pydantic's ValidationError is a ValueError
-        errors = getattr(e, "errors", None)
-        if callable(errors):
-            first = errors()[0]
-            where = ".".join(str(p) for p in first.get("loc", ())) or "input"
-            raise InputError(f"{where}: {first['msg'].removeprefix('Value error, ')}") from None
-        raise InputError(str(e)) from None
+    except ValidationError as e:
+        raise InputError(describe_validation_error(e)) from None
 
 
 def load_npz(path: str | os.PathLike) -> PhaseDiversitySet:

@@ -16,7 +16,7 @@ from pydantic import ValidationError
 
 from aoctl import __version__
 from aoctl.config import Config, ReconstructionConfig, load_config
-from aoctl.errors import AoctlError, InputError, NotBuiltError
+from aoctl.errors import AoctlError, InputError, NotBuiltError, describe_validation_error
 
 EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
 
@@ -115,13 +115,7 @@ def _reconstruction_settings(args: argparse.Namespace, config: Config) -> Recons
     try:
         return ReconstructionConfig.model_validate({**config.reconstruction.model_dump(), **overrides})
     except ValidationError as e:
-        raise InputError(_first_error(e, flag=True)) from None
-
-
-def _first_error(e: ValidationError, flag: bool = False) -> str:
-    first = e.errors()[0]
-    where = ".".join(str(x) for x in first["loc"])
-    return f"{'--' + where.replace('_', '-') if flag else where}: {first['msg']}"
+        raise InputError(describe_validation_error(e, flag=True)) from None
 
 
 def _status(text: str) -> None:
@@ -188,7 +182,7 @@ def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
             camera=camera,
         )
     except ValidationError as e:
-        raise InputError(_first_error(e)) from None
+        raise InputError(describe_validation_error(e)) from None
     if camera is not None and args.augment is not None:
         raise InputError("--augment applies to amplitude data; it cannot be combined with a camera model")
     t0 = time.perf_counter()
