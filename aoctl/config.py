@@ -7,13 +7,13 @@ keys are refused so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import os
-import tomllib
 from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from .errors import InputError, describe_validation_error
+from .files import read_toml
 
 ENV_VAR = "AOCTL_CONFIG"
 
@@ -36,6 +36,10 @@ class ReconstructionConfig(_Section):
     device: str = "cpu"
     max_iter: int = Field(500, ge=1)
     seed: int = Field(0, ge=0)
+    model: str | None = Field(None, description="nn/hybrid network: a shipped name or a .pt path; None: by modes")
+    fallback_starts: int = Field(
+        6, ge=0, le=100, description="hybrid: extra starts where the network's start fits poorly"
+    )
 
 
 class DatasetConfig(_Section):
@@ -58,14 +62,7 @@ def load_config(path: str | os.PathLike | None = None) -> Config:
     if path is None:
         return Config()
     p = Path(path)
-    try:
-        raw = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such configuration file") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{p}: unreadable ({e})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(f"{p}: not valid TOML ({e})") from None
+    raw = read_toml(p, "configuration file")
     try:
         return Config.model_validate(raw)
     except ValidationError as e:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Any, Literal
@@ -23,6 +22,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from aoctl.errors import InputError, describe_validation_error
+from aoctl.files import atomic_write
 
 from .preprocess import intensity_to_amplitude, normalise_amplitude
 
@@ -185,17 +185,7 @@ def save_npz(path: str | os.PathLike, data: PhaseDiversitySet) -> Path:
         arrays["coefficients"] = data.coefficients
     if data.saturation is not None:
         arrays["saturation"] = np.float64(data.saturation)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return p
+    return atomic_write(p, lambda f: np.savez(f, **arrays))
 
 
 def read_image(path: str | os.PathLike) -> np.ndarray:

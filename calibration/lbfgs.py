@@ -146,18 +146,35 @@ class LbfgsReconstructor:
             raise ValueError(f"a batch of amplitudes must be (S, K, H, W), got {a.shape}")
         if n_starts < 1:
             raise ValueError(f"starts must be >= 1, got {n_starts}")
-        t0 = time.perf_counter()
-        n_samples = a.shape[0]
-        objective = self.objective(a, diversity)
         inits = np.asarray(init, float) if not isinstance(init, str) else None
-        starts = np.concatenate(
+        starts = np.stack(
             [
                 self.starts(init if inits is None else inits[i], n_starts, np.random.default_rng(seed + i))
-                for i in range(n_samples)
+                for i in range(a.shape[0])
             ]
         )
+        return self.reconstruct_starts(a, diversity, starts)
+
+    def reconstruct_starts(
+        self, amplitudes: np.ndarray, diversity: np.ndarray, starts: np.ndarray
+    ) -> list[Reconstruction]:
+        """Best of the given starts (S, P, n_modes) for each sample of (S, K, H, W), as one batch.
+
+        `seconds` is the batch's wall time divided by S.
+        """
+        t0 = time.perf_counter()
+        a = np.asarray(amplitudes)
+        starts = np.asarray(starts, float)
+        n_samples = a.shape[0]
+        if a.ndim != 4 or starts.ndim != 3 or starts.shape[0] != n_samples or starts.shape[2] != self.n_modes:
+            raise ValueError(
+                f"need amplitudes (S, K, H, W) and starts (S, P, {self.n_modes}); got {a.shape} and {starts.shape}"
+            )
+        n_starts = starts.shape[1]
+        objective = self.objective(a, diversity)
         sample_of = np.repeat(np.arange(n_samples), n_starts)
-        solutions = minimise_batch(self._evaluator(objective, sample_of), starts[:, FIRST_FREE:], self.settings)
+        flat = starts.reshape(-1, self.n_modes)
+        solutions = minimise_batch(self._evaluator(objective, sample_of), flat[:, FIRST_FREE:], self.settings)
         seconds = (time.perf_counter() - t0) / n_samples
         results = []
         for i in range(n_samples):

@@ -15,13 +15,14 @@ import torch
 from pydantic import BaseModel, ConfigDict
 
 from aoctl.config import ReconstructionConfig
-from aoctl.errors import NotBuiltError
 from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
 from aoctl.optics.torch_device import resolve_device
 
 from .batched_lbfgs import LbfgsOptions
 from .dataset import PhaseDiversitySet
+from .hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
 from .lbfgs import LbfgsReconstructor
+from .network import TrainedNetwork, resolve_model_path
 
 
 class SampleResult(BaseModel):
@@ -30,7 +31,7 @@ class SampleResult(BaseModel):
     coefficients: list[float]
     rms: float
     seconds: float
-    objective: float
+    objective: float | None
     evaluations: int
     residual_rms: float | None = None
     efficiency: float | None = None
@@ -51,7 +52,7 @@ def _result(r, truth: np.ndarray | None) -> SampleResult:
         coefficients=[float(c) for c in r.coefficients],
         rms=float(wavefront_rms(r.coefficients)),
         seconds=r.seconds,
-        objective=r.objective,
+        objective=r.objective if np.isfinite(r.objective) else None,
         evaluations=r.evaluations,
     )
     if truth is not None:
@@ -72,29 +73,46 @@ def reconstruct_set(
     Samples run in batches of `batch_size` (all their starts at once); sample i draws its
     random starts from seed + i whatever the batch size.
     """
-    if settings.method in ("nn", "hybrid"):
-        raise NotBuiltError(
-            f"--method {settings.method} needs the trained network, which is not built yet; use --method lbfgs"
-        )
     device = resolve_device(settings.device)
     amplitudes = data.amplitudes()
-    rec = LbfgsReconstructor(
-        settings.modes,
-        shape=data.shape,
-        pixel_scale=data.pixel_scale,
-        pupil_pixels=settings.pupil_pixels,
-        method=settings.method_fourier,
-        shared_shift=settings.shared_shift,
-        dtype=getattr(torch, settings.dtype),
-        device=device,
-        settings=LbfgsOptions(max_iter=settings.max_iter),
-    )
+    lbfgs = None
+    if settings.method != "nn":
+        lbfgs = LbfgsReconstructor(
+            settings.modes,
+            shape=data.shape,
+            pixel_scale=data.pixel_scale,
+            pupil_pixels=settings.pupil_pixels,
+            method=settings.method_fourier,
+            shared_shift=settings.shared_shift,
+            dtype=getattr(torch, settings.dtype),
+            device=device,
+            settings=LbfgsOptions(max_iter=settings.max_iter),
+        )
+    if settings.method == "lbfgs":
+
+        def run(lo: int, hi: int):
+            return lbfgs.reconstruct_batch(
+                amplitudes[lo:hi], data.diversity, settings.init, settings.starts, settings.seed + lo
+            )
+    else:
+        network = TrainedNetwork(resolve_model_path(settings.model, settings.modes), device=device)
+        network.check(settings.modes, data.pixel_scale, data.shape, data.diversity)
+        if settings.method == "nn":
+            net = NetworkReconstructor(network, settings.modes, data.pixel_scale)
+
+            def run(lo: int, hi: int):
+                return net.reconstruct_batch(amplitudes[lo:hi], data.diversity)
+        else:
+            options = HybridOptions(fallback_starts=settings.fallback_starts, seed=settings.seed)
+            hybrid = HybridReconstructor(network, lbfgs, data.pixel_scale, options)
+
+            def run(lo: int, hi: int):
+                return hybrid.reconstruct_batch(amplitudes[lo:hi], data.diversity, seed_offset=lo)
+
     results = []
     for lo in range(0, data.n_samples, batch_size):
         hi = min(lo + batch_size, data.n_samples)
-        batch = rec.reconstruct_batch(
-            amplitudes[lo:hi], data.diversity, settings.init, settings.starts, settings.seed + lo
-        )
+        batch = run(lo, hi)
         for i, r in zip(range(lo, hi), batch, strict=True):
             results.append(_result(r, None if data.coefficients is None else data.coefficients[i]))
         if progress is not None:

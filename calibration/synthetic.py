@@ -58,15 +58,30 @@ def _model(spec: SyntheticSpec) -> PhaseDiversityModel:
     )
 
 
-def _amplitude_chunks(spec: SyntheticSpec, coefficients: np.ndarray, chunk: int):
-    """(start, |E| of coefficients[start : start + chunk]) in float64, unnormalised, chunk by chunk."""
-    keep_freed_memory()
-    model = _model(spec)
-    factor = model.diversity_factor(spec.diversity)
-    c = np.asarray(coefficients, float)
-    for start in range(0, c.shape[0], chunk):
-        with torch.no_grad():
-            yield start, model.amplitude(torch.as_tensor(c[start : start + chunk]), factor)
+class Renderer:
+    """Field amplitudes of a spec's geometry for any coefficients; builds the model once."""
+
+    def __init__(self, spec: SyntheticSpec) -> None:
+        keep_freed_memory()
+        self.spec = spec
+        self.model = _model(spec)
+        self.factor = self.model.diversity_factor(spec.diversity)
+
+    def chunks(self, coefficients: np.ndarray, chunk: int = 8):
+        """(start, |E| of coefficients[start : start + chunk]) in float64, unnormalised."""
+        c = np.asarray(coefficients, float)
+        for start in range(0, c.shape[0], chunk):
+            with torch.no_grad():
+                yield start, self.model.amplitude(torch.as_tensor(c[start : start + chunk]), self.factor)
+
+    def __call__(self, coefficients: np.ndarray, chunk: int = 8) -> np.ndarray:
+        """Noiseless amplitudes (S, K, H, W) float32, each image normalised by its maximum."""
+        c = np.asarray(coefficients, float)
+        k, n = len(self.spec.diversity), self.spec.size
+        out = np.empty((c.shape[0], k, n, n), dtype=np.float32)
+        for start, amp in self.chunks(c, chunk):
+            out[start : start + len(amp)] = _normalised(amp).numpy()
+        return out
 
 
 def _normalised(amplitudes: torch.Tensor) -> torch.Tensor:
@@ -76,11 +91,7 @@ def _normalised(amplitudes: torch.Tensor) -> torch.Tensor:
 
 def render(spec: SyntheticSpec, coefficients: np.ndarray, chunk: int = 8) -> np.ndarray:
     """Noiseless field amplitudes (S, K, H, W) of given coefficients, each normalised by its maximum."""
-    c = np.asarray(coefficients, float)
-    out = np.empty((c.shape[0], len(spec.diversity), spec.size, spec.size), dtype=np.float32)
-    for start, amp in _amplitude_chunks(spec, c, chunk):
-        out[start : start + len(amp)] = _normalised(amp).numpy()
-    return out
+    return Renderer(spec)(coefficients, chunk)
 
 
 def generate(
@@ -93,7 +104,7 @@ def generate(
     out_dtype = np.float32 if spec.camera is None else np.uint16 if spec.camera.bit_depth <= 16 else np.uint32
     images = np.empty((spec.count, k, spec.size, spec.size), dtype=out_dtype)
     sample_seqs = noise_seq.spawn(spec.count)
-    for start, amp in _amplitude_chunks(spec, coefficients, chunk):
+    for start, amp in Renderer(spec).chunks(coefficients, chunk):
         for i in range(start, start + len(amp)):
             a = amp[i - start]
             rng = np.random.default_rng(sample_seqs[i])

@@ -185,10 +185,16 @@ def test_usage_errors(tmp_path, dataset, capsys):
     assert code == 2 and "cuda" in err
 
 
-def test_methods_not_built_answer_clearly(dataset, capsys):
+def test_network_methods_refuse_a_request_no_model_serves(dataset, tmp_path, capsys):
     for method in ("nn", "hybrid"):
         code, out, err = run(["reconstruct", str(dataset), "--modes", "10", "--method", method], capsys)
-        assert code == 3 and out == "" and "not built yet" in err
+        assert code == 2 and out == "" and "no shipped network for 10 modes" in err
+    code, _, err = run(["reconstruct", str(dataset), "--modes", "10", "--method", "nn", "--model", "unet25"], capsys)
+    assert code == 2 and "trained for 25 modes" in err and len(err.strip().splitlines()) == 1
+    code, _, err = run(
+        ["reconstruct", str(dataset), "--modes", "10", "--method", "nn", "--model", str(tmp_path / "x.pt")], capsys
+    )
+    assert code == 2 and "no such model file" in err
 
 
 def test_bad_config_file(tmp_path, dataset, capsys):

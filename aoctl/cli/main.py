@@ -1,4 +1,4 @@
-"""`aoctl` command line: demo, dataset generation and offline reconstruction.
+"""`aoctl` command line: demo, dataset generation, training and offline reconstruction.
 
 Errors the user can fix print one line on stderr and exit non-zero (2: bad input or
 usage, 3: a feature not built yet); `--debug` shows the traceback of unexpected ones.
@@ -17,6 +17,8 @@ from pydantic import ValidationError
 from aoctl import __version__
 from aoctl.config import Config, ReconstructionConfig, load_config
 from aoctl.errors import AoctlError, InputError, NotBuiltError, describe_validation_error
+
+from . import train
 
 EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
 
@@ -46,6 +48,8 @@ def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: b
     p.add_argument("--device", help="cpu, cuda or cuda:N")
     p.add_argument("--max-iter", type=int, help="L-BFGS iterations per start")
     p.add_argument("--seed", type=int, help="seed of random starts")
+    p.add_argument("--model", help="network for nn/hybrid: shipped name (unet25) or NAME.pt (default: by --modes)")
+    p.add_argument("--fallback-starts", type=int, help="hybrid: extra starts where the network start fits poorly")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,6 +98,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--pixel-scale", type=float, help="lambda F/D per pixel, for image files")
     rec.add_argument("--kind", choices=["intensity", "amplitude"], help="what image files hold (default intensity)")
     rec.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    train.add_parser(sub)
     return parser
 
 
@@ -110,6 +115,8 @@ def _reconstruction_settings(args: argparse.Namespace, config: Config) -> Recons
         "device",
         "max_iter",
         "seed",
+        "model",
+        "fallback_starts",
     )
     overrides = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
     try:
@@ -261,6 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_dataset_generate(args, config)
         if args.command == "demo":
             return cmd_demo(args, config)
+        if args.command == "train":
+            return train.cmd_train(args)
         parser.error(f"unknown command {args.command}")  # pragma: no cover
     except NotBuiltError as e:
         print(f"aoctl: not built yet: {e}", file=sys.stderr)
