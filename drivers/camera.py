@@ -1,0 +1,138 @@
+"""The camera interface shared by the Shack-Hartmann camera and the focal-spot camera.
+
+A driver implements `_configure` (push settings to the device) and `_acquire` (one raw
+frame); the base class validates settings, numbers frames, stamps them and applies the
+region of interest in software where the device cannot.
+"""
+
+from __future__ import annotations
+
+import time
+from abc import abstractmethod
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from aoctl.errors import describe_validation_error
+
+from .base import Device
+from .errors import OutOfRange
+
+Trigger = Literal["software", "hardware"]
+
+
+class Roi(BaseModel):
+    """Region of interest in sensor pixels: first column x, first row y, width, height."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    x: int = Field(0, ge=0)
+    y: int = Field(0, ge=0)
+    width: int = Field(gt=0)
+    height: int = Field(gt=0)
+
+
+class CameraSettings(BaseModel):
+    """Exposure (s), gain (device units, 1 = unity), ROI, trigger mode."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    exposure_s: float = Field(0.001, gt=0, le=60)
+    gain: float = Field(1.0, gt=0)
+    roi: Roi | None = None
+    trigger: Trigger = "software"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One image: pixels [row, col] in ADU, with when and how it was taken."""
+
+    pixels: np.ndarray
+    timestamp: float  # s since the epoch, when the frame was delivered
+    frame_number: int
+    exposure_s: float
+    gain: float
+    bit_depth: int
+
+    @property
+    def saturation_level(self) -> int:
+        return 2**self.bit_depth - 1
+
+    def saturated_fraction(self) -> float:
+        return float(np.mean(self.pixels >= self.saturation_level))
+
+
+class Camera(Device):
+    """A camera; grab() returns the next Frame or raises DeviceTimeout."""
+
+    sensor_shape: tuple[int, int]  # (rows, cols)
+    bit_depth: int
+    hardware_roi: bool = False  # True: the device crops itself
+
+    def __init__(self, settings: CameraSettings | None = None) -> None:
+        super().__init__()
+        self._settings = settings or CameraSettings()
+        self._frame_number = 0
+
+    @property
+    def settings(self) -> CameraSettings:
+        return self._settings
+
+    def configure(self, **changes: Any) -> CameraSettings:
+        """Change exposure_s, gain, roi (a dict or Roi) or trigger; OutOfRange if not valid here."""
+        try:
+            new = CameraSettings.model_validate({**self._settings.model_dump(), **changes})
+        except ValidationError as e:
+            raise OutOfRange(f"{type(self).__name__}: {describe_validation_error(e)}") from None
+        if new.roi is not None:
+            rows, cols = self.sensor_shape
+            r = new.roi
+            if r.x + r.width > cols or r.y + r.height > rows:
+                raise OutOfRange(f"ROI {r.width}x{r.height}+{r.x}+{r.y} exceeds the {cols}x{rows} sensor")
+        if self.is_open:
+            self._configure(new)
+        self._settings = new
+        return new
+
+    def _do_open(self) -> None:
+        self._open_device()
+        self._configure(self._settings)
+
+    @abstractmethod
+    def _open_device(self) -> None: ...
+
+    @abstractmethod
+    def _configure(self, settings: CameraSettings) -> None:
+        """Push settings to the device (exposure, gain, trigger, and ROI if hardware_roi)."""
+
+    @abstractmethod
+    def _acquire(self, timeout_s: float) -> np.ndarray:
+        """The next raw frame; DeviceTimeout if none arrives within timeout_s."""
+
+    def trigger(self) -> None:
+        """Software trigger: start one exposure (cameras in free run or hardware trigger ignore it)."""
+
+    def grab(self, timeout_s: float = 2.0) -> Frame:
+        self._check_open()
+        if self._settings.trigger == "software":
+            self.trigger()
+        pixels = self._acquire(timeout_s)
+        roi = self._settings.roi
+        if roi is not None and not self.hardware_roi:
+            pixels = pixels[roi.y : roi.y + roi.height, roi.x : roi.x + roi.width]
+        self._frame_number += 1
+        s = self._settings
+        return Frame(
+            np.ascontiguousarray(pixels), time.time(), self._frame_number, s.exposure_s, s.gain, self.bit_depth
+        )
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "open": self.is_open,
+            "sensor": list(self.sensor_shape),
+            "bit_depth": self.bit_depth,
+            "frames": self._frame_number,
+            **self._settings.model_dump(),
+        }
