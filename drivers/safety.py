@@ -153,6 +153,7 @@ class SafeMirror:
         self._current: np.ndarray | None = None
         self._lock = threading.RLock()
         self.writes = 0
+        self.last_error: DeviceError | None = None
 
     @property
     def n_electrodes(self) -> int:
@@ -182,6 +183,9 @@ class SafeMirror:
                 return
             try:
                 self.go_safe()
+            except DeviceError as e:  # a dead link cannot be ramped; closing must still succeed
+                self.last_error = e
+                log.error("%s: could not ramp to the safe state on close: %s", self.name, e)
             finally:
                 _live.discard(self)
                 self.driver.close()

@@ -1,0 +1,249 @@
+"""The simulated bench: one optical model behind the driver interfaces (sim/devices.py).
+
+Light path (DESIGN.md): the beam takes a common-path aberration (static plus a slow
+drift), reflects off the bimorph DM (wavefront = 2 x surface / lambda), then splits: the
+Shack-Hartmann WFS sees common + DM; the focal CCD sees common + DM + NCPA.  The truth
+(NCPA, residual wavefront, Strehl) is read from this object, never through the drivers.
+
+Time: with timing.realtime the clock is the wall clock and devices sleep to their frame
+rates; otherwise a simulated clock advances by one frame period per frame and by the
+settling time per mirror command, and nothing sleeps.  Random draws come from one seed.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import torch
+
+from aoctl.optics.allocator import keep_freed_memory
+from aoctl.optics.propagation import Propagator
+from aoctl.optics.pupil import Pupil, PupilSpec
+from aoctl.optics.zernike import fit_zernike, zernike_basis
+
+from .bimorph import BimorphMirror
+from .settings import BenchSettings
+from .shack_hartmann import ShackHartmannRenderer
+
+DRIFT_MODES = range(3, 10)  # Noll 4..10, 0-based
+
+
+def _protocol_like(n_modes: int, rms: float, rng: np.random.Generator) -> np.ndarray:
+    """Noll coefficients 4..n with amplitudes ~ 1/n_j, scaled to `rms` waves."""
+    from aoctl.optics.zernike import radial_order
+
+    c = np.zeros(n_modes)
+    c[3:] = rng.uniform(-1, 1, n_modes - 3) / np.array([radial_order(j) for j in range(4, n_modes + 1)])
+    norm = np.sqrt(np.sum(c**2))
+    return c * (rms / norm if norm > 0 else 0.0)
+
+
+class Faults:
+    """Faults to inject, each armed for a count of events; consumed by the simulated devices."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.camera_timeouts: dict[str, int] = {}
+        self.mirror_naks_after: int | None = None
+        self.mirror_disconnect_after: int | None = None
+        self.saturate: dict[str, float] = {}
+
+    def camera_timeout(self, camera: str, frames: int = 1) -> None:
+        with self._lock:
+            self.camera_timeouts[camera] = self.camera_timeouts.get(camera, 0) + frames
+
+    def take_camera_timeout(self, camera: str) -> bool:
+        with self._lock:
+            left = self.camera_timeouts.get(camera, 0)
+            if left:
+                self.camera_timeouts[camera] = left - 1
+            return bool(left)
+
+
+class SimulatedBench:
+    """The bench's optics, mirror state and clock; devices come from `sim.devices`."""
+
+    def __init__(self, settings: BenchSettings | None = None) -> None:
+        keep_freed_memory()
+        self.settings = s = settings or BenchSettings()
+        self._lock = threading.RLock()
+        self.rng = np.random.default_rng(np.random.SeedSequence([s.seed, 1]))
+        self.noise_rng = torch.Generator().manual_seed(int(np.random.SeedSequence([s.seed, 2]).generate_state(1)[0]))
+        ab = s.aberrations
+        self.common_static = _protocol_like(ab.common_modes, ab.common_rms_waves, self.rng)
+        self.ncpa = _protocol_like(ab.ncpa_modes, ab.ncpa_rms_waves, self.rng)
+        self._drift_phase = self.rng.uniform(0, 2 * np.pi, len(DRIFT_MODES))
+        self._drift_amp = _protocol_like(max(DRIFT_MODES) + 1, ab.drift_rms_waves, self.rng)[list(DRIFT_MODES)]
+        self.dm = BimorphMirror(s.mirror)
+        self.volts = np.zeros(self.dm.n_electrodes)
+        self._t_sim = 0.0
+        self._t0 = time.monotonic()
+        self.faults = Faults()
+        self._build_wfs()
+        self._build_focal()
+
+    # --- geometry ----------------------------------------------------------------------
+    @property
+    def aperture_radius_mm(self) -> float:
+        return self.settings.mirror.layout.aperture_diameter_mm / 2
+
+    @property
+    def n_modes(self) -> int:
+        return max(self.settings.aberrations.common_modes, self.settings.aberrations.ncpa_modes)
+
+    def _wavefront_per_volt(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """DM wavefront (waves per volt) at pupil points (beam radii): reflection doubles the surface."""
+        r = self.aperture_radius_mm
+        return 2.0 * self.dm.sample(x * r, y * r) / self.settings.wfs.wavelength_um
+
+    def _build_wfs(self) -> None:
+        self.wfs = ShackHartmannRenderer(self.settings.wfs)
+        x, y = self.wfs.sample_x, self.wfs.sample_y
+        self._wfs_dm = self._wavefront_per_volt(x, y).reshape(self.dm.n_electrodes, -1).T.copy()  # (P, E)
+        self._wfs_zernike = zernike_basis(self.n_modes, x, y).reshape(self.n_modes, -1).T.copy()  # (P, Z)
+
+    def _build_focal(self) -> None:
+        f = self.settings.focal
+        self.pupil = Pupil(PupilSpec(n_pixels=f.pupil_pixels))
+        x, y = self.pupil.x, self.pupil.y
+        self._focal_dm = self._wavefront_per_volt(x, y)  # (E, N, N)
+        self._focal_zernike = zernike_basis(self.n_modes, x, y)  # (Z, N, N)
+        self.propagator = Propagator(f.pupil_pixels, (f.size, f.size), f.pixel_scale)
+        self._amp = torch.as_tensor(self.pupil.amplitude, dtype=torch.float32)
+        self._energy = float(np.sum(self.pupil.amplitude**2))
+
+    # --- time --------------------------------------------------------------------------
+    def now(self) -> float:
+        """Bench time in seconds."""
+        with self._lock:
+            return time.monotonic() - self._t0 if self.settings.timing.realtime else self._t_sim
+
+    def advance(self, seconds: float) -> None:
+        """Let `seconds` pass: simulated clock forward, or a real sleep in real-time mode."""
+        if seconds <= 0:
+            return
+        if self.settings.timing.realtime:
+            time.sleep(seconds)
+        else:
+            with self._lock:
+                self._t_sim += seconds
+
+    # --- state -------------------------------------------------------------------------
+    def set_volts(self, volts: np.ndarray) -> None:
+        with self._lock:
+            self.volts = np.array(volts, float)
+        self.advance(self.settings.timing.dm_settle_s)
+
+    def common_coefficients(self, t_s: float | None = None) -> np.ndarray:
+        """Noll coefficients (waves) of the common-path aberration at time t (static + drift)."""
+        t = self.now() if t_s is None else t_s
+        c = np.zeros(self.n_modes)
+        c[: len(self.common_static)] = self.common_static
+        period = self.settings.aberrations.drift_period_s
+        idx = list(DRIFT_MODES)
+        c[idx] += self._drift_amp * np.sin(2 * np.pi * t / period + self._drift_phase)
+        return c
+
+    def ncpa_coefficients(self) -> np.ndarray:
+        c = np.zeros(self.n_modes)
+        c[: len(self.ncpa)] = self.ncpa
+        return c
+
+    def _effective_volts(self) -> np.ndarray:
+        return self.dm.effective_volts(self.volts, self.now())
+
+    # --- truth -------------------------------------------------------------------------
+    def wfs_wavefront(self) -> np.ndarray:
+        """What the WFS sees at its sample points (L, m, m), waves."""
+        w = self._wfs_zernike @ self.common_coefficients() + self._wfs_dm @ self._effective_volts()
+        return w.reshape(self.wfs.sample_x.shape)
+
+    def focus_wavefront(self, jitter: bool = False) -> np.ndarray:
+        """The focus path's wavefront (N, N) in waves on the focal pupil grid: common + DM + NCPA."""
+        c = self.common_coefficients() + self.ncpa_coefficients()
+        w = np.tensordot(c, self._focal_zernike, 1) + np.tensordot(self._effective_volts(), self._focal_dm, 1)
+        j = self.settings.focal.jitter_lambda_d
+        if jitter and j > 0:  # pointing jitter: a wavefront a * x (x in pupil radii) moves the spot 2a lambda/D
+            sx, sy = self.noise_rng_normal(2) * j
+            w = w + (sx / 2) * self.pupil.x + (sy / 2) * self.pupil.y
+        return w * self.pupil.mask
+
+    def noise_rng_normal(self, n: int) -> np.ndarray:
+        return torch.randn(n, generator=self.noise_rng, dtype=torch.float64).numpy()
+
+    def _strehl(self, w: np.ndarray) -> float:
+        """Strehl of wavefront map w (waves) on the focal pupil, tip/tilt removed."""
+        m = self.pupil.mask
+        tilt = fit_zernike(w, m, 3, self.pupil.x, self.pupil.y)
+        w = w - np.tensordot(tilt, zernike_basis(3, self.pupil.x, self.pupil.y), 1)
+        a = self.pupil.amplitude
+        return float(np.abs((a * np.exp(2j * np.pi * w)).sum()) ** 2 / a.sum() ** 2)
+
+    def true_strehl(self) -> float:
+        """Strehl of the focus path, tip/tilt removed (the camera's peak wherever it lands)."""
+        return self._strehl(self.focus_wavefront())
+
+    def true_residual_rms(self) -> float:
+        """RMS (waves) over the pupil of the focus-path wavefront, piston and tip/tilt removed."""
+        w = self.focus_wavefront()
+        m = self.pupil.mask
+        c = fit_zernike(w, m, 3, self.pupil.x, self.pupil.y)
+        r = (w - np.tensordot(c, zernike_basis(3, self.pupil.x, self.pupil.y), 1))[m]
+        return float(np.sqrt(np.mean(r**2)))
+
+    # --- rendering ---------------------------------------------------------------------
+    def wfs_electrons(self, exposure_s: float) -> torch.Tensor:
+        """Noiseless Shack-Hartmann frame (photo-electrons) for this exposure."""
+        return self.wfs.render(self.wfs_wavefront(), exposure_scale=exposure_s / 1e-3)
+
+    def focal_electrons(self, exposure_s: float) -> torch.Tensor:
+        """Noiseless focal frame (photo-electrons) for this exposure, with jitter if configured."""
+        f = self.settings.focal
+        w = torch.as_tensor(self.focus_wavefront(jitter=True), dtype=torch.float32)
+        field = self.propagator(torch.polar(self._amp, 2 * math.pi * w))
+        n = f.pupil_pixels
+        photons = f.photons * exposure_s / 1e-3
+        # Parseval for the unnormalised MFT: total power over the plane = energy * n^2 / scale^2
+        scale = photons * f.pixel_scale**2 / (n**2 * self._energy)
+        return (field.real**2 + field.imag**2) * scale
+
+    def expose(
+        self,
+        electrons: torch.Tensor,
+        read_noise_e: float,
+        background_e: float,
+        adu_per_e: float,
+        bit_depth: int,
+        poisson: bool,
+    ) -> np.ndarray:
+        """Camera: photon noise (Poisson, or its normal limit), background, read noise, ADC, clipping."""
+        e = electrons + background_e
+        if poisson:
+            e = torch.poisson(e, generator=self.noise_rng)
+        else:  # normal limit of the photon noise: a few ms instead of tens on a megapixel frame
+            e = e + e.sqrt() * torch.randn(e.shape, generator=self.noise_rng)
+        if read_noise_e > 0:
+            e = e + read_noise_e * torch.randn(e.shape, generator=self.noise_rng)
+        full = 2**bit_depth - 1
+        adu = torch.clamp(torch.round(e * adu_per_e), 0, full)
+        return adu.numpy().astype(np.uint16)
+
+    # --- what calibration can reach -----------------------------------------------------
+    def fitting_limit(self, include_common: bool = True) -> tuple[np.ndarray, float]:
+        """Volts that best flatten the focus path (least squares of the influence functions), and its Strehl.
+
+        The loop corrects the common path with the same mirror, so by default the fit is to
+        common + NCPA (what the focus can reach); include_common=False fits the NCPA alone.
+        """
+        m = self.pupil.mask
+        a = self._focal_dm[:, m].T  # (P, E)
+        c = self.ncpa_coefficients() + (self.common_coefficients() if include_common else 0.0)
+        target = -np.tensordot(c, self._focal_zernike, 1)[m]
+        v, *_ = np.linalg.lstsq(a, target, rcond=None)
+        w = np.zeros(m.shape)
+        w[m] = a @ v - target
+        strehl = self._strehl(w)
+        return v, strehl

@@ -1,0 +1,132 @@
+"""The simulated bench's devices: the same interfaces as the lab hardware (drivers/)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from drivers.camera import Camera, CameraSettings
+from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
+from drivers.mirror import MirrorDriver
+
+from .bench import SimulatedBench
+
+
+class SimMirror(MirrorDriver):
+    """The bimorph's HV controller on the simulated bench."""
+
+    def __init__(self, bench: SimulatedBench, voltage_range: tuple[float, float] = (-300.0, 300.0)) -> None:
+        super().__init__()
+        self.bench = bench
+        self.layout = bench.settings.mirror.layout
+        self.voltage_range = voltage_range
+        self.commands = 0
+        self._disconnected = False
+
+    def _do_open(self) -> None:
+        if self._disconnected:
+            raise DeviceDisconnected("simulated HV controller: disconnected")
+
+    def _do_close(self) -> None:
+        pass
+
+    def write(self, volts: np.ndarray) -> None:
+        self._check_open()
+        f = self.bench.faults
+        if self._disconnected:
+            raise DeviceDisconnected("simulated HV controller: link lost")
+        self.commands += 1
+        if f.mirror_disconnect_after is not None and self.commands > f.mirror_disconnect_after:
+            self._disconnected = True
+            raise DeviceDisconnected(f"simulated HV controller: link lost after {f.mirror_disconnect_after} commands")
+        if f.mirror_naks_after is not None and self.commands > f.mirror_naks_after:
+            raise DeviceFault("simulated HV controller refused the frame: controller fault (injected)")
+        lo, hi = self.voltage_range
+        v = np.asarray(volts, float)
+        if v.shape != (self.n_electrodes,) or not np.all(np.isfinite(v)) or v.min() < lo or v.max() > hi:
+            raise DeviceFault("simulated HV controller refused the frame: code out of range")
+        self.bench.set_volts(v)
+
+    def read_back(self) -> np.ndarray:
+        self._check_open()
+        if self._disconnected:
+            raise DeviceDisconnected("simulated HV controller: link lost")
+        return self.bench.volts.copy()
+
+
+class _SimCamera(Camera):
+    role = ""
+
+    def __init__(self, bench: SimulatedBench, settings: CameraSettings | None = None) -> None:
+        super().__init__(settings)
+        self.bench = bench
+
+    def _open_device(self) -> None:
+        pass
+
+    def _do_close(self) -> None:
+        pass
+
+    def _configure(self, settings: CameraSettings) -> None:
+        pass
+
+    def _frame_period(self) -> float:
+        raise NotImplementedError
+
+    def _acquire(self, timeout_s: float) -> np.ndarray:
+        b = self.bench
+        if b.faults.take_camera_timeout(self.role):
+            b.advance(min(timeout_s, 0.05))
+            raise DeviceTimeout(f"simulated {self.role} camera: no frame within {timeout_s} s (injected)")
+        b.advance(max(self._frame_period(), self._settings.exposure_s))
+        electrons = self._electrons() * b.faults.saturate.get(self.role, 1.0)
+        return self._expose(electrons)
+
+    def status(self) -> dict[str, Any]:
+        return {**super().status(), "simulated": True, "role": self.role}
+
+
+class SimShackHartmannCamera(_SimCamera):
+    """The WFS camera: spots from propagation through each lenslet."""
+
+    role = "wfs"
+
+    def __init__(self, bench: SimulatedBench, settings: CameraSettings | None = None) -> None:
+        super().__init__(bench, settings)
+        w = bench.settings.wfs
+        self.sensor_shape = (w.sensor_px, w.sensor_px)
+        self.bit_depth = w.bit_depth
+
+    def _frame_period(self) -> float:
+        return 1.0 / self.bench.settings.timing.wfs_fps
+
+    def _electrons(self):
+        return self.bench.wfs_electrons(self._settings.exposure_s)
+
+    def _expose(self, electrons) -> np.ndarray:
+        w = self.bench.settings.wfs
+        return self.bench.expose(electrons, w.read_noise_e, 0.0, w.adu_per_e * self._settings.gain, w.bit_depth, False)
+
+
+class SimFocalCamera(_SimCamera):
+    """The focal-spot CCD."""
+
+    role = "focal"
+
+    def __init__(self, bench: SimulatedBench, settings: CameraSettings | None = None) -> None:
+        super().__init__(bench, settings)
+        f = bench.settings.focal
+        self.sensor_shape = (f.size, f.size)
+        self.bit_depth = f.bit_depth
+
+    def _frame_period(self) -> float:
+        return 1.0 / self.bench.settings.timing.focal_fps
+
+    def _electrons(self):
+        return self.bench.focal_electrons(self._settings.exposure_s)
+
+    def _expose(self, electrons) -> np.ndarray:
+        f = self.bench.settings.focal
+        gain = f.adu_per_e * self._settings.gain
+        return self.bench.expose(electrons, f.read_noise_e, f.background_e, gain, f.bit_depth, True)

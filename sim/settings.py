@@ -1,0 +1,68 @@
+"""Settings of the simulated bench (config.toml [sim]); defaults are the paper's bench (DESIGN.md)."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from .bimorph import BimorphSettings
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class AberrationSettings(_Section):
+    """Common-path aberration (both paths, static + slow drift) and the NCPA (focus path only)."""
+
+    common_rms_waves: float = Field(0.3, ge=0)
+    common_modes: int = Field(15, ge=4, le=200)
+    drift_rms_waves: float = Field(0.02, ge=0, description="RMS of the slow drift (modes 4-10)")
+    drift_period_s: float = Field(600.0, gt=0)
+    ncpa_rms_waves: float = Field(0.15, ge=0)
+    ncpa_modes: int = Field(21, ge=4, le=200, description="the NCPA holds modes 4..ncpa_modes")
+
+
+class WfsSettings(_Section):
+    """Shack-Hartmann geometry (paper 4.2.1) and its camera."""
+
+    wavelength_um: float = Field(0.91, gt=0)
+    beam_mm: float = Field(5.0, gt=0)
+    pitch_um: float = Field(136.0, gt=0)
+    focal_mm: float = Field(3.2, gt=0)
+    pixel_um: float = Field(5.5, gt=0)
+    sensor_px: int = Field(1024, ge=64, le=4096, description="square ROI centred on the beam")
+    samples_per_lenslet: int = Field(8, ge=2, le=32)
+    photons: float = Field(2e7, gt=0, description="photo-electrons per frame at 1 ms exposure, whole beam")
+    read_noise_e: float = Field(3.0, ge=0)
+    adu_per_e: float = Field(1.0, gt=0, description="at gain 1")
+    bit_depth: int = Field(12, ge=8, le=16)
+
+
+class FocalSettings(_Section):
+    """The focal-spot CCD behind L3."""
+
+    size: int = Field(128, ge=16, le=2048)
+    pixel_scale: float = Field(0.25, gt=0, description="lambda F/D per pixel")
+    pupil_pixels: int = Field(128, ge=16, le=1024)
+    photons: float = Field(5e6, gt=0, description="photo-electrons per frame at 1 ms exposure")
+    background_e: float = Field(2.0, ge=0)
+    read_noise_e: float = Field(2.0, ge=0)
+    adu_per_e: float = Field(0.01, gt=0, description="at gain 1")
+    bit_depth: int = Field(12, ge=8, le=16)
+    jitter_lambda_d: float = Field(0.0, ge=0, description="RMS pointing jitter per frame, lambda/D")
+
+
+class TimingSettings(_Section):
+    realtime: bool = Field(False, description="sleep to frame rates and settling; False: a simulated clock")
+    wfs_fps: float = Field(100.0, gt=0)
+    focal_fps: float = Field(30.0, gt=0)
+    dm_settle_s: float = Field(0.01, ge=0)
+
+
+class BenchSettings(_Section):
+    seed: int = Field(0, ge=0)
+    mirror: BimorphSettings = BimorphSettings()
+    aberrations: AberrationSettings = AberrationSettings()
+    wfs: WfsSettings = WfsSettings()
+    focal: FocalSettings = FocalSettings()
+    timing: TimingSettings = TimingSettings()
