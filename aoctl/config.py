@@ -1,7 +1,7 @@
 """The configuration file (config.toml): pydantic models, loading and defaults.
 
-Sections not built yet (devices, loop, daemon) are absent rather than stubbed; unknown
-keys are refused so a typo never silently falls back to a default.
+Sections not built yet (loop, daemon) are absent rather than stubbed; unknown keys are
+refused so a typo never silently falls back to a default.
 """
 
 from __future__ import annotations
@@ -11,6 +11,11 @@ from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from drivers.camera import CameraSettings
+from drivers.mirror import ElectrodeLayout
+from drivers.safety import SafetyLimits
+from sim.settings import BenchSettings
 
 from .errors import InputError, describe_validation_error
 from .files import read_toml
@@ -51,9 +56,31 @@ class DatasetConfig(_Section):
     diversity: tuple[float, ...] = (-0.5, 0.0, 0.5)
 
 
+class MirrorConfig(_Section):
+    """[mirror]: which driver, its options, the electrode layout and the safety limits."""
+
+    driver: str = Field("sim", description="sim | hv-serial | hv-usb | an 'aoctl.mirrors' entry point")
+    options: dict = Field(default_factory=dict, description="driver options (drivers/hv_controller.py)")
+    layout: ElectrodeLayout = ElectrodeLayout()
+    safety: SafetyLimits = SafetyLimits()
+    command_log: str | None = Field(None, description="JSON-lines file of every applied vector")
+
+
+class CameraConfig(_Section):
+    """[wfs_camera] / [focal_camera]: driver, its options, and the starting camera settings."""
+
+    driver: str = Field("sim", description="sim | opencv | replay | genicam | an 'aoctl.cameras' entry point")
+    options: dict = Field(default_factory=dict)
+    settings: CameraSettings = CameraSettings()
+
+
 class Config(_Section):
     reconstruction: ReconstructionConfig = ReconstructionConfig()
     dataset: DatasetConfig = DatasetConfig()
+    mirror: MirrorConfig = MirrorConfig()
+    wfs_camera: CameraConfig = CameraConfig()
+    focal_camera: CameraConfig = CameraConfig()
+    sim: BenchSettings = BenchSettings()
 
 
 def load_config(path: str | os.PathLike | None = None) -> Config:

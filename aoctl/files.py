@@ -1,4 +1,4 @@
-"""Small file helpers shared by every layer: atomic writes and TOML reading with one-line errors."""
+"""Small file helpers shared by every layer: atomic writes, TOML and image reading with one-line errors."""
 
 from __future__ import annotations
 
@@ -8,6 +8,8 @@ import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
+
+import numpy as np
 
 from .errors import InputError
 
@@ -43,3 +45,33 @@ def read_toml(path: str | os.PathLike, what: str = "file") -> dict:
         raise InputError(f"{p}: unreadable ({e})") from None
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"{p}: not valid TOML ({e})") from None
+
+
+IMAGE_SUFFIXES = (".tif", ".tiff", ".png")
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """One single-channel TIFF or PNG frame (8 or 16 bit, or float TIFF) as an array."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    suffix = p.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES:
+        raise InputError(f"{p}: unsupported image type {suffix!r} (use TIFF or PNG)")
+    try:
+        if suffix == ".png":
+            import cv2
+
+            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                raise ValueError("OpenCV could not decode it")
+        else:
+            import tifffile
+
+            img = tifffile.imread(p)
+    except Exception as e:  # any decoder failure is a bad file
+        raise InputError(f"{p}: unreadable image ({e})") from None
+    img = np.squeeze(img)
+    if img.ndim != 2:
+        raise InputError(f"{p}: expected a single-channel image, got shape {img.shape}")
+    return img

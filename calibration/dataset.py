@@ -22,13 +22,12 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from aoctl.errors import InputError, describe_validation_error
-from aoctl.files import atomic_write
+from aoctl.files import atomic_write, read_image
 
 from .preprocess import intensity_to_amplitude, normalise_amplitude
 
 Kind = Literal["intensity", "amplitude"]
 MIN_SIDE = 8
-IMAGE_SUFFIXES = {".tif", ".tiff", ".png"}
 
 
 class PhaseDiversitySet(BaseModel):
@@ -186,33 +185,6 @@ def save_npz(path: str | os.PathLike, data: PhaseDiversitySet) -> Path:
     if data.saturation is not None:
         arrays["saturation"] = np.float64(data.saturation)
     return atomic_write(p, lambda f: np.savez(f, **arrays))
-
-
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """One single-channel TIFF or PNG frame (8 or 16 bit, or float TIFF) as an array."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such file")
-    suffix = p.suffix.lower()
-    if suffix not in IMAGE_SUFFIXES:
-        raise InputError(f"{p}: unsupported image type {suffix!r} (use TIFF or PNG)")
-    try:
-        if suffix == ".png":
-            import cv2
-
-            img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                raise ValueError("OpenCV could not decode it")
-        else:
-            import tifffile
-
-            img = tifffile.imread(p)
-    except Exception as e:  # any decoder failure is a bad file
-        raise InputError(f"{p}: unreadable image ({e})") from None
-    img = np.squeeze(img)
-    if img.ndim != 2:
-        raise InputError(f"{p}: expected a single-channel image, got shape {img.shape}")
-    return img
 
 
 def from_image_files(

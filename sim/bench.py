@@ -23,6 +23,7 @@ from aoctl.optics.allocator import keep_freed_memory
 from aoctl.optics.propagation import Propagator
 from aoctl.optics.pupil import Pupil, PupilSpec
 from aoctl.optics.zernike import fit_zernike, zernike_basis
+from drivers.mirror import ElectrodeLayout
 
 from .bimorph import BimorphMirror
 from .settings import BenchSettings
@@ -66,9 +67,10 @@ class Faults:
 class SimulatedBench:
     """The bench's optics, mirror state and clock; devices come from `sim.devices`."""
 
-    def __init__(self, settings: BenchSettings | None = None) -> None:
+    def __init__(self, settings: BenchSettings | None = None, layout: ElectrodeLayout | None = None) -> None:
         keep_freed_memory()
         self.settings = s = settings or BenchSettings()
+        self.layout = layout or ElectrodeLayout()
         self._lock = threading.RLock()
         self.rng = np.random.default_rng(np.random.SeedSequence([s.seed, 1]))
         self.noise_rng = torch.Generator().manual_seed(int(np.random.SeedSequence([s.seed, 2]).generate_state(1)[0]))
@@ -77,7 +79,7 @@ class SimulatedBench:
         self.ncpa = _protocol_like(ab.ncpa_modes, ab.ncpa_rms_waves, self.rng)
         self._drift_phase = self.rng.uniform(0, 2 * np.pi, len(DRIFT_MODES))
         self._drift_amp = _protocol_like(max(DRIFT_MODES) + 1, ab.drift_rms_waves, self.rng)[list(DRIFT_MODES)]
-        self.dm = BimorphMirror(s.mirror)
+        self.dm = BimorphMirror(s.mirror, self.layout)
         self.volts = np.zeros(self.dm.n_electrodes)
         self._t_sim = 0.0
         self._t0 = time.monotonic()
@@ -88,7 +90,7 @@ class SimulatedBench:
     # --- geometry ----------------------------------------------------------------------
     @property
     def aperture_radius_mm(self) -> float:
-        return self.settings.mirror.layout.aperture_diameter_mm / 2
+        return self.layout.aperture_diameter_mm / 2
 
     @property
     def n_modes(self) -> int:

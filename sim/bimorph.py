@@ -31,7 +31,6 @@ class PiezoSettings(BaseModel):
 class BimorphSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    layout: ElectrodeLayout = ElectrodeLayout()
     grid: int = Field(121, ge=31, le=1025, description="solver grid points across the mirror (1 mm)")
     segment_um_per_v: float = Field(
         0.02, gt=0, description="peak surface of a 1 V poke of a central segment, micrometres"
@@ -98,35 +97,35 @@ _solved: dict[str, np.ndarray] = {}  # influence functions by settings, solved o
 class BimorphMirror:
     """Influence functions (surface per volt) and the piezo's response to applied voltages."""
 
-    def __init__(self, settings: BimorphSettings | None = None) -> None:
+    def __init__(self, settings: BimorphSettings | None = None, layout: ElectrodeLayout | None = None) -> None:
         self.settings = s = settings or BimorphSettings()
-        self.layout = s.layout
-        radius = s.layout.mirror_diameter_mm / 2
+        self.layout = layout or ElectrodeLayout()
+        radius = self.layout.mirror_diameter_mm / 2
         self.axis_mm = np.linspace(-radius, radius, s.grid)
-        key = s.model_dump_json(exclude={"piezo"})
+        key = s.model_dump_json(exclude={"piezo"}) + self.layout.model_dump_json()
         if key not in _solved:
             _solved[key] = self._solve()
         self.influence_um = _solved[key]
-        self._play = np.zeros(s.layout.n_electrodes)
-        self._slow = np.zeros(s.layout.n_electrodes)
+        self._play = np.zeros(self.layout.n_electrodes)
+        self._slow = np.zeros(self.layout.n_electrodes)
         self._t_last: float | None = None
 
     def _solve(self) -> np.ndarray:
-        s = self.settings
+        s, layout = self.settings, self.layout
         n = s.grid
-        radius = s.layout.mirror_diameter_mm / 2
+        radius = layout.mirror_diameter_mm / 2
         y, x = np.meshgrid(self.axis_mm, self.axis_mm, indexing="ij")
         inside = (np.hypot(x, y) < radius * (1 - 1e-9)).astype(float)
-        owner = s.layout.electrode_map(x, y)
-        rhs = np.zeros((s.layout.n_electrodes, n, n))
-        for i in range(s.layout.n_segmented):
+        owner = layout.electrode_map(x, y)
+        rhs = np.zeros((layout.n_electrodes, n, n))
+        for i in range(layout.n_segmented):
             rhs[i] = owner == i
-        rhs[s.layout.n_segmented :] = 1.0
+        rhs[layout.n_segmented :] = 1.0
         w = solve_poisson(rhs, inside)
         # scale: a 1 V poke of the first (central) segment peaks at segment_um_per_v
-        ref = np.abs(w[0]).max() if s.layout.n_segmented else 1.0
-        scale = np.full(s.layout.n_electrodes, s.segment_um_per_v / ref)
-        for k in range(s.layout.n_segmented, s.layout.n_electrodes):
+        ref = np.abs(w[0]).max() if layout.n_segmented else 1.0
+        scale = np.full(layout.n_electrodes, s.segment_um_per_v / ref)
+        for k in range(layout.n_segmented, layout.n_electrodes):
             scale[k] = s.solid_um_per_v / np.abs(w[k]).max()
         return w * scale[:, None, None] * inside  # (E, N, N) micrometres per volt
 

@@ -19,7 +19,7 @@ class SimMirror(MirrorDriver):
     def __init__(self, bench: SimulatedBench, voltage_range: tuple[float, float] = (-300.0, 300.0)) -> None:
         super().__init__()
         self.bench = bench
-        self.layout = bench.settings.mirror.layout
+        self.layout = bench.layout
         self.voltage_range = voltage_range
         self.commands = 0
         self._disconnected = False

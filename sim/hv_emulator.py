@@ -1,7 +1,8 @@
 """An emulated bimorph HV controller on a pseudo-terminal, speaking drivers.hv_protocol.
 
 The driver opens `emulator.port` (the pty's slave side) exactly as it would open
-/dev/ttyUSB0.  The emulator parses frames, checks CRC, length and code range, latches
+/dev/ttyUSB0.  `HVControllerEngine` is the same controller without a link (the fake USB
+backend of the tests drives it).  The emulator parses frames, checks CRC, length and code range, latches
 whole frames only, and can be told to misbehave for the next requests: no reply, NAK,
 garbled or short replies, a fault status, applying a frame without answering, or
 disconnecting in the middle of a reply.
@@ -35,8 +36,8 @@ Misbehaviour = Literal[
 ]
 
 
-class EmulatedHVController:
-    """A controller with n channels and `bits`-bit DACs behind a pty; use as a context manager."""
+class HVControllerEngine:
+    """The controller's logic, independent of the link: feed() request bytes, collect reply bytes."""
 
     def __init__(self, n: int, bits: int = 16, fault_bits: int = 0) -> None:
         self.n, self.max_code = n, 2**bits - 1
@@ -47,29 +48,16 @@ class EmulatedHVController:
         self.log: list[tuple[int, str]] = []  # (command, outcome)
         self._plan: list[Misbehaviour] = []
         self._lock = threading.Lock()
-        self._master, slave = os.openpty()
-        tty.setraw(slave)
-        self.port = os.ttyname(slave)
-        self._slave = slave  # kept open so the pty survives until the driver opens it
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._serve, name="hv-emulator", daemon=True)
+        self._buffer = b""
+        self._out: list[bytes] = []
+        self.disconnected = False  # set by the "disconnect" misbehaviour: the link must drop
         self.on_apply: Callable[[np.ndarray], None] | None = None
 
-    def __enter__(self) -> EmulatedHVController:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(2.0)
-        for fd in (self._master, self._slave):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+    def feed(self, data: bytes) -> bytes:
+        """Take request bytes; return the reply bytes they produce (possibly none)."""
+        self._buffer = self._handle(self._buffer + data)
+        out, self._out = b"".join(self._out), []
+        return out
 
     def misbehave(self, mode: Misbehaviour, times: int = 1) -> None:
         """Misbehave in `mode` for the next `times` requests."""
@@ -79,19 +67,7 @@ class EmulatedHVController:
     def volts(self, min_v: float = -300.0, max_v: float = 300.0) -> np.ndarray:
         return min_v + self.codes * (max_v - min_v) / self.max_code
 
-    # --- the serving thread ------------------------------------------------------------
-    def _serve(self) -> None:
-        buf = b""
-        while not self._stop.is_set():
-            r, _, _ = select.select([self._master], [], [], 0.02)
-            if not r:
-                continue
-            try:
-                buf += os.read(self._master, 4096)
-            except OSError:
-                return
-            buf = self._handle(buf)
-
+    # --- protocol -----------------------------------------------------------------------
     def _handle(self, buf: bytes) -> bytes:
         while buf:
             start = buf.find(bytes([REQUEST_START]))
@@ -109,10 +85,7 @@ class EmulatedHVController:
         return buf
 
     def _send(self, data: bytes) -> None:
-        try:
-            os.write(self._master, data)
-        except OSError:
-            pass
+        self._out.append(data)
 
     def _request(self, cmd: int, seq: int, n: int, frame: bytes) -> None:
         self.requests += 1
@@ -159,9 +132,55 @@ class EmulatedHVController:
             reply = reply[: len(reply) // 2]
         elif mode == "disconnect":
             self._send(reply[: len(reply) // 2])
-            self._stop.set()
-            os.close(self._master)
-            os.close(self._slave)
-            self._master = self._slave = -1
+            self.disconnected = True
             return
         self._send(reply)
+
+
+class EmulatedHVController(HVControllerEngine):
+    """The engine behind a pseudo-terminal; `port` is the device path the driver opens."""
+
+    def __init__(self, n: int, bits: int = 16, fault_bits: int = 0) -> None:
+        super().__init__(n, bits, fault_bits)
+        self._master, slave = os.openpty()
+        tty.setraw(slave)
+        self.port = os.ttyname(slave)
+        self._slave = slave  # kept open so the pty survives until the driver opens it
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._serve, name="hv-emulator", daemon=True)
+
+    def __enter__(self) -> EmulatedHVController:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(2.0)
+        self._close_fds()
+
+    def _close_fds(self) -> None:
+        for fd in (self._master, self._slave):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._master = self._slave = -1
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            r, _, _ = select.select([self._master], [], [], 0.02)
+            if not r:
+                continue
+            try:
+                reply = self.feed(os.read(self._master, 4096))
+                if reply:
+                    os.write(self._master, reply)
+            except OSError:
+                return
+            if self.disconnected:  # the cable is pulled mid-reply
+                self._close_fds()
+                return
