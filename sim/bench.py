@@ -226,12 +226,12 @@ class SimulatedBench:
         if poisson:
             e = torch.poisson(e, generator=self.noise_rng)
         else:  # normal limit of the photon noise: a few ms instead of tens on a megapixel frame
-            e = e + e.sqrt() * torch.randn(e.shape, generator=self.noise_rng)
+            e.add_(torch.randn(e.shape, generator=self.noise_rng).mul_(e.sqrt()))
         if read_noise_e > 0:
-            e = e + read_noise_e * torch.randn(e.shape, generator=self.noise_rng)
+            e.add_(torch.randn(e.shape, generator=self.noise_rng), alpha=read_noise_e)
         full = 2**bit_depth - 1
-        adu = torch.clamp(torch.round(e * adu_per_e), 0, full)
-        return adu.numpy().astype(np.uint16)
+        adu = e.mul_(adu_per_e).add_(0.5).clamp_(0, full)  # then truncation: round half up
+        return adu.to(torch.int32).numpy().astype(np.uint16)
 
     # --- what calibration can reach -----------------------------------------------------
     def fitting_limit(self, include_common: bool = True) -> tuple[np.ndarray, float]:
