@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import numpy as np
@@ -74,12 +75,24 @@ class _SimCamera(Camera):
     def _frame_period(self) -> float:
         raise NotImplementedError
 
+    def _wait_for_frame(self, period: float) -> None:
+        """Real time: sleep to the next frame slot (frames at most 1/fps apart); simulated: advance."""
+        b = self.bench
+        if not b.settings.timing.realtime:
+            b.advance(period)
+            return
+        now = time.monotonic()
+        due = getattr(self, "_next_frame", now)
+        if due > now:
+            time.sleep(due - now)
+        self._next_frame = max(due, now) + period
+
     def _acquire(self, timeout_s: float) -> np.ndarray:
         b = self.bench
         if b.faults.take_camera_timeout(self.role):
             b.advance(min(timeout_s, 0.05))
             raise DeviceTimeout(f"simulated {self.role} camera: no frame within {timeout_s} s (injected)")
-        b.advance(max(self._frame_period(), self._settings.exposure_s))
+        self._wait_for_frame(max(self._frame_period(), self._settings.exposure_s))
         electrons = self._electrons() * b.faults.saturate.get(self.role, 1.0)
         return self._expose(electrons)
 

@@ -162,3 +162,17 @@ def test_focal_pixel_scale_is_configurable():
         cam.configure(exposure_s=0.0002)
         frame = cam.grab().pixels
     assert frame.shape == (64, 64) and np.argmax(frame) == 32 * 64 + 32
+
+
+def test_real_time_mode_paces_frames_and_settling():
+    import time
+
+    b = bench(timing=TimingSettings(realtime=True, focal_fps=50, dm_settle_s=0.05))
+    with SimFocalCamera(b) as cam, SimMirror(b) as dm:
+        t = time.monotonic()
+        for _ in range(6):
+            cam.grab()
+        assert time.monotonic() - t >= 5 / 50 - 1e-3
+        t = time.monotonic()
+        dm.write(np.zeros(dm.n_electrodes))
+        assert time.monotonic() - t >= 0.05 - 1e-3
