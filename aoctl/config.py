@@ -17,8 +17,11 @@ from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafetyLimits
 from sim.settings import BenchSettings
 
+from .calibrate import CalibrationConfig
 from .errors import InputError, describe_validation_error
 from .files import read_toml
+from .loop import LoopConfig
+from .wfs import WfsGeometry
 
 ENV_VAR = "AOCTL_CONFIG"
 
@@ -75,6 +78,9 @@ class CameraConfig(_Section):
 
 
 class Config(_Section):
+    wfs: WfsGeometry = WfsGeometry()
+    loop: LoopConfig = LoopConfig()
+    calibration: CalibrationConfig = CalibrationConfig()
     reconstruction: ReconstructionConfig = ReconstructionConfig()
     dataset: DatasetConfig = DatasetConfig()
     mirror: MirrorConfig = MirrorConfig()

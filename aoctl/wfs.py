@@ -56,6 +56,25 @@ class Subapertures:
         return len(self.reference_px)
 
 
+def grid_subapertures(geometry: WfsGeometry, sensor_shape: tuple[int, int], centre_px=None) -> Subapertures:
+    """Subapertures of a square lenslet grid centred on the beam, from the geometry alone.
+
+    The beam centre defaults to the sensor centre and falls on a lenslet corner; every
+    lenslet that the beam touches is listed (dark ones are flagged invalid when measured).
+    """
+    p = geometry.pitch_px
+    centre = np.array(centre_px if centre_px is not None else (sensor_shape[0] / 2, sensor_shape[1] / 2), float)
+    radius_px = geometry.beam_mm * 1000 / 2 / geometry.pixel_um
+    n = int(np.ceil(2 * radius_px / p))
+    n += n % 2
+    k = (np.arange(n) - (n - 1) / 2) * p
+    ky, kx = np.meshgrid(k, k, indexing="ij")
+    near = np.hypot(np.maximum(np.abs(ky) - p / 2, 0), np.maximum(np.abs(kx) - p / 2, 0))
+    keep = near < radius_px
+    ref = np.stack([ky[keep], kx[keep]], axis=1) + centre
+    return Subapertures(ref, (ref - centre) / radius_px)
+
+
 def find_subapertures(frame: np.ndarray, geometry: WfsGeometry, flux_fraction: float = 0.5) -> Subapertures:
     """Subapertures from a reference frame (a flat wavefront on the lenslets).
 

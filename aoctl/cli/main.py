@@ -18,7 +18,7 @@ from aoctl import __version__
 from aoctl.config import Config, ReconstructionConfig, load_config
 from aoctl.errors import AoctlError, InputError, NotBuiltError, describe_validation_error
 
-from . import train
+from . import calibrate, train
 
 EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
 
@@ -99,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--kind", choices=["intensity", "amplitude"], help="what image files hold (default intensity)")
     rec.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     train.add_parser(sub)
+    calibrate.add_parser(sub)
     return parser
 
 
@@ -270,6 +271,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return cmd_demo(args, config)
         if args.command == "train":
             return train.cmd_train(args)
+        if args.command == "calibrate":
+            return calibrate.cmd_calibrate(args, config)
         parser.error(f"unknown command {args.command}")  # pragma: no cover
     except NotBuiltError as e:
         print(f"aoctl: not built yet: {e}", file=sys.stderr)

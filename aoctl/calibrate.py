@@ -1,0 +1,228 @@
+"""NCPA calibration (paper 4.2): DM-made phase diversity, hybrid reconstruction, reference update.
+
+Iteration k: for each diversity alpha the loop holds reference + alpha Z_4 until it
+converges, the focal camera records M frames, averaged; the hybrid method reconstructs the
+focus-path wavefront; the reference moves against the estimate (times the gain); the
+Strehl ratio is measured from the in-focus image of the next acquisition.  The best
+reference is kept; on any failure or abort the reference that was there before is
+restored (and the loop converged on it) before the error goes up.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from aoctl.files import atomic_write
+from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.optics.metrics import strehl_from_image
+from calibration.dataset import PhaseDiversitySet
+
+from .loop import ClosedLoop
+
+
+class CalibrationConfig(BaseModel):
+    """config.toml [calibration]."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    iterations: int = Field(9, ge=1, le=100)
+    modes: int = Field(25, ge=4, le=200, description="Noll modes reconstructed and corrected (what the DM corrects)")
+    gain: float = Field(1.0, gt=0, le=1.5, description="reference update = -gain x estimate")
+    diversity: tuple[float, ...] = (-0.5, 0.0, 0.5)
+    frames_per_plane: int = Field(4, ge=1, le=1000)
+    stop_when_converged: bool = False
+    converged_strehl_change: float = Field(0.002, ge=0)
+    run_root: str = Field("runs/calibration", description="run directories are made under this")
+    pixel_scale: float = Field(0.25, gt=0, description="focal camera, lambda F/D per pixel")
+    method: str = Field("hybrid", description="hybrid | lbfgs: the reconstruction of each iteration")
+    lock_file: str = Field("/tmp/aoctl-devices.lock", description="one process drives the devices")
+
+
+class IterationResult(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    iteration: int
+    strehl: float = Field(description="estimated from the in-focus image, after this iteration's update")
+    residual_rms: float = Field(description="RMS (waves) of the focus wavefront estimated after the update")
+    coefficients: list[float] = Field(description="that estimate, Noll, waves")
+    reference: list[float] = Field(description="the reference after this iteration, Noll, waves")
+    seconds: float
+    true_strehl: float | None = None
+
+
+class CalibrationResult(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    initial_strehl: float
+    initial_true_strehl: float | None = None
+    iterations: list[IterationResult]
+    reference: list[float]
+    best_iteration: int
+    run_dir: str
+    fitting_limit_strehl: float | None = None
+
+
+class Acquisition(BaseModel):
+    """One set of planes: averaged frames (K, H, W) in ADU and the individual ones."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    frames: np.ndarray  # (K, M, H, W)
+    background: float
+    true_strehl: float | None = None  # the simulator's, while the in-focus frames were taken
+
+    @property
+    def averaged(self) -> np.ndarray:
+        return self.frames.astype(float).mean(axis=1)
+
+
+class Calibration:
+    """One calibration run on open devices (the simulated bench or the lab)."""
+
+    def __init__(
+        self,
+        loop: ClosedLoop,
+        focal_camera,
+        reconstruct: Callable[[PhaseDiversitySet], np.ndarray],
+        config: CalibrationConfig,
+        pixel_scale: float,
+        run_dir: Path,
+        bench=None,
+    ) -> None:
+        self.loop, self.camera, self.reconstruct, self.config = loop, focal_camera, reconstruct, config
+        self.pixel_scale = pixel_scale
+        self.run_dir = Path(run_dir)
+        self.bench = bench
+        shape = focal_camera.sensor_shape
+        self._strehl_model = PhaseDiversityModel(4, 128, shape, pixel_scale)
+        self.abort = False
+
+    # --- steps -------------------------------------------------------------------------
+    def acquire(self, reference: np.ndarray) -> Acquisition:
+        """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after."""
+        c = self.config
+        frames = []
+        focus = int(np.argmin(np.abs(np.asarray(c.diversity))))
+        true_strehl = None
+        try:
+            for k, alpha in enumerate(c.diversity):
+                r = reference.copy()
+                r[3] += alpha
+                self.loop.set_reference(r)
+                self.loop.converge()
+                frames.append(np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]))
+                if k == focus and self.bench is not None:
+                    true_strehl = self.bench.true_strehl()
+        finally:
+            self.loop.set_reference(reference)
+        stack = np.stack(frames)
+        border = np.concatenate([stack[..., :4, :].ravel(), stack[..., -4:, :].ravel()])
+        return Acquisition(frames=stack, background=float(np.median(border)), true_strehl=true_strehl)
+
+    def strehl(self, acq: Acquisition) -> float:
+        focus = int(np.argmin(np.abs(np.asarray(self.config.diversity))))
+        return strehl_from_image(acq.averaged[focus], self._strehl_model, acq.background)
+
+    def estimate(self, acq: Acquisition) -> np.ndarray:
+        data = PhaseDiversitySet(
+            images=acq.averaged[None],
+            diversity=np.asarray(self.config.diversity),
+            pixel_scale=self.pixel_scale,
+            kind="intensity",
+            saturation=float(2**self.camera.bit_depth - 1),
+        )
+        return self.reconstruct(data)
+
+    # --- the run -----------------------------------------------------------------------
+    def run(self, progress: Callable[[IterationResult], None] | None = None) -> CalibrationResult:
+        c = self.config
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        initial = self.loop.reference.copy()
+        reference = initial.copy()
+        results: list[IterationResult] = []
+        try:
+            acq = self.acquire(reference)
+            self._save_frames(0, acq)
+            initial_strehl = self.strehl(acq)
+            initial_true = acq.true_strehl
+            estimate = self.estimate(acq)
+            best = (initial_strehl, 0, reference.copy())
+            for k in range(1, c.iterations + 1):
+                if self.abort:
+                    raise KeyboardInterrupt("calibration aborted")
+                t0 = time.perf_counter()
+                reference = reference.copy()
+                reference[: c.modes] -= c.gain * estimate[: c.modes]
+                reference[:3] = 0.0
+                acq = self.acquire(reference)
+                self._save_frames(k, acq)
+                self.loop.set_reference(reference)
+                strehl = self.strehl(acq)
+                estimate = self.estimate(acq)
+                item = IterationResult(
+                    iteration=k,
+                    strehl=strehl,
+                    residual_rms=float(np.sqrt(np.sum(estimate[3:] ** 2))),
+                    coefficients=estimate.tolist(),
+                    reference=reference.tolist(),
+                    seconds=time.perf_counter() - t0,
+                    true_strehl=acq.true_strehl,
+                )
+                results.append(item)
+                with (self.run_dir / "iterations.jsonl").open("a") as f:
+                    f.write(item.model_dump_json() + "\n")
+                if progress is not None:
+                    progress(item)
+                if strehl > best[0]:
+                    best = (strehl, k, reference.copy())
+                if c.stop_when_converged and len(results) > 1:
+                    if abs(results[-1].strehl - results[-2].strehl) < c.converged_strehl_change:
+                        break
+        except BaseException:
+            self.loop.set_reference(initial)
+            try:
+                self.loop.converge()
+            finally:
+                raise
+        self.loop.set_reference(best[2])
+        self.loop.converge()
+        result = CalibrationResult(
+            initial_strehl=initial_strehl,
+            initial_true_strehl=initial_true,
+            iterations=results,
+            reference=best[2].tolist(),
+            best_iteration=best[1],
+            run_dir=str(self.run_dir),
+            fitting_limit_strehl=self.bench.fitting_limit()[1] if self.bench is not None else None,
+        )
+        atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
+        return result
+
+    def _save_frames(self, k: int, acq: Acquisition) -> None:
+        path = self.run_dir / "frames" / f"iteration_{k:02d}.npz"
+        diversity = np.asarray(self.config.diversity)
+        atomic_write(path, lambda f: np.savez_compressed(f, frames=acq.frames, diversity=diversity))
+
+
+def new_run_dir(root: str | Path) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    base = Path(root) / stamp
+    path, n = base, 1
+    while path.exists():
+        path = base.with_name(f"{stamp}-{n}")
+        n += 1
+    path.mkdir(parents=True)
+    return path
+
+
+def write_config(run_dir: Path, config) -> None:
+    atomic_write(
+        run_dir / "config.json", lambda f: f.write(json.dumps(config.model_dump(mode="json"), indent=2).encode())
+    )

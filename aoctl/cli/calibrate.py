@@ -1,0 +1,117 @@
+"""`aoctl calibrate`: NCPA calibration of the WFS reference on the configured devices."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+from pydantic import ValidationError
+
+from aoctl.errors import InputError, describe_validation_error
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate the WFS reference so the focus is diffraction limited (hybrid phase diversity)",
+        description="Closes the loop, makes the phase diversity with the mirror, reconstructs with the hybrid "
+        "method and moves the reference, ITERATIONS times; writes a run directory with frames, numbers and plots.",
+    )
+    p.add_argument("--iterations", type=int, help="correction iterations (default from config, 9)")
+    p.add_argument("--modes", type=int, help="Noll modes corrected (default 25)")
+    p.add_argument("--gain", type=float, help="reference update gain (default 1.0)")
+    p.add_argument("--method", choices=["hybrid", "lbfgs"], help="reconstruction of each iteration")
+    p.add_argument("--stop-when-converged", action="store_true", default=None)
+    p.add_argument("--run-root", help="where run directories are made (default runs/calibration)")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON document on stdout")
+
+
+def _settings(args: argparse.Namespace, config):
+    from aoctl.calibrate import CalibrationConfig
+
+    overrides = {
+        k: v
+        for k, v in {
+            "iterations": args.iterations,
+            "modes": args.modes,
+            "gain": args.gain,
+            "method": args.method,
+            "stop_when_converged": args.stop_when_converged,
+            "run_root": args.run_root,
+        }.items()
+        if v is not None
+    }
+    try:
+        return CalibrationConfig.model_validate({**config.calibration.model_dump(), **overrides})
+    except ValidationError as e:
+        raise InputError(describe_validation_error(e, flag=True)) from None
+
+
+def _say(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def cmd_calibrate(args: argparse.Namespace, config) -> int:
+    from aoctl.calibrate import Calibration, new_run_dir, write_config
+    from aoctl.devices import open_devices
+    from aoctl.lock import DeviceLock
+    from aoctl.report import write_report
+    from aoctl.session import build_loop, build_reconstructor
+
+    settings = _settings(args, config)
+    config = config.model_copy(update={"calibration": settings})
+    if config.focal_camera.driver == "sim" and config.sim.focal.pixel_scale != settings.pixel_scale:
+        raise InputError(
+            f"calibration.pixel_scale {settings.pixel_scale} differs from the simulated camera's "
+            f"{config.sim.focal.pixel_scale} lambda F/D per pixel"
+        )
+    t0 = time.perf_counter()
+    with DeviceLock(settings.lock_file), open_devices(config) as devices:
+        loop = build_loop(devices, config)
+        shape = devices.focal_camera.sensor_shape
+        reconstruct = build_reconstructor(config, shape)
+        _say(
+            f"devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, focal {config.focal_camera.driver}"
+            f"; {loop.wfs.sub.count} subapertures"
+        )
+        _say(f"measuring the interaction matrix ({devices.mirror.n_electrodes} electrodes, push-pull)")
+        loop.measure_interaction_matrix()
+        loop.converge()
+        _say(f"loop closed: {loop.control.modes_kept} modes kept, slope error {loop.stats.residual_rms_px:.3f} px")
+        run_dir = new_run_dir(settings.run_root)
+        write_config(run_dir, config)
+        cal = Calibration(
+            loop, devices.focal_camera, reconstruct, settings, settings.pixel_scale, run_dir, bench=devices.bench
+        )
+        _say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
+
+        def show(item) -> None:
+            true = f"{item.true_strehl:7.3f}" if item.true_strehl is not None else "      -"
+            _say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:9.4f} {item.seconds:6.1f}")
+
+        result = cal.run(progress=show)
+        dl = cal._strehl_model.intensity(np.zeros((1, 4)), [0.0])[0, 0].double().numpy()
+        images = []
+        for k in range(0, len(result.iterations) + 1):
+            with np.load(run_dir / "frames" / f"iteration_{k:02d}.npz") as z:
+                focus = int(np.argmin(np.abs(z["diversity"])))
+                images.append(z["frames"][focus].astype(float).mean(axis=0) - cal_background(z["frames"][focus]))
+        plots = write_report(run_dir, result, dl, images)
+    if args.json:
+        doc = result.model_dump(exclude_none=True)
+        print(json.dumps(doc))
+    _say(
+        f"best reference from iteration {result.best_iteration}; Strehl {result.initial_strehl:.3f} -> "
+        f"{max([result.initial_strehl] + [r.strehl for r in result.iterations]):.3f}"
+        + (f" (mirror fitting limit {result.fitting_limit_strehl:.3f})" if result.fitting_limit_strehl else "")
+        + f"; {time.perf_counter() - t0:.0f} s"
+    )
+    _say(f"report: {run_dir} ({', '.join(p.name for p in plots)}, result.json, iterations.jsonl, frames/)")
+    return 0
+
+
+def cal_background(frames: np.ndarray) -> float:
+    return float(np.median(np.concatenate([frames[..., :4, :].ravel(), frames[..., -4:, :].ravel()])))

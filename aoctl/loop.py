@@ -1,0 +1,180 @@
+"""The phase-conjugation loop: interaction matrix, control matrix, integrator, reference.
+
+The loop drives the measured Shack-Hartmann slopes to the reference slopes: those the
+reference wavefront (Noll coefficients, waves: what the lab's AO software exchanges)
+implies on top of the flat-wavefront spot positions.  Every command goes to the mirror's
+"loop" channel through the safety layer; a command beyond the limits is projected into
+them (the loop saturates rather than stops) and counted.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from drivers.camera import Camera
+from drivers.channels import MirrorChannels
+
+from .wfs import Measurement, ModalReconstructor, ShackHartmann
+
+
+class LoopConfig(BaseModel):
+    """config.toml [loop]."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    gain: float = Field(0.5, gt=0, le=1.0)
+    leak: float = Field(0.0, ge=0, lt=1, description="integrator leak per step")
+    poke_v: float = Field(20.0, gt=0, description="push-pull amplitude of the interaction matrix, volts")
+    poke_averages: int = Field(1, ge=1, le=100)
+    modes_kept: int | None = Field(None, ge=1, description="truncated SVD: modes kept (None: by threshold)")
+    svd_threshold: float = Field(1e-2, ge=0, lt=1, description="drop singular values below this share of the largest")
+    reference_modes: int = Field(25, ge=4, le=200, description="Noll modes of the reference")
+    converge_rms_px: float = Field(0.01, gt=0, description="converged when the RMS slope error is below this ...")
+    settle_fraction: float = Field(
+        0.01, ge=0, description="... or changed by less than this share over `settle_steps` steps (the floor)"
+    )
+    settle_steps: int = Field(3, ge=1)
+    max_steps: int = Field(60, ge=1, description="steps to wait for convergence")
+
+
+@dataclass
+class ControlMatrix:
+    """Slopes (2S,) px -> volts (E,); from the truncated SVD of the interaction matrix."""
+
+    matrix: np.ndarray
+    singular_values: np.ndarray
+    modes_kept: int
+
+
+def control_matrix(interaction: np.ndarray, config: LoopConfig) -> ControlMatrix:
+    u, s, vt = np.linalg.svd(interaction, full_matrices=False)
+    keep = config.modes_kept or int(np.sum(s >= config.svd_threshold * s[0]))
+    keep = min(keep, len(s))
+    inv = np.zeros_like(s)
+    inv[:keep] = 1.0 / s[:keep]
+    return ControlMatrix((vt.T * inv) @ u.T, s, keep)
+
+
+def _flat(m: Measurement) -> np.ndarray:
+    return np.concatenate([m.slopes_px[:, 0], m.slopes_px[:, 1]])
+
+
+@dataclass
+class LoopStats:
+    steps: int = 0
+    residual_rms_px: float = float("nan")
+    residual_rms_waves: float = float("nan")
+    rate_hz: float = float("nan")
+    latency_s: float = float("nan")  # frame delivered -> command applied
+    saturations: int = 0
+    valid_subapertures: int = 0
+    history: list[float] = field(default_factory=list)
+
+
+class ClosedLoop:
+    """Measure, compute voltages, apply, repeat (paper 4.2.1)."""
+
+    def __init__(
+        self,
+        channels: MirrorChannels,
+        camera: Camera,
+        wfs: ShackHartmann,
+        modal: ModalReconstructor,
+        config: LoopConfig,
+    ) -> None:
+        self.channels, self.camera, self.wfs, self.modal, self.config = channels, camera, wfs, modal, config
+        self.interaction: np.ndarray | None = None
+        self.control: ControlMatrix | None = None
+        self.reference = np.zeros(modal.n_modes)
+        self.stats = LoopStats()
+
+    # --- calibration of the loop itself ------------------------------------------------
+    def measure(self) -> Measurement:
+        return self.wfs.measure(self.camera.grab().pixels)
+
+    def measure_interaction_matrix(self, progress=None) -> np.ndarray:
+        """Push-pull pokes of each electrode on top of the current command: (2S, E) px per volt."""
+        c = self.config
+        mirror = self.channels.mirror
+        base = self.channels.get("calibration")
+        n = mirror.n_electrodes
+        columns = []
+        try:
+            for e in range(n):
+                diff = 0.0
+                for sign in (1.0, -1.0):
+                    poke = base.copy()
+                    poke[e] += sign * c.poke_v
+                    self.channels.set("calibration", poke)
+                    diff = diff + sign * np.mean([_flat(self.measure()) for _ in range(c.poke_averages)], axis=0)
+                columns.append(diff / (2 * c.poke_v))
+                if progress is not None:
+                    progress(e + 1, n)
+        finally:
+            self.channels.set("calibration", base)
+        self.interaction = np.stack(columns, axis=1)
+        self.control = control_matrix(self.interaction, c)
+        return self.interaction
+
+    # --- the reference -----------------------------------------------------------------
+    def set_reference(self, coefficients: np.ndarray) -> None:
+        c = np.zeros(self.modal.n_modes)
+        given = np.asarray(coefficients, float)[: self.modal.n_modes]
+        c[: len(given)] = given
+        self.reference = c
+
+    def reference_slopes(self) -> np.ndarray:
+        return self.modal.slopes_per_wave @ self.reference
+
+    # --- running -----------------------------------------------------------------------
+    def step(self) -> float:
+        """One iteration; returns the RMS slope error (px) over valid subapertures before the command."""
+        if self.control is None:
+            raise RuntimeError("measure the interaction matrix before closing the loop")
+        frame = self.camera.grab()
+        t_frame = time.perf_counter()
+        m = self.wfs.measure(frame.pixels)
+        valid = np.concatenate([m.valid, m.valid])
+        error = np.where(valid, _flat(m) - self.reference_slopes(), 0.0)
+        rms = float(np.sqrt(np.mean(error[valid] ** 2))) if valid.any() else float("nan")
+        loop = self.channels.get("loop") * (1 - self.config.leak) - self.config.gain * (self.control.matrix @ error)
+        mirror = self.channels.mirror
+        others = self.channels.total() - self.channels.get("loop")
+        allowed = mirror.limits.project(others + loop, mirror.neighbours) - others
+        if not np.allclose(allowed, loop, atol=1e-9):
+            self.stats.saturations += 1
+        self.channels.set("loop", allowed)
+        s = self.stats
+        now = time.perf_counter()
+        s.latency_s = now - t_frame
+        if s.steps and getattr(self, "_t_last", None):
+            s.rate_hz = 1.0 / max(now - self._t_last, 1e-9)
+        self._t_last = now
+        s.steps += 1
+        s.residual_rms_px = rms
+        s.valid_subapertures = int(m.valid.sum())
+        s.residual_rms_waves = float(np.sqrt(np.sum(self.modal_error(m)[3:] ** 2)))
+        s.history.append(rms)
+        return rms
+
+    def modal_error(self, m: Measurement) -> np.ndarray:
+        """Noll coefficients (waves) of measured minus reference wavefront."""
+        return self.modal.coefficients(m) - self.reference
+
+    def converge(self, max_steps: int | None = None) -> bool:
+        """Step until the slope error is below converge_rms_px or has settled (True), or max_steps pass (False)."""
+        c = self.config
+        errors: list[float] = []
+        for _ in range(max_steps or c.max_steps):
+            errors.append(self.step())
+            if errors[-1] < c.converge_rms_px:
+                return True
+            if len(errors) > c.settle_steps:
+                window = errors[-c.settle_steps - 1 :]
+                if max(window) - min(window) <= c.settle_fraction * errors[-1]:
+                    return True
+        return False
