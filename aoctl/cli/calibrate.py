@@ -74,8 +74,8 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         shape = devices.focal_camera.sensor_shape
         reconstruct = build_reconstructor(config, shape)
         _say(
-            f"devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, focal {config.focal_camera.driver}"
-            f"; {loop.wfs.sub.count} subapertures"
+            f"devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, "
+            f"focal {config.focal_camera.driver}; {loop.wfs.sub.count} subapertures"
         )
         _say(f"measuring the interaction matrix ({devices.mirror.n_electrodes} electrodes, push-pull)")
         loop.measure_interaction_matrix()
