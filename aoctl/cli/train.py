@@ -27,6 +27,7 @@ FLAGS = {  # flag -> (settings path, type, help)
     "--checkpoint-every": (("checkpoint_every",), int, "steps between checkpoints"),
     "--device": (("device",), str, "cpu or cuda"),
     "--threads": (("threads",), int, "torch threads of the trainer"),
+    "--init-weights": (("init_weights",), str, "start from this model.pt or checkpoint.pt (fine-tuning)"),
 }
 
 

@@ -68,6 +68,11 @@ class TrainingSettings(BaseModel):
     device: Literal["cpu", "cuda"] = "cpu"
     threads: int | None = Field(None, ge=1, description="torch threads of the trainer; None: torch's default")
     channels_last: bool = Field(True, description="faster convolutions on CPU")
+    init_weights: str | None = Field(
+        None, description="start from this model.pt or checkpoint.pt (fine-tuning); used at step 0 only"
+    )
+    prior_samples: int = Field(0, ge=0, description="samples the initial weights had already seen (for the card)")
+    prior_seconds: float = Field(0.0, ge=0, description="wall time behind the initial weights (for the card)")
 
     @model_validator(mode="after")
     def _check(self) -> TrainingSettings:

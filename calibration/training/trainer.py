@@ -119,6 +119,8 @@ class Trainer:
         self.step = 0
         self.samples_seen = 0
         self.wall_seconds = 0.0
+        if not self.checkpoint_path.exists() and settings.init_weights:
+            self._load_initial_weights(Path(settings.init_weights))
         self._load_checkpoint()
         self.model = DistributedDataParallel(self.net, broadcast_buffers=False) if self.dist.world > 1 else self.net
         size = settings.network.size
@@ -134,6 +136,13 @@ class Trainer:
     @property
     def log_path(self) -> Path:
         return self.run_dir / "log.jsonl"
+
+    def _load_initial_weights(self, path: Path) -> None:
+        try:
+            state = torch.load(path, map_location=self.dist.device, weights_only=True)
+            self.net.load_state_dict(state.get("model", state) if isinstance(state, dict) else state)
+        except Exception as e:  # noqa: BLE001 - a bad file is reported in one line
+            raise InputError(f"{path}: cannot start from these weights ({type(e).__name__}: {e})") from None
 
     def _load_checkpoint(self) -> None:
         if not self.checkpoint_path.exists():
@@ -283,12 +292,13 @@ class Trainer:
             pixel_scale=s.data.pixel_scale,
             diversity=tuple(s.data.diversity),
             training_pupil_pixels=s.data.pupil_pixels,
-            samples_seen=self.samples_seen,
+            samples_seen=s.prior_samples + self.samples_seen,
             steps=self.step,
-            wall_seconds=round(self.wall_seconds, 1),
+            wall_seconds=round(s.prior_seconds + self.wall_seconds, 1),
             hardware=hardware() + (f", {self.dist.world} ranks" if self.dist.world > 1 else ""),
             seed=s.seed,
             validation={k: float(v) for k, v in validation.items()},
-            notes=f"trained by `aoctl train`; python {sys.version.split()[0]}",
+            notes=f"trained by `aoctl train`; python {sys.version.split()[0]}"
+            + (f"; fine-tuned from {s.init_weights}" if s.init_weights else ""),
         )
         return save_model(self.net, card, self.run_dir / "model")

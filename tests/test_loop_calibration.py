@@ -1,0 +1,169 @@
+"""The closed loop and the NCPA calibration on the simulated bench (a coarser lenslet array, for speed)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from aoctl.calibrate import Calibration, CalibrationConfig
+from aoctl.config import Config
+from aoctl.devices import open_devices
+from aoctl.errors import InputError
+from aoctl.lock import DeviceLock
+from aoctl.loop import LoopConfig
+from aoctl.session import build_loop, build_reconstructor
+from aoctl.wfs import WfsGeometry
+from drivers.errors import DeviceTimeout
+from drivers.safety import SafetyLimits
+from sim.settings import AberrationSettings, BenchSettings, WfsSettings
+
+PITCH = 272.0  # um: 18 lenslets across instead of 37
+
+
+def config(seed=0, ncpa=0.15, **cal) -> Config:
+    base = Config()
+    return base.model_copy(
+        update={
+            "sim": BenchSettings(
+                seed=seed,
+                wfs=WfsSettings(pitch_um=PITCH, photons=1.2e6),  # 4x the light in 1/4 the spot area
+                aberrations=AberrationSettings(ncpa_rms_waves=ncpa, drift_rms_waves=0.0),
+            ),
+            "wfs": WfsGeometry(pitch_um=PITCH),
+            "loop": LoopConfig(gain=0.6, max_steps=15),
+            "mirror": base.mirror.model_copy(update={"safety": SafetyLimits(step_interval_s=0)}),
+            "calibration": CalibrationConfig(**{"iterations": 2, "frames_per_plane": 1, **cal}),
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def rig():
+    cfg = config()
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        yield cfg, dev, loop
+
+
+def test_interaction_matrix_matches_the_true_gradients(rig):
+    cfg, dev, loop = rig
+    bench = dev.bench
+    w = bench.settings.wfs
+    sub = loop.wfs.sub
+    # true slope (px per volt) of each subaperture: mean gradient of the DM wavefront over the lenslet
+    radius_um = w.beam_mm * 500
+    y0, x0 = sub.pupil_yx.T
+    half = w.pitch_um / 2 / radius_um
+    per_volt = bench._wavefront_per_volt
+    lines = (np.arange(8) + 0.5) / 8 * 2 - 1  # 8 cuts across the lenslet: its mean gradient
+    gx = np.mean([per_volt(x0 + half, y0 + t * half) - per_volt(x0 - half, y0 + t * half) for t in lines], 0)
+    gy = np.mean([per_volt(x0 + t * half, y0 + half) - per_volt(x0 + t * half, y0 - half) for t in lines], 0)
+    gx, gy = gx / (2 * half), gy / (2 * half)
+    px_per_wave = 1.0 / cfg.wfs.waves_per_px_slope
+    true = np.concatenate([gy.T, gx.T]) * px_per_wave  # (2S, E)
+    full = np.tile(np.hypot(np.abs(x0) + half, np.abs(y0) + half) < 1.0, 2)  # fully lit lenslets
+    measured = loop.interaction[full]
+    true = true[full]
+    # gain per electrode within 5 %; shape (correlation) above 0.95: what is left is centroid
+    # noise of single push-pull frames of 20 V
+    gain = np.einsum("se,se->e", measured, true) / np.einsum("se,se->e", true, true)
+    corr = [np.corrcoef(measured[:, e], true[:, e])[0, 1] for e in range(true.shape[1])]
+    assert np.all(np.abs(gain - 1) < 0.05) and abs(np.median(gain) - 1) < 0.02 and min(corr) > 0.95
+
+
+def test_loop_converges_to_a_given_reference(rig):
+    _, dev, loop = rig
+    target = np.zeros(25)
+    target[[3, 5, 8]] = [0.1, -0.05, 0.04]
+    loop.set_reference(target)
+    loop.converge(40)
+    from aoctl.optics.zernike import fit_zernike
+
+    bench = dev.bench
+    wfs_w = bench.wfs_wavefront()
+    amp = bench.wfs.amplitude.astype(bool)
+    x, y = bench.wfs.sample_x[amp], bench.wfs.sample_y[amp]
+    seen = fit_zernike(wfs_w[amp][None, :, None], np.ones((len(x), 1), bool), 10, x[:, None], y[:, None])[0]
+    assert np.abs(seen[3:10] - target[3:10]).max() < 0.02
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
+
+
+def test_calibration_raises_the_strehl_and_reports_it(rig, tmp_path):
+    cfg, dev, loop = rig
+    loop.converge(40)
+    cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration, 0.25,
+                      tmp_path / "run", bench=dev.bench)  # fmt: skip
+    result = cal.run()
+    last = result.iterations[-1]
+    assert result.initial_true_strehl < 0.6 < last.true_strehl
+    assert abs(last.strehl - last.true_strehl) < 0.03
+    saved = json.loads((tmp_path / "run" / "result.json").read_text())
+    assert saved["iterations"][-1]["strehl"] == last.strehl
+    lines = (tmp_path / "run" / "iterations.jsonl").read_text().splitlines()
+    assert [json.loads(x)["iteration"] for x in lines] == [1, 2]
+    assert (tmp_path / "run" / "frames" / "iteration_02.npz").exists()
+    loop.set_reference(np.zeros(25))
+
+
+def test_fault_mid_calibration_restores_the_reference(rig, tmp_path):
+    cfg, dev, loop = rig
+    before = np.zeros(25)
+    before[4] = 0.02
+    loop.set_reference(before)
+    cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration, 0.25,
+                      tmp_path / "run", bench=dev.bench)  # fmt: skip
+    dev.bench.faults.camera_timeout("focal", frames=1)
+    grabs = {"n": 0}
+    original = dev.focal_camera.grab
+
+    def flaky(*a, **k):  # the 5th focal frame (second plane of the first acquisition) times out
+        grabs["n"] += 1
+        if grabs["n"] == 5:
+            raise DeviceTimeout("injected")
+        return original(*a, **k)
+
+    dev.bench.faults.camera_timeouts.clear()
+    dev.focal_camera.grab = flaky
+    try:
+        with pytest.raises(DeviceTimeout):
+            cal.run()
+    finally:
+        del dev.focal_camera.grab
+    assert np.array_equal(loop.reference, before)
+    loop.set_reference(np.zeros(25))
+
+
+def test_zero_ncpa_calibration_keeps_the_strehl(rig, tmp_path):
+    cfg, dev, loop = rig
+    bench = dev.bench
+    ncpa = bench.ncpa.copy()
+    bench.ncpa[:] = 0.0  # the simulator's truth: no NCPA on this run
+    try:
+        loop.set_reference(np.zeros(25))
+        loop.converge(40)
+        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration, 0.25,
+                          tmp_path / "run", bench=bench)  # fmt: skip
+        result = cal.run()
+    finally:
+        bench.ncpa[:] = ncpa
+    assert min(r.true_strehl for r in result.iterations) > result.initial_true_strehl - 0.01
+    loop.set_reference(np.zeros(25))
+
+
+def test_devices_close_to_the_safe_state():
+    cfg = config()
+    with open_devices(cfg) as dev:
+        dev.channels.set("loop", np.full(dev.mirror.n_electrodes, 30.0))
+        bench = dev.bench
+    assert np.allclose(bench.volts, 0.0)
+
+
+def test_only_one_process_drives_the_devices(tmp_path):
+    lock = tmp_path / "devices.lock"
+    with DeviceLock(lock):
+        with pytest.raises(InputError, match="another aoctl process"):
+            DeviceLock(lock).acquire()
+    with DeviceLock(lock):
+        pass
