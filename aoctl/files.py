@@ -22,6 +22,9 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # what open() would have made, not mkstemp's 0600
     try:
         with os.fdopen(fd, "wb") as f:
             write(f)

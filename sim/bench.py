@@ -104,8 +104,10 @@ class SimulatedBench:
     def _build_wfs(self) -> None:
         self.wfs = ShackHartmannRenderer(self.settings.wfs)
         x, y = self.wfs.sample_x, self.wfs.sample_y
-        self._wfs_dm = self._wavefront_per_volt(x, y).reshape(self.dm.n_electrodes, -1).T.copy()  # (P, E)
-        self._wfs_zernike = zernike_basis(self.n_modes, x, y).reshape(self.n_modes, -1).T.copy()  # (P, Z)
+        dm = self._wavefront_per_volt(x, y).reshape(self.dm.n_electrodes, -1).T  # (P, E)
+        zern = zernike_basis(self.n_modes, x, y).reshape(self.n_modes, -1).T  # (P, Z)
+        # one float32 matrix: [Zernike modes | electrodes] -> wavefront at every lenslet sample
+        self._wfs_matrix = torch.as_tensor(np.concatenate([zern, dm], axis=1), dtype=torch.float32)
 
     def _build_focal(self) -> None:
         f = self.settings.focal
@@ -160,8 +162,9 @@ class SimulatedBench:
     # --- truth -------------------------------------------------------------------------
     def wfs_wavefront(self) -> np.ndarray:
         """What the WFS sees at its sample points (L, m, m), waves."""
-        w = self._wfs_zernike @ self.common_coefficients() + self._wfs_dm @ self._effective_volts()
-        return w.reshape(self.wfs.sample_x.shape)
+        state = np.concatenate([self.common_coefficients(), self._effective_volts()])
+        w = self._wfs_matrix @ torch.as_tensor(state, dtype=torch.float32)
+        return w.view(self.wfs.sample_x.shape)
 
     def focus_wavefront(self, jitter: bool = False) -> np.ndarray:
         """The focus path's wavefront (N, N) in waves on the focal pupil grid: common + DM + NCPA."""
@@ -225,12 +228,15 @@ class SimulatedBench:
         e = electrons + background_e
         if poisson:
             e = torch.poisson(e, generator=self.noise_rng)
-        else:  # normal limit of the photon noise: a few ms instead of tens on a megapixel frame
-            e.add_(torch.randn(e.shape, generator=self.noise_rng).mul_(e.sqrt()))
-        if read_noise_e > 0:
-            e.add_(torch.randn(e.shape, generator=self.noise_rng), alpha=read_noise_e)
+            if read_noise_e > 0:
+                e.add_(torch.randn(e.shape, generator=self.noise_rng), alpha=read_noise_e)
+        else:  # normal limit of photon + read noise in one draw: a few ms on a megapixel frame
+            sigma = e.add(read_noise_e**2).sqrt_()
+            e.add_(torch.randn(e.shape, generator=self.noise_rng).mul_(sigma))
         full = 2**bit_depth - 1
         adu = e.mul_(adu_per_e).add_(0.5).clamp_(0, full)  # then truncation: round half up
+        if bit_depth <= 15:  # fits int16: reinterpret, no second pass
+            return adu.to(torch.int16).numpy().view(np.uint16)
         return adu.to(torch.int32).numpy().astype(np.uint16)
 
     # --- what calibration can reach -----------------------------------------------------

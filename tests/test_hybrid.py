@@ -15,10 +15,11 @@ from calibration.unet import UNet, UNetSpec
 from .conftest import make_amplitudes
 
 DIV = (-0.5, 0.0, 0.5)
-# Fixed accuracy the shipped unet25 must reach on the fixed set below (mean residual RMS, waves).
-# Its measured values are in calibration/models/unet25.json and BENCHMARKS.md.
-NET_MEAN_LIMIT = 0.30
-HYBRID_MEDIAN_LIMIT = 2e-3
+# Fixed accuracy the shipped unet25 must reach on the fixed set below (residual RMS, waves): it
+# measures 0.164 (net mean) and 1.3e-4 (hybrid median); an untrained network gives about 0.45.
+# The shipped model's figures are in calibration/models/unet25.json and BENCHMARKS.md.
+NET_MEAN_LIMIT = 0.20
+HYBRID_MEDIAN_LIMIT = 1e-3
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +52,7 @@ def test_shipped_card_describes_the_experiment_configuration(shipped):
     card = shipped.card
     assert card.modes == 25 and card.pixel_scale == 0.25 and card.diversity == (-0.5, 0.0)
     assert card.network.size == 128 and card.samples_seen > 100_000 and card.wall_seconds > 0
-    assert card.validation["val_rms_waves"] < NET_MEAN_LIMIT
+    assert card.validation["val_rms_waves"] < 0.22
 
 
 def test_shipped_network_beats_a_fixed_accuracy(results, fixed_set):

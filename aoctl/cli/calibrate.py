@@ -68,6 +68,9 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
             f"calibration.pixel_scale {settings.pixel_scale} differs from the simulated camera's "
             f"{config.sim.focal.pixel_scale} lambda F/D per pixel"
         )
+    import torch
+
+    torch.set_num_threads(settings.torch_threads)
     t0 = time.perf_counter()
     with DeviceLock(settings.lock_file), open_devices(config) as devices:
         loop = build_loop(devices, config)
