@@ -157,7 +157,7 @@ class ClosedLoop:
         s.steps += 1
         s.residual_rms_px = rms
         s.valid_subapertures = int(m.valid.sum())
-        s.residual_rms_waves = float(np.sqrt(np.sum(self.modal_error(m)[3:] ** 2)))
+        s.residual_rms_waves = float(np.sqrt(np.sum(self.modal.fit(error, valid)[3:] ** 2)))
         s.history.append(rms)
         return rms
 

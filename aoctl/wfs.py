@@ -132,6 +132,8 @@ class ShackHartmann:
         self._cols = first[:, 1, None] + np.arange(w)[None, :]
         self._median_flux: float | None = None
         self._index: tuple | None = None
+        self._row_centres = (self._rows + 0.5).astype(np.float32)
+        self._col_centres = (self._cols + 0.5).astype(np.float32)
 
     def windows(self, frame: np.ndarray) -> np.ndarray:
         """(S, w, w) pixel windows; windows reaching outside the frame are clipped to its edge."""
@@ -145,17 +147,19 @@ class ShackHartmann:
     def measure(self, frame: np.ndarray) -> Measurement:
         raw = self.windows(np.asarray(frame))
         win = raw.astype(np.float32)
-        peak = win.max(axis=(1, 2))
-        win = np.clip(win - (self.geometry.threshold * peak)[:, None, None], 0, None)
-        flux = win.sum(axis=(1, 2))
+        flat = win.reshape(len(win), -1)
+        peak = flat.max(axis=1)
+        flat -= (self.geometry.threshold * peak)[:, None]
+        np.maximum(flat, 0, out=flat)
+        flux = flat.sum(axis=1)
         safe = np.where(flux > 0, flux, 1.0)
-        cy = (win.sum(axis=2) * (self._rows + 0.5)).sum(axis=1) / safe
-        cx = (win.sum(axis=1) * (self._cols + 0.5)).sum(axis=1) / safe
+        cy = np.einsum("sij,si->s", win, self._row_centres) / safe
+        cx = np.einsum("sij,sj->s", win, self._col_centres) / safe
         spots = np.stack([cy, cx], axis=1)
         med = float(np.median(flux)) if self._median_flux is None else self._median_flux
         valid = flux > self.geometry.min_flux_fraction * max(med, 1e-12)
         if self.saturation is not None:
-            valid &= raw.reshape(len(raw), -1).max(axis=1) < self.saturation
+            valid &= peak < self.saturation
         slopes = np.where(valid[:, None], spots - self.sub.reference_px, 0.0)
         return Measurement(spots, flux, valid, slopes)
 
@@ -175,6 +179,7 @@ class ModalReconstructor:
         self.slopes_per_wave = np.concatenate([dy, dx]) / geometry.waves_per_px_slope  # (2S, N)
         self.slopes_per_wave[:, 0] = 0.0  # piston makes no slope
         self.n_modes = n_modes
+        self._pinv: tuple[bytes, np.ndarray] | None = None
 
     def slopes(self, coefficients: np.ndarray) -> np.ndarray:
         """Spot displacements (S, 2) (row, col) px that the wavefront `coefficients` makes."""
@@ -185,10 +190,17 @@ class ModalReconstructor:
         """Noll coefficients (waves) fitted to the valid slopes; piston reported as 0."""
         v = np.concatenate([m.valid, m.valid])
         s = np.concatenate([m.slopes_px[:, 0], m.slopes_px[:, 1]])
-        a = self.slopes_per_wave[v][:, 1:]
+        return self.fit(s, v)
+
+    def fit(self, s: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Noll coefficients of stacked slopes s (2S,) = (y-slopes, x-slopes) where v (2S,) is true."""
         c = np.zeros(self.n_modes)
-        if v.sum() >= a.shape[1]:
-            c[1:] = np.linalg.lstsq(a, s[v], rcond=None)[0]
+        if v.sum() < self.n_modes - 1:
+            return c
+        key = np.packbits(v).tobytes()
+        if self._pinv is None or self._pinv[0] != key:  # the valid set rarely changes: cache its inverse
+            self._pinv = (key, np.linalg.pinv(self.slopes_per_wave[v][:, 1:]))
+        c[1:] = self._pinv[1] @ s[v]
         return c
 
 

@@ -83,18 +83,16 @@ class SafetyLimits(BaseModel):
         if not len(neighbours):
             return v
         i, j = neighbours[:, 0], neighbours[:, 1]
+        n = len(v)
         limit = self.max_neighbour_delta_v * (1 - 1e-6)
         for _ in range(iterations):
             d = v[i] - v[j]
             excess = np.sign(d) * np.maximum(np.abs(d) - limit, 0.0)
-            if not excess.any():
+            hit = excess != 0
+            if not hit.any():
                 break
-            corr = np.zeros_like(v)
-            np.add.at(corr, i, -excess / 2)
-            np.add.at(corr, j, excess / 2)
-            counts = np.zeros_like(v)
-            np.add.at(counts, i, excess != 0)
-            np.add.at(counts, j, excess != 0)
+            corr = np.bincount(j, excess / 2, n) - np.bincount(i, excess / 2, n)
+            counts = np.bincount(i, hit, n) + np.bincount(j, hit, n)
             v = np.clip(v + corr / np.maximum(counts, 1), self.min_v, self.max_v)
         return v
 
