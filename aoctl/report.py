@@ -42,10 +42,12 @@ def write_report(
     fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.6))
     titles = ["diffraction limit"] + [f"iteration {k}" for k in its]
     for a, img, title in zip(axes, [dl_image, *images], titles, strict=False):
-        a.imshow(img / img.sum(), vmin=0, vmax=0.05, cmap="inferno")  # unit flux: the DL peak is about 0.049
+        h, w = img.shape
+        crop = (img / img.sum())[h // 2 - h // 8 : h // 2 + h // 8, w // 2 - w // 8 : w // 2 + w // 8]
+        a.imshow(crop, vmin=0, vmax=0.05, cmap="inferno")  # unit flux: the DL peak is about 0.049
         a.set_title(title, fontsize=8)
         a.axis("off")
-    fig.suptitle("focal images, normalised to unit flux, on a 0 to 0.05 scale", fontsize=9)
+    fig.suptitle("focal images (central quarter), normalised to unit flux, on a 0 to 0.05 scale", fontsize=9)
     fig.tight_layout()
     out.append(run_dir / "focal_images.png")
     fig.savefig(out[-1], dpi=110)
