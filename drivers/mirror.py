@@ -40,11 +40,14 @@ class ElectrodeLayout(BaseModel):
 
     mirror_diameter_mm: float = Field(120.0, gt=0)
     aperture_diameter_mm: float = Field(100.0, gt=0)
+    # 6 + 10 + 14 segments over the 100 mm aperture and 18 on the rim beyond it: of the
+    # 48-segment layouts we compared on the Poisson plate model, this one fits Noll 4-25 best
+    # (BENCHMARKS.md, "NCPA calibration")
     rings: tuple[Ring, ...] = (
-        Ring(inner_mm=0, outer_mm=15, count=6),
-        Ring(inner_mm=15, outer_mm=30, count=12, angle0_deg=15),
-        Ring(inner_mm=30, outer_mm=45, count=14),
-        Ring(inner_mm=45, outer_mm=60, count=16, angle0_deg=11.25),
+        Ring(inner_mm=0, outer_mm=22, count=6),
+        Ring(inner_mm=22, outer_mm=37, count=10, angle0_deg=18),
+        Ring(inner_mm=37, outer_mm=50, count=14),
+        Ring(inner_mm=50, outer_mm=60, count=18, angle0_deg=10),
     )
     solid: int = Field(1, ge=0, le=4, description="solid electrodes (whole-disc curvature)")
 

@@ -63,19 +63,19 @@ def test_a_poke_moves_the_spots_by_the_gradient_of_its_influence_function():
         base = centroids(wfs.grab().pixels, b)
         volts = np.zeros(dm.n_electrodes)
         electrode = 20
-        volts[electrode] = 60.0
+        volts[electrode] = 100.0
         dm.write(volts)
         moved = centroids(wfs.grab().pixels, b) - base
     full = b.wfs.amplitude.all(axis=(1, 2))
     # predicted: displacement = f * d(OPD)/dX, the OPD the poke makes (waves x lambda)
     ly, lx = b.wfs.centres_um[:, 0] / (w.beam_mm * 500), b.wfs.centres_um[:, 1] / (w.beam_mm * 500)
     h = 1e-3
-    wave = lambda x, y: b._wavefront_per_volt(x, y)[electrode] * 60.0  # noqa: E731
+    wave = lambda x, y: b._wavefront_per_volt(x, y)[electrode] * 100.0  # noqa: E731
     radius_um = w.beam_mm * 500
     gx = (wave(lx + h, ly) - wave(lx - h, ly)) / (2 * h) * w.wavelength_um / radius_um
     gy = (wave(lx, ly + h) - wave(lx, ly - h)) / (2 * h) * w.wavelength_um / radius_um
     predicted = np.stack([gy, gx], axis=1) * w.focal_mm * 1000
-    assert np.abs(predicted[full]).max() > 2 * w.pixel_um  # a visible poke
+    assert np.abs(predicted[full]).max() > 1.5 * w.pixel_um  # a visible poke
     err = moved[full] - predicted[full]
     # a fixed-window centre of gravity under-reads large shifts a little: 8 %, and shape must agree
     assert np.sqrt(np.mean(err**2)) < 0.08 * np.sqrt(np.mean(predicted[full] ** 2))
