@@ -25,7 +25,7 @@ class HybridOptions:
 
     accept_ncc: float = 0.995
     fallback_starts: int = 6
-    fallback_spread_waves: float = 0.1  # RMS per mode of the scatter, times 1/n_j as the protocol
+    fallback_spread_waves: float = 0.2  # RMS per mode of the scatter, times 1/n_j as the protocol
     seed: int = 0
 
 
