@@ -35,6 +35,9 @@ class CalibrationConfig(BaseModel):
     iterations: int = Field(9, ge=1, le=100)
     modes: int = Field(25, ge=4, le=200, description="Noll modes reconstructed and corrected (what the DM corrects)")
     gain: float = Field(1.0, gt=0, le=1.5, description="reference update = -gain x estimate")
+    later_gain: float | None = Field(
+        None, gt=0, le=1.5, description="gain from iteration 2 on (None: gain); lower damps estimation noise"
+    )
     diversity: tuple[float, ...] = (-0.5, 0.0, 0.5)
     frames_per_plane: int = Field(4, ge=1, le=1000)
     stop_when_converged: bool = False
@@ -162,7 +165,8 @@ class Calibration:
                     raise KeyboardInterrupt("calibration aborted")
                 t0 = time.perf_counter()
                 reference = reference.copy()
-                reference[: c.modes] -= c.gain * estimate[: c.modes]
+                g = c.gain if k == 1 or c.later_gain is None else c.later_gain
+                reference[: c.modes] -= g * estimate[: c.modes]
                 reference[:3] = 0.0
                 acq = self.acquire(reference)
                 self._save_frames(k, acq)

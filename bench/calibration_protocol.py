@@ -24,7 +24,7 @@ import numpy as np
 OUT = Path(__file__).resolve().parent / "results" / "calibration_protocol.jsonl"
 
 
-def run_seed(seed: int, iterations: int) -> dict:
+def run_seed(seed: int, iterations: int, later_gain: float | None = None) -> dict:
     import torch
 
     from aoctl.calibrate import Calibration
@@ -41,7 +41,7 @@ def run_seed(seed: int, iterations: int) -> dict:
             "sim": base.sim.model_copy(
                 update={"seed": seed, "aberrations": AberrationSettings(ncpa_rms_waves=ncpa, ncpa_modes=25)}
             ),
-            "calibration": base.calibration.model_copy(update={"iterations": iterations}),
+            "calibration": base.calibration.model_copy(update={"iterations": iterations, "later_gain": later_gain}),
         }
     )
     t0 = time.perf_counter()
@@ -56,6 +56,7 @@ def run_seed(seed: int, iterations: int) -> dict:
     return {
         "seed": seed,
         "ncpa_rms": ncpa,
+        "later_gain": later_gain,
         "setup_s": t_setup,
         "initial_true_strehl": result.initial_true_strehl,
         "fitting_limit": result.fitting_limit_strehl,
@@ -91,6 +92,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     p.add_argument("--iterations", type=int, default=9)
+    p.add_argument("--later-gain", type=float, help="calibration gain from iteration 2 on (default: config)")
     p.add_argument("--out", default=str(OUT))
     p.add_argument("--summary", action="store_true")
     args = p.parse_args()
@@ -101,7 +103,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
         t = time.perf_counter()
-        row = run_seed(seed, args.iterations)
+        row = run_seed(seed, args.iterations, args.later_gain)
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
         strehls = " ".join(f"{x:.3f}" for x in row["true"])
