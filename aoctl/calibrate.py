@@ -98,24 +98,26 @@ class Calibration:
         focal_camera,
         reconstruct: Callable[[PhaseDiversitySet], np.ndarray],
         config: CalibrationConfig,
-        pixel_scale: float,
         run_dir: Path,
         bench=None,
     ) -> None:
         self.loop, self.camera, self.reconstruct, self.config = loop, focal_camera, reconstruct, config
-        self.pixel_scale = pixel_scale
         self.run_dir = Path(run_dir)
         self.bench = bench
-        shape = focal_camera.sensor_shape
-        self._strehl_model = PhaseDiversityModel(4, 128, shape, pixel_scale)
+        self._strehl_model = PhaseDiversityModel(4, 128, focal_camera.sensor_shape, config.pixel_scale)
+        self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
+        self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
         self.abort = False
+
+    def diffraction_limited_image(self) -> np.ndarray:
+        """The unaberrated focal image (H, W) of the Strehl model (arbitrary flux)."""
+        return self._strehl_model.intensity(np.zeros((1, 4)), [0.0])[0, 0].double().numpy()
 
     # --- steps -------------------------------------------------------------------------
     def acquire(self, reference: np.ndarray) -> Acquisition:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after."""
         c = self.config
         frames = []
-        focus = int(np.argmin(np.abs(np.asarray(c.diversity))))
         true_strehl = None
         try:
             for k, alpha in enumerate(c.diversity):
@@ -124,23 +126,23 @@ class Calibration:
                 self.loop.set_reference(r)
                 self.loop.converge()
                 frames.append(np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]))
-                if k == focus and self.bench is not None:
+                if k == self.focus and self.bench is not None:
                     true_strehl = self.bench.true_strehl()
         finally:
             self.loop.set_reference(reference)
         stack = np.stack(frames)
-        border = np.concatenate([stack[..., :4, :].ravel(), stack[..., -4:, :].ravel()])
-        return Acquisition(frames=stack, background=float(np.median(border)), true_strehl=true_strehl)
+        in_focus = stack[self.focus]
+        self.focus_images.append(in_focus.astype(float).mean(axis=0) - border_background(in_focus))
+        return Acquisition(frames=stack, background=border_background(stack), true_strehl=true_strehl)
 
     def strehl(self, acq: Acquisition) -> float:
-        focus = int(np.argmin(np.abs(np.asarray(self.config.diversity))))
-        return strehl_from_image(acq.averaged[focus], self._strehl_model, acq.background)
+        return strehl_from_image(acq.averaged[self.focus], self._strehl_model, acq.background)
 
     def estimate(self, acq: Acquisition) -> np.ndarray:
         data = PhaseDiversitySet(
             images=acq.averaged[None],
             diversity=np.asarray(self.config.diversity),
-            pixel_scale=self.pixel_scale,
+            pixel_scale=self.config.pixel_scale,
             kind="intensity",
             saturation=float(2**self.camera.bit_depth - 1),
         )
@@ -216,6 +218,11 @@ class Calibration:
         path = self.run_dir / "frames" / f"iteration_{k:02d}.npz"
         diversity = np.asarray(self.config.diversity)
         atomic_write(path, lambda f: np.savez_compressed(f, frames=acq.frames, diversity=diversity))
+
+
+def border_background(frames: np.ndarray) -> float:
+    """Median of the top and bottom 4 rows of frames (..., H, W): the background level in ADU."""
+    return float(np.median(np.concatenate([frames[..., :4, :].ravel(), frames[..., -4:, :].ravel()])))
 
 
 def new_run_dir(root: str | Path) -> Path:

@@ -1,6 +1,6 @@
 """The configuration file (config.toml): pydantic models, loading and defaults.
 
-Sections not built yet (loop, daemon) are absent rather than stubbed; unknown keys are
+Sections not built yet (the daemon) are absent rather than stubbed; unknown keys are
 refused so a typo never silently falls back to a default.
 """
 

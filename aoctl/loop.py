@@ -59,10 +59,6 @@ def control_matrix(interaction: np.ndarray, config: LoopConfig) -> ControlMatrix
     return ControlMatrix((vt.T * inv) @ u.T, s, keep)
 
 
-def _flat(m: Measurement) -> np.ndarray:
-    return np.concatenate([m.slopes_px[:, 0], m.slopes_px[:, 1]])
-
-
 @dataclass
 class LoopStats:
     steps: int = 0
@@ -91,6 +87,7 @@ class ClosedLoop:
         self.control: ControlMatrix | None = None
         self.reference = np.zeros(modal.n_modes)
         self.stats = LoopStats()
+        self._t_last: float | None = None  # when the last command went out
 
     # --- calibration of the loop itself ------------------------------------------------
     def measure(self) -> Measurement:
@@ -110,7 +107,7 @@ class ClosedLoop:
                     poke = base.copy()
                     poke[e] += sign * c.poke_v
                     self.channels.set("calibration", poke)
-                    diff = diff + sign * np.mean([_flat(self.measure()) for _ in range(c.poke_averages)], axis=0)
+                    diff = diff + sign * np.mean([self.measure().stacked()[0] for _ in range(c.poke_averages)], axis=0)
                 columns.append(diff / (2 * c.poke_v))
                 if progress is not None:
                     progress(e + 1, n)
@@ -138,8 +135,8 @@ class ClosedLoop:
         frame = self.camera.grab()
         t_frame = time.perf_counter()
         m = self.wfs.measure(frame.pixels)
-        valid = np.concatenate([m.valid, m.valid])
-        error = np.where(valid, _flat(m) - self.reference_slopes(), 0.0)
+        slopes, valid = m.stacked()
+        error = np.where(valid, slopes - self.reference_slopes(), 0.0)
         rms = float(np.sqrt(np.mean(error[valid] ** 2))) if valid.any() else float("nan")
         loop = self.channels.get("loop") * (1 - self.config.leak) - self.config.gain * (self.control.matrix @ error)
         mirror = self.channels.mirror
@@ -151,7 +148,7 @@ class ClosedLoop:
         s = self.stats
         now = time.perf_counter()
         s.latency_s = now - t_frame
-        if s.steps and getattr(self, "_t_last", None):
+        if self._t_last is not None:
             s.rate_hz = 1.0 / max(now - self._t_last, 1e-9)
         self._t_last = now
         s.steps += 1
@@ -160,10 +157,6 @@ class ClosedLoop:
         s.residual_rms_waves = float(np.sqrt(np.sum(self.modal.fit(error, valid)[3:] ** 2)))
         s.history.append(rms)
         return rms
-
-    def modal_error(self, m: Measurement) -> np.ndarray:
-        """Noll coefficients (waves) of measured minus reference wavefront."""
-        return self.modal.coefficients(m) - self.reference
 
     def converge(self, max_steps: int | None = None) -> bool:
         """Step until the slope error is below converge_rms_px or has settled (True), or max_steps pass (False)."""

@@ -39,6 +39,10 @@ class WfsGeometry(BaseModel):
         return self.pitch_um / self.pixel_um
 
     @property
+    def beam_radius_px(self) -> float:
+        return self.beam_mm * 1000 / 2 / self.pixel_um
+
+    @property
     def waves_per_px_slope(self) -> float:
         """d(W)/du (waves per beam radius) for a spot moved by one pixel."""
         return self.pixel_um * (self.beam_mm * 500.0) / (self.focal_mm * 1000.0 * self.wavelength_um)
@@ -64,7 +68,7 @@ def grid_subapertures(geometry: WfsGeometry, sensor_shape: tuple[int, int], cent
     """
     p = geometry.pitch_px
     centre = np.array(centre_px if centre_px is not None else (sensor_shape[0] / 2, sensor_shape[1] / 2), float)
-    radius_px = geometry.beam_mm * 1000 / 2 / geometry.pixel_um
+    radius_px = geometry.beam_radius_px
     n = int(np.ceil(2 * radius_px / p))
     n += n % 2
     k = (np.arange(n) - (n - 1) / 2) * p
@@ -101,14 +105,12 @@ def find_subapertures(frame: np.ndarray, geometry: WfsGeometry, flux_fraction: f
     keep = (centres[:, 0] >= h) & (centres[:, 0] < img.shape[0] - h) & (centres[:, 1] >= h)
     keep &= centres[:, 1] < img.shape[1] - h
     centres = centres[keep]
-    proc = ShackHartmann(Subapertures(centres, np.zeros_like(centres)), geometry)
-    flux = proc.measure(frame).flux
-    lit = flux >= flux_fraction * flux.max()
-    refined = proc.measure(frame).spots_px[lit]
-    weights = flux[lit]
+    m = ShackHartmann(Subapertures(centres, np.zeros_like(centres)), geometry).measure(frame)
+    lit = m.flux >= flux_fraction * m.flux.max()
+    refined = m.spots_px[lit]
+    weights = m.flux[lit]
     centre = (refined * weights[:, None]).sum(axis=0) / weights.sum()
-    radius_px = geometry.beam_mm * 1000 / 2 / geometry.pixel_um
-    return Subapertures(refined, (refined - centre) / radius_px)
+    return Subapertures(refined, (refined - centre) / geometry.beam_radius_px)
 
 
 @dataclass(frozen=True)
@@ -119,6 +121,10 @@ class Measurement:
     flux: np.ndarray
     valid: np.ndarray
     slopes_px: np.ndarray
+
+    def stacked(self) -> tuple[np.ndarray, np.ndarray]:
+        """Slopes (2S,) as (all row slopes, then all column slopes) and their validity (2S,)."""
+        return np.concatenate([self.slopes_px[:, 0], self.slopes_px[:, 1]]), np.concatenate([self.valid, self.valid])
 
 
 class ShackHartmann:
@@ -188,9 +194,7 @@ class ModalReconstructor:
 
     def coefficients(self, m: Measurement) -> np.ndarray:
         """Noll coefficients (waves) fitted to the valid slopes; piston reported as 0."""
-        v = np.concatenate([m.valid, m.valid])
-        s = np.concatenate([m.slopes_px[:, 0], m.slopes_px[:, 1]])
-        return self.fit(s, v)
+        return self.fit(*m.stacked())
 
     def fit(self, s: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Noll coefficients of stacked slopes s (2S,) = (y-slopes, x-slopes) where v (2S,) is true."""

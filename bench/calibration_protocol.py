@@ -51,7 +51,7 @@ def run_seed(seed: int, iterations: int, later_gain: float | None = None) -> dic
         loop.converge()
         t_setup = time.perf_counter() - t0
         cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, dev.focal_camera.sensor_shape),
-                          cfg.calibration, cfg.calibration.pixel_scale, Path(tmp) / "run", bench=dev.bench)  # fmt: skip
+                          cfg.calibration, Path(tmp) / "run", bench=dev.bench)  # fmt: skip
         result = cal.run()
     return {
         "seed": seed,

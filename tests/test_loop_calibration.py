@@ -96,7 +96,7 @@ def test_loop_converges_to_a_given_reference(rig):
 def test_calibration_raises_the_strehl_and_reports_it(rig, tmp_path):
     cfg, dev, loop = rig
     loop.converge(40)
-    cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration, 0.25,
+    cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
                       tmp_path / "run", bench=dev.bench)  # fmt: skip
     result = cal.run()
     last = result.iterations[-1]
@@ -115,7 +115,7 @@ def test_fault_mid_calibration_restores_the_reference(rig, tmp_path):
     before = np.zeros(25)
     before[4] = 0.02
     loop.set_reference(before)
-    cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration, 0.25,
+    cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
                       tmp_path / "run", bench=dev.bench)  # fmt: skip
     dev.bench.faults.camera_timeout("focal", frames=1)
     grabs = {"n": 0}
@@ -146,7 +146,7 @@ def test_zero_ncpa_calibration_keeps_the_strehl(rig, tmp_path):
     try:
         loop.set_reference(np.zeros(25))
         loop.converge(40)
-        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration, 0.25,
+        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
                           tmp_path / "run", bench=bench)  # fmt: skip
         result = cal.run()
     finally:

@@ -7,7 +7,6 @@ import json
 import sys
 import time
 
-import numpy as np
 from pydantic import ValidationError
 
 from aoctl.errors import InputError, describe_validation_error
@@ -86,9 +85,7 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         _say(f"loop closed: {loop.control.modes_kept} modes kept, slope error {loop.stats.residual_rms_px:.3f} px")
         run_dir = new_run_dir(settings.run_root)
         write_config(run_dir, config)
-        cal = Calibration(
-            loop, devices.focal_camera, reconstruct, settings, settings.pixel_scale, run_dir, bench=devices.bench
-        )
+        cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, bench=devices.bench)
         _say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
 
         def show(item) -> None:
@@ -96,13 +93,7 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
             _say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:9.4f} {item.seconds:6.1f}")
 
         result = cal.run(progress=show)
-        dl = cal._strehl_model.intensity(np.zeros((1, 4)), [0.0])[0, 0].double().numpy()
-        images = []
-        for k in range(0, len(result.iterations) + 1):
-            with np.load(run_dir / "frames" / f"iteration_{k:02d}.npz") as z:
-                focus = int(np.argmin(np.abs(z["diversity"])))
-                images.append(z["frames"][focus].astype(float).mean(axis=0) - cal_background(z["frames"][focus]))
-        plots = write_report(run_dir, result, dl, images)
+        plots = write_report(run_dir, result, cal.diffraction_limited_image(), cal.focus_images)
     if args.json:
         doc = result.model_dump(exclude_none=True)
         print(json.dumps(doc))
@@ -114,7 +105,3 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
     )
     _say(f"report: {run_dir} ({', '.join(p.name for p in plots)}, result.json, iterations.jsonl, frames/)")
     return 0
-
-
-def cal_background(frames: np.ndarray) -> float:
-    return float(np.median(np.concatenate([frames[..., :4, :].ravel(), frames[..., -4:, :].ravel()])))
