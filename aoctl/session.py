@@ -25,21 +25,13 @@ def build_loop(devices: Devices, config: Config) -> ClosedLoop:
 
 
 def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[PhaseDiversitySet], np.ndarray]:
-    """data -> Noll coefficients (waves) of its one sample, by the calibration's method."""
-    import torch
-
-    from calibration.hybrid import HybridReconstructor
-    from calibration.lbfgs import LbfgsReconstructor
-    from calibration.network import TrainedNetwork, resolve_model_path
+    """data -> Noll coefficients (waves) of its one sample: [reconstruction] settings, with the
+    calibration's modes and method."""
+    from calibration.reconstruct import make_reconstructor
 
     c = config.calibration
-    r = config.reconstruction
-    lbfgs = LbfgsReconstructor(c.modes, shape=shape, pixel_scale=c.pixel_scale, dtype=getattr(torch, r.dtype))
-    if c.method == "lbfgs":
-        return lambda data: lbfgs.reconstruct_batch(data.amplitudes(), data.diversity, "zero")[0].coefficients
-    if c.method != "hybrid":
+    if c.method not in ("hybrid", "lbfgs"):
         raise InputError(f"calibration.method must be 'hybrid' or 'lbfgs', got {c.method!r}")
-    network = TrainedNetwork(resolve_model_path(r.model, c.modes))
-    network.check(c.modes, c.pixel_scale, shape, c.diversity)
-    hybrid = HybridReconstructor(network, lbfgs, c.pixel_scale)
-    return lambda data: hybrid.reconstruct_batch(data.amplitudes(), data.diversity)[0].coefficients
+    settings = config.reconstruction.model_copy(update={"modes": c.modes, "method": c.method})
+    run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
+    return lambda data: run(data.amplitudes(), 0)[0].coefficients

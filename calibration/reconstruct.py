@@ -21,7 +21,7 @@ from aoctl.optics.torch_device import resolve_device
 from .batched_lbfgs import LbfgsOptions
 from .dataset import PhaseDiversitySet
 from .hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
-from .lbfgs import LbfgsReconstructor
+from .lbfgs import LbfgsReconstructor, Reconstruction
 from .network import TrainedNetwork, resolve_model_path
 
 
@@ -62,6 +62,42 @@ def _result(r, truth: np.ndarray | None) -> SampleResult:
     return item
 
 
+def make_reconstructor(
+    settings: ReconstructionConfig, shape: tuple[int, int], pixel_scale: float, diversity
+) -> Callable[[np.ndarray, int], list[Reconstruction]]:
+    """(amplitudes (S, K, H, W), index of their first sample) -> results, by `settings.method`.
+
+    Built once (models, network) and reused for every batch.  Sample i draws its random
+    starts from seed + i, whatever the batches.
+    """
+    device = resolve_device(settings.device)
+    lbfgs = None
+    if settings.method != "nn":
+        lbfgs = LbfgsReconstructor(
+            settings.modes,
+            shape=shape,
+            pixel_scale=pixel_scale,
+            pupil_pixels=settings.pupil_pixels,
+            method=settings.method_fourier,
+            shared_shift=settings.shared_shift,
+            dtype=getattr(torch, settings.dtype),
+            device=device,
+            settings=LbfgsOptions(max_iter=settings.max_iter),
+        )
+    if settings.method == "lbfgs":
+        return lambda amplitudes, first: lbfgs.reconstruct_batch(
+            amplitudes, diversity, settings.init, settings.starts, settings.seed + first
+        )
+    network = TrainedNetwork(resolve_model_path(settings.model, settings.modes), device=device)
+    network.check(settings.modes, pixel_scale, shape, diversity)
+    if settings.method == "nn":
+        net = NetworkReconstructor(network, settings.modes, pixel_scale)
+        return lambda amplitudes, first: net.reconstruct_batch(amplitudes, diversity)
+    options = HybridOptions(fallback_starts=settings.fallback_starts, seed=settings.seed)
+    hybrid = HybridReconstructor(network, lbfgs, pixel_scale, options)
+    return lambda amplitudes, first: hybrid.reconstruct_batch(amplitudes, diversity, seed_offset=first)
+
+
 def reconstruct_set(
     data: PhaseDiversitySet,
     settings: ReconstructionConfig,
@@ -73,46 +109,12 @@ def reconstruct_set(
     Samples run in batches of `batch_size` (all their starts at once); sample i draws its
     random starts from seed + i whatever the batch size.
     """
-    device = resolve_device(settings.device)
     amplitudes = data.amplitudes()
-    lbfgs = None
-    if settings.method != "nn":
-        lbfgs = LbfgsReconstructor(
-            settings.modes,
-            shape=data.shape,
-            pixel_scale=data.pixel_scale,
-            pupil_pixels=settings.pupil_pixels,
-            method=settings.method_fourier,
-            shared_shift=settings.shared_shift,
-            dtype=getattr(torch, settings.dtype),
-            device=device,
-            settings=LbfgsOptions(max_iter=settings.max_iter),
-        )
-    if settings.method == "lbfgs":
-
-        def run(lo: int, hi: int):
-            return lbfgs.reconstruct_batch(
-                amplitudes[lo:hi], data.diversity, settings.init, settings.starts, settings.seed + lo
-            )
-    else:
-        network = TrainedNetwork(resolve_model_path(settings.model, settings.modes), device=device)
-        network.check(settings.modes, data.pixel_scale, data.shape, data.diversity)
-        if settings.method == "nn":
-            net = NetworkReconstructor(network, settings.modes, data.pixel_scale)
-
-            def run(lo: int, hi: int):
-                return net.reconstruct_batch(amplitudes[lo:hi], data.diversity)
-        else:
-            options = HybridOptions(fallback_starts=settings.fallback_starts, seed=settings.seed)
-            hybrid = HybridReconstructor(network, lbfgs, data.pixel_scale, options)
-
-            def run(lo: int, hi: int):
-                return hybrid.reconstruct_batch(amplitudes[lo:hi], data.diversity, seed_offset=lo)
-
+    run = make_reconstructor(settings, data.shape, data.pixel_scale, data.diversity)
     results = []
     for lo in range(0, data.n_samples, batch_size):
         hi = min(lo + batch_size, data.n_samples)
-        batch = run(lo, hi)
+        batch = run(amplitudes[lo:hi], lo)
         for i, r in zip(range(lo, hi), batch, strict=True):
             results.append(_result(r, None if data.coefficients is None else data.coefficients[i]))
         if progress is not None:
