@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import time
 
-from pydantic import ValidationError
+from aoctl.errors import InputError
 
-from aoctl.errors import InputError, describe_validation_error
+from .common import say, with_flags
 
 
 def add_parser(sub) -> None:
@@ -29,28 +28,8 @@ def add_parser(sub) -> None:
 
 
 def _settings(args: argparse.Namespace, config):
-    from aoctl.calibrate import CalibrationConfig
-
-    overrides = {
-        k: v
-        for k, v in {
-            "iterations": args.iterations,
-            "modes": args.modes,
-            "gain": args.gain,
-            "method": args.method,
-            "stop_when_converged": args.stop_when_converged,
-            "run_root": args.run_root,
-        }.items()
-        if v is not None
-    }
-    try:
-        return CalibrationConfig.model_validate({**config.calibration.model_dump(), **overrides})
-    except ValidationError as e:
-        raise InputError(describe_validation_error(e, flag=True)) from None
-
-
-def _say(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
+    keys = ("iterations", "modes", "gain", "method", "stop_when_converged", "run_root")
+    return with_flags(config.calibration, args, keys)
 
 
 def cmd_calibrate(args: argparse.Namespace, config) -> int:
@@ -75,33 +54,33 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         loop = build_loop(devices, config)
         shape = devices.focal_camera.sensor_shape
         reconstruct = build_reconstructor(config, shape)
-        _say(
+        say(
             f"devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, "
             f"focal {config.focal_camera.driver}; {loop.wfs.sub.count} subapertures"
         )
-        _say(f"measuring the interaction matrix ({devices.mirror.n_electrodes} electrodes, push-pull)")
+        say(f"measuring the interaction matrix ({devices.mirror.n_electrodes} electrodes, push-pull)")
         loop.measure_interaction_matrix()
         loop.converge()
-        _say(f"loop closed: {loop.control.modes_kept} modes kept, slope error {loop.stats.residual_rms_px:.3f} px")
+        say(f"loop closed: {loop.control.modes_kept} modes kept, slope error {loop.stats.residual_rms_px:.3f} px")
         run_dir = new_run_dir(settings.run_root)
         write_config(run_dir, config)
         cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, bench=devices.bench)
-        _say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
+        say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
 
         def show(item) -> None:
             true = f"{item.true_strehl:7.3f}" if item.true_strehl is not None else "      -"
-            _say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:9.4f} {item.seconds:6.1f}")
+            say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:9.4f} {item.seconds:6.1f}")
 
         result = cal.run(progress=show)
         plots = write_report(run_dir, result, cal.diffraction_limited_image(), cal.focus_images)
     if args.json:
         doc = result.model_dump(exclude_none=True)
         print(json.dumps(doc))
-    _say(
+    say(
         f"best reference from iteration {result.best_iteration}; Strehl {result.initial_strehl:.3f} -> "
         f"{max([result.initial_strehl] + [r.strehl for r in result.iterations]):.3f}"
         + (f" (mirror fitting limit {result.fitting_limit_strehl:.3f})" if result.fitting_limit_strehl else "")
         + f"; {time.perf_counter() - t0:.0f} s"
     )
-    _say(f"report: {run_dir} ({', '.join(p.name for p in plots)}, result.json, iterations.jsonl, frames/)")
+    say(f"report: {run_dir} ({', '.join(p.name for p in plots)}, result.json, iterations.jsonl, frames/)")
     return 0

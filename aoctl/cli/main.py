@@ -19,6 +19,7 @@ from aoctl.config import Config, ReconstructionConfig, load_config
 from aoctl.errors import AoctlError, InputError, NotBuiltError, describe_validation_error
 
 from . import calibrate, train
+from .common import say, with_flags
 
 EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
 
@@ -119,15 +120,7 @@ def _reconstruction_settings(args: argparse.Namespace, config: Config) -> Recons
         "model",
         "fallback_starts",
     )
-    overrides = {k: getattr(args, k) for k in keys if getattr(args, k, None) is not None}
-    try:
-        return ReconstructionConfig.model_validate({**config.reconstruction.model_dump(), **overrides})
-    except ValidationError as e:
-        raise InputError(describe_validation_error(e, flag=True)) from None
-
-
-def _status(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
+    return with_flags(config.reconstruction, args, keys)
 
 
 def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
@@ -145,9 +138,7 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
         if args.diversity is None or args.pixel_scale is None:
             raise InputError("image files need --diversity (one value per file) and --pixel-scale")
         data = from_image_files(args.inputs, args.diversity, args.pixel_scale, args.kind or "intensity")
-    report = reconstruct_set(
-        data, settings, progress=None if args.json else lambda i, n: _status(f"sample {i}/{n} done")
-    )
+    report = reconstruct_set(data, settings, progress=None if args.json else lambda i, n: say(f"sample {i}/{n} done"))
     if args.json:
         print(report.model_dump_json(exclude_none=True))
         return 0
@@ -194,9 +185,9 @@ def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
     if camera is not None and args.augment is not None:
         raise InputError("--augment applies to amplitude data; it cannot be combined with a camera model")
     t0 = time.perf_counter()
-    data = generate(spec, progress=lambda i, n: _status(f"generated {i}/{n}") if i == n or i % 64 == 0 else None)
+    data = generate(spec, progress=lambda i, n: say(f"generated {i}/{n}") if i == n or i % 64 == 0 else None)
     path = save_npz(args.out, data)
-    _status(
+    say(
         f"wrote {path}: {data.n_samples} samples x {len(spec.diversity)} planes of {spec.size}^2 "
         f"({data.kind}) in {time.perf_counter() - t0:.1f} s"
     )
@@ -227,7 +218,7 @@ def cmd_demo(args: argparse.Namespace, config: Config) -> int:
         pupil_pixels=d.pupil_pixels,
     )
     truth = sample_coefficients(settings.modes, 1, np.random.default_rng(args.sample_seed), scale=args.scale)
-    _status(
+    say(
         f"simulated bench: {settings.modes} Noll modes, planes at {list(spec.diversity)} waves of Z4, "
         f"{spec.size}x{spec.size} px at {spec.pixel_scale} lambda F/D, made at {spec.pupil_pixels} px "
         f"across the pupil; reconstructing with {settings.method} ({settings.init} init, "
