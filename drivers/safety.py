@@ -211,12 +211,10 @@ class SafeMirror:
         with self._lock:
             if self._current is None:
                 raise DeviceError(f"{self.name}: not open")
-            start = self._current
-            n = max(1, math.ceil(float(np.max(np.abs(target - start))) / self.limits.max_step_v - 1e-9))
+            steps = self._ramp(self._current, target)
+            n = len(steps)
             try:
-                for k in range(1, n + 1):
-                    # a straight line between allowed vectors stays allowed (the limits are convex)
-                    step = target if k == n else start + (target - start) * (k / n)
+                for k, step in enumerate(steps, 1):
                     self._write(step, reason if n == 1 else f"{reason} (ramp {k}/{n})")
                     if k < n and self.limits.step_interval_s:
                         time.sleep(self.limits.step_interval_s)
@@ -259,15 +257,22 @@ class SafeMirror:
             with self.command_log.open("a") as f:
                 f.write(json.dumps({"t": t, "reason": reason, "volts": [round(float(x), 4) for x in volts]}) + "\n")
 
+    def _ramp(self, start: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
+        """Vectors from start (exclusive) to target (inclusive), no electrode moving more than max_step_v.
+
+        A straight line between allowed vectors stays allowed (the limits are convex).
+        """
+        n = max(1, math.ceil(float(np.max(np.abs(target - start))) / self.limits.max_step_v - 1e-9))
+        return [target if k == n else start + (target - start) * (k / n) for k in range(1, n + 1)]
+
     def _recover(self) -> None:
         """After a driver error: learn what the controller holds, then try to ramp it to safe."""
         try:
             held = np.asarray(self.driver.read_back(), float)
             if held.shape == (self.n_electrodes,) and np.all(np.isfinite(held)):
                 self._current = held
-            n = max(1, math.ceil(float(np.max(np.abs(self.safe_state - self._current))) / self.limits.max_step_v))
-            start = self._current
-            for k in range(1, n + 1):
-                self._write(start + (self.safe_state - start) * (k / n), f"recovery to safe ({k}/{n})")
+            steps = self._ramp(self._current, self.safe_state)
+            for k, step in enumerate(steps, 1):
+                self._write(step, f"recovery to safe ({k}/{len(steps)})")
         except DeviceError as e:
             log.error("%s: could not ramp to the safe state after a fault: %s", self.name, e)

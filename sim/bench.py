@@ -179,13 +179,15 @@ class SimulatedBench:
     def noise_rng_normal(self, n: int) -> np.ndarray:
         return torch.randn(n, generator=self.noise_rng, dtype=torch.float64).numpy()
 
+    def _without_tilt(self, w: np.ndarray) -> np.ndarray:
+        """Wavefront map w (waves) on the focal pupil with piston and tip/tilt fitted out."""
+        c = fit_zernike(w, self.pupil.mask, 3, self.pupil.x, self.pupil.y)
+        return w - np.tensordot(c, self._focal_zernike[:3], 1)
+
     def _strehl(self, w: np.ndarray) -> float:
         """Strehl of wavefront map w (waves) on the focal pupil, tip/tilt removed."""
-        m = self.pupil.mask
-        tilt = fit_zernike(w, m, 3, self.pupil.x, self.pupil.y)
-        w = w - np.tensordot(tilt, zernike_basis(3, self.pupil.x, self.pupil.y), 1)
         a = self.pupil.amplitude
-        return float(np.abs((a * np.exp(2j * np.pi * w)).sum()) ** 2 / a.sum() ** 2)
+        return float(np.abs((a * np.exp(2j * np.pi * self._without_tilt(w))).sum()) ** 2 / a.sum() ** 2)
 
     def true_strehl(self) -> float:
         """Strehl of the focus path, tip/tilt removed (the camera's peak wherever it lands)."""
@@ -193,10 +195,7 @@ class SimulatedBench:
 
     def true_residual_rms(self) -> float:
         """RMS (waves) over the pupil of the focus-path wavefront, piston and tip/tilt removed."""
-        w = self.focus_wavefront()
-        m = self.pupil.mask
-        c = fit_zernike(w, m, 3, self.pupil.x, self.pupil.y)
-        r = (w - np.tensordot(c, zernike_basis(3, self.pupil.x, self.pupil.y), 1))[m]
+        r = self._without_tilt(self.focus_wavefront())[self.pupil.mask]
         return float(np.sqrt(np.mean(r**2)))
 
     # --- rendering ---------------------------------------------------------------------
