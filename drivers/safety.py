@@ -211,13 +211,8 @@ class SafeMirror:
         with self._lock:
             if self._current is None:
                 raise DeviceError(f"{self.name}: not open")
-            steps = self._ramp(self._current, target)
-            n = len(steps)
             try:
-                for k, step in enumerate(steps, 1):
-                    self._write(step, reason if n == 1 else f"{reason} (ramp {k}/{n})")
-                    if k < n and self.limits.step_interval_s:
-                        time.sleep(self.limits.step_interval_s)
+                self._walk(target, reason)
             except DeviceError:
                 self._recover()
                 raise
@@ -257,6 +252,15 @@ class SafeMirror:
             with self.command_log.open("a") as f:
                 f.write(json.dumps({"t": t, "reason": reason, "volts": [round(float(x), 4) for x in volts]}) + "\n")
 
+    def _walk(self, target: np.ndarray, reason: str) -> None:
+        """Write the ramp from the current vector to `target`, step_interval_s apart."""
+        steps = self._ramp(self._current, target)
+        n = len(steps)
+        for k, step in enumerate(steps, 1):
+            self._write(step, reason if n == 1 else f"{reason} (ramp {k}/{n})")
+            if k < n and self.limits.step_interval_s:
+                time.sleep(self.limits.step_interval_s)
+
     def _ramp(self, start: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
         """Vectors from start (exclusive) to target (inclusive), no electrode moving more than max_step_v.
 
@@ -271,8 +275,6 @@ class SafeMirror:
             held = np.asarray(self.driver.read_back(), float)
             if held.shape == (self.n_electrodes,) and np.all(np.isfinite(held)):
                 self._current = held
-            steps = self._ramp(self._current, self.safe_state)
-            for k, step in enumerate(steps, 1):
-                self._write(step, f"recovery to safe ({k}/{len(steps)})")
+            self._walk(self.safe_state, "recovery to safe")
         except DeviceError as e:
             log.error("%s: could not ramp to the safe state after a fault: %s", self.name, e)

@@ -138,6 +138,19 @@ def test_driver_error_mid_ramp_ramps_to_safe_and_reraises():
     assert_every_write_safe(driver)
 
 
+def test_recovery_ramp_is_paced_like_any_ramp():
+    paced = LIMITS.model_copy(update={"step_interval_s": 0.02})
+    driver = RecordingDriver()
+    with SafeMirror(driver, paced) as m:
+        m.apply(np.full(N, 120.0))
+        driver.fail_at = len(driver.writes) + 1  # the next write fails; recovery ramps 120 V -> 0 in 4 steps
+        with pytest.raises(DeviceFault):
+            m.apply(np.full(N, 130.0))
+        times = [t for t, _ in m.history][-4:]
+        assert np.allclose(m.applied(), 0.0)
+    assert min(np.diff(times)) >= 0.02
+
+
 def test_channels_sum_and_refusal_is_atomic():
     driver = RecordingDriver()
     with SafeMirror(driver, LIMITS) as m:
