@@ -27,6 +27,10 @@ from calibration.dataset import PhaseDiversitySet
 from .loop import ClosedLoop
 
 
+class CalibrationAborted(Exception):
+    """The run was asked to stop; the previous reference has been restored."""
+
+
 class CalibrationConfig(BaseModel):
     """config.toml [calibration]."""
 
@@ -107,7 +111,7 @@ class Calibration:
         self._strehl_model = PhaseDiversityModel(4, 128, focal_camera.sensor_shape, config.pixel_scale)
         self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
         self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
-        self.abort = False
+        self.should_abort: Callable[[], bool] = lambda: False  # checked before every plane and iteration
 
     def diffraction_limited_image(self) -> np.ndarray:
         """The unaberrated focal image (H, W) of the Strehl model (arbitrary flux)."""
@@ -121,6 +125,7 @@ class Calibration:
         true_strehl = None
         try:
             for k, alpha in enumerate(c.diversity):
+                self._check_abort()
                 r = reference.copy()
                 r[3] += alpha
                 self.loop.set_reference(r)
@@ -163,8 +168,7 @@ class Calibration:
             estimate = self.estimate(acq)
             best = (initial_strehl, 0, reference.copy())
             for k in range(1, c.iterations + 1):
-                if self.abort:
-                    raise KeyboardInterrupt("calibration aborted")
+                self._check_abort()
                 t0 = time.perf_counter()
                 reference = reference.copy()
                 g = c.gain if k == 1 or c.later_gain is None else c.later_gain
@@ -213,6 +217,10 @@ class Calibration:
         )
         atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
         return result
+
+    def _check_abort(self) -> None:
+        if self.should_abort():
+            raise CalibrationAborted("calibration aborted")
 
     def _save_frames(self, k: int, acq: Acquisition) -> None:
         path = self.run_dir / "frames" / f"iteration_{k:02d}.npz"

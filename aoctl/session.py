@@ -1,13 +1,18 @@
-"""Assembling the loop and the calibration on open devices, from config.toml."""
+"""Assembling the loop and the calibration on open devices, from config.toml.
+
+One code path for `aoctl calibrate` in-process and for the daemon's calibrate job.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 from calibration.dataset import PhaseDiversitySet
 
+from .calibrate import Calibration, CalibrationResult, IterationResult, new_run_dir, write_config
 from .config import Config
 from .devices import Devices
 from .errors import InputError
@@ -35,3 +40,36 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
     settings = config.reconstruction.model_copy(update={"modes": c.modes, "method": c.method})
     run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
     return lambda data: run(data.amplitudes(), 0)[0].coefficients
+
+
+def calibration_config(config: Config) -> Config:
+    """`config` checked for a calibration: the simulated camera must have the calibration's pixel scale."""
+    c = config.calibration
+    if config.focal_camera.driver == "sim" and config.sim.focal.pixel_scale != c.pixel_scale:
+        raise InputError(
+            f"calibration.pixel_scale {c.pixel_scale} differs from the simulated camera's "
+            f"{config.sim.focal.pixel_scale} lambda F/D per pixel"
+        )
+    return config
+
+
+def run_calibration(
+    devices: Devices,
+    loop: ClosedLoop,
+    config: Config,
+    reconstruct: Callable[[PhaseDiversitySet], np.ndarray],
+    progress: Callable[[IterationResult], None] | None = None,
+    should_abort: Callable[[], bool] | None = None,
+) -> tuple[CalibrationResult, list[Path]]:
+    """A calibration run in a new run directory (config, frames, numbers, report plots) on a closed loop."""
+    from .report import write_report
+
+    settings = calibration_config(config).calibration
+    run_dir = new_run_dir(settings.run_root)
+    write_config(run_dir, config)
+    cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, bench=devices.bench)
+    if should_abort is not None:
+        cal.should_abort = should_abort
+    result = cal.run(progress=progress)
+    plots = write_report(run_dir, result, cal.diffraction_limited_image(), cal.focus_images)
+    return result, plots

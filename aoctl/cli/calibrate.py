@@ -5,8 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-
-from aoctl.errors import InputError
+from pathlib import Path
 
 from .common import say, with_flags
 
@@ -33,27 +32,19 @@ def _settings(args: argparse.Namespace, config):
 
 
 def cmd_calibrate(args: argparse.Namespace, config) -> int:
-    from aoctl.calibrate import Calibration, new_run_dir, write_config
     from aoctl.devices import open_devices
     from aoctl.lock import DeviceLock
-    from aoctl.report import write_report
-    from aoctl.session import build_loop, build_reconstructor
+    from aoctl.session import build_loop, build_reconstructor, calibration_config, run_calibration
 
     settings = _settings(args, config)
-    config = config.model_copy(update={"calibration": settings})
-    if config.focal_camera.driver == "sim" and config.sim.focal.pixel_scale != settings.pixel_scale:
-        raise InputError(
-            f"calibration.pixel_scale {settings.pixel_scale} differs from the simulated camera's "
-            f"{config.sim.focal.pixel_scale} lambda F/D per pixel"
-        )
+    config = calibration_config(config.model_copy(update={"calibration": settings}))
     import torch
 
     torch.set_num_threads(settings.torch_threads)
     t0 = time.perf_counter()
     with DeviceLock(settings.lock_file), open_devices(config) as devices:
         loop = build_loop(devices, config)
-        shape = devices.focal_camera.sensor_shape
-        reconstruct = build_reconstructor(config, shape)
+        reconstruct = build_reconstructor(config, devices.focal_camera.sensor_shape)
         say(
             f"devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, "
             f"focal {config.focal_camera.driver}; {loop.wfs.sub.count} subapertures"
@@ -62,25 +53,27 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         loop.measure_interaction_matrix()
         loop.converge()
         say(f"loop closed: {loop.control.modes_kept} modes kept, slope error {loop.stats.residual_rms_px:.3f} px")
-        run_dir = new_run_dir(settings.run_root)
-        write_config(run_dir, config)
-        cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, bench=devices.bench)
         say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
+        result, plots = run_calibration(devices, loop, config, reconstruct, progress=show_iteration)
+    print_result(result, plots, args.json, time.perf_counter() - t0)
+    return 0
 
-        def show(item) -> None:
-            true = f"{item.true_strehl:7.3f}" if item.true_strehl is not None else "      -"
-            say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:9.4f} {item.seconds:6.1f}")
 
-        result = cal.run(progress=show)
-        plots = write_report(run_dir, result, cal.diffraction_limited_image(), cal.focus_images)
-    if args.json:
-        doc = result.model_dump(exclude_none=True)
-        print(json.dumps(doc))
+def show_iteration(item) -> None:
+    """One live progress line: iteration, estimated and true Strehl, residual (waves), seconds."""
+    true = f"{item.true_strehl:7.3f}" if item.true_strehl is not None else "      -"
+    say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:9.4f} {item.seconds:6.1f}")
+
+
+def print_result(result, plots, as_json: bool, seconds: float) -> None:
+    """The final summary (stderr) and, with --json, the result document (stdout)."""
+    if as_json:
+        print(json.dumps(result.model_dump(exclude_none=True)))
     say(
         f"best reference from iteration {result.best_iteration}; Strehl {result.initial_strehl:.3f} -> "
         f"{max([result.initial_strehl] + [r.strehl for r in result.iterations]):.3f}"
         + (f" (mirror fitting limit {result.fitting_limit_strehl:.3f})" if result.fitting_limit_strehl else "")
-        + f"; {time.perf_counter() - t0:.0f} s"
+        + f"; {seconds:.0f} s"
     )
-    say(f"report: {run_dir} ({', '.join(p.name for p in plots)}, result.json, iterations.jsonl, frames/)")
-    return 0
+    names = ", ".join(Path(p).name for p in plots)
+    say(f"report: {result.run_dir} ({names}, result.json, iterations.jsonl, frames/)")
