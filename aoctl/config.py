@@ -1,7 +1,6 @@
 """The configuration file (config.toml): pydantic models, loading and defaults.
 
-Sections not built yet (the daemon) are absent rather than stubbed; unknown keys are
-refused so a typo never silently falls back to a default.
+Unknown keys are refused so a typo never silently falls back to a default.
 """
 
 from __future__ import annotations
@@ -18,6 +17,7 @@ from drivers.safety import SafetyLimits
 from sim.settings import BenchSettings
 
 from .calibrate import CalibrationConfig
+from .daemon.settings import DaemonConfig
 from .errors import InputError, describe_validation_error
 from .files import read_toml
 from .loop import LoopConfig
@@ -87,6 +87,7 @@ class Config(_Section):
     wfs_camera: CameraConfig = CameraConfig()
     focal_camera: CameraConfig = CameraConfig()
     sim: BenchSettings = BenchSettings()
+    daemon: DaemonConfig = DaemonConfig()
 
 
 def load_config(path: str | os.PathLike | None = None) -> Config:

@@ -26,7 +26,7 @@ class DeviceLock:
             os.close(fd)
             raise InputError(
                 f"another aoctl process (pid {holder}) is driving the devices (lock {self.path}); "
-                "stop it or send it commands instead"
+                "stop it, or send it commands (aoctl calibrate --daemon, aoctl status)"
             ) from None
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())

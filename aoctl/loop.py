@@ -87,6 +87,7 @@ class ClosedLoop:
         self.control: ControlMatrix | None = None
         self.reference = np.zeros(modal.n_modes)
         self.stats = LoopStats()
+        self.last: Measurement | None = None  # the measurement of the latest step
         self._t_last: float | None = None  # when the last command went out
 
     # --- calibration of the loop itself ------------------------------------------------
@@ -135,6 +136,7 @@ class ClosedLoop:
         frame = self.camera.grab()
         t_frame = time.perf_counter()
         m = self.wfs.measure(frame.pixels)
+        self.last = m
         slopes, valid = m.stacked()
         error = np.where(valid, slopes - self.reference_slopes(), 0.0)
         rms = float(np.sqrt(np.mean(error[valid] ** 2))) if valid.any() else float("nan")
@@ -157,6 +159,10 @@ class ClosedLoop:
         s.residual_rms_waves = float(np.sqrt(np.sum(self.modal.fit(error, valid)[3:] ** 2)))
         s.history.append(rms)
         return rms
+
+    def set_gain(self, gain: float, leak: float | None = None) -> None:
+        update = {"gain": gain} if leak is None else {"gain": gain, "leak": leak}
+        self.config = LoopConfig.model_validate({**self.config.model_dump(), **update})
 
     def converge(self, max_steps: int | None = None) -> bool:
         """Step until the slope error is below converge_rms_px or has settled (True), or max_steps pass (False)."""

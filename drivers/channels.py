@@ -57,6 +57,20 @@ class MirrorChannels:
             self._channels = new
             return applied
 
+    def resync(self) -> None:
+        """After the safety layer moved the mirror on its own (fault recovery, safe state): every channel
+        but the first cleared, the first ("flat") kept, "loop" (or the last channel) taking the difference,
+        so the sum is again what the controller holds."""
+        held = self.mirror.applied()
+        with self._lock:
+            first, *others = self._channels
+            if not others:
+                self._channels[first] = held
+                return
+            for name in others:
+                self._channels[name] = np.zeros(self.mirror.n_electrodes)
+            self._channels["loop" if "loop" in others else others[-1]] = held - self._channels[first]
+
     def clear(self, name: str) -> np.ndarray:
         return self.set(name, np.zeros(self.mirror.n_electrodes))
 

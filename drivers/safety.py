@@ -229,6 +229,12 @@ class SafeMirror:
                 raise DeviceError(f"{self.name}: not open")
             return self._current.copy()
 
+    @property
+    def last_applied(self) -> np.ndarray | None:
+        """The last confirmed vector (V) without waiting for a ramp in progress (for status reports)."""
+        cur = self._current
+        return None if cur is None else cur.copy()
+
     def status(self) -> dict[str, Any]:
         cur = None if self._current is None else self._current
         return {

@@ -7,6 +7,8 @@ import json
 import time
 from pathlib import Path
 
+from aoctl.errors import InputError
+
 from .common import say, with_flags
 
 
@@ -17,6 +19,7 @@ def add_parser(sub) -> None:
         description="Closes the loop, makes the phase diversity with the mirror, reconstructs with the hybrid "
         "method and moves the reference, ITERATIONS times; writes a run directory with frames, numbers and plots.",
     )
+    p.add_argument("--config", default=argparse.SUPPRESS, help="configuration file (as before the verb)")
     p.add_argument("--iterations", type=int, help="correction iterations (default from config, 9)")
     p.add_argument("--modes", type=int, help="Noll modes corrected (default 25)")
     p.add_argument("--gain", type=float, help="reference update gain (default 1.0)")
@@ -24,6 +27,12 @@ def add_parser(sub) -> None:
     p.add_argument("--stop-when-converged", action="store_true", default=None)
     p.add_argument("--run-root", help="where run directories are made (default runs/calibration)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON document on stdout")
+    p.add_argument(
+        "--daemon",
+        action="store_true",
+        help="run it as a job of the running daemon (aoctl serve) instead of in this process",
+    )
+    p.add_argument("--command-endpoint", help="with --daemon: the daemon's command socket (default from [daemon])")
 
 
 def _settings(args: argparse.Namespace, config):
@@ -37,6 +46,12 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
     from aoctl.session import build_loop, build_reconstructor, calibration_config, run_calibration
 
     settings = _settings(args, config)
+    if args.daemon:
+        from .daemon import calibrate_via_daemon, with_endpoints
+
+        if args.method is not None or args.stop_when_converged or args.run_root is not None:
+            raise InputError("--daemon takes --iterations, --modes and --gain; the rest is the daemon's config")
+        return calibrate_via_daemon(args, with_endpoints(config, args), settings)
     config = calibration_config(config.model_copy(update={"calibration": settings}))
     import torch
 

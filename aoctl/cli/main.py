@@ -1,4 +1,4 @@
-"""`aoctl` command line: demo, dataset generation, training and offline reconstruction.
+"""`aoctl` command line: calibration, the daemon and its clients, demo, data sets, training, reconstruction.
 
 Errors the user can fix print one line on stderr and exit non-zero (2: bad input or
 usage, 3: a feature not built yet); `--debug` shows the traceback of unexpected ones.
@@ -18,7 +18,7 @@ from aoctl import __version__
 from aoctl.config import Config, ReconstructionConfig, load_config
 from aoctl.errors import AoctlError, InputError, NotBuiltError, describe_validation_error
 
-from . import calibrate, train
+from . import calibrate, daemon, train
 from .common import say, with_flags
 
 EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
@@ -101,6 +101,7 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     train.add_parser(sub)
     calibrate.add_parser(sub)
+    daemon.add_parsers(sub)
     return parser
 
 
@@ -264,6 +265,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             return train.cmd_train(args)
         if args.command == "calibrate":
             return calibrate.cmd_calibrate(args, config)
+        if args.command == "serve":
+            return daemon.cmd_serve(args, config)
+        if args.command in ("status", "loop", "watch", "send", "history"):
+            return daemon.cmd_client(args, config)
+        if args.command == "keys":
+            return daemon.cmd_keys(args)
         parser.error(f"unknown command {args.command}")  # pragma: no cover
     except NotBuiltError as e:
         print(f"aoctl: not built yet: {e}", file=sys.stderr)

@@ -1,0 +1,1 @@
+"""The daemon (`aoctl serve`): devices, loop and calibration behind a ZeroMQ command and telemetry interface."""

@@ -1,0 +1,110 @@
+"""A Python client of the daemon: requests over a DEALER socket, telemetry from its PUB socket.
+
+with DaemonClient(config.daemon) as c:
+    c.request("loop.start")
+    job = c.request("calibrate", iterations=9)
+    result = c.wait_job(job["job"], on_progress=print)
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+
+import zmq
+
+from aoctl.errors import AoctlError
+
+from .security import client_configure
+from .settings import DaemonConfig
+
+
+class DaemonError(AoctlError):
+    """The daemon answered with an error: its code and message."""
+
+    def __init__(self, code: str, message: str) -> None:
+        super().__init__(f"{code}: {message}")
+        self.code = code
+
+
+class DaemonUnavailable(AoctlError):
+    """No answer within the timeout."""
+
+
+class DaemonClient:
+    def __init__(self, config: DaemonConfig, endpoint: str | None = None, timeout_s: float = 10.0) -> None:
+        self.endpoint = endpoint or config.command_endpoint
+        self.timeout_s = timeout_s
+        self._context = zmq.Context.instance()
+        self._socket = self._context.socket(zmq.DEALER)
+        self._socket.setsockopt(zmq.LINGER, 0)
+        client_configure(config)(self._socket)
+        self._socket.connect(self.endpoint)
+
+    def request(self, cmd: str, timeout_s: float | None = None, **arguments) -> dict:
+        """The result of one command; DaemonError for an error reply, DaemonUnavailable on timeout."""
+        reply = self.raw({"id": uuid.uuid4().hex[:16], "cmd": cmd, **arguments}, timeout_s)
+        if not reply.get("ok"):
+            err = reply.get("error") or {}
+            raise DaemonError(err.get("code", "?"), err.get("message", "no message"))
+        return reply["result"]
+
+    def raw(self, doc: dict, timeout_s: float | None = None) -> dict:
+        """Send one request document, return the reply document with the same id."""
+        self._socket.send_multipart([b"", json.dumps(doc).encode()])
+        deadline = time.monotonic() + (timeout_s or self.timeout_s)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self._socket.poll(left * 1e3):
+                raise DaemonUnavailable(
+                    f"no answer from the daemon at {self.endpoint} within {timeout_s or self.timeout_s:g} s"
+                )
+            frames = self._socket.recv_multipart()
+            reply = json.loads(frames[-1])
+            if reply.get("id") == doc.get("id"):
+                return reply  # replies to earlier, timed-out requests are skipped
+
+    def wait_job(self, job: str, on_progress: Callable[[dict], None] | None = None, poll_s: float = 0.25) -> dict:
+        """Poll a job until it ends; each new progress item goes to on_progress; the job's final info."""
+        seen = 0
+        while True:
+            info = self.request("job.status", job=job)
+            for event in info["events"][seen:]:
+                if on_progress is not None:
+                    on_progress(event)
+            seen = len(info["events"])
+            if info["state"] != "running":
+                return info
+            time.sleep(poll_s)
+
+    def close(self) -> None:
+        self._socket.close(linger=0)
+
+    def __enter__(self) -> DaemonClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def subscribe(
+    config: DaemonConfig, topics: Iterable[str] = ("",), endpoint: str | None = None, timeout_s: float | None = None
+) -> Iterator[tuple[str, dict]]:
+    """(topic, message) from the telemetry socket; stops after timeout_s without a message (None: never)."""
+    context = zmq.Context.instance()
+    socket = context.socket(zmq.SUB)
+    socket.setsockopt(zmq.LINGER, 0)
+    client_configure(config)(socket)
+    socket.connect(endpoint or config.telemetry_endpoint)
+    for t in topics:
+        socket.setsockopt_string(zmq.SUBSCRIBE, t)
+    try:
+        while True:
+            if not socket.poll(None if timeout_s is None else timeout_s * 1e3):
+                return
+            topic, body = socket.recv_multipart()
+            yield topic.decode(), json.loads(body)
+    finally:
+        socket.close(linger=0)

@@ -1,0 +1,295 @@
+"""The command protocol: one pydantic model per request, the reply envelope, error codes.
+
+Every request is one JSON object {"id": str, "cmd": str, ...arguments} in a single
+ZeroMQ frame; every reply is {"id": same, "ok": true, "result": {...}} or
+{"id": same, "ok": false, "error": {"code": str, "message": str}}.  An optional
+"schema" field names the protocol version the client speaks; another one is refused.
+`docs/daemon_protocol.md` and `docs/schema/` are generated from these models.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from aoctl.errors import describe_validation_error
+
+SCHEMA_VERSION = 1
+
+# error codes of the reply envelope
+BAD_REQUEST = "bad_request"  # not JSON, not an object, wrong or missing fields
+UNKNOWN_COMMAND = "unknown_command"
+TOO_LARGE = "too_large"
+SCHEMA_MISMATCH = "schema_version"
+NOT_CONTROLLER = "not_controller"  # another client holds control
+BUSY = "busy"  # a job holds the devices
+NOT_READY = "not_ready"  # e.g. no interaction matrix yet
+NOT_FOUND = "not_found"
+OUT_OF_RANGE = "out_of_range"  # the safety layer refused
+DEVICE_ERROR = "device_error"  # a driver reported a fault, timeout or lost link
+SHUTTING_DOWN = "shutting_down"
+INTERNAL = "internal"
+
+Coefficient = Annotated[float, Field(ge=-10.0, le=10.0, description="waves; beyond 10 is a mistake, not an NCPA")]
+Coefficients = Annotated[list[Coefficient], Field(max_length=1000, description="Noll coefficients j = 1.., waves")]
+
+
+class _Request(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    id: str = Field(min_length=1, max_length=128, description="echoed in the reply")
+    schema_: int | None = Field(None, alias="schema", description=f"protocol version; {SCHEMA_VERSION} if given")
+
+
+class Status(_Request):
+    """Daemon, loop, mirror, job and control state; never waits for the devices."""
+
+    cmd: Literal["status"]
+
+
+class LoopStart(_Request):
+    cmd: Literal["loop.start"]
+
+
+class LoopStop(_Request):
+    cmd: Literal["loop.stop"]
+
+
+class LoopGain(_Request):
+    """Integrator gain and leak of the running or next loop."""
+
+    cmd: Literal["loop.gain"]
+    gain: float = Field(gt=0, le=1)
+    leak: float | None = Field(None, ge=0, lt=1)
+
+
+class MirrorFlat(_Request):
+    """Stop the loop and hold the flat channel alone (loop and calibration channels cleared)."""
+
+    cmd: Literal["mirror.flat"]
+
+
+class MirrorSafe(_Request):
+    """Stop the loop and ramp every electrode to the safe voltage."""
+
+    cmd: Literal["mirror.safe"]
+
+
+class MirrorGet(_Request):
+    """The applied voltages and the channels (V)."""
+
+    cmd: Literal["mirror.get"]
+
+
+class WfsSlopes(_Request):
+    """The latest Shack-Hartmann slopes (px), from the running loop or a fresh frame."""
+
+    cmd: Literal["wfs.slopes"]
+
+
+class WfsWavefront(_Request):
+    """The latest wavefront at the WFS: Noll coefficients (waves) fitted to the slopes."""
+
+    cmd: Literal["wfs.wavefront"]
+
+
+class ReferenceGet(_Request):
+    cmd: Literal["reference.get"]
+
+
+class ReferenceSet(_Request):
+    """A new WFS reference, as Noll coefficients (waves); saved before the reply."""
+
+    cmd: Literal["reference.set"]
+    coefficients: Coefficients
+    note: str = Field("", max_length=200)
+
+
+class ReferenceReset(_Request):
+    """Back to the flat-wavefront reference (all coefficients 0)."""
+
+    cmd: Literal["reference.reset"]
+
+
+class ReferenceHistory(_Request):
+    cmd: Literal["reference.history"]
+    limit: int = Field(20, ge=1, le=1000)
+
+
+class InteractionMeasure(_Request):
+    """Job: push-pull interaction matrix; the control matrix follows; both saved."""
+
+    cmd: Literal["interaction.measure"]
+
+
+class DiversityAcquire(_Request):
+    """Job: the loop holds reference + alpha Z_4 for each alpha, focal frames are averaged and saved."""
+
+    cmd: Literal["diversity.acquire"]
+    diversity: list[float] | None = Field(None, min_length=1, max_length=16, description="waves of Z_4")
+    frames_per_plane: int | None = Field(None, ge=1, le=1000)
+
+
+class Calibrate(_Request):
+    """Job: the NCPA calibration; the best reference is kept and saved, the history extended."""
+
+    cmd: Literal["calibrate"]
+    iterations: int | None = Field(None, ge=1, le=100)
+    modes: int | None = Field(None, ge=4, le=200)
+    gain: float | None = Field(None, gt=0, le=1.5)
+
+
+class CalibrationHistory(_Request):
+    cmd: Literal["calibration.history"]
+    limit: int = Field(20, ge=1, le=1000)
+
+
+class JobStatus(_Request):
+    """One job by id, or all recent ones."""
+
+    cmd: Literal["job.status"]
+    job: str | None = Field(None, max_length=64)
+
+
+class JobCancel(_Request):
+    cmd: Literal["job.cancel"]
+    job: str = Field(max_length=64)
+
+
+class ControlTake(_Request):
+    """Become the one client allowed to move the mirror; `force` takes it from another."""
+
+    cmd: Literal["control.take"]
+    force: bool = False
+
+
+class ControlRelease(_Request):
+    cmd: Literal["control.release"]
+
+
+class Shutdown(_Request):
+    """Stop the loop, ramp the mirror to safe, flush the state and exit."""
+
+    cmd: Literal["shutdown"]
+
+
+REQUESTS = (
+    Status,
+    LoopStart,
+    LoopStop,
+    LoopGain,
+    MirrorFlat,
+    MirrorSafe,
+    MirrorGet,
+    WfsSlopes,
+    WfsWavefront,
+    ReferenceGet,
+    ReferenceSet,
+    ReferenceReset,
+    ReferenceHistory,
+    InteractionMeasure,
+    DiversityAcquire,
+    Calibrate,
+    CalibrationHistory,
+    JobStatus,
+    JobCancel,
+    ControlTake,
+    ControlRelease,
+    Shutdown,
+)
+COMMANDS: dict[str, type[_Request]] = {r.model_fields["cmd"].annotation.__args__[0]: r for r in REQUESTS}
+# commands that move the mirror or change what it will do: refused while another client holds control
+CONTROLLING = frozenset(
+    {
+        "loop.start",
+        "loop.stop",
+        "loop.gain",
+        "mirror.flat",
+        "mirror.safe",
+        "reference.set",
+        "reference.reset",
+        "interaction.measure",
+        "diversity.acquire",
+        "calibrate",
+        "job.cancel",
+        "shutdown",
+    }
+)
+
+
+class ErrorInfo(BaseModel):
+    code: str
+    message: str
+
+
+class Reply(BaseModel):
+    """The reply envelope: `result` when ok, `error` when not."""
+
+    id: str | None = Field(description="the request's id; null when the request had none readable")
+    ok: bool
+    result: dict[str, Any] | None = None
+    error: ErrorInfo | None = None
+
+
+class ProtocolError(Exception):
+    """A request that cannot be served: carries the reply's error code."""
+
+    def __init__(self, code: str, message: str, rid: str | None = None) -> None:
+        super().__init__(message)
+        self.code, self.rid = code, rid
+
+
+def parse_request(payload: bytes) -> tuple[str | None, _Request]:
+    """(id, request) from one frame; ProtocolError (with whatever id could be read) otherwise."""
+    try:
+        doc = json.loads(payload, parse_constant=_refuse_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
+        raise ProtocolError(BAD_REQUEST, f"not JSON: {e}") from None
+    except ValueError as e:
+        raise ProtocolError(BAD_REQUEST, str(e)) from None
+    if not isinstance(doc, dict):
+        raise ProtocolError(BAD_REQUEST, f"a request is a JSON object, got {type(doc).__name__}")
+    rid = doc.get("id") if isinstance(doc.get("id"), str) and 0 < len(doc["id"]) <= 128 else None
+    cmd = doc.get("cmd")
+    if not isinstance(cmd, str):
+        raise ProtocolError(BAD_REQUEST, "missing string field 'cmd'", rid)
+    if cmd not in COMMANDS:
+        raise ProtocolError(UNKNOWN_COMMAND, f"unknown command {cmd[:64]!r} (commands: {', '.join(COMMANDS)})", rid)
+    if "schema" in doc and doc["schema"] != SCHEMA_VERSION:
+        raise ProtocolError(SCHEMA_MISMATCH, f"this daemon speaks schema {SCHEMA_VERSION}, got {doc['schema']!r}", rid)
+    try:
+        return rid, COMMANDS[cmd].model_validate(doc)
+    except ValidationError as e:
+        raise ProtocolError(BAD_REQUEST, f"{cmd}: {describe_validation_error(e)}", rid) from None
+
+
+def _refuse_constant(name: str):
+    raise ValueError(f"{name} is not a JSON number; requests carry finite numbers only")
+
+
+def ok_reply(rid: str | None, result: BaseModel | dict) -> bytes:
+    body = result.model_dump(mode="json") if isinstance(result, BaseModel) else result
+    return json.dumps({"id": rid, "ok": True, "result": to_json(body)}, allow_nan=False).encode()
+
+
+def error_reply(rid: str | None, code: str, message: str) -> bytes:
+    return json.dumps({"id": rid, "ok": False, "error": {"code": code, "message": message[:2000]}}).encode()
+
+
+def to_json(x: Any) -> Any:
+    """Plain JSON values: numpy arrays and scalars converted, NaN and infinities as null (not yet measured)."""
+    if isinstance(x, dict):
+        return {str(k): to_json(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [to_json(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return to_json(x.tolist())
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x

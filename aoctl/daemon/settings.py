@@ -1,0 +1,37 @@
+"""config.toml [daemon]: endpoints, state directory, limits, control and CURVE security."""
+
+from __future__ import annotations
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class CurveSettings(BaseModel):
+    """CURVE encryption with an allow-list of client public keys (zmq.auth); keys from `aoctl keys generate`."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = False
+    server_secret_key: str | None = Field(None, description="the daemon's NAME.key_secret file")
+    authorized_clients: str | None = Field(None, description="folder of client NAME.key public-key files")
+
+
+class DaemonConfig(BaseModel):
+    """`aoctl serve` and the clients that talk to it."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    command_endpoint: str = Field("tcp://127.0.0.1:5555", description="ROUTER socket for JSON commands")
+    telemetry_endpoint: str = Field("tcp://127.0.0.1:5556", description="PUB socket for telemetry")
+    state_dir: str = Field("~/.local/state/aoctl", description="reference, matrices and history (atomic writes)")
+    telemetry_rate_hz: float = Field(10.0, gt=0, le=1000, description="loop statistics published at this rate")
+    max_message_bytes: int = Field(65536, ge=1024, le=16 * 2**20, description="larger requests are refused")
+    control_lease_s: float = Field(
+        600.0, gt=0, description="control held by a client lapses after this long without a request from it"
+    )
+    history_limit: int = Field(1000, ge=1, description="reference changes and calibration runs kept in the state")
+    insecure_remote: bool = Field(
+        False, description="allow binding beyond loopback without CURVE (only on an isolated network)"
+    )
+    curve: CurveSettings = CurveSettings()
+    client_secret_key: str | None = Field(None, description="clients: this client's NAME.key_secret (CURVE)")
+    server_public_key: str | None = Field(None, description="clients: the daemon's NAME.key (CURVE)")

@@ -1,0 +1,161 @@
+"""The daemon's persistent state in its state directory, written atomically.
+
+state.json: the current reference (Noll coefficients, waves), the history of reference
+changes and of calibration runs.  matrices.npz: the interaction matrix (slopes px per
+volt) and the control matrix (volts per px) with the SVD modes kept.  Each file is
+replaced by temporary file + fsync + rename, so a kill -9 at any moment leaves the old
+or the new version.  A file that exists but cannot be read is an error at start: the
+daemon never runs on a guessed reference, and never overwrites what it could not read.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from aoctl.errors import InputError, describe_validation_error
+from aoctl.files import atomic_write
+
+STATE_VERSION = 1
+
+
+class ReferenceRecord(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    time: float = Field(description="Unix time of the change")
+    coefficients: list[float] = Field(description="Noll j = 1.., waves")
+    source: str = Field(description="set | reset | calibration | start")
+    note: str = ""
+
+
+class CalibrationRecord(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    time: float
+    job: str
+    run_dir: str
+    initial_strehl: float
+    strehl: list[float] = Field(description="estimated Strehl ratio per iteration")
+    best_iteration: int
+    reference: list[float]
+    coefficients: list[list[float]] = Field(description="the estimate of each iteration, Noll, waves")
+
+
+class DaemonState(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    version: int = STATE_VERSION
+    reference: ReferenceRecord = ReferenceRecord(time=0.0, coefficients=[], source="start")
+    reference_history: list[ReferenceRecord] = []
+    calibrations: list[CalibrationRecord] = []
+
+
+class Matrices(BaseModel):
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    interaction: np.ndarray  # (2S, E) px / V
+    control: np.ndarray  # (E, 2S) V / px
+    modes_kept: int
+    time: float
+
+
+class StateStore:
+    """Load once at start, then every change is saved before it is acknowledged."""
+
+    def __init__(self, state_dir: str | Path, history_limit: int = 1000) -> None:
+        self.dir = Path(state_dir).expanduser()
+        self.history_limit = history_limit
+        self._lock = threading.Lock()
+        self.state = DaemonState()
+        self.matrices: Matrices | None = None
+
+    @property
+    def state_file(self) -> Path:
+        return self.dir / "state.json"
+
+    @property
+    def matrices_file(self) -> Path:
+        return self.dir / "matrices.npz"
+
+    def load(self) -> StateStore:
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise InputError(f"state directory {self.dir}: cannot create it ({e})") from None
+        if self.state_file.exists():
+            self.state = self._read_state()
+        if self.matrices_file.exists():
+            self.matrices = self._read_matrices()
+        return self
+
+    def _read_state(self) -> DaemonState:
+        p = self.state_file
+        try:
+            doc = json.loads(p.read_text())
+            state = DaemonState.model_validate(doc)
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise InputError(f"{p}: unreadable state ({e}); move it away to start without it") from None
+        except ValidationError as e:
+            raise InputError(f"{p}: invalid state ({describe_validation_error(e)}); move it away") from None
+        if state.version != STATE_VERSION:
+            raise InputError(f"{p}: state version {state.version}, this aoctl reads {STATE_VERSION}")
+        return state
+
+    def _read_matrices(self) -> Matrices:
+        p = self.matrices_file
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                m = Matrices(
+                    interaction=z["interaction"].astype(float),
+                    control=z["control"].astype(float),
+                    modes_kept=int(z["modes_kept"]),
+                    time=float(z["time"]),
+                )
+        except Exception as e:  # noqa: BLE001 - any decoding failure is an unreadable file
+            raise InputError(f"{p}: unreadable matrices ({e}); move it away and measure again") from None
+        if m.interaction.ndim != 2 or m.control.shape != m.interaction.shape[::-1]:
+            raise InputError(f"{p}: matrix shapes {m.interaction.shape} and {m.control.shape} do not match")
+        return m
+
+    # --- changes -----------------------------------------------------------------------
+    def set_reference(self, coefficients, source: str, note: str = "") -> ReferenceRecord:
+        record = ReferenceRecord(
+            time=time.time(), coefficients=[float(c) for c in coefficients], source=source, note=note
+        )
+        with self._lock:
+            history = ([self.state.reference] if self.state.reference.source != "start" else []) + list(
+                self.state.reference_history
+            )
+            self.state = self.state.model_copy(
+                update={"reference": record, "reference_history": history[: self.history_limit]}
+            )
+            self._save_state()
+        return record
+
+    def add_calibration(self, record: CalibrationRecord) -> None:
+        with self._lock:
+            runs = [record, *self.state.calibrations][: self.history_limit]
+            self.state = self.state.model_copy(update={"calibrations": runs})
+            self._save_state()
+
+    def set_matrices(self, interaction: np.ndarray, control: np.ndarray, modes_kept: int) -> None:
+        m = Matrices(interaction=interaction, control=control, modes_kept=modes_kept, time=time.time())
+
+        def write(f) -> None:
+            buf = io.BytesIO()
+            np.savez(buf, interaction=m.interaction, control=m.control, modes_kept=m.modes_kept, time=m.time)
+            f.write(buf.getvalue())
+
+        with self._lock:
+            atomic_write(self.matrices_file, write)
+            self.matrices = m
+
+    def _save_state(self) -> None:
+        data = self.state.model_dump_json(indent=1).encode()
+        atomic_write(self.state_file, lambda f: f.write(data))

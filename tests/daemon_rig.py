@@ -1,0 +1,147 @@
+"""A daemon on the simulated bench for tests: its config file, in a thread or as a process, and clients."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import zmq
+
+from aoctl.config import load_config
+from aoctl.daemon.client import DaemonClient, DaemonUnavailable
+
+FAST_BENCH = """
+[wfs]
+pitch_um = 272.0
+[sim.wfs]
+pitch_um = 272.0
+photons = 1.2e6
+[sim.aberrations]
+drift_rms_waves = 0.0
+[loop]
+gain = 0.6
+max_steps = 15
+[mirror]
+command_log = "{dir}/mirror-commands.jsonl"
+[mirror.safety]
+step_interval_s = 0.0
+[calibration]
+iterations = 1
+frames_per_plane = 1
+lock_file = "{dir}/devices.lock"
+run_root = "{dir}/runs"
+[daemon]
+command_endpoint = "ipc://{dir}/command.sock"
+telemetry_endpoint = "ipc://{dir}/telemetry.sock"
+state_dir = "{dir}/state"
+telemetry_rate_hz = 20.0
+{extra}
+"""
+
+
+def write_config(folder: Path, extra: str = "") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / "config.toml"
+    path.write_text(FAST_BENCH.format(dir=folder, extra=extra))
+    return path
+
+
+class ThreadDaemon:
+    """serve() in a thread of this process, so tests can reach the bench (faults, truth)."""
+
+    def __init__(self, config_path: Path) -> None:
+        from aoctl.daemon.serve import serve
+
+        self.config = load_config(config_path)
+        self.server = None
+        self.error: BaseException | None = None
+        ready = threading.Event()
+
+        def on_ready(server, telemetry) -> None:
+            self.server = server
+            ready.set()
+
+        def run() -> None:
+            try:
+                serve(self.config, on_ready=on_ready)
+            except BaseException as e:  # noqa: BLE001 - reported to the test
+                self.error = e
+                ready.set()
+
+        self.thread = threading.Thread(target=run, daemon=True)
+        self.thread.start()
+        if not ready.wait(120) or self.error is not None:
+            raise RuntimeError(f"daemon did not start: {self.error!r}")
+
+    @property
+    def service(self):
+        return self.server.service
+
+    @property
+    def bench(self):
+        return self.server.service.devices.bench
+
+    def client(self, timeout_s: float = 10.0) -> DaemonClient:
+        return DaemonClient(self.config.daemon, timeout_s=timeout_s)
+
+    def stop(self) -> None:
+        if self.thread.is_alive():
+            with self.client() as c:
+                c.request("shutdown")
+            self.thread.join(60)
+
+
+def start_process(config_path: Path, *extra_args: str, env: dict | None = None) -> subprocess.Popen:
+    """`aoctl serve` as a child process (stderr to a log file beside the config)."""
+    log = (config_path.parent / "serve.log").open("ab")
+    return subprocess.Popen(
+        [sys.executable, "-m", "aoctl", "serve", "--config", str(config_path), *extra_args],
+        stdout=log,
+        stderr=log,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def wait_ready(config_path: Path, process: subprocess.Popen | None = None, timeout_s: float = 120.0) -> None:
+    config = load_config(config_path)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise RuntimeError(f"daemon exited with {process.returncode}: {log_of(config_path)}")
+        try:
+            with DaemonClient(config.daemon, timeout_s=0.5) as c:
+                c.request("status")
+                return
+        except DaemonUnavailable:
+            time.sleep(0.2)
+    raise RuntimeError(f"daemon not ready: {log_of(config_path)}")
+
+
+def log_of(config_path: Path) -> str:
+    p = config_path.parent / "serve.log"
+    return p.read_text()[-3000:] if p.exists() else ""
+
+
+def raw_exchange(endpoint: str, frames: list[bytes], timeout_s: float = 2.0) -> list[bytes] | None:
+    """Send frames from a fresh DEALER; the reply frames, or None when none comes."""
+    context = zmq.Context.instance()
+    s = context.socket(zmq.DEALER)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(endpoint)
+    try:
+        s.send_multipart(frames)
+        if not s.poll(timeout_s * 1e3):
+            return None
+        return s.recv_multipart()
+    finally:
+        s.close(linger=0)
+
+
+def request_doc(cmd: str, **arguments) -> bytes:
+    return json.dumps({"id": uuid.uuid4().hex[:8], "cmd": cmd, **arguments}).encode()

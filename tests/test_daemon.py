@@ -1,0 +1,260 @@
+"""The daemon on real ZeroMQ sockets and the simulated bench: commands, jobs, control, telemetry, fuzz, faults."""
+
+import json
+import threading
+import time
+
+import numpy as np
+import pytest
+import zmq
+
+from aoctl.daemon import messages
+from aoctl.daemon.client import DaemonError, subscribe
+
+from .daemon_rig import ThreadDaemon, raw_exchange, request_doc, write_config
+
+
+@pytest.fixture(scope="module")
+def daemon(tmp_path_factory):
+    d = ThreadDaemon(write_config(tmp_path_factory.mktemp("daemon")))
+    with d.client() as c:
+        job = c.request("interaction.measure")
+        assert c.wait_job(job["job"])["state"] == "done"
+    yield d
+    d.stop()
+    assert not d.thread.is_alive() and d.error is None
+
+
+def test_every_command_has_a_handler_and_a_model(daemon):
+    assert set(daemon.server._handlers) == set(messages.COMMANDS)
+    assert messages.CONTROLLING <= set(messages.COMMANDS)
+
+
+def test_a_plain_req_client_gets_the_envelope_back(daemon):
+    s = zmq.Context.instance().socket(zmq.REQ)
+    s.setsockopt(zmq.LINGER, 0)
+    s.connect(daemon.config.daemon.command_endpoint)
+    s.send(json.dumps({"id": "req-1", "cmd": "status", "schema": 1}).encode())
+    assert s.poll(5000)
+    reply = json.loads(s.recv())
+    s.close()
+    assert reply["id"] == "req-1" and reply["ok"] is True
+    status = reply["result"]
+    assert status["daemon"]["schema"] == messages.SCHEMA_VERSION
+    assert status["loop"]["interaction_matrix"] is True and status["mirror"]["electrodes"] == 49
+
+
+def test_loop_closes_and_publishes_statistics(daemon):
+    with daemon.client() as c:
+        received = []
+
+        def listen() -> None:
+            for topic, m in subscribe(daemon.config.daemon, ["loop"], timeout_s=3.0):
+                received.append(m)
+                if len(received) >= 10:
+                    return
+
+        listener = threading.Thread(target=listen)
+        listener.start()
+        time.sleep(0.3)  # the subscription reaches the publisher
+        c.request("loop.start")
+        listener.join(20)
+        status = c.request("status")
+        c.request("loop.stop")
+    assert status["loop"]["running"] and status["loop"]["residual_rms_px"] < 0.1
+    assert len(received) >= 10 and all(m["topic"] == "loop" for m in received)
+    steps = [m["steps"] for m in received]
+    assert steps == sorted(steps) and steps[-1] > steps[0]
+
+
+def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
+    state_file = daemon.service.state.state_file
+    with daemon.client() as c:
+        c.request("reference.set", coefficients=[0, 0, 0, 0.02, 0.01], note="test")
+        saved = json.loads(state_file.read_text())["reference"]
+        assert saved["coefficients"][3:5] == [0.02, 0.01] and saved["note"] == "test"
+        assert np.allclose(daemon.service.loop.reference[3:5], [0.02, 0.01])
+        with pytest.raises(DaemonError, match="out_of_range"):
+            c.request("reference.set", coefficients=[0.0] * 300)
+        with pytest.raises(DaemonError, match="bad_request"):
+            c.request("reference.set", coefficients=[0, "x"])
+        c.request("reference.reset")
+        history = c.request("reference.history", limit=5)["history"]
+    assert [h["source"] for h in history[:2]] == ["reset", "set"]
+    assert np.allclose(daemon.service.loop.reference, 0.0)
+
+
+def test_nan_in_a_request_is_refused(daemon):
+    reply = raw_exchange(daemon.config.daemon.command_endpoint, [b"", b'{"id":"n","cmd":"loop.gain","gain":NaN}'])
+    assert json.loads(reply[-1])["error"]["code"] == "bad_request"
+    reply = raw_exchange(
+        daemon.config.daemon.command_endpoint, [b"", b'{"id":"n","cmd":"reference.set","coefficients":[Infinity]}']
+    )
+    assert json.loads(reply[-1])["error"]["code"] == "bad_request"
+    assert daemon.service.loop.config.gain == 0.6
+
+
+def test_one_client_controls_others_read(daemon):
+    with daemon.client() as a, daemon.client() as b:
+        assert a.request("control.take")["holder"].startswith("conn:")
+        with pytest.raises(DaemonError, match="not_controller"):
+            b.request("loop.gain", gain=0.3)
+        with pytest.raises(DaemonError, match="not_controller"):
+            b.request("control.take")
+        assert b.request("status")["control"]["holder"] == a.request("status")["control"]["you"]
+        b.request("mirror.get")  # reading is allowed
+        a.request("loop.gain", gain=0.6)
+        b.request("control.take", force=True)
+        with pytest.raises(DaemonError, match="not_controller"):
+            a.request("loop.gain", gain=0.5)
+        b.request("control.release")
+        a.request("loop.gain", gain=0.6)
+
+
+def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
+    with daemon.client() as c:
+        before = daemon.service.loop.reference.copy()
+        job = c.request("calibrate", iterations=3)
+        time.sleep(0.5)
+        t0 = time.perf_counter()
+        status = c.request("status")
+        waited = time.perf_counter() - t0
+        assert status["job"]["job"] == job["job"]
+        with pytest.raises(DaemonError, match="busy"):
+            c.request("mirror.flat")
+        with pytest.raises(DaemonError, match="busy"):
+            c.request("interaction.measure")
+        c.request("job.cancel", job=job["job"])
+        info = c.wait_job(job["job"])
+    assert info["state"] == "cancelled"
+    assert waited < 1.0  # not blocked behind the job's seconds of work
+    assert np.allclose(daemon.service.loop.reference, before)
+
+
+def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
+    with daemon.client() as c:
+        events = []
+        job = c.request("calibrate", iterations=2)
+        info = c.wait_job(job["job"], on_progress=events.append)
+        assert info["state"] == "done", info["error"]
+        result = info["result"]
+        assert [e["iteration"] for e in events] == [1, 2]
+        assert len(result["iterations"]) == 2 and result["iterations"][0]["true_strehl"] > 0
+        ref = c.request("reference.get")
+        runs = c.request("calibration.history", limit=1)["runs"]
+    assert ref["source"] == "calibration" and np.allclose(ref["coefficients"], result["reference"])
+    assert runs[0]["job"] == job["job"] and runs[0]["strehl"] == [r["strehl"] for r in result["iterations"]]
+
+
+def test_fuzzed_command_socket_leaves_the_daemon_alive_and_the_mirror_untouched(daemon):
+    endpoint = daemon.config.daemon.command_endpoint
+    mirror = daemon.service.devices.mirror
+    writes = mirror.writes
+    rng = np.random.default_rng(7)
+    good = json.loads(request_doc("loop.gain", gain=0.5))
+    cases = [
+        [b"", rng.bytes(int(rng.integers(0, 200)))],
+        [b"", b"{" * 100000],  # deep nesting
+        [b"", b"[1, 2, 3]"],
+        [b"", b'{"id": 5, "cmd": "status"}'],
+        [b"", b'{"id": "x", "cmd": "mirror.flat", "force": 1}'],
+        [b"", b'{"id": "x", "cmd": "nonexistent"}'],
+        [b"", json.dumps({**good, "gain": "high"}).encode()],
+        [b"", json.dumps({**good, "gain": 7}).encode()],
+        [b"", json.dumps({"id": "x" * 500, "cmd": "reference.set", "coefficients": [1e308] * 2}).encode()],
+        [b"", b"a", b"b", b"c"],  # multipart garbage
+        [rng.bytes(5), b"", b"", rng.bytes(10)],
+        [b"", b"\xff\xfe\x00"],
+        [b"", b'{"id":"x","cmd":"reference.set","coefficients":' + b"[0.1," * 10 + b"0]"],
+    ]
+    commands = sorted(messages.COMMANDS)
+    keys = ["gain", "leak", "job", "coefficients", "force", "limit", "iterations", "diversity", "x"]
+    values = [None, -1, 1e9, "s", [], {}, True, [1, [2]], "é" * 50]
+    for _ in range(150):
+        doc = {"id": str(rng.integers(1e6)), "cmd": commands[rng.integers(len(commands))]}
+        doc[keys[rng.integers(len(keys))]] = values[rng.integers(len(values))]
+        cases.append([b"", json.dumps(doc).encode()])
+    refused = 0
+    for frames in cases:
+        cmd = ""
+        try:
+            cmd = json.loads(frames[-1]).get("cmd", "")
+        except (ValueError, AttributeError):
+            pass
+        if cmd in ("shutdown", "mirror.flat", "mirror.safe", "loop.start", "calibrate", "interaction.measure"):
+            continue  # valid versions of these legitimately act; the random arguments above are all invalid anyway
+        reply = raw_exchange(endpoint, frames)
+        assert reply is not None, frames
+        doc = json.loads(reply[-1])
+        refused += not doc["ok"]
+    # larger than the socket's limit: libzmq drops the connection, no reply, daemon unharmed
+    assert raw_exchange(endpoint, [b"", b" " * (5 * daemon.config.daemon.max_message_bytes)], 1.0) is None
+    big = b'{"id":"big","cmd":"status","pad":"' + b"x" * 70000 + b'"}'
+    assert json.loads(raw_exchange(endpoint, [b"", big])[-1])["error"]["code"] == "too_large"
+    with daemon.client() as c:
+        assert c.request("status")["daemon"]["pid"] > 0
+        c.request("control.take", force=True)  # a fuzz message may have taken control legitimately
+        c.request("control.release")
+        c.request("loop.gain", gain=0.6)
+    assert refused > 100 and mirror.writes == writes
+
+
+def test_concurrent_clients_each_get_their_own_replies(daemon):
+    errors = []
+
+    def worker(k: int) -> None:
+        try:
+            with daemon.client() as c:
+                for i in range(30):
+                    cmd = ("status", "mirror.get", "reference.get", "job.status")[(k + i) % 4]
+                    doc = c.raw({"id": f"{k}-{i}", "cmd": cmd})
+                    assert doc["id"] == f"{k}-{i}" and doc["ok"], doc
+        except Exception as e:  # noqa: BLE001 - collected for the assertion
+            errors.append(e)
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(8)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors
+
+
+def test_camera_timeout_mid_calibration_restores_the_reference(daemon):
+    with daemon.client() as c:
+        c.request("reference.set", coefficients=[0, 0, 0, 0.01])
+        before = daemon.service.loop.reference.copy()
+        job = c.request("calibrate", iterations=2)
+        time.sleep(1.0)
+        daemon.bench.faults.camera_timeout("focal", frames=50)
+        info = c.wait_job(job["job"])
+        daemon.bench.faults.camera_timeouts.clear()
+        assert info["state"] == "failed" and info["error"]["code"] == "device_error"
+        assert np.allclose(daemon.service.loop.reference, before)
+        assert c.request("reference.get")["coefficients"][3] == 0.01
+        status = c.request("status")
+        applied = np.array(c.request("mirror.get")["applied_v"])
+        limits = daemon.service.devices.mirror.limits
+        assert status["daemon"]["pid"] > 0
+        assert applied.min() >= limits.min_v and applied.max() <= limits.max_v
+
+
+def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
+    faults = daemon.bench.faults
+    with daemon.client() as c:
+        c.request("loop.start")
+        time.sleep(0.3)
+        faults.mirror_naks_after = daemon.service.devices.mirror.driver.commands + 3
+        deadline = time.monotonic() + 10
+        while c.request("status")["loop"]["running"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+        status = c.request("status")
+        assert not status["loop"]["running"] and "DeviceFault" in status["fault"]
+        with pytest.raises(DaemonError, match="device_error"):
+            c.request("mirror.safe")  # the controller still refuses
+        faults.mirror_naks_after = None
+        c.request("mirror.safe")
+        assert np.allclose(c.request("mirror.get")["applied_v"], 0.0)
+        c.request("loop.start")
+        assert c.request("status")["fault"] is None
+        c.request("loop.stop")
