@@ -49,7 +49,7 @@ def test_loop_closes_and_publishes_statistics(daemon):
         received = []
 
         def listen() -> None:
-            for topic, m in subscribe(daemon.config.daemon, ["loop"], timeout_s=3.0):
+            for _topic, m in subscribe(daemon.config.daemon, ["loop"], timeout_s=3.0):
                 received.append(m)
                 if len(received) >= 10:
                     return
