@@ -37,7 +37,7 @@ frames_per_plane = 1
 lock_file = "{dir}/devices.lock"
 run_root = "{dir}/runs"
 [daemon]
-command_endpoint = "ipc://{dir}/command.sock"
+command_endpoint = "{command}"
 telemetry_endpoint = "ipc://{dir}/telemetry.sock"
 state_dir = "{dir}/state"
 telemetry_rate_hz = 20.0
@@ -45,10 +45,12 @@ telemetry_rate_hz = 20.0
 """
 
 
-def write_config(folder: Path, extra: str = "") -> Path:
+def write_config(folder: Path, extra: str = "", command_endpoint: str | None = None) -> Path:
+    """config.toml in `folder` for a fast simulated bench; `extra` is appended inside [daemon]."""
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "config.toml"
-    path.write_text(FAST_BENCH.format(dir=folder, extra=extra))
+    command = command_endpoint or f"ipc://{folder}/command.sock"
+    path.write_text(FAST_BENCH.format(dir=folder, extra=extra, command=command))
     return path
 
 

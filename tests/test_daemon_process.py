@@ -1,0 +1,255 @@
+"""`aoctl serve` as a process: SIGTERM, the device lock, kill -9 during state writes, bad state,
+CURVE, systemd's notify socket, and the client verbs."""
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+import zmq
+
+from aoctl.config import load_config
+from aoctl.daemon.client import DaemonClient, DaemonUnavailable
+from aoctl.daemon.security import ServerSecurity, generate_keys, is_local
+from aoctl.daemon.settings import DaemonConfig
+from aoctl.daemon.state import StateStore
+from aoctl.errors import InputError
+
+from .daemon_rig import log_of, start_process, wait_ready, write_config
+
+
+def aoctl(*args, timeout=120):
+    return subprocess.run([sys.executable, "-m", "aoctl", *args], capture_output=True, text=True, timeout=timeout)
+
+
+def stop(p: subprocess.Popen) -> int:
+    if p.poll() is None:
+        p.send_signal(signal.SIGTERM)
+    return p.wait(60)
+
+
+def test_sigterm_stops_cleanly_with_the_mirror_safe_and_a_second_daemon_is_refused(tmp_path):
+    cfg = write_config(tmp_path)
+    p = start_process(cfg)
+    try:
+        wait_ready(cfg, p)
+        second = aoctl("serve", "--config", str(cfg))
+        assert second.returncode == 2
+        line = second.stderr.strip().splitlines()[-1]
+        assert f"pid {p.pid}" in line and "devices.lock" in line
+        config = load_config(cfg)
+        with DaemonClient(config.daemon) as c:
+            job = c.request("interaction.measure")
+            assert c.wait_job(job["job"])["state"] == "done"
+            c.request("loop.start")
+            time.sleep(0.5)
+            assert np.max(np.abs(c.request("mirror.get")["applied_v"])) > 1.0
+    finally:
+        code = stop(p)
+    assert code == 0, log_of(cfg)
+    log = [json.loads(x) for x in (tmp_path / "mirror-commands.jsonl").read_text().splitlines()]
+    assert np.allclose(log[-1]["volts"], 0.0) and "safe" in log[-1]["reason"]
+    assert "mirror safe, devices closed" in log_of(cfg)
+    # the state survives the restart: the interaction matrix is back without measuring
+    p = start_process(cfg)
+    try:
+        wait_ready(cfg, p)
+        with DaemonClient(config.daemon) as c:
+            assert c.request("status")["loop"]["interaction_matrix"] is True
+    finally:
+        assert stop(p) == 0
+
+
+def test_kill_9_during_state_writes_leaves_a_readable_state(tmp_path):
+    """A child rewrites the state as fast as it can; killed at random moments, the state always loads."""
+    code = (
+        "import sys, numpy as np\n"
+        "from aoctl.daemon.state import StateStore\n"
+        "s = StateStore(sys.argv[1]).load()\n"
+        "k = 0\n"
+        "print('ready', flush=True)\n"
+        "while True:\n"
+        "    k += 1\n"
+        "    s.set_reference(np.full(25, k * 1e-3), 'set')\n"
+        "    s.set_matrices(np.full((40, 7), k), np.full((7, 40), k), k)\n"
+    )
+    rng = np.random.default_rng(3)
+    for _ in range(6):
+        child = subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE)
+        assert child.stdout.readline().strip() == b"ready"
+        time.sleep(float(rng.uniform(0.05, 0.4)))
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+        s = StateStore(tmp_path).load()
+        k = s.state.reference.coefficients[0] / 1e-3
+        assert k >= 1 and np.allclose(s.state.reference.coefficients, s.state.reference.coefficients[0])
+        assert s.matrices is not None and np.all(s.matrices.interaction == s.matrices.interaction[0, 0])
+
+
+def test_kill_9_of_the_daemon_mid_writes_keeps_the_last_acknowledged_reference(tmp_path):
+    cfg = write_config(tmp_path)
+    config = load_config(cfg)
+    p = start_process(cfg)
+    acknowledged = [0]
+    try:
+        wait_ready(cfg, p)
+
+        def hammer() -> None:
+            with DaemonClient(config.daemon, timeout_s=2.0) as c:
+                for k in range(1, 100000):
+                    try:
+                        c.request("reference.set", coefficients=[0, 0, 0, k * 1e-4])
+                    except DaemonUnavailable:
+                        return
+                    acknowledged.append(k)
+
+        t = threading.Thread(target=hammer)
+        t.start()
+        time.sleep(1.5)
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait()
+    t.join(10)
+    assert acknowledged[-1] > 10
+    p = start_process(cfg)
+    try:
+        wait_ready(cfg, p)  # the lock died with the killed process
+        with DaemonClient(config.daemon) as c:
+            k = round(c.request("reference.get")["coefficients"][3] / 1e-4)
+    finally:
+        assert stop(p) == 0
+    assert k in (acknowledged[-1], acknowledged[-1] + 1)  # the last acknowledged, or the one being written
+
+
+def test_an_unreadable_state_stops_the_start_and_is_left_untouched(tmp_path):
+    cfg = write_config(tmp_path)
+    state = tmp_path / "state" / "state.json"
+    state.parent.mkdir(parents=True)
+    state.write_text('{"version": 1, "reference": {"time": 0, "coeff')
+    r = aoctl("serve", "--config", str(cfg))
+    assert r.returncode == 2
+    line = r.stderr.strip().splitlines()[-1]
+    assert "state.json" in line and "unreadable" in line
+    assert state.read_text() == '{"version": 1, "reference": {"time": 0, "coeff'
+
+
+def test_client_verbs_and_a_missing_daemon(tmp_path):
+    cfg = write_config(tmp_path)
+    r = aoctl("status", "--config", str(cfg), "--timeout", "0.5")
+    assert r.returncode == 2 and "no answer from the daemon" in r.stderr
+    p = start_process(cfg)
+    try:
+        wait_ready(cfg, p)
+        r = aoctl("status", "--config", str(cfg))
+        assert r.returncode == 0 and json.loads(r.stdout)["daemon"]["pid"] == p.pid
+        r = aoctl("loop", "start", "--config", str(cfg))
+        assert r.returncode == 2 and "not_ready" in r.stderr
+        r = aoctl("send", "interaction.measure", "--wait", "--config", str(cfg))
+        assert r.returncode == 0 and json.loads(r.stdout)["state"] == "done"
+        r = aoctl("send", "reference.set", "coefficients=[0,0,0,0.01]", "note=cli", "--config", str(cfg))
+        assert r.returncode == 0 and json.loads(r.stdout)["note"] == "cli"
+        r = aoctl("calibrate", "--daemon", "--iterations", "1", "--json", "--config", str(cfg))
+        assert r.returncode == 0, r.stderr
+        result = json.loads(r.stdout)
+        assert len(result["iterations"]) == 1 and "true_strehl" in result["iterations"][0]
+        r = aoctl("history", "--config", str(cfg))
+        assert json.loads(r.stdout)["runs"][0]["run_dir"] == result["run_dir"]
+        r = aoctl("loop", "start", "--config", str(cfg))
+        assert r.returncode == 0
+        r = aoctl("watch", "--count", "2", "--config", str(cfg), "loop", timeout=60)
+        assert r.returncode == 0 and [json.loads(x)["topic"] for x in r.stdout.splitlines()] == ["loop", "loop"]
+    finally:
+        assert stop(p) == 0
+
+
+def test_systemd_notify_ready_watchdog_and_stopping(tmp_path):
+    cfg = write_config(tmp_path)
+    address = str(tmp_path / "notify.sock")
+    sink = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sink.bind(address)
+    sink.settimeout(120)
+    p = start_process(cfg, env={"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "400000", "JOURNAL_STREAM": "1:1"})
+    got = []
+    try:
+        while not any("READY=1" in g for g in got):
+            got.append(sink.recv(4096).decode())
+        sink.settimeout(5)
+        got.append(sink.recv(4096).decode())  # pings every 0.2 s
+        got.append(sink.recv(4096).decode())
+    finally:
+        assert stop(p) == 0
+    try:
+        while True:
+            got.append(sink.recv(4096).decode())
+    except TimeoutError:
+        pass
+    sink.close()
+    assert sum("WATCHDOG=1" in g for g in got) >= 2
+    assert any("STOPPING=1" in g for g in got)
+    log = log_of(cfg)
+    assert "<6>aoctl.serve: ready" in log  # journal priority prefixes
+
+
+def test_curve_admits_only_authorised_clients(tmp_path):
+    keys = tmp_path / "keys"
+    generate_keys(keys, "daemon")
+    generate_keys(keys / "clients", "console")
+    generate_keys(tmp_path / "other", "stranger")
+    with pytest.raises(InputError, match="exists"):
+        generate_keys(keys, "daemon")
+    assert oct((keys / "daemon.key_secret").stat().st_mode & 0o777) == "0o600"
+    port = _free_port()
+    extra = (
+        f'[daemon.curve]\nenabled = true\nserver_secret_key = "{keys}/daemon.key_secret"\n'
+        f'authorized_clients = "{keys}/clients"\n'
+    )
+    cfg = write_config(tmp_path, extra, command_endpoint=f"tcp://127.0.0.1:{port}")
+    config = load_config(cfg)
+    assert config.daemon.curve.enabled and config.daemon.command_endpoint.startswith("tcp://")
+    p = start_process(cfg)
+    try:
+        base = config.daemon
+        console = base.model_copy(
+            update={
+                "client_secret_key": str(keys / "clients/console.key_secret"),
+                "server_public_key": str(keys / "daemon.key"),
+            }
+        )
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                with DaemonClient(console, timeout_s=0.5) as c:
+                    assert c.request("status")["control"]["you"].startswith("curve:")
+                break
+            except DaemonUnavailable:
+                assert time.monotonic() < deadline and p.poll() is None, log_of(cfg)
+        stranger = console.model_copy(update={"client_secret_key": str(tmp_path / "other/stranger.key_secret")})
+        for who in (stranger, base):  # an unknown key, and no encryption at all
+            with DaemonClient(who, timeout_s=1.0) as c, pytest.raises(DaemonUnavailable):
+                c.request("status")
+    finally:
+        assert stop(p) == 0
+
+
+def test_binding_beyond_loopback_needs_curve():
+    assert is_local("tcp://127.0.0.1:5555") and is_local("ipc:///tmp/x") and is_local("tcp://[::1]:5")
+    assert not is_local("tcp://0.0.0.0:5555") and not is_local("tcp://*:5555") and not is_local("tcp://lab-pc:1")
+    with pytest.raises(InputError, match="not a loopback"):
+        ServerSecurity(zmq.Context.instance(), DaemonConfig(), ["tcp://0.0.0.0:5555"])
+    ServerSecurity(zmq.Context.instance(), DaemonConfig(insecure_remote=True), ["tcp://0.0.0.0:5555"]).stop()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+if os.name != "posix":  # pragma: no cover
+    pytest.skip("POSIX signals and sockets", allow_module_level=True)
