@@ -3,13 +3,15 @@
 import json
 import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import zmq
 
-from aoctl.daemon import messages
+from aoctl.daemon import messages, schema
 from aoctl.daemon.client import DaemonError, subscribe
+from aoctl.daemon.topics import TOPIC_MODELS
 
 from .daemon_rig import ThreadDaemon, raw_exchange, request_doc, write_config
 
@@ -132,10 +134,21 @@ def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
 
 
 def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
+    published = []
+
+    def listen() -> None:
+        for _topic, m in subscribe(daemon.config.daemon, [""], timeout_s=3.0):
+            published.append(m)
+
+    listener = threading.Thread(target=listen)
+    listener.start()
+    time.sleep(0.3)
     with daemon.client() as c:
         events = []
+        c.request("loop.start")
         job = c.request("calibrate", iterations=2)
         info = c.wait_job(job["job"], on_progress=events.append)
+        c.request("loop.stop")
         assert info["state"] == "done", info["error"]
         result = info["result"]
         assert [e["iteration"] for e in events] == [1, 2]
@@ -144,6 +157,18 @@ def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
         runs = c.request("calibration.history", limit=1)["runs"]
     assert ref["source"] == "calibration" and np.allclose(ref["coefficients"], result["reference"])
     assert runs[0]["job"] == job["job"] and runs[0]["strehl"] == [r["strehl"] for r in result["iterations"]]
+    listener.join(30)
+    # every message follows its documented model (docs/schema/daemon.json)
+    for m in published:
+        TOPIC_MODELS[m["topic"]].model_validate(m)
+    states = [m["state"] for m in published if m["topic"] == "calibration"]
+    assert states == ["started", "iteration", "iteration", "done"]
+    assert {m["topic"] for m in published} == {"loop", "event", "calibration", "job"}
+
+
+def test_the_published_schema_is_generated_from_the_models():
+    committed = (Path(__file__).parents[1] / "docs" / "schema" / "daemon.json").read_text()
+    assert committed == schema.render(), "run: python -m aoctl.daemon.schema docs/schema/daemon.json"
 
 
 def test_fuzzed_command_socket_leaves_the_daemon_alive_and_the_mirror_untouched(daemon):

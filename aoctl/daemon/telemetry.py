@@ -4,8 +4,7 @@ Publishing never blocks the caller (the loop): when the queue is full the messag
 dropped and counted.  Each message is two frames: the topic (ASCII) and a JSON object
 that carries "topic" and "time" (Unix seconds) besides its fields.
 
-Topics: "loop" (statistics at telemetry_rate_hz), "event" (loop state, faults, limits
-hit), "calibration" (progress and results), "job" (state changes of jobs).
+Topics and their fields: aoctl/daemon/topics.py.
 """
 
 from __future__ import annotations
@@ -19,10 +18,11 @@ import time
 import zmq
 
 from .messages import to_json
+from .topics import TOPIC_MODELS
 
 log = logging.getLogger("aoctl.telemetry")
 
-TOPICS = ("loop", "event", "calibration", "job")
+TOPICS = tuple(TOPIC_MODELS)
 
 
 class Telemetry:

@@ -1,0 +1,73 @@
+"""The telemetry messages, one model per topic (docs/schema/daemon.json is generated from them).
+
+Every message is two frames: the topic, then a JSON object with "topic" and "time" (Unix
+seconds) and the fields below.  Numbers not measured yet (before the first loop step) are null.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class _Message(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    time: float = Field(description="Unix time, seconds")
+
+
+class LoopMessage(_Message):
+    """Topic "loop": the loop statistics, at [daemon] telemetry_rate_hz while the loop runs."""
+
+    topic: Literal["loop"]
+    running: bool
+    steps: int
+    residual_rms_px: float | None = Field(description="RMS slope error before the command, px")
+    residual_rms_waves: float | None = Field(description="RMS of that error's Noll j >= 4 fit, waves")
+    rate_hz: float | None
+    latency_ms: float | None = Field(description="WFS frame delivered -> mirror command applied")
+    saturations: int = Field(description="steps whose command was projected into the safety limits")
+    valid_subapertures: int
+    gain: float
+    leak: float
+
+
+class EventMessage(_Message):
+    """Topic "event": loop started/stopped, faults, limits hit, control, reference, jobs, daemon."""
+
+    model_config = ConfigDict(extra="allow")
+
+    topic: Literal["event"]
+    kind: Literal["loop", "fault", "limits", "control", "reference", "mirror", "job", "state", "daemon"]
+    level: Literal["info", "warning", "error"]
+    message: str
+
+
+class CalibrationMessage(_Message):
+    """Topic "calibration": started, each iteration (the fields of an iteration result), done with the
+    result, or ended without a result."""
+
+    model_config = ConfigDict(extra="allow")
+
+    topic: Literal["calibration"]
+    job: str
+    state: Literal["started", "iteration", "done", "ended without a result"]
+
+
+class JobMessage(_Message):
+    """Topic "job": a job started or ended."""
+
+    topic: Literal["job"]
+    job: str
+    kind: str
+    state: Literal["running", "done", "failed", "cancelled"]
+    error: dict[str, str] | None = None
+
+
+TOPIC_MODELS: dict[str, type[_Message]] = {
+    "loop": LoopMessage,
+    "event": EventMessage,
+    "calibration": CalibrationMessage,
+    "job": JobMessage,
+}
