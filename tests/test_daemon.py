@@ -283,3 +283,27 @@ def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
         c.request("loop.start")
         assert c.request("status")["fault"] is None
         c.request("loop.stop")
+
+
+def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives(tmp_path):
+    d = ThreadDaemon(write_config(tmp_path))
+    try:
+        with d.client() as c:
+            assert c.wait_job(c.request("interaction.measure")["job"])["state"] == "done"
+            c.request("reference.set", coefficients=[0, 0, 0, 0.01])
+            before = d.service.loop.reference.copy()
+            job = c.request("calibrate", iterations=2)
+            time.sleep(1.0)
+            d.bench.faults.mirror_disconnect_after = d.service.devices.mirror.driver.commands
+            info = c.wait_job(job["job"])
+            assert info["state"] == "failed" and "DeviceDisconnected" in info["error"]["message"]
+            status = c.request("status")
+            assert "DeviceDisconnected" in status["fault"] and not status["loop"]["running"]
+            assert np.allclose(d.service.loop.reference, before)
+            assert c.request("reference.get")["coefficients"][3] == 0.01  # the saved one is untouched
+            with pytest.raises(DaemonError, match="device_error"):
+                c.request("mirror.flat")
+            assert c.request("job.status", job=job["job"])["state"] == "failed"
+    finally:
+        d.stop()
+    assert not d.thread.is_alive() and d.error is None  # shut down cleanly although the mirror is gone
