@@ -53,6 +53,10 @@ class CalibrationConfig(BaseModel):
     torch_threads: int = Field(
         1, ge=1, le=256, description="single frames and samples: one thread avoids thread wake-up latency"
     )
+    auto_exposure: bool = Field(True, description="set the focal exposure per plane so its peak sits near target_peak")
+    target_peak: float = Field(0.6, gt=0.05, lt=1.0, description="brightest pixel / full scale after auto-exposure")
+    min_exposure_s: float = Field(1e-5, gt=0)
+    max_exposure_s: float = Field(1.0, gt=0, le=60)
 
 
 class IterationResult(BaseModel):
@@ -76,7 +80,10 @@ class CalibrationResult(BaseModel):
     reference: list[float]
     best_iteration: int
     run_dir: str
-    fitting_limit_strehl: float | None = None
+    fitting_limit_strehl: float | None = Field(
+        None, description="simulator: the best Strehl of a least-squares mirror fit within the safety limits"
+    )
+    fitting_limit_unlimited_strehl: float | None = Field(None, description="the same fit without the limits")
 
 
 class Acquisition(BaseModel):
@@ -85,7 +92,8 @@ class Acquisition(BaseModel):
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
     frames: np.ndarray  # (K, M, H, W)
-    background: float
+    backgrounds: np.ndarray  # (K,) ADU, per plane
+    exposures_s: np.ndarray  # (K,) the focal exposure of each plane
     true_strehl: float | None = None  # the simulator's, while the in-focus frames were taken
 
     @property
@@ -111,6 +119,7 @@ class Calibration:
         self._strehl_model = PhaseDiversityModel(4, 128, focal_camera.sensor_shape, config.pixel_scale)
         self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
         self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
+        self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
         self.should_abort: Callable[[], bool] = lambda: False  # checked before every plane and iteration
 
     def diffraction_limited_image(self) -> np.ndarray:
@@ -121,7 +130,7 @@ class Calibration:
     def acquire(self, reference: np.ndarray) -> Acquisition:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after."""
         c = self.config
-        frames = []
+        frames, exposures = [], []
         true_strehl = None
         try:
             for k, alpha in enumerate(c.diversity):
@@ -130,18 +139,45 @@ class Calibration:
                 r[3] += alpha
                 self.loop.set_reference(r)
                 self.loop.converge()
+                if c.auto_exposure:
+                    self._expose(k)
+                exposures.append(self.camera.settings.exposure_s)
                 frames.append(np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]))
                 if k == self.focus and self.bench is not None:
                     true_strehl = self.bench.true_strehl()
         finally:
             self.loop.set_reference(reference)
         stack = np.stack(frames)
-        in_focus = stack[self.focus]
-        self.focus_images.append(in_focus.astype(float).mean(axis=0) - border_background(in_focus))
-        return Acquisition(frames=stack, background=border_background(stack), true_strehl=true_strehl)
+        backgrounds = np.array([border_background(plane) for plane in stack])
+        self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
+        return Acquisition(
+            frames=stack, backgrounds=backgrounds, exposures_s=np.array(exposures), true_strehl=true_strehl
+        )
+
+    def _expose(self, plane: int, tries: int = 6) -> None:
+        """Set the focal exposure so the brightest pixel of plane `plane` sits near target_peak of full
+        scale: a bright spot is not saturated, a spread one is not lost in the quantisation."""
+        c = self.config
+        full = float(2**self.camera.bit_depth - 1)
+        exposure = self._exposures.get(plane, self.camera.settings.exposure_s)
+        for _ in range(tries):
+            exposure = float(np.clip(exposure, c.min_exposure_s, c.max_exposure_s))
+            self.camera.configure(exposure_s=exposure)
+            pixels = self.camera.grab().pixels
+            peak = float(pixels.max()) - border_background(pixels)
+            if pixels.max() >= full:
+                factor = 0.3  # saturated: the peak says nothing about how much
+            elif peak <= 0:
+                factor = 10.0
+            else:
+                factor = c.target_peak * full / peak
+            if 0.8 < factor < 1.25 or (factor > 1 and exposure >= c.max_exposure_s):
+                break
+            exposure *= float(np.clip(factor, 0.1, 10.0))
+        self._exposures[plane] = self.camera.settings.exposure_s
 
     def strehl(self, acq: Acquisition) -> float:
-        return strehl_from_image(acq.averaged[self.focus], self._strehl_model, acq.background)
+        return strehl_from_image(acq.averaged[self.focus], self._strehl_model, acq.backgrounds[self.focus])
 
     def estimate(self, acq: Acquisition) -> np.ndarray:
         data = PhaseDiversitySet(
@@ -172,7 +208,9 @@ class Calibration:
                 t0 = time.perf_counter()
                 reference = reference.copy()
                 g = c.gain if k == 1 or c.later_gain is None else c.later_gain
-                reference[: c.modes] -= g * estimate[: c.modes]
+                change = np.zeros_like(reference)
+                change[: c.modes] = -g * estimate[: c.modes]
+                reference += change
                 reference[:3] = 0.0
                 acq = self.acquire(reference)
                 self._save_frames(k, acq)
@@ -213,10 +251,20 @@ class Calibration:
             reference=best[2].tolist(),
             best_iteration=best[1],
             run_dir=str(self.run_dir),
-            fitting_limit_strehl=self.bench.fitting_limit()[1] if self.bench is not None else None,
+            fitting_limit_strehl=self._fitting_limit(within_limits=True),
+            fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
         )
         atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
         return result
+
+    def _fitting_limit(self, within_limits: bool) -> float | None:
+        """The simulator's best Strehl for this mirror (None on hardware): within the safety limits, or not."""
+        if self.bench is None:
+            return None
+        mirror = self.loop.channels.mirror
+        if within_limits:
+            return self.bench.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)[1]
+        return self.bench.fitting_limit()[1]
 
     def _check_abort(self) -> None:
         if self.should_abort():
@@ -225,7 +273,10 @@ class Calibration:
     def _save_frames(self, k: int, acq: Acquisition) -> None:
         path = self.run_dir / "frames" / f"iteration_{k:02d}.npz"
         diversity = np.asarray(self.config.diversity)
-        atomic_write(path, lambda f: np.savez_compressed(f, frames=acq.frames, diversity=diversity))
+        atomic_write(
+            path,
+            lambda f: np.savez_compressed(f, frames=acq.frames, diversity=diversity, exposures_s=acq.exposures_s),
+        )
 
 
 def border_background(frames: np.ndarray) -> float:

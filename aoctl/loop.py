@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -33,6 +34,19 @@ class LoopConfig(BaseModel):
     modes_kept: int | None = Field(None, ge=1, description="truncated SVD: modes kept (None: by threshold)")
     svd_threshold: float = Field(1e-2, ge=0, lt=1, description="drop singular values below this share of the largest")
     reference_modes: int = Field(25, ge=4, le=200, description="Noll modes of the reference")
+    control: Literal["zonal", "modal"] = Field(
+        "zonal",
+        description="zonal: truncated SVD of the interaction matrix on all slopes; modal: Noll modes 2..modal_modes "
+        "of the slopes (fitted with dm_fit_modes) driven through the DM-to-Zernike matrix",
+    )
+    modal_modes: int = Field(25, ge=3, le=200, description="modal control: the Noll modes the loop corrects")
+    dm_fit_modes: int = Field(
+        45,
+        ge=4,
+        le=200,
+        description="Noll modes fitted to the interaction matrix for the DM-to-Zernike matrix: more than the "
+        "reference, since a fit to 25 aliases the mirror's finer shapes (a fifth of its influence lies beyond)",
+    )
     converge_rms_px: float = Field(0.01, gt=0, description="converged when the RMS slope error is below this ...")
     settle_fraction: float = Field(
         0.01, ge=0, description="... or changed by less than this share over `settle_steps` steps (the floor)"
@@ -50,13 +64,31 @@ class ControlMatrix:
     modes_kept: int
 
 
-def control_matrix(interaction: np.ndarray, config: LoopConfig) -> ControlMatrix:
-    u, s, vt = np.linalg.svd(interaction, full_matrices=False)
+def truncated_pinv(matrix: np.ndarray, config: LoopConfig) -> ControlMatrix:
+    """Pseudo-inverse keeping modes_kept singular values, or those above svd_threshold x the largest."""
+    u, s, vt = np.linalg.svd(matrix, full_matrices=False)
     keep = config.modes_kept or int(np.sum(s >= config.svd_threshold * s[0]))
     keep = min(keep, len(s))
     inv = np.zeros_like(s)
     inv[:keep] = 1.0 / s[:keep]
     return ControlMatrix((vt.T * inv) @ u.T, s, keep)
+
+
+def control_matrix(interaction: np.ndarray, config: LoopConfig, modal_fit: np.ndarray | None = None) -> ControlMatrix:
+    """Slopes (2S,) px -> volts (E,).
+
+    zonal: the truncated pseudo-inverse of the interaction matrix.  modal: `modal_fit` (M, 2S)
+    takes slopes to Noll coefficients j = 2..M+1 (a fit with more modes than are corrected, so
+    the mirror's finer shapes do not alias into the corrected ones); the DM-to-Zernike matrix of
+    the corrected modes j = 2..modal_modes is inverted, so the loop moves the mirror only as far
+    as those modes need (least norm) and never winds up what it does not correct.
+    """
+    if config.control == "zonal" or modal_fit is None:
+        return truncated_pinv(interaction, config)
+    corrected = modal_fit[: config.modal_modes - 1]  # rows j = 2..modal_modes
+    dm_to_zernike = corrected @ interaction
+    inverse = truncated_pinv(dm_to_zernike, config)
+    return ControlMatrix(inverse.matrix @ corrected, inverse.singular_values, inverse.modes_kept)
 
 
 @dataclass
@@ -115,8 +147,26 @@ class ClosedLoop:
         finally:
             self.channels.set("calibration", base)
         self.interaction = np.stack(columns, axis=1)
-        self.control = control_matrix(self.interaction, c)
+        self.update_control()
         return self.interaction
+
+    def update_control(self) -> None:
+        """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
+        self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix())
+
+    def modal_fit_matrix(self) -> np.ndarray:
+        """(M, 2S): stacked slopes -> Noll j = 2..dm_fit_modes over the subapertures valid in the interaction
+        matrix and the latest frame (rows of invalid ones are zero)."""
+        n = max(self.config.dm_fit_modes, self.config.modal_modes, self.modal.n_modes)
+        basis = ModalReconstructor(self.modal.sub, self.modal.geometry, n).slopes_per_wave[:, 1:]
+        valid = np.ones(basis.shape[0], bool)
+        if self.interaction is not None:
+            valid &= np.all(np.isfinite(self.interaction), axis=1) & np.any(self.interaction != 0, axis=1)
+        if self.last is not None:
+            valid &= self.last.stacked()[1]
+        fit = np.zeros((basis.shape[1], basis.shape[0]))
+        fit[:, valid] = np.linalg.pinv(basis[valid])
+        return fit
 
     # --- the reference -----------------------------------------------------------------
     def set_reference(self, coefficients: np.ndarray) -> None:

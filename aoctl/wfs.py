@@ -185,6 +185,7 @@ class ModalReconstructor:
         self.slopes_per_wave = np.concatenate([dy, dx]) / geometry.waves_per_px_slope  # (2S, N)
         self.slopes_per_wave[:, 0] = 0.0  # piston makes no slope
         self.n_modes = n_modes
+        self.sub, self.geometry = subapertures, geometry
         self._pinv: tuple[bytes, np.ndarray] | None = None
 
     def slopes(self, coefficients: np.ndarray) -> np.ndarray:

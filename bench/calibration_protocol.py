@@ -60,6 +60,7 @@ def run_seed(seed: int, iterations: int, later_gain: float | None = None) -> dic
         "setup_s": t_setup,
         "initial_true_strehl": result.initial_true_strehl,
         "fitting_limit": result.fitting_limit_strehl,
+        "fitting_limit_unlimited": result.fitting_limit_unlimited_strehl,
         "true": [r.true_strehl for r in result.iterations],
         "estimated": [r.strehl for r in result.iterations],
         "seconds": [r.seconds for r in result.iterations],

@@ -96,6 +96,36 @@ class SafetyLimits(BaseModel):
             v = np.clip(v + corr / np.maximum(counts, 1), self.min_v, self.max_v)
         return v
 
+    def lstsq(
+        self,
+        a: np.ndarray,
+        target: np.ndarray,
+        neighbours: np.ndarray,
+        start: np.ndarray | None = None,
+        iterations: int = 1000,
+    ) -> np.ndarray:
+        """Volts v within these limits that minimise |a v - target|^2: accelerated projected gradient.
+
+        `a` maps volts to anything linear (a wavefront map, Noll coefficients).  An unconstrained
+        fit of a bimorph to high-order shapes asks for neighbour differences far beyond the limits
+        for a small gain; this is the best the mirror can really do.
+        """
+        a = np.asarray(a, float)
+        target = np.asarray(target, float)
+        lipschitz = float(np.linalg.norm(a, 2) ** 2)
+        if lipschitz == 0:
+            return self.project(np.zeros(a.shape[1]) if start is None else start, neighbours)
+        v = self.project(np.zeros(a.shape[1]) if start is None else np.asarray(start, float), neighbours)
+        y, t = v.copy(), 1.0
+        for _ in range(iterations):
+            nxt = self.project(y - a.T @ (a @ y - target) / lipschitz, neighbours)
+            t_next = (1 + math.sqrt(1 + 4 * t * t)) / 2
+            y = nxt + (t - 1) / t_next * (nxt - v)
+            if np.max(np.abs(nxt - v)) < 1e-6 * max(1.0, float(np.max(np.abs(nxt)))):
+                return nxt
+            v, t = nxt, t_next
+        return v
+
 
 _live: weakref.WeakSet[SafeMirror] = weakref.WeakSet()
 _hooks_lock = threading.Lock()

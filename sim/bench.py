@@ -239,17 +239,24 @@ class SimulatedBench:
         return adu.to(torch.int32).numpy().astype(np.uint16)
 
     # --- what calibration can reach -----------------------------------------------------
-    def fitting_limit(self, include_common: bool = True) -> tuple[np.ndarray, float]:
+    def fitting_limit(
+        self, include_common: bool = True, limits=None, neighbours: np.ndarray | None = None
+    ) -> tuple[np.ndarray, float]:
         """Volts that best flatten the focus path (least squares of the influence functions), and its Strehl.
 
         The loop corrects the common path with the same mirror, so by default the fit is to
         common + NCPA (what the focus can reach); include_common=False fits the NCPA alone.
+        With `limits` (drivers.safety.SafetyLimits) and the electrode `neighbours` the fit
+        stays within them: what the mirror can really reach.
         """
         m = self.pupil.mask
         a = self._focal_dm[:, m].T  # (P, E)
         c = self.ncpa_coefficients() + (self.common_coefficients() if include_common else 0.0)
         target = -np.tensordot(c, self._focal_zernike, 1)[m]
         v, *_ = np.linalg.lstsq(a, target, rcond=None)
+        if limits is not None:
+            nb = np.zeros((0, 2), int) if neighbours is None else np.asarray(neighbours)
+            v = limits.lstsq(a, target, nb, start=v, iterations=3000)
         w = np.zeros(m.shape)
         w[m] = a @ v - target
         strehl = self._strehl(w)

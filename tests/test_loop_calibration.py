@@ -10,7 +10,8 @@ from aoctl.config import Config
 from aoctl.devices import open_devices
 from aoctl.errors import InputError
 from aoctl.lock import DeviceLock
-from aoctl.loop import LoopConfig
+from aoctl.loop import ClosedLoop, LoopConfig
+from aoctl.optics.zernike import fit_zernike
 from aoctl.session import build_loop, build_reconstructor
 from aoctl.wfs import WfsGeometry
 from drivers.errors import DeviceTimeout
@@ -81,8 +82,6 @@ def test_loop_converges_to_a_given_reference(rig):
     target[[3, 5, 8]] = [0.1, -0.05, 0.04]
     loop.set_reference(target)
     loop.converge(40)
-    from aoctl.optics.zernike import fit_zernike
-
     bench = dev.bench
     wfs_w = bench.wfs_wavefront()
     amp = bench.wfs.amplitude.astype(bool)
@@ -170,3 +169,54 @@ def test_only_one_process_drives_the_devices(tmp_path):
             DeviceLock(lock).acquire()
     with DeviceLock(lock):
         pass
+
+
+def test_auto_exposure_brings_every_plane_near_the_target_peak(rig, tmp_path):
+    cfg, dev, loop = rig
+    cam = dev.focal_camera
+    full = 2**cam.bit_depth - 1
+    for start_s in (1e-5, 0.5):  # far too dim, and saturated
+        cam.configure(exposure_s=start_s)
+        cal = Calibration(loop, cam, lambda data: None, cfg.calibration, tmp_path / "run", bench=dev.bench)
+        acq = cal.acquire(np.zeros(25))
+        peaks = acq.frames.max(axis=(1, 2, 3))
+        assert np.all(peaks < full) and np.all(peaks > 0.4 * full), (start_s, peaks)
+        assert len(set(np.round(acq.exposures_s, 9))) > 1  # each plane has its own exposure
+    manual = cfg.calibration.model_copy(update={"auto_exposure": False})
+    cam.configure(exposure_s=1e-5)
+    acq = Calibration(loop, cam, lambda data: None, manual, tmp_path / "run", bench=dev.bench).acquire(np.zeros(25))
+    assert np.all(acq.exposures_s == 1e-5) and acq.frames.max() < 0.1 * full
+    cam.configure(exposure_s=1e-3)
+
+
+def test_fitting_limit_within_the_safety_limits(rig):
+    _, dev, _ = rig
+    b, mirror = dev.bench, dev.mirror
+    free_v, free = b.fitting_limit()
+    v, limited = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)
+    assert mirror.limits.violations(v, mirror.neighbours) is None
+    assert limited <= free + 1e-6
+    tight = mirror.limits.model_copy(update={"max_neighbour_delta_v": 20.0, "min_v": -50.0, "max_v": 50.0})
+    v_tight, tighter = b.fitting_limit(limits=tight, neighbours=mirror.neighbours)
+    assert tight.violations(v_tight, mirror.neighbours) is None and tighter < limited
+
+
+def test_modal_control_drives_the_corrected_modes_to_the_reference(rig):
+    cfg, dev, loop = rig
+    modal_cfg = cfg.loop.model_copy(update={"control": "modal", "modal_modes": 25})
+    modal = ClosedLoop(dev.channels, dev.wfs_camera, loop.wfs, loop.modal, modal_cfg)
+    modal.interaction = loop.interaction
+    modal.update_control()
+    assert modal.control.matrix.shape == loop.control.matrix.shape
+    target = np.zeros(25)
+    target[[3, 5, 8]] = [0.1, -0.05, 0.04]
+    modal.set_reference(target)
+    modal.converge(40)
+    bench = dev.bench
+    wfs_w = bench.wfs_wavefront()
+    amp = bench.wfs.amplitude.astype(bool)
+    x, y = bench.wfs.sample_x[amp], bench.wfs.sample_y[amp]
+    seen = fit_zernike(wfs_w[amp][None, :, None], np.ones((len(x), 1), bool), 10, x[:, None], y[:, None])[0]
+    assert np.abs(seen[3:10] - target[3:10]).max() < 0.02
+    dev.channels.clear("loop")
+    loop.converge(40)

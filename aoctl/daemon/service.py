@@ -25,7 +25,6 @@ from aoctl.config import Config
 from aoctl.devices import Devices
 from aoctl.errors import InputError
 from aoctl.files import atomic_write
-from aoctl.loop import control_matrix
 from aoctl.session import build_loop, build_reconstructor, calibration_config, run_calibration
 from drivers.errors import DeviceError, DeviceTimeout, OutOfRange
 
@@ -81,7 +80,7 @@ class AOService:
             )
             return
         self.loop.interaction = m.interaction
-        self.loop.control = control_matrix(m.interaction, self.loop.config)
+        self.loop.update_control()
         log.info("restored the interaction matrix of %s", time.ctime(m.time))
 
     def close(self) -> None:
@@ -455,7 +454,8 @@ class AOService:
             return {
                 "path": str(path),
                 "diversity": list(settings.diversity),
-                "background_adu": acq.background,
+                "background_adu": acq.backgrounds.tolist(),
+                "exposures_s": acq.exposures_s.tolist(),
                 "strehl": cal.strehl(acq),
                 "true_strehl": acq.true_strehl,
             }
