@@ -3,8 +3,10 @@
 Iteration k: for each diversity alpha the loop holds reference + alpha Z_4 until it
 converges, the focal camera records M frames, averaged; the hybrid method reconstructs the
 focus-path wavefront; the reference moves against the estimate (times the gain); the
-Strehl ratio is measured from the in-focus image of the next acquisition.  The best
-reference is kept; on any failure or abort the reference that was there before is
+Strehl ratio is measured from the in-focus image of the next acquisition.  An update that
+lowers the Strehl below the best by more than `reject_worse` (a failed estimate) is undone:
+the best reference is restored and measured again, and the next step's gain is halved.  The
+best reference is kept; on any failure or abort the reference that was there before is
 restored (and the loop converged on it) before the error goes up.
 """
 
@@ -46,6 +48,11 @@ class CalibrationConfig(BaseModel):
     frames_per_plane: int = Field(4, ge=1, le=1000)
     stop_when_converged: bool = False
     converged_strehl_change: float = Field(0.002, ge=0)
+    reject_worse: float | None = Field(
+        0.01,
+        ge=0,
+        description="an update whose Strehl falls this far below the best is undone (None: keep every update)",
+    )
     run_root: str = Field("runs/calibration", description="run directories are made under this")
     pixel_scale: float = Field(0.25, gt=0, description="focal camera, lambda F/D per pixel")
     method: str = Field("hybrid", description="hybrid | lbfgs: the reconstruction of each iteration")
@@ -69,6 +76,9 @@ class IterationResult(BaseModel):
     reference: list[float] = Field(description="the reference after this iteration, Noll, waves")
     seconds: float
     true_strehl: float | None = None
+    rejected: bool = Field(
+        False, description="the update lowered the Strehl: the best reference was restored and measured again"
+    )
 
 
 class CalibrationResult(BaseModel):
@@ -203,19 +213,25 @@ class Calibration:
             initial_true = acq.true_strehl
             estimate = self.estimate(acq)
             best = (initial_strehl, 0, reference.copy())
+            damping = 1.0  # halved after each rejected update, back to 1 after an accepted one
             for k in range(1, c.iterations + 1):
                 self._check_abort()
                 t0 = time.perf_counter()
                 reference = reference.copy()
-                g = c.gain if k == 1 or c.later_gain is None else c.later_gain
-                change = np.zeros_like(reference)
-                change[: c.modes] = -g * estimate[: c.modes]
-                reference += change
+                g = damping * (c.gain if k == 1 or c.later_gain is None else c.later_gain)
+                reference[: c.modes] -= g * estimate[: c.modes]
                 reference[:3] = 0.0
                 acq = self.acquire(reference)
                 self._save_frames(k, acq)
-                self.loop.set_reference(reference)
                 strehl = self.strehl(acq)
+                rejected = c.reject_worse is not None and strehl < best[0] - c.reject_worse
+                if rejected:  # a failed estimate made it worse: back to the best reference, measured afresh
+                    reference = best[2].copy()
+                    acq = self.acquire(reference)
+                    self._save_frames(k, acq, "rejected_retry")
+                    strehl = self.strehl(acq)
+                damping = 0.5 * damping if rejected else 1.0
+                self.loop.set_reference(reference)
                 estimate = self.estimate(acq)
                 item = IterationResult(
                     iteration=k,
@@ -225,6 +241,7 @@ class Calibration:
                     reference=reference.tolist(),
                     seconds=time.perf_counter() - t0,
                     true_strehl=acq.true_strehl,
+                    rejected=rejected,
                 )
                 results.append(item)
                 with (self.run_dir / "iterations.jsonl").open("a") as f:
@@ -270,8 +287,8 @@ class Calibration:
         if self.should_abort():
             raise CalibrationAborted("calibration aborted")
 
-    def _save_frames(self, k: int, acq: Acquisition) -> None:
-        path = self.run_dir / "frames" / f"iteration_{k:02d}.npz"
+    def _save_frames(self, k: int, acq: Acquisition, suffix: str = "") -> None:
+        path = self.run_dir / "frames" / f"iteration_{k:02d}{'_' + suffix if suffix else ''}.npz"
         diversity = np.asarray(self.config.diversity)
         atomic_write(
             path,

@@ -117,7 +117,7 @@ class ClosedLoop:
         self.channels, self.camera, self.wfs, self.modal, self.config = channels, camera, wfs, modal, config
         self.interaction: np.ndarray | None = None
         self.control: ControlMatrix | None = None
-        self.reference = np.zeros(modal.n_modes)
+        self.set_reference(np.zeros(modal.n_modes))
         self.stats = LoopStats()
         self.last: Measurement | None = None  # the measurement of the latest step
         self._t_last: float | None = None  # when the last command went out
@@ -174,9 +174,11 @@ class ClosedLoop:
         given = np.asarray(coefficients, float)[: self.modal.n_modes]
         c[: len(given)] = given
         self.reference = c
+        self._reference_slopes = self.modal.slopes_per_wave @ c  # once per change, not per frame
 
     def reference_slopes(self) -> np.ndarray:
-        return self.modal.slopes_per_wave @ self.reference
+        """The slopes (2S,) px the reference implies: rows (all row slopes, then all column slopes)."""
+        return self._reference_slopes
 
     # --- running -----------------------------------------------------------------------
     def step(self) -> float:

@@ -220,3 +220,28 @@ def test_modal_control_drives_the_corrected_modes_to_the_reference(rig):
     assert np.abs(seen[3:10] - target[3:10]).max() < 0.02
     dev.channels.clear("loop")
     loop.converge(40)
+
+
+def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
+    cfg, dev, loop = rig
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
+    good = build_reconstructor(cfg, (128, 128))
+    calls = {"n": 0}
+
+    def sometimes_wrong(data):
+        calls["n"] += 1
+        estimate = np.array(good(data))
+        if calls["n"] == 2:  # the estimate made after iteration 1: badly wrong
+            estimate[6] += 0.3
+        return estimate
+
+    settings = cfg.calibration.model_copy(update={"iterations": 3})
+    cal = Calibration(loop, dev.focal_camera, sometimes_wrong, settings, tmp_path / "run", bench=dev.bench)
+    result = cal.run()
+    it = result.iterations
+    assert [r.rejected for r in it] == [False, True, False]
+    assert it[1].reference == it[0].reference  # back to the best one
+    assert it[1].true_strehl > it[0].true_strehl - 0.02  # and measured there again
+    assert (tmp_path / "run" / "frames" / "iteration_02_rejected_retry.npz").exists()
+    loop.set_reference(np.zeros(25))
