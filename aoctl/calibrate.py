@@ -60,6 +60,9 @@ class CalibrationConfig(BaseModel):
     torch_threads: int = Field(
         1, ge=1, le=256, description="single frames and samples: one thread avoids thread wake-up latency"
     )
+    realisable_update: bool = Field(
+        True, description="move the reference only by what the mirror can make within its limits"
+    )
     auto_exposure: bool = Field(True, description="set the focal exposure per plane so its peak sits near target_peak")
     target_peak: float = Field(0.6, gt=0.05, lt=1.0, description="brightest pixel / full scale after auto-exposure")
     min_exposure_s: float = Field(1e-5, gt=0)
@@ -157,6 +160,8 @@ class Calibration:
                     true_strehl = self.bench.true_strehl()
         finally:
             self.loop.set_reference(reference)
+        if c.realisable_update:
+            self.loop.converge()  # the mirror back on the reference: the base of the next update
         stack = np.stack(frames)
         backgrounds = np.array([border_background(plane) for plane in stack])
         self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
@@ -219,7 +224,11 @@ class Calibration:
                 t0 = time.perf_counter()
                 reference = reference.copy()
                 g = damping * (c.gain if k == 1 or c.later_gain is None else c.later_gain)
-                reference[: c.modes] -= g * estimate[: c.modes]
+                change = np.zeros_like(reference)
+                change[: c.modes] = -g * estimate[: c.modes]
+                if c.realisable_update:
+                    change = self.loop.realisable(change, c.modes)
+                reference += change
                 reference[:3] = 0.0
                 acq = self.acquire(reference)
                 self._save_frames(k, acq)

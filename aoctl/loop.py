@@ -32,8 +32,14 @@ class LoopConfig(BaseModel):
     poke_v: float = Field(20.0, gt=0, description="push-pull amplitude of the interaction matrix, volts")
     poke_averages: int = Field(1, ge=1, le=100)
     modes_kept: int | None = Field(None, ge=1, description="truncated SVD: modes kept (None: by threshold)")
-    svd_threshold: float = Field(1e-2, ge=0, lt=1, description="drop singular values below this share of the largest")
-    reference_modes: int = Field(25, ge=4, le=200, description="Noll modes of the reference")
+    svd_threshold: float = Field(0.05, ge=0, lt=1, description="drop singular values below this share of the largest")
+    reference_modes: int = Field(
+        45,
+        ge=4,
+        le=200,
+        description="Noll modes of the reference: more than the calibration corrects, so that a reference "
+        "moved by what the mirror makes (its finer shapes included) is one the loop can reach",
+    )
     control: Literal["zonal", "modal"] = Field(
         "zonal",
         description="zonal: truncated SVD of the interaction matrix on all slopes; modal: Noll modes 2..modal_modes "
@@ -151,7 +157,8 @@ class ClosedLoop:
         return self.interaction
 
     def update_control(self) -> None:
-        """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
+        """The control matrix from the interaction matrix and the loop config (zonal or modal), and the
+        map from reference coefficients to the voltages that make them."""
         self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix())
 
     def modal_fit_matrix(self) -> np.ndarray:
@@ -167,6 +174,35 @@ class ClosedLoop:
         fit = np.zeros((basis.shape[1], basis.shape[0]))
         fit[:, valid] = np.linalg.pinv(basis[valid])
         return fit
+
+    def dm_to_zernike(self) -> np.ndarray:
+        """(N, E): Noll coefficients j = 1..N (waves) per volt of each electrode, N = reference_modes,
+        from the interaction matrix fitted with dm_fit_modes modes (so finer shapes do not alias)."""
+        if self.interaction is None:
+            raise RuntimeError("measure the interaction matrix first")
+        d = np.zeros((self.modal.n_modes, self.interaction.shape[1]))
+        fitted = self.modal_fit_matrix() @ self.interaction  # rows j = 2..
+        d[1:] = fitted[: self.modal.n_modes - 1]
+        return d
+
+    def realisable(self, change: np.ndarray, modes: int) -> np.ndarray:
+        """The part of a wavefront change (Noll, waves) the mirror can make from where it stands.
+
+        Voltages by least squares on Noll 4..N of the DM-to-Zernike matrix (the change asked for up
+        to `modes`, none beyond), within the safety limits; returns the Noll change j = 1..N those
+        voltages make (piston and tilt 0).  A reference moved this way never asks the loop for what
+        the mirror cannot do.
+        """
+        d = self.dm_to_zernike()
+        mirror = self.channels.mirror
+        now = self.channels.total()
+        want = np.zeros(len(d))
+        want[:modes] = np.asarray(change, float)[:modes]  # and no change in the finer modes it also makes
+        a = d[3:]
+        v = mirror.limits.lstsq(a, a @ now + want[3:], mirror.neighbours, now)
+        out = d @ (v - now)
+        out[:3] = 0.0
+        return out
 
     # --- the reference -----------------------------------------------------------------
     def set_reference(self, coefficients: np.ndarray) -> None:

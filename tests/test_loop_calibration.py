@@ -245,3 +245,26 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
     assert it[1].true_strehl > it[0].true_strehl - 0.02  # and measured there again
     assert (tmp_path / "run" / "frames" / "iteration_02_rejected_retry.npz").exists()
     loop.set_reference(np.zeros(25))
+
+
+def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
+    _, dev, loop = rig
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
+    small = np.zeros(25)
+    small[4] = 0.02  # 0.02 waves of Z5: well within reach, made as asked
+    out = loop.realisable(small, 25)
+    assert abs(out[4] - 0.02) < 0.002 and np.abs(np.delete(out[3:25], 1)).max() < 0.003
+    moderate = np.zeros(25)
+    moderate[10] = 0.5  # half a wave of spherical: within reach, and the loop gets there unsaturated
+    out = loop.realisable(moderate, 25)
+    assert abs(out[10] - 0.5) < 0.05
+    saturations = loop.stats.saturations
+    loop.set_reference(out)
+    loop.converge(40)
+    assert loop.stats.saturations == saturations and loop.stats.residual_rms_px < 0.3
+    huge = np.zeros(25)
+    huge[10] = 10.0  # far beyond the limits: cut to what the mirror can make
+    assert loop.realisable(huge, 25)[10] < 5.0
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
