@@ -133,7 +133,7 @@ def test_fault_mid_calibration_restores_the_reference(rig, tmp_path):
             cal.run()
     finally:
         del dev.focal_camera.grab
-    assert np.array_equal(loop.reference, before)
+    assert np.array_equal(loop.reference[:25], before) and not loop.reference[25:].any()
     loop.set_reference(np.zeros(25))
 
 
@@ -268,3 +268,18 @@ def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     assert loop.realisable(huge, 25)[10] < 5.0
     loop.set_reference(np.zeros(25))
     loop.converge(40)
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
+    cfg = config(seed=seed, ncpa=0.25)
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
+                          tmp_path / "run", bench=dev.bench)  # fmt: skip
+        result = cal.run()
+    best = max(r.true_strehl for r in result.iterations)
+    assert result.initial_true_strehl < 0.5 and best > 0.9
+    assert best > result.fitting_limit_strehl - 0.05
