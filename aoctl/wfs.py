@@ -138,8 +138,10 @@ class ShackHartmann:
         self._cols = first[:, 1, None] + np.arange(w)[None, :]
         self._median_flux: float | None = None
         self._index: tuple | None = None
-        self._row_centres = (self._rows + 0.5).astype(np.float32)
-        self._col_centres = (self._cols + 0.5).astype(np.float32)
+        self._first = first.astype(np.float64)  # (S, 2) window origin, px
+        # one matrix product gives each window's flux and first moments: columns 1, row + 0.5, col + 0.5
+        i, j = np.divmod(np.arange(w * w), w)
+        self._moments = np.stack([np.ones(w * w), i + 0.5, j + 0.5], axis=1).astype(np.float32)
 
     def windows(self, frame: np.ndarray) -> np.ndarray:
         """(S, w, w) pixel windows; windows reaching outside the frame are clipped to its edge."""
@@ -157,11 +159,10 @@ class ShackHartmann:
         peak = flat.max(axis=1)
         flat -= (self.geometry.threshold * peak)[:, None]
         np.maximum(flat, 0, out=flat)
-        flux = flat.sum(axis=1)
+        moments = (flat @ self._moments).astype(np.float64)  # (S, 3)
+        flux = moments[:, 0]
         safe = np.where(flux > 0, flux, 1.0)
-        cy = np.einsum("sij,si->s", win, self._row_centres) / safe
-        cx = np.einsum("sij,sj->s", win, self._col_centres) / safe
-        spots = np.stack([cy, cx], axis=1)
+        spots = self._first + moments[:, 1:] / safe[:, None]
         med = float(np.median(flux)) if self._median_flux is None else self._median_flux
         valid = flux > self.geometry.min_flux_fraction * max(med, 1e-12)
         if self.saturation is not None:
