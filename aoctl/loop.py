@@ -126,6 +126,7 @@ class ClosedLoop:
         self.set_reference(np.zeros(modal.n_modes))
         self.stats = LoopStats()
         self.last: Measurement | None = None  # the measurement of the latest step
+        self.last_frame = None  # and its camera frame
         self._t_last: float | None = None  # when the last command went out
 
     # --- calibration of the loop itself ------------------------------------------------
@@ -224,7 +225,7 @@ class ClosedLoop:
         frame = self.camera.grab()
         t_frame = time.perf_counter()
         m = self.wfs.measure(frame.pixels)
-        self.last = m
+        self.last, self.last_frame = m, frame
         slopes, valid = m.stacked()
         error = np.where(valid, slopes - self.reference_slopes(), 0.0)
         rms = float(np.sqrt(np.mean(error[valid] ** 2))) if valid.any() else float("nan")

@@ -307,3 +307,31 @@ def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives
     finally:
         d.stop()
     assert not d.thread.is_alive() and d.error is None  # shut down cleanly although the mirror is gone
+
+
+def test_wfs_frames_on_request_on_the_telemetry_socket(daemon):
+    shape = daemon.service.devices.wfs_camera.sensor_shape
+    got = []
+
+    def listen() -> None:
+        for _topic, m in subscribe(daemon.config.daemon, ["frame"], timeout_s=5.0):
+            got.append(m)
+            if len(got) >= 2:
+                return
+
+    listener = threading.Thread(target=listen)
+    listener.start()
+    time.sleep(0.3)
+    with daemon.client() as c:
+        assert c.request("telemetry.frames", wfs_every=2, binning=8) == {"wfs_every": 2, "binning": 8}
+        c.request("loop.start")
+        listener.join(20)
+        c.request("telemetry.frames", wfs_every=0)
+        c.request("loop.stop")
+    assert len(got) == 2
+    for m in got:
+        pixels = m.pop("pixels")
+        TOPIC_MODELS["frame"].model_validate(m)
+        assert pixels.shape == (shape[0] // 8, shape[1] // 8) and pixels.dtype == np.uint32
+        assert pixels.max() > 4 * np.median(pixels)  # spots, binned
+    assert got[1]["frame_number"] - got[0]["frame_number"] == 2

@@ -13,6 +13,7 @@ import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 
+import numpy as np
 import zmq
 
 from aoctl.errors import AoctlError
@@ -92,7 +93,9 @@ class DaemonClient:
 def subscribe(
     config: DaemonConfig, topics: Iterable[str] = ("",), endpoint: str | None = None, timeout_s: float | None = None
 ) -> Iterator[tuple[str, dict]]:
-    """(topic, message) from the telemetry socket; stops after timeout_s without a message (None: never)."""
+    """(topic, message) from the telemetry socket; stops after timeout_s without a message (None: never).
+
+    A "frame" message carries its pixels as a numpy array under "pixels"."""
     context = zmq.Context.instance()
     socket = context.socket(zmq.SUB)
     socket.setsockopt(zmq.LINGER, 0)
@@ -104,7 +107,10 @@ def subscribe(
         while True:
             if not socket.poll(None if timeout_s is None else timeout_s * 1e3):
                 return
-            topic, body = socket.recv_multipart()
-            yield topic.decode(), json.loads(body)
+            topic, body, *raw = socket.recv_multipart()
+            message = json.loads(body)
+            if raw:  # a frame: the pixels follow the header
+                message["pixels"] = np.frombuffer(raw[0], dtype=message["dtype"]).reshape(message["shape"])
+            yield topic.decode(), message
     finally:
         socket.close(linger=0)

@@ -171,6 +171,15 @@ class ControlRelease(_Request):
     cmd: Literal["control.release"]
 
 
+class TelemetryFrames(_Request):
+    """Publish WFS frames on the telemetry topic "frame": every `wfs_every` loop steps (0: off),
+    binned `binning` x `binning` (summed)."""
+
+    cmd: Literal["telemetry.frames"]
+    wfs_every: int = Field(ge=0, le=100000)
+    binning: int = Field(4, ge=1, le=64)
+
+
 class Shutdown(_Request):
     """Stop the loop, ramp the mirror to safe, flush the state and exit."""
 
@@ -199,6 +208,7 @@ REQUESTS = (
     JobCancel,
     ControlTake,
     ControlRelease,
+    TelemetryFrames,
     Shutdown,
 )
 COMMANDS: dict[str, type[_Request]] = {r.model_fields["cmd"].annotation.__args__[0]: r for r in REQUESTS}

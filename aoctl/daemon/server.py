@@ -199,6 +199,7 @@ class CommandServer:
             "calibration.history": lambda r, c: s.calibration_history(r.limit),
             "job.status": lambda r, c: s.job_status(r.job),
             "job.cancel": lambda r, c: s.job_cancel(r.job),
+            "telemetry.frames": lambda r, c: s.telemetry_frames(r.wfs_every, r.binning),
             "control.take": self._take,
             "control.release": self._release,
             "shutdown": self._shutdown,

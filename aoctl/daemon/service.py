@@ -54,6 +54,7 @@ class AOService:
         self._saturated = False
         self._resume_after_job = False  # the loop ran when the job started: it runs again after
         self._safe_after_job = False  # mirror.safe came during the job
+        self._frames = (0, 4)  # WFS frames on telemetry: every N loop steps (0: off), binning
         self._restore()
         self._thread = threading.Thread(target=self._run_loop, name="aoctl-loop", daemon=True)
         self._thread.start()
@@ -129,6 +130,14 @@ class AOService:
                 self._on_fault(e)
             finally:
                 self._hw.release()
+            every, binning = self._frames
+            last = self.loop.last_frame
+            if every and last is not None and self.loop.stats.steps % every == 0:
+                self.telemetry.publish_frame(
+                    {"camera": "wfs", "frame_number": last.frame_number, "binning": binning,
+                     "exposure_s": last.exposure_s},
+                    bin_frame(last.pixels, binning),
+                )  # fmt: skip
             now = time.monotonic()
             if now >= next_publish:
                 next_publish = now + period
@@ -327,6 +336,10 @@ class AOService:
             "valid_subapertures": int(m.valid.sum()),
         }
 
+    def telemetry_frames(self, every: int, binning: int) -> dict:
+        self._frames = (every, binning)
+        return {"wfs_every": every, "binning": binning}
+
     def reference_get(self) -> dict:
         return self.state.state.reference.model_dump()
 
@@ -518,3 +531,10 @@ class AOService:
         if key not in self._reconstructors:
             self._reconstructors[key] = build_reconstructor(config, self.devices.focal_camera.sensor_shape)
         return self._reconstructors[key]
+
+
+def bin_frame(pixels: np.ndarray, binning: int) -> np.ndarray:
+    """Sum `binning` x `binning` blocks (rows and columns beyond a whole block are dropped), uint32."""
+    h, w = (pixels.shape[0] // binning) * binning, (pixels.shape[1] // binning) * binning
+    p = pixels[:h, :w].astype(np.uint32)
+    return p.reshape(h // binning, binning, w // binning, binning).sum(axis=(1, 3), dtype=np.uint32)

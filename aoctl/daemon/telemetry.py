@@ -15,6 +15,7 @@ import queue
 import threading
 import time
 
+import numpy as np
 import zmq
 
 from .messages import to_json
@@ -27,7 +28,7 @@ TOPICS = tuple(TOPIC_MODELS)
 
 class Telemetry:
     def __init__(self, context: zmq.Context, endpoint: str, configure=None, queue_size: int = 10000) -> None:
-        self._queue: queue.Queue[tuple[str, dict] | None] = queue.Queue(maxsize=queue_size)
+        self._queue: queue.Queue[tuple | None] = queue.Queue(maxsize=queue_size)
         self.dropped = 0
         self.sent = 0
         self._socket = context.socket(zmq.PUB)
@@ -48,6 +49,15 @@ class Telemetry:
         except queue.Full:
             self.dropped += 1
 
+    def publish_frame(self, header: dict, pixels: np.ndarray) -> None:
+        """A camera frame on topic "frame": header (FrameMessage fields) and the raw pixels."""
+        body = np.ascontiguousarray(pixels, dtype="<u4")
+        doc = {"topic": "frame", "time": time.time(), **header, "shape": list(body.shape), "dtype": "<u4"}
+        try:
+            self._queue.put_nowait(("frame", doc, body.tobytes()))
+        except queue.Full:
+            self.dropped += 1
+
     def event(self, kind: str, message: str, level: str = "info", **fields) -> None:
         getattr(log, "warning" if level == "warning" else "error" if level == "error" else "info")(
             "%s: %s", kind, message
@@ -64,10 +74,10 @@ class Telemetry:
             item = self._queue.get()
             if item is None:
                 return
-            topic, payload = item
+            topic, payload, *raw = item
             try:
                 body = json.dumps(to_json(payload), allow_nan=False).encode()
-                self._socket.send_multipart([topic.encode(), body], flags=zmq.NOBLOCK)
+                self._socket.send_multipart([topic.encode(), body, *raw], flags=zmq.NOBLOCK)
                 self.sent += 1
             except zmq.Again:
                 self.dropped += 1

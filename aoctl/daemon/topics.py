@@ -65,9 +65,23 @@ class JobMessage(_Message):
     error: dict[str, str] | None = None
 
 
+class FrameMessage(_Message):
+    """Topic "frame" (after `telemetry.frames`): three frames, the topic, this header, then the pixels
+    as raw little-endian bytes of `dtype` in C order, `shape` = (rows, cols) after binning."""
+
+    topic: Literal["frame"]
+    camera: Literal["wfs"]
+    frame_number: int
+    shape: tuple[int, int]
+    dtype: Literal["<u4"]
+    binning: int
+    exposure_s: float
+
+
 TOPIC_MODELS: dict[str, type[_Message]] = {
     "loop": LoopMessage,
     "event": EventMessage,
     "calibration": CalibrationMessage,
     "job": JobMessage,
+    "frame": FrameMessage,
 }
