@@ -46,6 +46,9 @@ class LoopConfig(BaseModel):
         "of the slopes (fitted with dm_fit_modes) driven through the DM-to-Zernike matrix",
     )
     modal_modes: int = Field(25, ge=3, le=200, description="modal control: the Noll modes the loop corrects")
+    realisable_fraction: float = Field(
+        0.85, gt=0, le=1, description="realisable reference changes keep the mirror within this share of its limits"
+    )
     dm_fit_modes: int = Field(
         45,
         ge=4,
@@ -200,7 +203,16 @@ class ClosedLoop:
         want = np.zeros(len(d))
         want[:modes] = np.asarray(change, float)[:modes]  # and no change in the finer modes it also makes
         a = d[3:]
-        v = mirror.limits.lstsq(a, a @ now + want[3:], mirror.neighbours, now)
+        lim = mirror.limits
+        f = self.config.realisable_fraction  # room for the loop's own moves and the diversity planes
+        inner = lim.model_copy(
+            update={
+                "min_v": lim.safe_v + f * (lim.min_v - lim.safe_v),
+                "max_v": lim.safe_v + f * (lim.max_v - lim.safe_v),
+                "max_neighbour_delta_v": f * lim.max_neighbour_delta_v,
+            }
+        )
+        v = inner.lstsq(a, a @ now + want[3:], mirror.neighbours, inner.project(now, mirror.neighbours))
         out = d @ (v - now)
         out[:3] = 0.0
         return out
