@@ -130,6 +130,8 @@ class ClosedLoop:
         self.stats = LoopStats()
         self.last: Measurement | None = None  # the measurement of the latest step
         self.last_frame = None  # and its camera frame
+        self._fit_basis: np.ndarray | None = None  # Zernike slopes of dm_fit_modes modes (2S, M)
+        self._fit: tuple[bytes, np.ndarray] | None = None  # (valid set, its modal fit matrix)
         self._t_last: float | None = None  # when the last command went out
 
     # --- calibration of the loop itself ------------------------------------------------
@@ -161,23 +163,27 @@ class ClosedLoop:
         return self.interaction
 
     def update_control(self) -> None:
-        """The control matrix from the interaction matrix and the loop config (zonal or modal), and the
-        map from reference coefficients to the voltages that make them."""
+        """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
         self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix())
 
     def modal_fit_matrix(self) -> np.ndarray:
         """(M, 2S): stacked slopes -> Noll j = 2..dm_fit_modes over the subapertures valid in the interaction
-        matrix and the latest frame (rows of invalid ones are zero)."""
-        n = max(self.config.dm_fit_modes, self.config.modal_modes, self.modal.n_modes)
-        basis = ModalReconstructor(self.modal.sub, self.modal.geometry, n).slopes_per_wave[:, 1:]
+        matrix and the latest frame (rows of invalid ones are zero).  Kept while that valid set holds."""
+        if self._fit_basis is None:
+            n = max(self.config.dm_fit_modes, self.config.modal_modes, self.modal.n_modes)
+            self._fit_basis = ModalReconstructor(self.modal.sub, self.modal.geometry, n).slopes_per_wave[:, 1:]
+        basis = self._fit_basis
         valid = np.ones(basis.shape[0], bool)
         if self.interaction is not None:
             valid &= np.all(np.isfinite(self.interaction), axis=1) & np.any(self.interaction != 0, axis=1)
         if self.last is not None:
             valid &= self.last.stacked()[1]
-        fit = np.zeros((basis.shape[1], basis.shape[0]))
-        fit[:, valid] = np.linalg.pinv(basis[valid])
-        return fit
+        key = np.packbits(valid).tobytes()
+        if self._fit is None or self._fit[0] != key:
+            fit = np.zeros((basis.shape[1], basis.shape[0]))
+            fit[:, valid] = np.linalg.pinv(basis[valid])
+            self._fit = (key, fit)
+        return self._fit[1]
 
     def dm_to_zernike(self) -> np.ndarray:
         """(N, E): Noll coefficients j = 1..N (waves) per volt of each electrode, N = reference_modes,

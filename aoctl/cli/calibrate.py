@@ -9,7 +9,7 @@ from pathlib import Path
 
 from aoctl.errors import InputError
 
-from .common import say, with_flags
+from .common import add_config_flag, say, with_flags
 
 
 def add_parser(sub) -> None:
@@ -19,7 +19,7 @@ def add_parser(sub) -> None:
         description="Closes the loop, makes the phase diversity with the mirror, reconstructs with the hybrid "
         "method and moves the reference, ITERATIONS times; writes a run directory with frames, numbers and plots.",
     )
-    p.add_argument("--config", default=argparse.SUPPRESS, help="configuration file (as before the verb)")
+    add_config_flag(p)
     p.add_argument("--iterations", type=int, help="correction iterations (default from config, 9)")
     p.add_argument("--modes", type=int, help="Noll modes corrected (default 25)")
     p.add_argument("--gain", type=float, help="reference update gain (default 1.0)")

@@ -20,6 +20,11 @@ def with_flags(section: BaseModel, args: argparse.Namespace, keys: Iterable[str]
         raise InputError(describe_validation_error(e, flag=True)) from None
 
 
+def add_config_flag(p: argparse.ArgumentParser) -> None:
+    """`--config` after the verb too; SUPPRESS keeps the one given before the verb when this one is not."""
+    p.add_argument("--config", default=argparse.SUPPRESS, help="configuration file (as before the verb)")
+
+
 def say(text: str) -> None:
     """A status line on stderr (stdout stays for --json)."""
     print(text, file=sys.stderr, flush=True)

@@ -13,11 +13,11 @@ import json
 
 from aoctl.errors import InputError
 
-from .common import say, with_flags
+from .common import add_config_flag, say, with_flags
 
 
 def _connection_flags(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default=argparse.SUPPRESS, help="configuration file (as before the verb)")
+    add_config_flag(p)
     p.add_argument("--command-endpoint", help="the daemon's command socket (default from [daemon])")
     p.add_argument("--telemetry-endpoint", help="the daemon's telemetry socket (default from [daemon])")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer")
@@ -30,7 +30,7 @@ def add_parsers(sub) -> None:
         description="Holds the devices of the configuration (the simulated bench by default), serves JSON "
         "commands on a ROUTER socket and telemetry on a PUB socket until SIGTERM, SIGINT or 'shutdown'.",
     )
-    p.add_argument("--config", default=argparse.SUPPRESS, help="configuration file (as before the verb)")
+    add_config_flag(p)
     p.add_argument("--command-endpoint", help="ROUTER endpoint (default tcp://127.0.0.1:5555)")
     p.add_argument("--telemetry-endpoint", help="PUB endpoint (default tcp://127.0.0.1:5556)")
     p.add_argument("--state-dir", help="reference, matrices and history (default ~/.local/state/aoctl)")
@@ -73,10 +73,10 @@ def with_endpoints(config, args: argparse.Namespace):
     return config.model_copy(update={"daemon": daemon})
 
 
-def client(config, args: argparse.Namespace):
+def client(config, timeout_s: float = 10.0):
     from aoctl.daemon.client import DaemonClient
 
-    return DaemonClient(config.daemon, timeout_s=args.timeout)
+    return DaemonClient(config.daemon, timeout_s=timeout_s)
 
 
 def cmd_serve(args: argparse.Namespace, config) -> int:
@@ -102,7 +102,7 @@ def cmd_client(args: argparse.Namespace, config) -> int:
             if args.count is not None and n >= args.count:
                 break
         return 0
-    with client(config, args) as c:
+    with client(config, args.timeout) as c:
         if args.command == "status":
             _print(c.request("status"))
         elif args.command == "loop":
@@ -153,7 +153,7 @@ def calibrate_via_daemon(args: argparse.Namespace, config, settings) -> int:
     from .calibrate import print_result, show_iteration
 
     arguments = {k: getattr(args, k) for k in ("iterations", "modes", "gain") if getattr(args, k) is not None}
-    with client(config, argparse.Namespace(timeout=10.0)) as c:
+    with client(config) as c:
         job = c.request("calibrate", **arguments)
         say(f"calibration job {job['job']} on the daemon at {c.endpoint}")
         say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")

@@ -436,11 +436,12 @@ class AOService:
 
         return self.start_job("interaction.measure", work)
 
-    def _calibration(self, config: Config, reconstruct=None) -> Calibration:
+    def _calibration(self, config: Config) -> Calibration:
+        """A calibration object for acquisitions only (no reconstruction)."""
         return Calibration(
             self.loop,
             self.devices.focal_camera,
-            reconstruct or (lambda data: None),
+            lambda data: None,
             config.calibration,
             new_run_dir(config.calibration.run_root),
             bench=self.devices.bench,

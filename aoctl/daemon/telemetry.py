@@ -24,6 +24,7 @@ from .topics import TOPIC_MODELS
 log = logging.getLogger("aoctl.telemetry")
 
 TOPICS = tuple(TOPIC_MODELS)
+_LOG_LEVELS = {"info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
 class Telemetry:
@@ -59,9 +60,7 @@ class Telemetry:
             self.dropped += 1
 
     def event(self, kind: str, message: str, level: str = "info", **fields) -> None:
-        getattr(log, "warning" if level == "warning" else "error" if level == "error" else "info")(
-            "%s: %s", kind, message
-        )
+        log.log(_LOG_LEVELS.get(level, logging.INFO), "%s: %s", kind, message)
         self.publish("event", {"kind": kind, "level": level, "message": message, **fields})
 
     def close(self) -> None:
