@@ -147,3 +147,27 @@ def raw_exchange(endpoint: str, frames: list[bytes], timeout_s: float = 2.0) -> 
 
 def request_doc(cmd: str, **arguments) -> bytes:
     return json.dumps({"id": uuid.uuid4().hex[:8], "cmd": cmd, **arguments}).encode()
+
+
+class Listener:
+    """Telemetry collected on a thread: `messages` fills until `count` arrive, a message satisfies `until`,
+    or `timeout_s` passes quietly."""
+
+    def __init__(self, config, topics: list[str], count: int | None = None, timeout_s: float = 3.0, until=None) -> None:
+        from aoctl.daemon.client import subscribe
+
+        self.messages: list[dict] = []
+
+        def listen() -> None:
+            for _topic, m in subscribe(config.daemon, topics, timeout_s=timeout_s):
+                self.messages.append(m)
+                if (count is not None and len(self.messages) >= count) or (until is not None and until(m)):
+                    return
+
+        self.thread = threading.Thread(target=listen)
+        self.thread.start()
+        time.sleep(0.3)  # the subscription reaches the publisher
+
+    def join(self, timeout_s: float = 30.0) -> list[dict]:
+        self.thread.join(timeout_s)
+        return self.messages

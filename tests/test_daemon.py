@@ -10,10 +10,10 @@ import pytest
 import zmq
 
 from aoctl.daemon import messages, schema
-from aoctl.daemon.client import DaemonError, subscribe
+from aoctl.daemon.client import DaemonError
 from aoctl.daemon.topics import TOPIC_MODELS
 
-from .daemon_rig import ThreadDaemon, raw_exchange, request_doc, write_config
+from .daemon_rig import Listener, ThreadDaemon, raw_exchange, request_doc, write_config
 
 
 @pytest.fixture(scope="module")
@@ -48,19 +48,9 @@ def test_a_plain_req_client_gets_the_envelope_back(daemon):
 
 def test_loop_closes_and_publishes_statistics(daemon):
     with daemon.client() as c:
-        received = []
-
-        def listen() -> None:
-            for _topic, m in subscribe(daemon.config.daemon, ["loop"], timeout_s=3.0):
-                received.append(m)
-                if len(received) >= 10:
-                    return
-
-        listener = threading.Thread(target=listen)
-        listener.start()
-        time.sleep(0.3)  # the subscription reaches the publisher
+        listener = Listener(daemon.config, ["loop"], count=10)
         c.request("loop.start")
-        listener.join(20)
+        received = listener.join(20)
         status = c.request("status")
         c.request("loop.stop")
     assert status["loop"]["running"] and status["loop"]["residual_rms_px"] < 0.1
@@ -134,15 +124,11 @@ def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
 
 
 def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
-    published = []
+    def loop_stopped(m: dict) -> bool:  # the test's last action below
+        return m["topic"] == "event" and m["kind"] == "loop" and m["message"] == "stopped"
 
-    def listen() -> None:
-        for _topic, m in subscribe(daemon.config.daemon, [""], timeout_s=3.0):
-            published.append(m)
-
-    listener = threading.Thread(target=listen)
-    listener.start()
-    time.sleep(0.3)
+    # quiet gaps of seconds are normal during a calibration on a busy machine: stop at the end instead
+    listener = Listener(daemon.config, [""], timeout_s=60.0, until=loop_stopped)
     with daemon.client() as c:
         events = []
         c.request("loop.start")
@@ -157,7 +143,7 @@ def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
         runs = c.request("calibration.history", limit=1)["runs"]
     assert ref["source"] == "calibration" and np.allclose(ref["coefficients"], result["reference"])
     assert runs[0]["job"] == job["job"] and runs[0]["strehl"] == [r["strehl"] for r in result["iterations"]]
-    listener.join(30)
+    published = listener.join(30)
     # every message follows its documented model (docs/schema/daemon.json)
     for m in published:
         TOPIC_MODELS[m["topic"]].model_validate(m)
@@ -311,21 +297,11 @@ def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives
 
 def test_wfs_frames_on_request_on_the_telemetry_socket(daemon):
     shape = daemon.service.devices.wfs_camera.sensor_shape
-    got = []
-
-    def listen() -> None:
-        for _topic, m in subscribe(daemon.config.daemon, ["frame"], timeout_s=5.0):
-            got.append(m)
-            if len(got) >= 2:
-                return
-
-    listener = threading.Thread(target=listen)
-    listener.start()
-    time.sleep(0.3)
+    listener = Listener(daemon.config, ["frame"], count=2, timeout_s=5.0)
     with daemon.client() as c:
         assert c.request("telemetry.frames", wfs_every=2, binning=8) == {"wfs_every": 2, "binning": 8}
         c.request("loop.start")
-        listener.join(20)
+        got = listener.join(20)
         c.request("telemetry.frames", wfs_every=0)
         c.request("loop.stop")
     assert len(got) == 2

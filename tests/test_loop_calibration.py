@@ -38,6 +38,14 @@ def config(seed=0, ncpa=0.15, **cal) -> Config:
     )
 
 
+def seen_at_wfs(bench, n_modes: int) -> np.ndarray:
+    """Noll coefficients (waves) of the wavefront the WFS sees, fitted to the simulator's own samples."""
+    wfs_w = bench.wfs_wavefront()
+    amp = bench.wfs.amplitude.astype(bool)
+    x, y = bench.wfs.sample_x[amp], bench.wfs.sample_y[amp]
+    return fit_zernike(wfs_w[amp][None, :, None], np.ones((len(x), 1), bool), n_modes, x[:, None], y[:, None])[0]
+
+
 @pytest.fixture(scope="module")
 def rig():
     cfg = config()
@@ -82,11 +90,7 @@ def test_loop_converges_to_a_given_reference(rig):
     target[[3, 5, 8]] = [0.1, -0.05, 0.04]
     loop.set_reference(target)
     loop.converge(40)
-    bench = dev.bench
-    wfs_w = bench.wfs_wavefront()
-    amp = bench.wfs.amplitude.astype(bool)
-    x, y = bench.wfs.sample_x[amp], bench.wfs.sample_y[amp]
-    seen = fit_zernike(wfs_w[amp][None, :, None], np.ones((len(x), 1), bool), 10, x[:, None], y[:, None])[0]
+    seen = seen_at_wfs(dev.bench, 10)
     assert np.abs(seen[3:10] - target[3:10]).max() < 0.02
     loop.set_reference(np.zeros(25))
     loop.converge(40)
@@ -212,11 +216,7 @@ def test_modal_control_drives_the_corrected_modes_to_the_reference(rig):
     target[[3, 5, 8]] = [0.1, -0.05, 0.04]
     modal.set_reference(target)
     modal.converge(40)
-    bench = dev.bench
-    wfs_w = bench.wfs_wavefront()
-    amp = bench.wfs.amplitude.astype(bool)
-    x, y = bench.wfs.sample_x[amp], bench.wfs.sample_y[amp]
-    seen = fit_zernike(wfs_w[amp][None, :, None], np.ones((len(x), 1), bool), 10, x[:, None], y[:, None])[0]
+    seen = seen_at_wfs(dev.bench, 10)
     assert np.abs(seen[3:10] - target[3:10]).max() < 0.02
     dev.channels.clear("loop")
     loop.converge(40)
