@@ -102,29 +102,67 @@ class SafetyLimits(BaseModel):
         target: np.ndarray,
         neighbours: np.ndarray,
         start: np.ndarray | None = None,
-        iterations: int = 1000,
+        iterations: int = 2000,
+        tolerance: float = 1e-4,
     ) -> np.ndarray:
-        """Volts v within these limits that minimise |a v - target|^2: accelerated projected gradient.
+        """Volts v within these limits that minimise |a v - target|^2 (a quadratic programme).
 
-        `a` maps volts to anything linear (a wavefront map, Noll coefficients).  An unconstrained
-        fit of a bimorph to high-order shapes asks for neighbour differences far beyond the limits
-        for a small gain; this is the best the mirror can really do.
+        `a` maps volts to anything linear (a wavefront map, Noll coefficients, slopes).  An
+        unconstrained fit of a bimorph to high-order shapes asks for neighbour differences far
+        beyond the limits for a small gain; this is the best the mirror can really do.  The
+        result is projected at the end, so it is always allowed.
+        """
+        n = np.asarray(a).shape[1]
+        x0 = None if start is None else self.project(np.asarray(start, float), neighbours)
+        x = self.lstsq_through(a, target, neighbours, np.eye(n), np.zeros(n), x0, iterations, tolerance)
+        return self.project(x, neighbours)
+
+    def lstsq_through(
+        self,
+        a: np.ndarray,
+        target: np.ndarray,
+        neighbours: np.ndarray,
+        volts_per_x: np.ndarray,
+        volts_at_zero: np.ndarray,
+        start: np.ndarray | None = None,
+        iterations: int = 2000,
+        tolerance: float = 1e-4,
+    ) -> np.ndarray:
+        """x minimising |a x - target|^2 while the volts  volts_at_zero + volts_per_x @ x  stay within
+        these limits (to `tolerance` volts; project them before applying).
+
+        For unknowns that reach the mirror through a linear map (a reference change, which the loop
+        turns into volts).  ADMM on z = (volts, differences of neighbours) with z clipped to its
+        bounds: exact projections and one fixed linear system.  volts_per_x needs full column rank.
         """
         a = np.asarray(a, float)
         target = np.asarray(target, float)
-        lipschitz = float(np.linalg.norm(a, 2) ** 2)
-        if lipschitz == 0:
-            return self.project(np.zeros(a.shape[1]) if start is None else start, neighbours)
-        v = self.project(np.zeros(a.shape[1]) if start is None else np.asarray(start, float), neighbours)
-        y, t = v.copy(), 1.0
+        m = np.asarray(volts_per_x, float)
+        pairs = np.asarray(neighbours, int).reshape(-1, 2)
+        n = m.shape[0]
+        diff = np.eye(n)[pairs[:, 0]] - np.eye(n)[pairs[:, 1]]
+        g = np.vstack([m, diff @ m])  # z = g x + z0
+        z0 = np.concatenate([volts_at_zero, diff @ volts_at_zero])
+        limit = self.max_neighbour_delta_v * (1 - 1e-6)
+        lo = np.concatenate([np.full(n, self.min_v), np.full(len(pairs), -limit)]) - z0
+        hi = np.concatenate([np.full(n, self.max_v), np.full(len(pairs), limit)]) - z0
+        h = a.T @ a
+        gg = g.T @ g
+        rho = max(float(np.trace(h)) / max(float(np.trace(gg)), 1e-300), 1e-12)  # balances the two terms
+        solve = np.linalg.inv(h + rho * gg)
+        at = a.T @ target
+        x = np.zeros(a.shape[1]) if start is None else np.asarray(start, float)
+        z = np.clip(g @ x, lo, hi)
+        u = np.zeros_like(z)
         for _ in range(iterations):
-            nxt = self.project(y - a.T @ (a @ y - target) / lipschitz, neighbours)
-            t_next = (1 + math.sqrt(1 + 4 * t * t)) / 2
-            y = nxt + (t - 1) / t_next * (nxt - v)
-            if np.max(np.abs(nxt - v)) < 1e-6 * max(1.0, float(np.max(np.abs(nxt)))):
-                return nxt
-            v, t = nxt, t_next
-        return v
+            x = solve @ (at + rho * (g.T @ (z - u)))
+            gx = g @ x
+            z_old = z
+            z = np.clip(gx + u, lo, hi)
+            u += gx - z
+            if np.max(np.abs(gx - z)) < tolerance and np.max(np.abs(z - z_old)) < tolerance:
+                break
+        return x
 
 
 _live: weakref.WeakSet[SafeMirror] = weakref.WeakSet()
