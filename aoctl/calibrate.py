@@ -227,7 +227,7 @@ class Calibration:
                 change = np.zeros_like(reference)
                 change[: c.modes] = -g * estimate[: c.modes]
                 if c.realisable_update:
-                    change = self.loop.realisable(change, c.modes)
+                    change = self.loop.realisable(change, c.modes, fine=initial[c.modes :])
                 reference += change
                 reference[:3] = 0.0
                 acq = self.acquire(reference)

@@ -47,7 +47,7 @@ class LoopConfig(BaseModel):
     )
     modal_modes: int = Field(25, ge=3, le=200, description="modal control: the Noll modes the loop corrects")
     realisable_fraction: float = Field(
-        0.85, gt=0, le=1, description="realisable reference changes keep the mirror within this share of its limits"
+        0.95, gt=0, le=1, description="realisable reference changes keep the mirror within this share of its limits"
     )
     dm_fit_modes: int = Field(
         45,
@@ -71,6 +71,7 @@ class ControlMatrix:
     matrix: np.ndarray
     singular_values: np.ndarray
     modes_kept: int
+    controlled: np.ndarray | None = None  # modal control: slopes -> the modes it drives (None: all slopes)
 
 
 def truncated_pinv(matrix: np.ndarray, config: LoopConfig) -> ControlMatrix:
@@ -97,7 +98,7 @@ def control_matrix(interaction: np.ndarray, config: LoopConfig, modal_fit: np.nd
     corrected = modal_fit[: config.modal_modes - 1]  # rows j = 2..modal_modes
     dm_to_zernike = corrected @ interaction
     inverse = truncated_pinv(dm_to_zernike, config)
-    return ControlMatrix(inverse.matrix @ corrected, inverse.singular_values, inverse.modes_kept)
+    return ControlMatrix(inverse.matrix @ corrected, inverse.singular_values, inverse.modes_kept, corrected)
 
 
 @dataclass
@@ -133,6 +134,7 @@ class ClosedLoop:
         self._fit_basis: np.ndarray | None = None  # Zernike slopes of dm_fit_modes modes (2S, M)
         self._fit: tuple[bytes, np.ndarray] | None = None  # (valid set, its modal fit matrix)
         self._t_last: float | None = None  # when the last command went out
+        self._saturated_fit: tuple[np.ndarray, np.ndarray] | None = None  # (Q^T, R) of the saturated step
 
     # --- calibration of the loop itself ------------------------------------------------
     def measure(self) -> Measurement:
@@ -165,6 +167,7 @@ class ClosedLoop:
     def update_control(self) -> None:
         """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
         self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix())
+        self._saturated_fit = None
 
     def modal_fit_matrix(self) -> np.ndarray:
         """(M, 2S): stacked slopes -> Noll j = 2..dm_fit_modes over the subapertures valid in the interaction
@@ -195,20 +198,32 @@ class ClosedLoop:
         d[1:] = fitted[: self.modal.n_modes - 1]
         return d
 
-    def realisable(self, change: np.ndarray, modes: int) -> np.ndarray:
+    def realisable(self, change: np.ndarray, modes: int, fine: np.ndarray | None = None) -> np.ndarray:
         """The part of a wavefront change (Noll, waves) the mirror can make from where it stands.
 
-        Voltages by least squares on Noll 4..N of the DM-to-Zernike matrix (the change asked for up
-        to `modes`, none beyond), within the safety limits; returns the Noll change j = 1..N those
-        voltages make (piston and tilt 0).  A reference moved this way never asks the loop for what
-        the mirror cannot do.
+        Voltages within realisable_fraction of the safety limits, by least squares of the mirror's
+        change (the interaction matrix) against: `change` in Noll 4..modes; `fine` (or no change)
+        in the finer modes up to N; nothing beyond N (the mirror's finer shapes, seen in the slopes
+        the N-mode fit leaves).  Returns the Noll change j = 1..N those voltages make (piston and
+        tilt 0).  A reference moved this way never asks the loop for what the mirror cannot do.
         """
-        d = self.dm_to_zernike()
+        d = self.dm_to_zernike()  # (N, E)
+        n = len(d)
         mirror = self.channels.mirror
         now = self.channels.total()
-        want = np.zeros(len(d))
-        want[:modes] = np.asarray(change, float)[:modes]  # and no change in the finer modes it also makes
-        a = d[3:]
+        want = np.zeros(n)
+        want[:modes] = np.asarray(change, float)[:modes]
+        if fine is not None:
+            want[modes:] = np.asarray(fine, float)[: n - modes] - self.reference[modes:]
+        fit = self.modal_fit_matrix()
+        valid = np.any(fit != 0, axis=0)
+        basis = self._fit_basis[valid]
+        interaction = self.interaction[valid]
+        # the finer shapes in waves, by the slopes per wave of the finest fitted modes
+        beyond = interaction - basis @ (fit[:, valid] @ interaction)
+        beyond /= np.linalg.norm(basis[:, -5:], axis=0).mean()
+        q, r = np.linalg.qr(np.vstack([d[3:], beyond]))
+        target = q.T @ np.concatenate([d[3:] @ now + want[3:], beyond @ now])
         lim = mirror.limits
         f = self.config.realisable_fraction  # room for the loop's own moves and the diversity planes
         inner = lim.model_copy(
@@ -218,7 +233,7 @@ class ClosedLoop:
                 "max_neighbour_delta_v": f * lim.max_neighbour_delta_v,
             }
         )
-        v = inner.lstsq(a, a @ now + want[3:], mirror.neighbours, inner.project(now, mirror.neighbours))
+        v = inner.lstsq(r, target, mirror.neighbours, start=now)
         out = d @ (v - now)
         out[:3] = 0.0
         return out
@@ -247,13 +262,17 @@ class ClosedLoop:
         slopes, valid = m.stacked()
         error = np.where(valid, slopes - self.reference_slopes(), 0.0)
         rms = float(np.sqrt(np.mean(error[valid] ** 2))) if valid.any() else float("nan")
-        loop = self.channels.get("loop") * (1 - self.config.leak) - self.config.gain * (self.control.matrix @ error)
         mirror = self.channels.mirror
-        others = self.channels.total() - self.channels.get("loop")
-        allowed = mirror.limits.project(others + loop, mirror.neighbours) - others
-        if not np.allclose(allowed, loop, atol=1e-9):
+        held = self.channels.get("loop")
+        others = self.channels.total() - held
+        now = others + held * (1 - self.config.leak)
+        wanted = now - self.config.gain * (self.control.matrix @ error)
+        if mirror.limits.violations(wanted, mirror.neighbours) is not None:
+            # saturated: step towards the best command within the limits, not to a clipped one
+            wanted = now + self.config.gain * (self._best_within_limits(now, others, error) - now)
             self.stats.saturations += 1
-        self.channels.set("loop", allowed)
+        allowed = mirror.limits.project(wanted, mirror.neighbours)  # a no-op but for rounding
+        self.channels.set("loop", allowed - others)
         s = self.stats
         now = time.perf_counter()
         s.latency_s = now - t_frame
@@ -266,6 +285,30 @@ class ClosedLoop:
         s.residual_rms_waves = float(np.sqrt(np.sum(self.modal.fit(error, valid)[3:] ** 2)))
         s.history.append(rms)
         return rms
+
+    def _best_within_limits(self, now: np.ndarray, others: np.ndarray, error: np.ndarray) -> np.ndarray:
+        """Volts within the safety limits that minimise the predicted error |W (D (v - now) + error)|^2 of
+        what the loop controls (W: all slopes, or the modes of modal control).  The mirror modes the
+        loop's SVD drops cost as much as the strongest one away from where the other channels put
+        them, as in the unsaturated loop, whose commands never hold them.
+
+        The fixed point of a loop stepping towards this is the constrained least-squares command:
+        unique, whatever path led to the limits, where clipping would let the command wander along them.
+        """
+        if self._saturated_fit is None:
+            w = self.control.controlled
+            d = np.nan_to_num(self.interaction) if w is None else w @ np.nan_to_num(self.interaction)
+            _, sv, vt = np.linalg.svd(d, full_matrices=False)
+            dropped = sv[0] * vt[self.control.modes_kept :]
+            q, r = np.linalg.qr(np.vstack([d, dropped]))
+            qt = q[: d.shape[0]].T
+            self._saturated_fit = (qt if w is None else qt @ w, q[d.shape[0] :].T @ dropped, r)
+        qt, qd, r = self._saturated_fit
+        mirror = self.channels.mirror
+        start = mirror.limits.project(now - self.control.matrix @ error, mirror.neighbours)
+        # rows of d: D (v - now) = -error; rows of dropped: their modes at those of the other channels
+        target = (r @ now) - qd @ now + qd @ others - qt @ error
+        return mirror.limits.lstsq(r, target, mirror.neighbours, start=start)
 
     def set_gain(self, gain: float, leak: float | None = None) -> None:
         update = {"gain": gain} if leak is None else {"gain": gain, "leak": leak}

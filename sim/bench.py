@@ -250,9 +250,13 @@ class SimulatedBench:
         stays within them: what the mirror can really reach.
         """
         m = self.pupil.mask
-        a = self._focal_dm[:, m].T  # (P, E)
         c = self.ncpa_coefficients() + (self.common_coefficients() if include_common else 0.0)
+        # piston and tip/tilt cost no Strehl: fitted out of both sides, so no volts are spent on them
+        ptt = np.linalg.qr(self._focal_zernike[:3, m].T)[0]  # (P, 3) orthonormal
+        a = self._focal_dm[:, m].T  # (P, E)
+        a = a - ptt @ (ptt.T @ a)
         target = -np.tensordot(c, self._focal_zernike, 1)[m]
+        target = target - ptt @ (ptt.T @ target)
         v, *_ = np.linalg.lstsq(a, target, rcond=None)
         if limits is not None:
             nb = np.zeros((0, 2), int) if neighbours is None else np.asarray(neighbours)

@@ -205,6 +205,47 @@ def test_fitting_limit_within_the_safety_limits(rig):
     assert tight.violations(v_tight, mirror.neighbours) is None and tighter < limited
 
 
+def test_fitting_limit_spends_no_volts_on_tip_and_tilt(rig):
+    _, dev, _ = rig
+    b, mirror = dev.bench, dev.mirror
+    _, before = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)
+    saved = b.ncpa.copy()
+    try:
+        b.ncpa[1:3] += [3.0, -2.0]  # waves of tip and tilt: they move the spot, they cost no Strehl
+        _, after = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)
+    finally:
+        b.ncpa[:] = saved
+    assert abs(after - before) < 2e-3
+
+
+def test_a_saturated_loop_settles_near_the_best_command_within_the_limits(rig):
+    """A reference beyond the limits: the loop holds a command within them whose slope error is near
+    the least the limits allow (clipping each command, it was 2.7 times that)."""
+    _, dev, loop = rig
+    mirror = dev.mirror
+    beyond = np.zeros(25)
+    beyond[[10, 11]] = [0.8, -0.8]  # spherical and astigmatism beyond the neighbour limits
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
+    saturations = loop.stats.saturations
+    loop.set_reference(beyond)
+    loop.converge(60)
+    assert loop.stats.saturations > saturations
+    now = dev.channels.total()
+    assert mirror.limits.violations(now, mirror.neighbours) is None
+    errors = []
+    for _ in range(4):
+        slopes, valid = loop.measure().stacked()
+        errors.append(np.where(valid, slopes - loop.reference_slopes(), 0.0))
+    error = np.mean(errors, axis=0)
+    d = np.nan_to_num(loop.interaction)
+    best = mirror.limits.lstsq(d, d @ now - error, mirror.neighbours, start=now)
+    least = np.sum((d @ (best - now) + error) ** 2)
+    assert np.sum(error**2) < 1.5 * least
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
+
+
 def test_modal_control_drives_the_corrected_modes_to_the_reference(rig):
     cfg, dev, loop = rig
     modal_cfg = cfg.loop.model_copy(update={"control": "modal", "modal_modes": 25})
