@@ -229,7 +229,8 @@ class Calibration:
                 if c.realisable_update:
                     change = self.loop.realisable(change, c.modes, fine=initial[c.modes :])
                 reference += change
-                reference[:3] = 0.0
+                if not c.realisable_update:
+                    reference[:3] = 0.0
                 acq = self.acquire(reference)
                 self._save_frames(k, acq)
                 strehl = self.strehl(acq)

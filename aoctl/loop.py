@@ -46,11 +46,22 @@ class LoopConfig(BaseModel):
         "of the slopes (fitted with dm_fit_modes) driven through the DM-to-Zernike matrix",
     )
     modal_modes: int = Field(25, ge=3, le=200, description="modal control: the Noll modes the loop corrects")
+    dropped_mode_weight: float = Field(
+        0.002,
+        gt=0,
+        description="when the limits bind, the loop and realisable changes may use the mirror modes the SVD "
+        "drops to stay within them, at this cost (share of the strongest mode's) away from the other channels' "
+        "values; unsaturated, the loop never moves them",
+    )
     realisable_fraction: float = Field(
-        0.95, gt=0, le=1, description="realisable reference changes keep the mirror within this share of its limits"
+        1.0,
+        gt=0,
+        le=1,
+        description="realisable reference changes keep the mirror within this share of its limits (1: all of "
+        "them; the loop's saturated step takes the diversity planes and drift at the limits)",
     )
     dm_fit_modes: int = Field(
-        45,
+        105,
         ge=4,
         le=200,
         description="Noll modes fitted to the interaction matrix for the DM-to-Zernike matrix: more than the "
@@ -202,28 +213,23 @@ class ClosedLoop:
         """The part of a wavefront change (Noll, waves) the mirror can make from where it stands.
 
         Voltages within realisable_fraction of the safety limits, by least squares of the mirror's
-        change (the interaction matrix) against: `change` in Noll 4..modes; `fine` (or no change)
-        in the finer modes up to N; nothing beyond N (the mirror's finer shapes, seen in the slopes
-        the N-mode fit leaves).  Returns the Noll change j = 1..N those voltages make (piston and
-        tilt 0).  A reference moved this way never asks the loop for what the mirror cannot do.
+        change (the interaction matrix fitted with dm_fit_modes Noll modes, in waves) against:
+        `change` in Noll 4..modes, `fine` (or no change) in the finer modes up to N, no change beyond
+        N (the mirror's finer shapes cost Strehl like any other); the modes the loop's SVD drops are
+        used at the cost the loop's saturated step gives them, so the loop lands where this plans.
+        Returns the Noll change j = 1..N those voltages make, tip/tilt included (piston 0): the loop
+        holds what they make rather than spend volts on tilt.
         """
-        d = self.dm_to_zernike()  # (N, E)
-        n = len(d)
+        fit = self.modal_fit_matrix()  # slopes -> Noll 2..M
+        fitted = np.zeros((fit.shape[0] + 1, self.interaction.shape[1]))  # Noll 1..M per volt
+        fitted[1:] = fit @ np.nan_to_num(self.interaction)
+        n = self.modal.n_modes
         mirror = self.channels.mirror
         now = self.channels.total()
-        want = np.zeros(n)
+        want = np.zeros(len(fitted))
         want[:modes] = np.asarray(change, float)[:modes]
         if fine is not None:
-            want[modes:] = np.asarray(fine, float)[: n - modes] - self.reference[modes:]
-        fit = self.modal_fit_matrix()
-        valid = np.any(fit != 0, axis=0)
-        basis = self._fit_basis[valid]
-        interaction = self.interaction[valid]
-        # the finer shapes in waves, by the slopes per wave of the finest fitted modes
-        beyond = interaction - basis @ (fit[:, valid] @ interaction)
-        beyond /= np.linalg.norm(basis[:, -5:], axis=0).mean()
-        q, r = np.linalg.qr(np.vstack([d[3:], beyond]))
-        target = q.T @ np.concatenate([d[3:] @ now + want[3:], beyond @ now])
+            want[modes:n] = np.asarray(fine, float)[: n - modes] - self.reference[modes:n]
         lim = mirror.limits
         f = self.config.realisable_fraction  # room for the loop's own moves and the diversity planes
         inner = lim.model_copy(
@@ -233,9 +239,16 @@ class ClosedLoop:
                 "max_neighbour_delta_v": f * lim.max_neighbour_delta_v,
             }
         )
-        v = inner.lstsq(r, target, mirror.neighbours, start=now)
-        out = d @ (v - now)
-        out[:3] = 0.0
+        # the mirror modes the loop's SVD drops cost as they do in the loop's saturated step, so that
+        # the loop lands where this plans
+        dropped = self.config.dropped_mode_weight * np.linalg.norm(fitted[3:], 2) * self._dropped_modes()
+        others = now - self.channels.get("loop")
+        a = np.vstack([fitted[3:], dropped])
+        target = np.concatenate([fitted[3:] @ now + want[3:], dropped @ others])
+        q, r = np.linalg.qr(a)
+        v = inner.lstsq(r, q.T @ target, mirror.neighbours, start=now)
+        out = fitted[:n] @ (v - now)
+        out[0] = 0.0  # piston: nothing to see; tip/tilt kept, so the loop holds what the volts make
         return out
 
     # --- the reference -----------------------------------------------------------------
@@ -286,6 +299,13 @@ class ClosedLoop:
         s.history.append(rms)
         return rms
 
+    def _dropped_modes(self) -> np.ndarray:
+        """(E - k, E): the mirror modes (volts, orthonormal) the loop's SVD drops: those that barely move
+        the slopes of what it controls, and so also barely the wavefront."""
+        w = self.control.controlled
+        d = np.nan_to_num(self.interaction) if w is None else w @ np.nan_to_num(self.interaction)
+        return np.linalg.svd(d, full_matrices=False)[2][self.control.modes_kept :]
+
     def _best_within_limits(self, now: np.ndarray, others: np.ndarray, error: np.ndarray) -> np.ndarray:
         """Volts within the safety limits that minimise the predicted error |W (D (v - now) + error)|^2 of
         what the loop controls (W: all slopes, or the modes of modal control).  The mirror modes the
@@ -298,8 +318,7 @@ class ClosedLoop:
         if self._saturated_fit is None:
             w = self.control.controlled
             d = np.nan_to_num(self.interaction) if w is None else w @ np.nan_to_num(self.interaction)
-            _, sv, vt = np.linalg.svd(d, full_matrices=False)
-            dropped = sv[0] * vt[self.control.modes_kept :]
+            dropped = self.config.dropped_mode_weight * np.linalg.norm(d, 2) * self._dropped_modes()
             q, r = np.linalg.qr(np.vstack([d, dropped]))
             qt = q[: d.shape[0]].T
             self._saturated_fit = (qt if w is None else qt @ w, q[d.shape[0] :].T @ dropped, r)

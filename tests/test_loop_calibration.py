@@ -311,6 +311,26 @@ def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     loop.converge(40)
 
 
+def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
+    """A change beyond reach is cut to what the mirror makes within its limits; the loop, given the
+    reference moved by it, makes that change at the WFS (it lands where the plan did)."""
+    _, dev, loop = rig
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
+    before = seen_at_wfs(dev.bench, 25)
+    ask = np.zeros(25)
+    ask[[10, 11, 12]] = [0.8, -0.8, 0.6]
+    out = loop.realisable(ask, 25)
+    assert np.abs(out[3:25] - ask[3:25]).max() > 0.05  # cut: beyond the limits
+    loop.set_reference(out)
+    loop.converge(60)
+    made = seen_at_wfs(dev.bench, 25) - before
+    assert dev.mirror.limits.violations(dev.channels.total(), dev.mirror.neighbours) is None
+    assert np.sqrt(np.sum((made[3:25] - out[3:25]) ** 2)) < 0.1 * np.sqrt(np.sum(out[3:25] ** 2))
+    loop.set_reference(np.zeros(25))
+    loop.converge(40)
+
+
 @pytest.mark.parametrize("seed", [1, 2])
 def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
     cfg = config(seed=seed, ncpa=0.25)
