@@ -109,60 +109,36 @@ class SafetyLimits(BaseModel):
 
         `a` maps volts to anything linear (a wavefront map, Noll coefficients, slopes).  An
         unconstrained fit of a bimorph to high-order shapes asks for neighbour differences far
-        beyond the limits for a small gain; this is the best the mirror can really do.  The
-        result is projected at the end, so it is always allowed.
-        """
-        n = np.asarray(a).shape[1]
-        x0 = None if start is None else self.project(np.asarray(start, float), neighbours)
-        x = self.lstsq_through(a, target, neighbours, np.eye(n), np.zeros(n), x0, iterations, tolerance)
-        return self.project(x, neighbours)
-
-    def lstsq_through(
-        self,
-        a: np.ndarray,
-        target: np.ndarray,
-        neighbours: np.ndarray,
-        volts_per_x: np.ndarray,
-        volts_at_zero: np.ndarray,
-        start: np.ndarray | None = None,
-        iterations: int = 2000,
-        tolerance: float = 1e-4,
-    ) -> np.ndarray:
-        """x minimising |a x - target|^2 while the volts  volts_at_zero + volts_per_x @ x  stay within
-        these limits (to `tolerance` volts; project them before applying).
-
-        For unknowns that reach the mirror through a linear map (a reference change, which the loop
-        turns into volts).  ADMM on z = (volts, differences of neighbours) with z clipped to its
-        bounds: exact projections and one fixed linear system.  volts_per_x needs full column rank.
+        beyond the limits for a small gain; this is the best the mirror can really do.  ADMM on
+        z = (volts, differences of neighbours) with z clipped to its bounds: exact projections and
+        one fixed linear system, stopped when the residuals fall below `tolerance` volts; the result
+        is projected at the end, so it is always allowed.
         """
         a = np.asarray(a, float)
         target = np.asarray(target, float)
-        m = np.asarray(volts_per_x, float)
         pairs = np.asarray(neighbours, int).reshape(-1, 2)
-        n = m.shape[0]
-        diff = np.eye(n)[pairs[:, 0]] - np.eye(n)[pairs[:, 1]]
-        g = np.vstack([m, diff @ m])  # z = g x + z0
-        z0 = np.concatenate([volts_at_zero, diff @ volts_at_zero])
+        n = a.shape[1]
+        g = np.vstack([np.eye(n), np.eye(n)[pairs[:, 0]] - np.eye(n)[pairs[:, 1]]])  # z = g v
         limit = self.max_neighbour_delta_v * (1 - 1e-6)
-        lo = np.concatenate([np.full(n, self.min_v), np.full(len(pairs), -limit)]) - z0
-        hi = np.concatenate([np.full(n, self.max_v), np.full(len(pairs), limit)]) - z0
+        lo = np.concatenate([np.full(n, self.min_v), np.full(len(pairs), -limit)])
+        hi = np.concatenate([np.full(n, self.max_v), np.full(len(pairs), limit)])
         h = a.T @ a
         gg = g.T @ g
-        rho = max(float(np.trace(h)) / max(float(np.trace(gg)), 1e-300), 1e-12)  # balances the two terms
+        rho = max(float(np.trace(h)) / float(np.trace(gg)), 1e-12)  # balances the fit and the constraints
         solve = np.linalg.inv(h + rho * gg)
         at = a.T @ target
-        x = np.zeros(a.shape[1]) if start is None else np.asarray(start, float)
-        z = np.clip(g @ x, lo, hi)
+        v = self.project(np.zeros(n) if start is None else np.asarray(start, float), pairs)
+        z = g @ v
         u = np.zeros_like(z)
         for _ in range(iterations):
-            x = solve @ (at + rho * (g.T @ (z - u)))
-            gx = g @ x
+            v = solve @ (at + rho * (g.T @ (z - u)))
+            gv = g @ v
             z_old = z
-            z = np.clip(gx + u, lo, hi)
-            u += gx - z
-            if np.max(np.abs(gx - z)) < tolerance and np.max(np.abs(z - z_old)) < tolerance:
+            z = np.clip(gv + u, lo, hi)
+            u += gv - z
+            if np.max(np.abs(gv - z)) < tolerance and np.max(np.abs(z - z_old)) < tolerance:
                 break
-        return x
+        return self.project(v, pairs)
 
 
 _live: weakref.WeakSet[SafeMirror] = weakref.WeakSet()
