@@ -18,6 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
+from drivers.safety import ConstrainedFit
 
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
 
@@ -145,7 +146,7 @@ class ClosedLoop:
         self._fit_basis: np.ndarray | None = None  # Zernike slopes of dm_fit_modes modes (2S, M)
         self._fit: tuple[bytes, np.ndarray] | None = None  # (valid set, its modal fit matrix)
         self._t_last: float | None = None  # when the last command went out
-        self._saturated_fit: tuple[np.ndarray, np.ndarray] | None = None  # (Q^T, R) of the saturated step
+        self._saturated_fit: tuple | None = None  # (Q^T of the slopes, of the dropped modes, R, its fit)
 
     # --- calibration of the loop itself ------------------------------------------------
     def measure(self) -> Measurement:
@@ -321,13 +322,13 @@ class ClosedLoop:
             dropped = self.config.dropped_mode_weight * np.linalg.norm(d, 2) * self._dropped_modes()
             q, r = np.linalg.qr(np.vstack([d, dropped]))
             qt = q[: d.shape[0]].T
-            self._saturated_fit = (qt if w is None else qt @ w, q[d.shape[0] :].T @ dropped, r)
-        qt, qd, r = self._saturated_fit
-        mirror = self.channels.mirror
-        start = mirror.limits.project(now - self.control.matrix @ error, mirror.neighbours)
+            fit = ConstrainedFit(r, self.channels.mirror.limits, self.channels.mirror.neighbours)
+            self._saturated_fit = (qt if w is None else qt @ w, q[d.shape[0] :].T @ dropped, r, fit)
+        qt, qd, r, fit = self._saturated_fit
+        start = now - self.control.matrix @ error
         # rows of d: D (v - now) = -error; rows of dropped: their modes at those of the other channels
         target = (r @ now) - qd @ now + qd @ others - qt @ error
-        return mirror.limits.lstsq(r, target, mirror.neighbours, start=start)
+        return fit.solve(target, start)
 
     def set_gain(self, gain: float, leak: float | None = None) -> None:
         update = {"gain": gain} if leak is None else {"gain": gain, "leak": leak}

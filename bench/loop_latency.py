@@ -5,6 +5,8 @@ applied. It covers the centroids, the validity, the slopes against the reference
 control matrix, the integrator, the projection into the safety limits, and the write
 through the safety layer to the simulated controller. The frame rendering is excluded:
 on the lab PC the camera does that. Each stage is also timed alone, on the same frames.
+Then the same with a reference beyond the mirror's limits (1 wave of Noll 12 and 13), where
+every step solves the constrained least-squares command ("saturated").
 
     python bench/loop_latency.py [--steps 300] [--runs 3] [--threads 1]
 """
@@ -60,13 +62,26 @@ def run(steps: int) -> dict:
         for _ in range(100):
             dev.channels.set("loop", dev.channels.get("loop"))
         stage["apply_ms"] = (time.perf_counter() - t) / 100 * 1e3
+        beyond = np.zeros(loop.modal.n_modes)
+        beyond[[11, 12]] = 1.0
+        loop.set_reference(beyond)
+        loop.converge()
+        saturations = loop.stats.saturations
+        saturated = []
+        for _ in range(steps):
+            loop.step()
+            saturated.append(loop.stats.latency_s)
         lat = np.array(latencies) * 1e3
+        sat = np.array(saturated) * 1e3
         return {
             "subapertures": int(valid.sum() // 2),
             "steps": steps,
             "p50_ms": float(np.percentile(lat, 50)),
             "p99_ms": float(np.percentile(lat, 99)),
             **stage,
+            "saturated_share": (loop.stats.saturations - saturations) / steps,
+            "saturated_p50_ms": float(np.percentile(sat, 50)),
+            "saturated_p99_ms": float(np.percentile(sat, 99)),
         }
 
 
