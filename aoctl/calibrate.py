@@ -3,7 +3,8 @@
 Iteration k: for each diversity alpha the loop holds reference + alpha Z_4 until it
 converges, the focal camera records M frames, averaged; the hybrid method reconstructs the
 focus-path wavefront; the reference moves against the estimate (times the gain); the
-Strehl ratio is measured from the in-focus image of the next acquisition.  An update that
+Strehl ratio is measured from the in-focus image of the next acquisition (with a longer
+exposure of it, so that the faint halo counts).  An update that
 lowers the Strehl below the best by more than `reject_worse` (a failed estimate) is undone:
 the best reference is restored and measured again, and the next step's gain is halved.  The
 best reference is kept; on any failure or abort the reference that was there before is
@@ -65,6 +66,14 @@ class CalibrationConfig(BaseModel):
     )
     auto_exposure: bool = Field(True, description="set the focal exposure per plane so its peak sits near target_peak")
     target_peak: float = Field(0.6, gt=0.05, lt=1.0, description="brightest pixel / full scale after auto-exposure")
+    strehl_exposure_factor: float | None = Field(
+        8.0,
+        ge=2,
+        le=1000,
+        description="the in-focus plane is also recorded at this many times its exposure, and the Strehl ratio "
+        "measured on the combination (saturated core from the short frames): halo light under one ADU counts "
+        "(None: the short frames alone)",
+    )
     min_exposure_s: float = Field(1e-5, gt=0)
     max_exposure_s: float = Field(1.0, gt=0, le=60)
 
@@ -107,6 +116,8 @@ class Acquisition(BaseModel):
     frames: np.ndarray  # (K, M, H, W)
     backgrounds: np.ndarray  # (K,) ADU, per plane
     exposures_s: np.ndarray  # (K,) the focal exposure of each plane
+    long_frames: np.ndarray | None = None  # (M, H, W) the in-focus plane at long_exposure_s
+    long_exposure_s: float | None = None
     true_strehl: float | None = None  # the simulator's, while the in-focus frames were taken
 
     @property
@@ -144,7 +155,7 @@ class Calibration:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after."""
         c = self.config
         frames, exposures = [], []
-        true_strehl = None
+        true_strehl = long_frames = long_exposure = None
         try:
             for k, alpha in enumerate(c.diversity):
                 self._check_abort()
@@ -156,8 +167,10 @@ class Calibration:
                     self._expose(k)
                 exposures.append(self.camera.settings.exposure_s)
                 frames.append(np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]))
-                if k == self.focus and self.bench is not None:
-                    true_strehl = self.bench.true_strehl()
+                if k == self.focus:
+                    long_frames, long_exposure = self._long_exposure()
+                    if self.bench is not None:
+                        true_strehl = self.bench.true_strehl()
         finally:
             self.loop.set_reference(reference)
         if c.realisable_update:
@@ -166,7 +179,12 @@ class Calibration:
         backgrounds = np.array([border_background(plane) for plane in stack])
         self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
         return Acquisition(
-            frames=stack, backgrounds=backgrounds, exposures_s=np.array(exposures), true_strehl=true_strehl
+            frames=stack,
+            backgrounds=backgrounds,
+            exposures_s=np.array(exposures),
+            long_frames=long_frames,
+            long_exposure_s=long_exposure,
+            true_strehl=true_strehl,
         )
 
     def _expose(self, plane: int, tries: int = 6) -> None:
@@ -191,8 +209,37 @@ class Calibration:
             exposure *= float(np.clip(factor, 0.1, 10.0))
         self._exposures[plane] = self.camera.settings.exposure_s
 
+    def _long_exposure(self) -> tuple[np.ndarray | None, float | None]:
+        """Frames of the in-focus plane at strehl_exposure_factor x its exposure (or None), then the
+        exposure put back."""
+        c = self.config
+        short = self.camera.settings.exposure_s
+        if c.strehl_exposure_factor is None:
+            return None, None
+        self.camera.configure(exposure_s=min(short * c.strehl_exposure_factor, c.max_exposure_s))
+        try:
+            long_exposure = self.camera.settings.exposure_s
+            if long_exposure < 2 * short:
+                return None, None
+            return np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]), long_exposure
+        finally:
+            self.camera.configure(exposure_s=short)
+
+    def focus_image(self, acq: Acquisition) -> np.ndarray:
+        """The in-focus plane, background off, in ADU at its exposure: where a long exposure was taken,
+        its unsaturated pixels (scaled), so the faint halo is measured; the short frames elsewhere."""
+        short = acq.averaged[self.focus] - acq.backgrounds[self.focus]
+        if acq.long_frames is None:
+            return short
+        long = acq.long_frames.astype(float)
+        full = float(2**self.camera.bit_depth - 1)
+        saturated = long.max(axis=0) >= full
+        ratio = acq.long_exposure_s / acq.exposures_s[self.focus]
+        scaled = (long.mean(axis=0) - border_background(long)) / ratio
+        return np.where(saturated, short, scaled)
+
     def strehl(self, acq: Acquisition) -> float:
-        return strehl_from_image(acq.averaged[self.focus], self._strehl_model, acq.backgrounds[self.focus])
+        return strehl_from_image(self.focus_image(acq), self._strehl_model)
 
     def estimate(self, acq: Acquisition) -> np.ndarray:
         data = PhaseDiversitySet(
@@ -302,7 +349,14 @@ class Calibration:
         diversity = np.asarray(self.config.diversity)
         atomic_write(
             path,
-            lambda f: np.savez_compressed(f, frames=acq.frames, diversity=diversity, exposures_s=acq.exposures_s),
+            lambda f: np.savez_compressed(
+                f,
+                frames=acq.frames,
+                diversity=diversity,
+                exposures_s=acq.exposures_s,
+                **({} if acq.long_frames is None else {"long_frames": acq.long_frames}),
+                long_exposure_s=np.nan if acq.long_exposure_s is None else acq.long_exposure_s,
+            ),
         )
 
 

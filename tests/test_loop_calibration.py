@@ -109,7 +109,9 @@ def test_calibration_raises_the_strehl_and_reports_it(rig, tmp_path):
     assert saved["iterations"][-1]["strehl"] == last.strehl
     lines = (tmp_path / "run" / "iterations.jsonl").read_text().splitlines()
     assert [json.loads(x)["iteration"] for x in lines] == [1, 2]
-    assert (tmp_path / "run" / "frames" / "iteration_02.npz").exists()
+    with np.load(tmp_path / "run" / "frames" / "iteration_02.npz") as saved_frames:
+        assert saved_frames["long_frames"].shape == saved_frames["frames"].shape[1:]
+        assert saved_frames["long_exposure_s"] > saved_frames["exposures_s"][1]
     loop.set_reference(np.zeros(25))
 
 
@@ -155,6 +157,9 @@ def test_zero_ncpa_calibration_keeps_the_strehl(rig, tmp_path):
     finally:
         bench.ncpa[:] = ncpa
     assert min(r.true_strehl for r in result.iterations) > result.initial_true_strehl - 0.01
+    # near the diffraction limit the halo is faint: the long exposure keeps it in the estimate
+    for r in result.iterations:
+        assert abs(r.strehl - r.true_strehl) < 0.01
     loop.set_reference(np.zeros(25))
 
 
