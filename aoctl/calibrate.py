@@ -64,6 +64,11 @@ class CalibrationConfig(BaseModel):
     realisable_update: bool = Field(
         True, description="move the reference only by what the mirror can make within its limits"
     )
+    hold_pointing: bool = Field(
+        True,
+        description="keep the focal spot where it was (the reference's tip/tilt stays); False lets the tip/tilt "
+        "the mirror makes along with a correction move it, for a higher Strehl where the mirror is at its limits",
+    )
     auto_exposure: bool = Field(True, description="set the focal exposure per plane so its peak sits near target_peak")
     target_peak: float = Field(0.6, gt=0.05, lt=1.0, description="brightest pixel / full scale after auto-exposure")
     strehl_exposure_factor: float | None = Field(
@@ -103,7 +108,9 @@ class CalibrationResult(BaseModel):
     best_iteration: int
     run_dir: str
     fitting_limit_strehl: float | None = Field(
-        None, description="simulator: the best Strehl of a least-squares mirror fit within the safety limits"
+        None,
+        description="simulator: the best Strehl of a least-squares mirror fit within the safety limits "
+        "(holding the focal spot where it is when hold_pointing is set)",
     )
     fitting_limit_unlimited_strehl: float | None = Field(None, description="the same fit without the limits")
 
@@ -274,7 +281,9 @@ class Calibration:
                 change = np.zeros_like(reference)
                 change[: c.modes] = -g * estimate[: c.modes]
                 if c.realisable_update:
-                    change = self.loop.realisable(change, c.modes, fine=initial[c.modes :])
+                    change = self.loop.realisable(
+                        change, c.modes, fine=initial[c.modes :], pointing=initial[1:3] if c.hold_pointing else None
+                    )
                 reference += change
                 if not c.realisable_update:
                     reference[:3] = 0.0
@@ -332,13 +341,15 @@ class Calibration:
         return result
 
     def _fitting_limit(self, within_limits: bool) -> float | None:
-        """The simulator's best Strehl for this mirror (None on hardware): within the safety limits, or not."""
+        """The simulator's best Strehl for this mirror (None on hardware): within the safety limits, or not;
+        with the focal spot held where it is when hold_pointing is set, as the calibration holds it."""
         if self.bench is None:
             return None
         mirror = self.loop.channels.mirror
+        free = not self.config.hold_pointing
         if within_limits:
-            return self.bench.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)[1]
-        return self.bench.fitting_limit()[1]
+            return self.bench.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, free_pointing=free)[1]
+        return self.bench.fitting_limit(free_pointing=free)[1]
 
     def _check_abort(self) -> None:
         if self.should_abort():

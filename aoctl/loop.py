@@ -201,16 +201,23 @@ class ClosedLoop:
         return self._fit[1]
 
     def dm_to_zernike(self) -> np.ndarray:
-        """(N, E): Noll coefficients j = 1..N (waves) per volt of each electrode, N = reference_modes,
-        from the interaction matrix fitted with dm_fit_modes modes (so finer shapes do not alias)."""
+        """(M, E): Noll coefficients j = 1..M (waves) per volt of each electrode, M = dm_fit_modes (at
+        least reference_modes), from the interaction matrix fitted with that many modes (so finer
+        shapes do not alias into the first ones)."""
         if self.interaction is None:
             raise RuntimeError("measure the interaction matrix first")
-        d = np.zeros((self.modal.n_modes, self.interaction.shape[1]))
-        fitted = self.modal_fit_matrix() @ self.interaction  # rows j = 2..
-        d[1:] = fitted[: self.modal.n_modes - 1]
+        fit = self.modal_fit_matrix()  # slopes -> Noll 2..M
+        d = np.zeros((fit.shape[0] + 1, self.interaction.shape[1]))
+        d[1:] = fit @ np.nan_to_num(self.interaction)
         return d
 
-    def realisable(self, change: np.ndarray, modes: int, fine: np.ndarray | None = None) -> np.ndarray:
+    def realisable(
+        self,
+        change: np.ndarray,
+        modes: int,
+        fine: np.ndarray | None = None,
+        pointing: np.ndarray | None = None,
+    ) -> np.ndarray:
         """The part of a wavefront change (Noll, waves) the mirror can make from where it stands.
 
         Voltages within realisable_fraction of the safety limits, by least squares of the mirror's
@@ -221,9 +228,7 @@ class ClosedLoop:
         Returns the Noll change j = 1..N those voltages make, tip/tilt included (piston 0): the loop
         holds what they make rather than spend volts on tilt.
         """
-        fit = self.modal_fit_matrix()  # slopes -> Noll 2..M
-        fitted = np.zeros((fit.shape[0] + 1, self.interaction.shape[1]))  # Noll 1..M per volt
-        fitted[1:] = fit @ np.nan_to_num(self.interaction)
+        fitted = self.dm_to_zernike()
         n = self.modal.n_modes
         mirror = self.channels.mirror
         now = self.channels.total()
@@ -244,8 +249,12 @@ class ClosedLoop:
         # the loop lands where this plans
         dropped = self.config.dropped_mode_weight * np.linalg.norm(fitted[3:], 2) * self._dropped_modes()
         others = now - self.channels.get("loop")
-        a = np.vstack([fitted[3:], dropped])
-        target = np.concatenate([fitted[3:] @ now + want[3:], dropped @ others])
+        first = 3  # Noll 4 on; with `pointing`, tip/tilt too
+        if pointing is not None:
+            first = 1
+            want[1:3] = np.asarray(pointing, float)[:2] - self.reference[1:3]
+        a = np.vstack([fitted[first:], dropped])
+        target = np.concatenate([fitted[first:] @ now + want[first:], dropped @ others])
         q, r = np.linalg.qr(a)
         v = inner.lstsq(r, q.T @ target, mirror.neighbours, start=now)
         out = fitted[:n] @ (v - now)
@@ -310,8 +319,9 @@ class ClosedLoop:
     def _best_within_limits(self, now: np.ndarray, others: np.ndarray, error: np.ndarray) -> np.ndarray:
         """Volts within the safety limits that minimise the predicted error |W (D (v - now) + error)|^2 of
         what the loop controls (W: all slopes, or the modes of modal control).  The mirror modes the
-        loop's SVD drops cost as much as the strongest one away from where the other channels put
-        them, as in the unsaturated loop, whose commands never hold them.
+        loop's SVD drops may move to make room within the limits, at dropped_mode_weight of the
+        strongest mode's cost away from where the other channels put them (the unsaturated loop
+        never moves them).
 
         The fixed point of a loop stepping towards this is the constrained least-squares command:
         unique, whatever path led to the limits, where clipping would let the command wander along them.

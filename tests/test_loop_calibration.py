@@ -104,6 +104,7 @@ def test_calibration_raises_the_strehl_and_reports_it(rig, tmp_path):
     result = cal.run()
     last = result.iterations[-1]
     assert result.initial_true_strehl < 0.6 < last.true_strehl
+    assert np.abs(result.reference[1:3]).max() < 0.01  # hold_pointing: the focal spot stays where it was
     assert abs(last.strehl - last.true_strehl) < 0.03
     saved = json.loads((tmp_path / "run" / "result.json").read_text())
     assert saved["iterations"][-1]["strehl"] == last.strehl
@@ -210,17 +211,20 @@ def test_fitting_limit_within_the_safety_limits(rig):
     assert tight.violations(v_tight, mirror.neighbours) is None and tighter < limited
 
 
-def test_fitting_limit_spends_no_volts_on_tip_and_tilt(rig):
+def test_fitting_limit_with_free_pointing_spends_no_volts_on_tip_and_tilt(rig):
     _, dev, _ = rig
     b, mirror = dev.bench, dev.mirror
     _, before = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)
+    _, held = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, free_pointing=False)
     saved = b.ncpa.copy()
     try:
         b.ncpa[1:3] += [3.0, -2.0]  # waves of tip and tilt: they move the spot, they cost no Strehl
         _, after = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)
+        _, held_after = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, free_pointing=False)
     finally:
         b.ncpa[:] = saved
     assert abs(after - before) < 2e-3
+    assert held <= before + 1e-3 and held_after < held - 0.1  # holding the spot there costs the volts
 
 
 def test_a_saturated_loop_settles_near_the_best_command_within_the_limits(rig):
