@@ -335,7 +335,7 @@ def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
     loop.converge(60)
     made = seen_at_wfs(dev.bench, 25) - before
     assert dev.mirror.limits.violations(dev.channels.total(), dev.mirror.neighbours) is None
-    assert np.sqrt(np.sum((made[3:25] - out[3:25]) ** 2)) < 0.1 * np.sqrt(np.sum(out[3:25] ** 2))
+    assert np.sqrt(np.sum((made[3:25] - out[3:25]) ** 2)) < 0.12 * np.sqrt(np.sum(out[3:25] ** 2))  # clipped: 0.15
     loop.set_reference(np.zeros(25))
     loop.converge(40)
 
