@@ -83,6 +83,7 @@ class ControlMatrix:
     matrix: np.ndarray
     singular_values: np.ndarray
     modes_kept: int
+    dropped: np.ndarray  # (E - modes_kept, E) the mirror modes (volts, orthonormal) the SVD drops
     controlled: np.ndarray | None = None  # modal control: slopes -> the modes it drives (None: all slopes)
 
 
@@ -93,7 +94,7 @@ def truncated_pinv(matrix: np.ndarray, config: LoopConfig) -> ControlMatrix:
     keep = min(keep, len(s))
     inv = np.zeros_like(s)
     inv[:keep] = 1.0 / s[:keep]
-    return ControlMatrix((vt.T * inv) @ u.T, s, keep)
+    return ControlMatrix((vt.T * inv) @ u.T, s, keep, vt[keep:])
 
 
 def control_matrix(interaction: np.ndarray, config: LoopConfig, modal_fit: np.ndarray | None = None) -> ControlMatrix:
@@ -110,7 +111,9 @@ def control_matrix(interaction: np.ndarray, config: LoopConfig, modal_fit: np.nd
     corrected = modal_fit[: config.modal_modes - 1]  # rows j = 2..modal_modes
     dm_to_zernike = corrected @ interaction
     inverse = truncated_pinv(dm_to_zernike, config)
-    return ControlMatrix(inverse.matrix @ corrected, inverse.singular_values, inverse.modes_kept, corrected)
+    return ControlMatrix(
+        inverse.matrix @ corrected, inverse.singular_values, inverse.modes_kept, inverse.dropped, corrected
+    )
 
 
 @dataclass
@@ -247,7 +250,7 @@ class ClosedLoop:
         )
         # the mirror modes the loop's SVD drops cost as they do in the loop's saturated step, so that
         # the loop lands where this plans
-        dropped = self.config.dropped_mode_weight * np.linalg.norm(fitted[3:], 2) * self._dropped_modes()
+        dropped = self.config.dropped_mode_weight * np.linalg.norm(fitted[3:], 2) * self.control.dropped
         others = now - self.channels.get("loop")
         first = 3  # Noll 4 on; with `pointing`, tip/tilt too
         if pointing is not None:
@@ -309,13 +312,6 @@ class ClosedLoop:
         s.history.append(rms)
         return rms
 
-    def _dropped_modes(self) -> np.ndarray:
-        """(E - k, E): the mirror modes (volts, orthonormal) the loop's SVD drops: those that barely move
-        the slopes of what it controls, and so also barely the wavefront."""
-        w = self.control.controlled
-        d = np.nan_to_num(self.interaction) if w is None else w @ np.nan_to_num(self.interaction)
-        return np.linalg.svd(d, full_matrices=False)[2][self.control.modes_kept :]
-
     def _best_within_limits(self, now: np.ndarray, others: np.ndarray, error: np.ndarray) -> np.ndarray:
         """Volts within the safety limits that minimise the predicted error |W (D (v - now) + error)|^2 of
         what the loop controls (W: all slopes, or the modes of modal control).  The mirror modes the
@@ -329,7 +325,7 @@ class ClosedLoop:
         if self._saturated_fit is None:
             w = self.control.controlled
             d = np.nan_to_num(self.interaction) if w is None else w @ np.nan_to_num(self.interaction)
-            dropped = self.config.dropped_mode_weight * np.linalg.norm(d, 2) * self._dropped_modes()
+            dropped = self.config.dropped_mode_weight * self.control.singular_values[0] * self.control.dropped
             q, r = np.linalg.qr(np.vstack([d, dropped]))
             qt = q[: d.shape[0]].T
             fit = ConstrainedFit(r, self.channels.mirror.limits, self.channels.mirror.neighbours)
