@@ -78,6 +78,9 @@ class CameraConfig(_Section):
 
 
 class Config(_Section):
+    allow_simulated_with_real: bool = Field(
+        False, description="open simulated devices beside real ones (status and telemetry say which)"
+    )
     wfs: WfsGeometry = WfsGeometry()
     loop: LoopConfig = LoopConfig()
     calibration: CalibrationConfig = CalibrationConfig()
@@ -90,6 +93,20 @@ class Config(_Section):
     daemon: DaemonConfig = DaemonConfig()
 
 
+PLACEHOLDER = "<fill in"
+
+
+def placeholders(raw: object, where: str = "") -> list[str]:
+    """Dotted keys whose value is still a placeholder ("<fill in: ...>") of systemd/config.lab.toml."""
+    if isinstance(raw, dict):
+        return [k for key, value in raw.items() for k in placeholders(value, f"{where}.{key}" if where else key)]
+    if isinstance(raw, list):
+        return [k for i, value in enumerate(raw) for k in placeholders(value, f"{where}[{i}]")]
+    if isinstance(raw, str) and raw.strip().lower().startswith(PLACEHOLDER):
+        return [where]
+    return []
+
+
 def load_config(path: str | os.PathLike | None = None) -> Config:
     """`path`, else $AOCTL_CONFIG, else the built-in defaults (which the shipped config.toml repeats)."""
     path = path if path is not None else os.environ.get(ENV_VAR)
@@ -97,6 +114,9 @@ def load_config(path: str | os.PathLike | None = None) -> Config:
         return Config()
     p = Path(path)
     raw = read_toml(p, "configuration file")
+    left = placeholders(raw)
+    if left:
+        raise InputError(f"{p}: fill in the placeholders first: {', '.join(left)}")
     try:
         return Config.model_validate(raw)
     except ValidationError as e:

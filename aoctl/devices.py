@@ -3,10 +3,16 @@
 One code path for the simulated bench and the lab: "sim" devices share one
 SimulatedBench (whose truth tests and benchmarks may read), everything else comes from
 the driver registry.  Closing ramps the mirror to its safe state first.
+
+Simulated and real devices are not mixed unless the config says so
+(`allow_simulated_with_real`): a simulated camera beside a real mirror closes the loop on
+noise and drives the mirror to its limits.  A real mirror needs its own [mirror.layout],
+or the neighbour limit would protect the simulator's electrodes instead of the lab's.
 """
 
 from __future__ import annotations
 
+import logging
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 
@@ -16,6 +22,10 @@ from drivers.registry import make_camera, make_mirror
 from drivers.safety import SafeMirror
 
 from .config import CameraConfig, Config
+from .errors import InputError
+
+ROLES = ("mirror", "wfs_camera", "focal_camera")
+log = logging.getLogger("aoctl.devices")
 
 
 @dataclass
@@ -25,6 +35,7 @@ class Devices:
     wfs_camera: Camera
     focal_camera: Camera
     bench: object | None = None  # the SimulatedBench when any device is simulated
+    simulated: tuple[str, ...] = ()  # the roles of ROLES that are simulated
     _stack: ExitStack = field(default_factory=ExitStack, repr=False)
 
     def close(self) -> None:
@@ -37,9 +48,31 @@ class Devices:
         self.close()
 
 
+def simulated_roles(config: Config) -> tuple[str, ...]:
+    """The device roles `config` simulates; InputError if it mixes them with real ones unasked, or
+    names a real mirror without its electrode layout."""
+    drivers = {role: getattr(config, role).driver for role in ROLES}
+    sims = tuple(role for role, name in drivers.items() if name == "sim")
+    reals = [f"{role} ({name})" for role, name in drivers.items() if name != "sim"]
+    if sims and reals and not config.allow_simulated_with_real:
+        raise InputError(
+            f"config mixes real devices ({', '.join(reals)}) with simulated ones ({', '.join(sims)}): "
+            "name real drivers for all three, or set allow_simulated_with_real = true"
+        )
+    if drivers["mirror"] != "sim" and "layout" not in config.mirror.model_fields_set:
+        raise InputError(
+            f"[mirror] driver {drivers['mirror']!r} needs an explicit [mirror.layout]: the neighbour limit "
+            "must protect this mirror's electrodes, not the default layout's"
+        )
+    return sims
+
+
 def open_devices(config: Config) -> Devices:
     """Open every device of `config`; on any failure, whatever was opened is closed again."""
-    uses_sim = "sim" in (config.mirror.driver, config.wfs_camera.driver, config.focal_camera.driver)
+    sims = simulated_roles(config)
+    if sims and len(sims) < len(ROLES):
+        log.warning("simulated devices beside real ones (allow_simulated_with_real): %s", ", ".join(sims))
+    uses_sim = bool(sims)
     bench = None
     if uses_sim:
         from sim.bench import SimulatedBench
@@ -69,7 +102,7 @@ def open_devices(config: Config) -> Devices:
 
         wfs = camera(config.wfs_camera, "wfs")
         focal = camera(config.focal_camera, "focal")
-        return Devices(mirror, MirrorChannels(mirror), wfs, focal, bench, stack)
+        return Devices(mirror, MirrorChannels(mirror), wfs, focal, bench, sims, stack)
     except BaseException:
         stack.close()
         raise

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
-from drivers.safety import ConstrainedFit
+from drivers.constrained_fit import ConstrainedFit
 
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
 
@@ -239,7 +239,7 @@ class ClosedLoop:
         want[:modes] = np.asarray(change, float)[:modes]
         if fine is not None:
             want[modes:n] = np.asarray(fine, float)[: n - modes] - self.reference[modes:n]
-        lim = mirror.limits
+        lim = mirror.command_limits
         f = self.config.realisable_fraction  # room for the loop's own moves and the diversity planes
         inner = lim.model_copy(
             update={
@@ -293,11 +293,12 @@ class ClosedLoop:
         others = self.channels.total() - held
         now = others + held * (1 - self.config.leak)
         wanted = now - self.config.gain * (self.control.matrix @ error)
-        if mirror.limits.violations(wanted, mirror.neighbours) is not None:
+        limits = mirror.command_limits  # the safety limits less a DAC step: allowed after rounding
+        if limits.violations(wanted, mirror.neighbours) is not None:
             # saturated: step towards the best command within the limits, not to a clipped one
             wanted = now + self.config.gain * (self._best_within_limits(now, others, error) - now)
             self.stats.saturations += 1
-        allowed = mirror.limits.project(wanted, mirror.neighbours)  # a no-op but for rounding
+        allowed = limits.project(wanted, mirror.neighbours)  # a no-op but for rounding
         self.channels.set("loop", allowed - others)
         s = self.stats
         now = time.perf_counter()
@@ -328,7 +329,7 @@ class ClosedLoop:
             dropped = self.config.dropped_mode_weight * self.control.singular_values[0] * self.control.dropped
             q, r = np.linalg.qr(np.vstack([d, dropped]))
             qt = q[: d.shape[0]].T
-            fit = ConstrainedFit(r, self.channels.mirror.limits, self.channels.mirror.neighbours)
+            fit = ConstrainedFit(r, self.channels.mirror.command_limits, self.channels.mirror.neighbours)
             self._saturated_fit = (qt if w is None else qt @ w, q[d.shape[0] :].T @ dropped, r, fit)
         qt, qd, r, fit = self._saturated_fit
         start = now - self.control.matrix @ error

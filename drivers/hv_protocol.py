@@ -1,81 +1,58 @@
-"""The framed binary protocol of the bimorph high-voltage controller (docs/hv_protocol.md).
+"""Host side of the bimorph HV controller protocol (docs/hv_protocol.md) on one byte link.
 
-Request:  A5 | cmd | seq | n | n x uint16 DAC code (big endian, SET only) | CRC-16 (BE)
-Reply:    5A | status | seq | n | payload | CRC-16 (BE)
-CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF) over every byte after the start byte.
-Commands: SET (0x01) latches all n codes at once and replies ACK with the latched codes;
-READ (0x02) replies ACK with the held codes; STATUS (0x03) replies ACK with n = 1 and one
-uint16 of fault bits (FAULT_BITS).  NAK replies carry n = 1 and one error
-code.  The controller applies a SET only when the whole frame arrived with a valid CRC,
-so a frame is never half-applied on the controller's side.
+`HVProtocol` sends one request at a time (a lock serialises the caller and the heartbeat
+thread) and keeps the link in sync with the controller whatever it answers:
 
-`HVProtocol` is the host side: it retries only where that is safe (SET is absolute and
-idempotent; a frame the controller NAKed for its CRC or because it was busy was not
-applied), and after a failure it reads back, so the caller always learns what the
-controller holds, or that it cannot be known.
+- every reply is matched by its sequence number; a reply to an earlier request, late or
+  duplicated, is discarded, never taken for this one;
+- the tries of one request are the same absolute frame, so a late reply to any of them
+  answers it; the replies still owed to earlier tries are drained (for at most one reply
+  time) before the next request, so a late controller never falls behind for good;
+- garbage, short frames and frames with a bad CRC are dropped byte by byte until a valid
+  frame starts (`FrameScanner`); an unfinished frame is dropped after `inter_byte_s` of
+  silence;
+- retries only where a resend is safe (a timeout, or a NAK for checksum or busy).
 """
 
 from __future__ import annotations
 
-import struct
+import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
-from .errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, OutOfRange
+from .errors import DeviceError, DeviceFault, DeviceTimeout, OutOfRange
+from .hv_frames import (
+    ACK,
+    ARM,
+    CAP_ARM,
+    CAP_LIMITS,
+    CAP_WATCHDOG,
+    CLEAR,
+    COMMAND_NAMES,
+    FAULT_BITS,
+    FLAG_BITS,
+    HEARTBEAT,
+    LIMITS,
+    NAK_CODES,
+    NAK_FAULT,
+    NAK_RANGE,
+    NAK_UNKNOWN,
+    READ,
+    RETRY_NAKS,
+    SET,
+    STATUS,
+    VERSION,
+    WATCHDOG,
+    Frame,
+    encode_request,
+    frame_time_s,
+    reply_scanner,
+)
 
-REQUEST_START, REPLY_START = 0xA5, 0x5A
-SET, READ, STATUS = 0x01, 0x02, 0x03
-ACK, NAK = 0x06, 0x15
-NAK_CODES = {
-    1: "bad checksum",
-    2: "bad length",
-    3: "code out of range",
-    4: "busy",
-    5: "controller fault",
-    6: "unknown command",
-}
-RETRY_NAKS = {1, 4}  # the frame was not applied: sending it again is safe
-FAULT_BITS = {0: "over-temperature", 1: "HV supply fault", 2: "output current limit", 3: "interlock open"}
-HEADER = 4
-MAX_ELECTRODES = 255
-
-
-def crc16(data: bytes) -> int:
-    """CRC-16/CCITT-FALSE."""
-    crc = 0xFFFF
-    for byte in data:
-        crc ^= byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) & 0xFFFF if crc & 0x8000 else (crc << 1) & 0xFFFF
-    return crc
-
-
-def _codes_payload(codes: np.ndarray) -> bytes:
-    return np.asarray(codes, dtype=">u2").tobytes()
-
-
-def encode_request(cmd: int, seq: int, n: int, codes: np.ndarray | None = None) -> bytes:
-    body = bytes([cmd, seq & 0xFF, n]) + (b"" if codes is None else _codes_payload(codes))
-    return bytes([REQUEST_START]) + body + struct.pack(">H", crc16(body))
-
-
-def encode_reply(status: int, seq: int, payload: bytes, n: int) -> bytes:
-    body = bytes([status, seq & 0xFF, n]) + payload
-    return bytes([REPLY_START]) + body + struct.pack(">H", crc16(body))
-
-
-@dataclass(frozen=True)
-class Reply:
-    status: int
-    seq: int
-    n: int
-    payload: bytes
-
-    def codes(self) -> np.ndarray:
-        return np.frombuffer(self.payload, dtype=">u2").astype(np.int64)
+MAX_ELECTRODES = 254  # a LIMITS table carries the table id and one word per electrode
 
 
 class Transport(Protocol):
@@ -83,8 +60,9 @@ class Transport(Protocol):
 
     def write(self, data: bytes) -> None: ...
 
-    def read(self, n: int, timeout_s: float) -> bytes:
-        """Up to n bytes; fewer only if timeout_s passed.  DeviceDisconnected if the link is gone."""
+    def read_some(self, timeout_s: float) -> bytes:
+        """What has arrived, waiting up to timeout_s for the first byte (b"" if none came).
+        DeviceDisconnected if the link is gone."""
         ...
 
     def discard_input(self) -> None: ...
@@ -107,108 +85,300 @@ class ChannelCalibration:
         step = (max_v - min_v) / (2**bits - 1)
         return cls(np.full(n, min_v), np.full(n, step), bits)
 
+    @property
+    def lsb_v(self) -> float:
+        """The largest volts one code step makes on any channel."""
+        return float(np.max(np.abs(self.volts_per_code)))
+
     def to_codes(self, volts: np.ndarray) -> np.ndarray:
-        codes = np.rint((np.asarray(volts, float) - self.offset_v) / self.volts_per_code).astype(np.int64)
+        """The nearest code per channel; OutOfRange if a voltage is beyond a channel's DAC."""
+        v = np.asarray(volts, float)
+        if not np.all(np.isfinite(v)):
+            raise OutOfRange("non-finite voltage refused before the DAC")
+        codes = np.rint((v - self.offset_v) / self.volts_per_code).astype(np.int64)
         bad = (codes < 0) | (codes > self.max_code)
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
-            raise OutOfRange(f"channel {i}: {volts[i]:.2f} V is outside the controller's DAC range")
+            raise OutOfRange(f"channel {i}: {v[i]:.2f} V is outside the controller's DAC range")
         return codes
 
     def to_volts(self, codes: np.ndarray) -> np.ndarray:
         return self.offset_v + np.asarray(codes, float) * self.volts_per_code
 
+    def code_window(self, min_v: float, max_v: float) -> tuple[np.ndarray, np.ndarray]:
+        """Per channel, the lowest and highest code whose output lies within [min_v, max_v]."""
+        a = (min_v - self.offset_v) / self.volts_per_code
+        b = (max_v - self.offset_v) / self.volts_per_code
+        low = np.clip(np.ceil(np.minimum(a, b) - 1e-9), 0, self.max_code).astype(np.int64)
+        high = np.clip(np.floor(np.maximum(a, b) + 1e-9), 0, self.max_code).astype(np.int64)
+        return low, high
+
+    def neighbour_codes(self, min_v: float, max_v: float, max_delta_v: float, pairs: np.ndarray) -> int:
+        """The largest code difference of any pair whose outputs lie within [min_v, max_v] and differ
+        by at most max_delta_v: the firmware's neighbour limit that refuses no allowed vector."""
+        if not len(pairs):
+            return self.max_code
+        best = 0.0
+        for i, j in np.asarray(pairs, int).reshape(-1, 2):
+            # |c_i - c_j| is linear in (v_i, v_j) on a convex polygon: its maximum is at a vertex
+            points = [(x, y) for x in (min_v, max_v) for y in (min_v, max_v)]
+            for d in (-max_delta_v, max_delta_v):
+                for edge in (min_v, max_v):
+                    points += [(edge, edge - d), (edge + d, edge)]
+            tol = 1e-9
+            for x, y in points:
+                inside = min_v - tol <= min(x, y) and max(x, y) <= max_v + tol
+                if inside and abs(x - y) <= max_delta_v + tol:
+                    ci = (x - self.offset_v[i]) / self.volts_per_code[i]
+                    cj = (y - self.offset_v[j]) / self.volts_per_code[j]
+                    best = max(best, abs(ci - cj))
+        return int(np.floor(best + 1e-6))
+
+
+@dataclass(frozen=True)
+class ControllerVersion:
+    """VERSION: protocol (major, minor), capabilities, electrodes, the controller's reply-time bound."""
+
+    major: int
+    minor: int
+    capabilities: int
+    electrodes: int
+    max_reply_ms: int
+
+    @property
+    def watchdog(self) -> bool:
+        return bool(self.capabilities & CAP_WATCHDOG)
+
+    @property
+    def firmware_limits(self) -> bool:
+        return bool(self.capabilities & CAP_LIMITS)
+
+    @property
+    def arm(self) -> bool:
+        return bool(self.capabilities & CAP_ARM)
+
+
+V1 = ControllerVersion(1, 0, 0, 0, 0)  # a controller that does not know VERSION
+
+
+@dataclass(frozen=True)
+class ControllerStatus:
+    """STATUS decoded: the sticky fault bits and (v2) the state flags."""
+
+    fault_bits: int
+    flag_bits: int | None = None
+
+    @property
+    def faults(self) -> list[str]:
+        return describe_bits(self.fault_bits, FAULT_BITS)
+
+    @property
+    def flags(self) -> list[str]:
+        return [] if self.flag_bits is None else describe_bits(self.flag_bits, FLAG_BITS)
+
+
+def describe_bits(bits: int, names: dict[int, str]) -> list[str]:
+    return [names.get(b, f"unknown bit {b}") for b in range(16) if bits >> b & 1]
+
+
+@dataclass
+class LinkCounters:
+    """What the link had to repair (for status and the safety campaign)."""
+
+    requests: int = 0
+    retries: int = 0
+    stale_replies: int = 0
+    dropped_partial: int = 0
+    naks: dict[int, int] = field(default_factory=dict)
+
 
 class HVProtocol:
     """Host side of the protocol on one transport."""
 
-    def __init__(self, transport: Transport, n: int, timeout_s: float = 0.2, retries: int = 2) -> None:
+    def __init__(
+        self,
+        transport: Transport,
+        n: int,
+        timeout_s: float = 0.5,
+        retries: int = 2,
+        baudrate: int | None = None,
+        inter_byte_s: float = 0.05,
+    ) -> None:
         if not 1 <= n <= MAX_ELECTRODES:
             raise ValueError(f"the protocol carries 1..{MAX_ELECTRODES} channels, got {n}")
         self.transport, self.n = transport, n
         self.timeout_s, self.retries = timeout_s, retries
+        self.baudrate, self.inter_byte_s = baudrate, inter_byte_s
+        self.lock = threading.RLock()
+        self.counters = LinkCounters()
+        self.last_exchange = time.monotonic()
         self._seq = 0
+        self._scanner = reply_scanner()
+        self._ready: list[Frame] = []
+        self._owed: dict[int, float] = {}  # sequence numbers sent and not answered yet -> time sent
 
+    # --- link --------------------------------------------------------------------------
     def _next_seq(self) -> int:
         self._seq = (self._seq + 1) & 0xFF
         return self._seq
 
-    def _read_exact(self, n: int, deadline: float) -> bytes:
-        data = b""
-        while len(data) < n:
-            left = deadline - time.monotonic()
-            if left <= 0:
+    def _line_s(self, n_bytes: int) -> float:
+        return 0.0 if self.baudrate is None else frame_time_s(n_bytes, self.baudrate)
+
+    def _next_frame(self, deadline: float) -> Frame | None:
+        """The next valid frame before `deadline`, or None."""
+        while not self._ready:
+            now = time.monotonic()
+            if now >= deadline:
+                return None
+            wait = deadline - now
+            if self._scanner.partial():
+                wait = min(wait, self.inter_byte_s)
+            data = self.transport.read_some(wait)
+            if data:
+                self._ready += self._scanner.feed(data)
+            elif self._scanner.partial() and time.monotonic() < deadline:
+                self.counters.dropped_partial += 1  # the rest of a frame never came
+                self._ready += self._scanner.drop()
+        return self._ready.pop(0)
+
+    def _drain(self) -> None:
+        """Read and discard the replies still owed to earlier tries; one not come within a reply
+        time of its request is taken as lost."""
+        while self._owed:
+            frame = self._next_frame(min(self._owed.values()) + self.timeout_s)
+            if frame is None:
                 break
-            data += self.transport.read(n - len(data), left)
-        if len(data) < n:
-            raise DeviceTimeout(f"HV controller: reply incomplete ({len(data)} of {n} bytes) after {self.timeout_s} s")
-        return data
+            self._owed.pop(frame.seq, None)
+            self.counters.stale_replies += 1
+        self._owed.clear()
 
-    def _read_reply(self, seq: int) -> Reply:
-        deadline = time.monotonic() + self.timeout_s
-        start = self._read_exact(1, deadline)
-        if start[0] != REPLY_START:
-            raise DeviceFault(f"HV controller: garbled reply (start byte 0x{start[0]:02X})")
-        head = self._read_exact(3, deadline)
-        status, rseq, n = head
-        size = 1 if status == NAK else 2 * n
-        if status not in (ACK, NAK) or (status == ACK and n not in (self.n, 1)):
-            raise DeviceFault(f"HV controller: garbled reply (status 0x{status:02X}, n {n})")
-        rest = self._read_exact(size + 2, deadline)
-        payload, crc = rest[:-2], struct.unpack(">H", rest[-2:])[0]
-        if crc16(head + payload) != crc:
-            raise DeviceFault("HV controller: reply checksum mismatch")
-        if rseq != seq:
-            raise DeviceFault(f"HV controller: reply to request {rseq}, expected {seq}")
-        return Reply(status, rseq, n, payload)
+    def resync(self) -> None:
+        """Forget everything pending on the link: owed replies, partial frames, buffered input."""
+        with self.lock:
+            self._owed.clear()
+            self._ready.clear()
+            self._scanner.buffer = b""
+            self.transport.discard_input()
 
-    def _exchange(self, cmd: int, codes: np.ndarray | None = None) -> Reply:
-        """One request with bounded retries of the failures after which a resend is safe."""
-        last: DeviceError | None = None
-        for _ in range(self.retries + 1):
-            seq = self._next_seq()
-            self.transport.discard_input()  # a late reply to an earlier try must not be read as this one's
-            self.transport.write(encode_request(cmd, seq, self.n if cmd != STATUS else 1, codes))
-            try:
-                reply = self._read_reply(seq)
-            except DeviceDisconnected:
-                raise
-            except (DeviceTimeout, DeviceFault) as e:
-                last = e
-                continue
-            if reply.status == ACK:
-                return reply
-            code = reply.payload[0] if reply.payload else 0
-            what = NAK_CODES.get(code, f"error {code}")
-            if code in RETRY_NAKS:
-                last = DeviceFault(f"HV controller refused the frame: {what}")
-                time.sleep(0.01 if code == 4 else 0)
-                continue
-            if code == 3:
-                raise OutOfRange(f"HV controller refused the codes: {what}")
-            raise DeviceFault(f"HV controller refused the frame: {what}")
-        assert last is not None
-        raise type(last)(f"{last} (after {self.retries + 1} tries)")
+    def _exchange(self, cmd: int, n: int, payload=None, reply_words: int = 1) -> Frame:
+        """One request with bounded retries of the failures after which a resend is safe; its ACK."""
+        name = COMMAND_NAMES.get(cmd, f"0x{cmd:02X}")
+        with self.lock:
+            self._drain()
+            self.counters.requests += 1
+            sent: set[int] = set()
+            last: DeviceError | None = None
+            for attempt in range(self.retries + 1):
+                if attempt:
+                    self.counters.retries += 1
+                seq = self._next_seq()
+                frame = encode_request(cmd, seq, n, payload)
+                self._owed[seq] = time.monotonic()
+                sent.add(seq)
+                self.transport.write(frame)
+                self.last_exchange = time.monotonic()
+                deadline = self.last_exchange + self.timeout_s + self._line_s(len(frame) + 6 + 2 * reply_words)
+                reply = self._await(sent, deadline)
+                if reply is None:
+                    last = DeviceTimeout(f"HV controller: no valid reply to {name} within {self.timeout_s:g} s")
+                    continue
+                if reply.kind == ACK:
+                    return reply
+                code = reply.nak_code
+                self.counters.naks[code] = self.counters.naks.get(code, 0) + 1
+                what = NAK_CODES.get(code, f"error {code}")
+                if code in RETRY_NAKS:
+                    last = DeviceFault(f"HV controller refused {name}: {what}")
+                    time.sleep(0.01 if code == 4 else 0)
+                    continue
+                if code == NAK_RANGE:
+                    raise OutOfRange(f"HV controller refused {name}: {what}")
+                raise NakError(code, f"HV controller refused {name}: {what}")
+            assert last is not None
+            raise type(last)(f"{last} (after {self.retries + 1} tries)")
 
+    def _await(self, sent: set[int], deadline: float) -> Frame | None:
+        """The first reply to any of `sent` before `deadline`; replies to other requests are discarded."""
+        while True:
+            frame = self._next_frame(deadline)
+            if frame is None:
+                return None
+            self._owed.pop(frame.seq, None)
+            if frame.seq in sent:
+                return frame  # the other tries' replies stay owed, drained before the next request
+            self.counters.stale_replies += 1
+
+    # --- commands ----------------------------------------------------------------------
     def set_codes(self, codes: np.ndarray) -> np.ndarray:
         """Latch all codes; returns the codes the controller reports as latched."""
         codes = np.asarray(codes, np.int64)
         if codes.shape != (self.n,):
             raise OutOfRange(f"expected {self.n} codes, got shape {codes.shape}")
-        reply = self._exchange(SET, codes)
-        latched = reply.codes()
+        latched = self._exchange(SET, self.n, codes, self.n).words()
         if latched.shape != codes.shape or not np.array_equal(latched, codes):
             raise DeviceFault("HV controller latched other codes than were sent")
         return latched
 
     def read_codes(self) -> np.ndarray:
-        reply = self._exchange(READ)
+        reply = self._exchange(READ, self.n, None, self.n)
         if reply.n != self.n:
             raise DeviceFault(f"HV controller reported {reply.n} channels, expected {self.n}")
-        return reply.codes()
+        return reply.words()
+
+    def status(self) -> ControllerStatus:
+        w = self._exchange(STATUS, 1, None, 2).words()
+        if len(w) == 0:
+            raise DeviceFault("HV controller: STATUS reply without fault bits")
+        return ControllerStatus(int(w[0]), int(w[1]) if len(w) > 1 else None)
 
     def status_bits(self) -> list[str]:
         """Faults the controller reports (empty when healthy)."""
-        reply = self._exchange(STATUS)
-        bits = int.from_bytes(reply.payload[:2], "big") if reply.payload else 0
-        return [name for bit, name in FAULT_BITS.items() if bits >> bit & 1]
+        return self.status().faults
+
+    def version(self) -> ControllerVersion:
+        """VERSION; a v1 controller (which NAKs it as an unknown command) gives `V1`."""
+        try:
+            w = self._exchange(VERSION, 0, None, 5).words()
+        except NakError as e:
+            if e.code == NAK_UNKNOWN:
+                return V1
+            raise
+        if len(w) < 4:
+            raise DeviceFault(f"HV controller: VERSION reply of {len(w)} words, expected 4")
+        return ControllerVersion(int(w[0]) >> 8, int(w[0]) & 0xFF, int(w[1]), int(w[2]), int(w[3]))
+
+    def set_table(self, table: int, values) -> np.ndarray:
+        """Write one LIMITS table; returns what the controller holds after (its echo)."""
+        values = np.asarray(values, np.int64)
+        return self._exchange(LIMITS, 1 + len(values), np.concatenate([[table], values]), 1 + len(values)).words()
+
+    def read_table(self, table: int, size: int) -> np.ndarray:
+        return self._exchange(LIMITS, 1, [table], size).words()
+
+    def set_watchdog(self, timeout_ms: int, ramp_interval_ms: int) -> np.ndarray:
+        return self._exchange(WATCHDOG, 2, [timeout_ms, ramp_interval_ms], 2).words()
+
+    def heartbeat(self) -> None:
+        self._exchange(HEARTBEAT, 0, None, 0)
+
+    def arm(self, on: bool) -> bool:
+        w = self._exchange(ARM, 1, [1 if on else 0], 1).words()
+        return bool(w[0]) if len(w) else False
+
+    def clear(self, mask: int) -> int:
+        """Clear the sticky fault bits of `mask` whose cause is gone; returns the bits still set."""
+        w = self._exchange(CLEAR, 1, [mask & 0xFFFF], 1).words()
+        return int(w[0]) if len(w) else 0
+
+
+class NakError(DeviceFault):
+    """A NAK that is not retried; `code` is its error byte."""
+
+    def __init__(self, code: int, message: str) -> None:
+        super().__init__(message)
+        self.code = code
+
+    @property
+    def is_fault(self) -> bool:
+        return self.code == NAK_FAULT

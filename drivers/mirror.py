@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from abc import abstractmethod
+from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
 
@@ -122,15 +123,46 @@ def _angular_overlap(a0: float, a1: float, b0: float, b1: float) -> float:
     return total
 
 
+@dataclass(frozen=True)
+class FirmwareLimits:
+    """The safety limits in volts, for a controller that enforces limits of its own (set at open)."""
+
+    min_v: float
+    max_v: float
+    max_neighbour_delta_v: float
+    max_step_v: float
+    safe_v: float
+    step_interval_s: float
+    pairs: tuple[tuple[int, int], ...]
+
+
 class MirrorDriver(Device):
-    """A mirror's high-voltage controller: whole-vector writes, in volts, one value per electrode."""
+    """A mirror's high-voltage controller: whole-vector writes, in volts, one value per electrode.
+
+    A driver whose controller rounds to DAC codes says so in `quantize` (the safety layer checks
+    the vector the outputs will really hold); one whose controller has limits, a watchdog or an
+    arming step of its own takes the safety limits in `install_limits` before it is opened.
+    """
 
     layout: ElectrodeLayout
     voltage_range: tuple[float, float]
+    resolution_v: float = 0.0  # the largest step one DAC code makes on any channel (0: continuous)
+    simulated: bool = False
 
     @property
     def n_electrodes(self) -> int:
         return self.layout.n_electrodes
+
+    def quantize(self, volts: np.ndarray) -> np.ndarray:
+        """The voltages the outputs will hold for this command (V)."""
+        return np.asarray(volts, float)
+
+    def install_limits(self, limits: FirmwareLimits) -> None:
+        """Take the safety limits for the controller's own checks (called before open)."""
+
+    def safety_report(self) -> dict[str, Any]:
+        """What the controller itself guards: its watchdog, its own limits, whether it is armed."""
+        return {"watchdog_s": None, "firmware_limits": False, "armed": None}
 
     @abstractmethod
     def write(self, volts: np.ndarray) -> None:

@@ -19,6 +19,8 @@ import threading
 import time
 import weakref
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from aoctl.errors import InputError
 
 from .errors import DeviceError, OutOfRange
-from .mirror import MirrorDriver
+from .mirror import FirmwareLimits, MirrorDriver
 
 log = logging.getLogger("aoctl.mirror")
 
@@ -74,6 +76,30 @@ class SafetyLimits(BaseModel):
                 )
         return None
 
+    def excess(self, volts: np.ndarray, neighbours: np.ndarray) -> float:
+        """How far (V) `volts` is beyond the absolute and neighbour limits at worst; 0 if allowed."""
+        v = np.asarray(volts, float)
+        if not np.all(np.isfinite(v)):
+            return math.inf
+        worst = max(float(np.max(v - self.max_v)), float(np.max(self.min_v - v)), 0.0)
+        if len(neighbours):
+            d = np.abs(v[neighbours[:, 0]] - v[neighbours[:, 1]])
+            worst = max(worst, float(np.max(d)) - self.max_neighbour_delta_v)
+        return worst
+
+    def narrowed(self, margin_v: float) -> SafetyLimits:
+        """These limits pulled in by margin_v (a DAC step): vectors within them stay within these after
+        rounding to codes.  For callers that saturate (the loop's projection and constrained fit)."""
+        if margin_v <= 0:
+            return self
+        return self.model_copy(
+            update={
+                "min_v": self.min_v + margin_v,
+                "max_v": self.max_v - margin_v,
+                "max_neighbour_delta_v": max(self.max_neighbour_delta_v - 2 * margin_v, margin_v),
+            }
+        )
+
     def project(self, volts: np.ndarray, neighbours: np.ndarray, iterations: int = 200) -> np.ndarray:
         """The nearest-looking allowed vector: clip, then pull violating neighbours together.
 
@@ -112,63 +138,16 @@ class SafetyLimits(BaseModel):
         beyond the limits for a small gain; this is the best the mirror can really do.  The result
         is always allowed.
         """
+        from .constrained_fit import ConstrainedFit
+
         fit = ConstrainedFit(a, self, neighbours)
         return fit.solve(target, start, iterations=iterations, tolerance=tolerance)
-
-
-class ConstrainedFit:
-    """min |a v - target|^2 over the volts v the limits allow, for one `a` and many targets.
-
-    ADMM on z = (volts, differences of neighbours) with z clipped to its bounds: exact
-    projections and one linear system, factored once.  `solve` keeps its dual state, so a
-    sequence of nearby targets (a saturated loop, step after step) starts where the last ended.
-    """
-
-    def __init__(self, a: np.ndarray, limits: SafetyLimits, neighbours: np.ndarray) -> None:
-        a = np.asarray(a, float)
-        self.limits = limits
-        self.pairs = np.asarray(neighbours, int).reshape(-1, 2)
-        n = a.shape[1]
-        self.g = np.vstack([np.eye(n), np.eye(n)[self.pairs[:, 0]] - np.eye(n)[self.pairs[:, 1]]])  # z = g v
-        limit = limits.max_neighbour_delta_v * (1 - 1e-6)
-        self.lo = np.concatenate([np.full(n, limits.min_v), np.full(len(self.pairs), -limit)])
-        self.hi = np.concatenate([np.full(n, limits.max_v), np.full(len(self.pairs), limit)])
-        h = a.T @ a
-        gg = self.g.T @ self.g
-        self.rho = max(float(np.trace(h)) / float(np.trace(gg)), 1e-12)  # balances the fit and the constraints
-        solve = np.linalg.inv(h + self.rho * gg)
-        self._from_target = solve @ a.T  # v = _from_target @ target + _from_z @ (z - u)
-        self._from_z = self.rho * solve @ self.g.T
-        self._dual: np.ndarray | None = None
-
-    def solve(
-        self,
-        target: np.ndarray,
-        start: np.ndarray | None = None,
-        iterations: int = 2000,
-        tolerance: float = 1e-4,
-    ) -> np.ndarray:
-        """The allowed volts nearest the fit (residuals below `tolerance` volts), projected at the end."""
-        base = self._from_target @ np.asarray(target, float)
-        g, lo, hi, from_z = self.g, self.lo, self.hi, self._from_z
-        v = np.zeros(g.shape[1]) if start is None else np.nan_to_num(np.asarray(start, float))
-        z = np.clip(g @ v, lo, hi)
-        u = np.zeros_like(z) if self._dual is None else self._dual
-        for k in range(iterations):
-            v = base + from_z @ (z - u)
-            gv = g @ v
-            z_old = z
-            z = np.clip(gv + u, lo, hi)
-            u = u + gv - z
-            if k % 4 == 3 and np.max(np.abs(gv - z)) < tolerance and np.max(np.abs(z - z_old)) < tolerance:
-                break
-        self._dual = u
-        return self.limits.project(v, self.pairs)
 
 
 _live: weakref.WeakSet[SafeMirror] = weakref.WeakSet()
 _hooks_lock = threading.Lock()
 _hooks_installed = False
+_shield = threading.local()  # per thread: inside a ramp to safe, signals wait until it ends
 
 
 def _make_all_safe() -> None:
@@ -179,9 +158,34 @@ def _make_all_safe() -> None:
             log.error("could not bring %s to its safe state at exit: %s", mirror.name, e)
 
 
-def _on_sigterm(signum, frame) -> None:
-    # unwind normally: context managers close their mirrors, then atexit covers the rest
+def _on_signal(signum, frame) -> None:
+    """SIGTERM/SIGINT: unwind normally (context managers close their mirrors, atexit covers the rest);
+    during a ramp to safe the signal is held until the ramp has ended."""
+    if getattr(_shield, "depth", 0):
+        _shield.pending = signum
+        log.warning("signal %d during a ramp to safe: handled when the ramp ends", signum)
+        return
+    _raise_for(signum)
+
+
+def _raise_for(signum: int) -> None:
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
     raise SystemExit(128 + signum)
+
+
+@contextmanager
+def _shielded() -> Iterator[None]:
+    """Hold SIGTERM/SIGINT (with our handlers) until the block ends, then act on them."""
+    _shield.depth = getattr(_shield, "depth", 0) + 1
+    try:
+        yield
+    finally:
+        _shield.depth -= 1
+        pending = getattr(_shield, "pending", None)
+        if not _shield.depth and pending is not None:
+            _shield.pending = None
+            _raise_for(pending)
 
 
 def _install_hooks() -> None:
@@ -192,12 +196,23 @@ def _install_hooks() -> None:
         atexit.register(_make_all_safe)
         if threading.current_thread() is threading.main_thread():
             if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
-                signal.signal(signal.SIGTERM, _on_sigterm)
+                signal.signal(signal.SIGTERM, _on_signal)
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                signal.signal(signal.SIGINT, _on_signal)
         _hooks_installed = True
 
 
+class StateUnknown(DeviceError):
+    """The controller may hold another vector than the host last confirmed, and no read-back said which."""
+
+
 class SafeMirror:
-    """A mirror driver behind the safety limits; the only path to the electrodes."""
+    """A mirror driver behind the safety limits; the only path to the electrodes.
+
+    It tracks what the controller may hold: before every write the state is marked unknown,
+    and only the controller's confirmation makes it known again.  From an unknown state
+    nothing moves until a read-back tells where the mirror is; every ramp starts there.
+    """
 
     def __init__(
         self,
@@ -214,13 +229,28 @@ class SafeMirror:
                 f"[{lo:g}, {hi:g}] V"
             )
         self.driver, self.limits, self.name = driver, limits, name
+        self.resolution_v = float(driver.resolution_v)
+        # callers that saturate aim inside the limits by a DAC step, so the rounded vector is allowed
+        self.command_limits = limits.narrowed(self.resolution_v)
         self.neighbours = np.array(driver.layout.neighbours, dtype=int).reshape(-1, 2)
         self.history: deque[tuple[float, np.ndarray]] = deque(maxlen=history)
         self.command_log = Path(command_log) if command_log else None
         self._current: np.ndarray | None = None
+        self.unknown: str | None = "not open"
         self._lock = threading.RLock()
         self.writes = 0
         self.last_error: DeviceError | None = None
+        driver.install_limits(
+            FirmwareLimits(
+                limits.min_v,
+                limits.max_v,
+                limits.max_neighbour_delta_v,
+                limits.max_step_v,
+                limits.safe_v,
+                limits.step_interval_s,
+                tuple(map(tuple, self.neighbours.tolist())),
+            )
+        )
 
     @property
     def n_electrodes(self) -> int:
@@ -230,17 +260,30 @@ class SafeMirror:
     def safe_state(self) -> np.ndarray:
         return np.full(self.n_electrodes, self.limits.safe_v)
 
+    @property
+    def simulated(self) -> bool:
+        return bool(self.driver.simulated)
+
     # --- lifecycle ---------------------------------------------------------------------
-    def open(self) -> SafeMirror:
+    def open(self, start: np.ndarray | None = None) -> SafeMirror:
+        """Open the driver, read what the controller holds and ramp from there to `start` (default safe_v)."""
         with self._lock:
+            target = self.check(self.safe_state if start is None else start)
             self.driver.open()
             _install_hooks()
             _live.add(self)
-            self._current = np.asarray(self.driver.read_back(), float)
-            problem = self.limits.violations(self._current, self.neighbours)
-            if problem:
-                log.warning("%s: controller holds an unsafe state at open (%s); ramping to safe", self.name, problem)
-                self._write(self.limits.project(self._current, self.neighbours), "open: made safe")
+            try:
+                self._read_state("open")
+                problem = self.limits.violations(self._current, self.neighbours)
+                if problem:
+                    log.warning(
+                        "%s: controller holds an unsafe state at open (%s); ramping to safe", self.name, problem
+                    )
+                with _shielded():
+                    self._walk(target, "open")
+            except BaseException:
+                self._close_driver()
+                raise
             return self
 
     def close(self) -> None:
@@ -249,13 +292,22 @@ class SafeMirror:
             if not self.driver.is_open:
                 return
             try:
-                self.go_safe()
+                with _shielded():
+                    self.go_safe()
             except DeviceError as e:  # a dead link cannot be ramped; closing must still succeed
                 self.last_error = e
                 log.error("%s: could not ramp to the safe state on close: %s", self.name, e)
             finally:
-                _live.discard(self)
-                self.driver.close()
+                self._close_driver()
+
+    def _close_driver(self) -> None:
+        _live.discard(self)
+        try:
+            self.driver.close()
+        finally:
+            if self.unknown is None:
+                self.unknown = "closed"
+                self._current = None
 
     def __enter__(self) -> SafeMirror:
         return self.open()
@@ -265,11 +317,17 @@ class SafeMirror:
 
     # --- commands ----------------------------------------------------------------------
     def check(self, volts: np.ndarray) -> np.ndarray:
-        """The vector as float64 if it may be applied; OutOfRange (one line) if not."""
+        """The vector the outputs would hold (after the DAC's rounding) if it may be applied; OutOfRange
+        (one line) if not."""
         v = np.asarray(volts, dtype=float)
         if v.shape != (self.n_electrodes,):
             raise OutOfRange(f"{self.name}: expected {self.n_electrodes} voltages, got shape {v.shape}")
         problem = self.limits.violations(v, self.neighbours)
+        if problem is None:
+            v = np.asarray(self.driver.quantize(v), float)
+            problem = self.limits.violations(v, self.neighbours)
+            if problem:
+                problem += " after rounding to DAC codes"
         if problem:
             raise OutOfRange(f"{self.name}: refused: {problem}")
         return v
@@ -278,12 +336,18 @@ class SafeMirror:
         """Apply an allowed vector, ramping in steps of at most max_step_v; returns what is applied."""
         target = self.check(volts)
         with self._lock:
-            if self._current is None:
+            if not self.driver.is_open:
                 raise DeviceError(f"{self.name}: not open")
+            if self._current is None:
+                self._read_state(reason or "command")
             try:
                 self._walk(target, reason)
-            except DeviceError:
-                self._recover()
+            except DeviceError as e:
+                self.last_error = e
+                if self._current is None:
+                    self.unknown = f"{self.unknown} ({type(e).__name__}: {e})"
+                with _shielded():
+                    self._recover()
                 raise
             return self._current.copy()
 
@@ -292,40 +356,70 @@ class SafeMirror:
         self.apply(self.safe_state, "safe state")
 
     def applied(self) -> np.ndarray:
-        """The last vector the controller confirmed (V)."""
+        """The last vector the controller confirmed (V); StateUnknown if it is not known."""
         with self._lock:
             if self._current is None:
-                raise DeviceError(f"{self.name}: not open")
+                raise StateUnknown(f"{self.name}: state unknown ({self.unknown})")
             return self._current.copy()
 
     @property
     def last_applied(self) -> np.ndarray | None:
-        """The last confirmed vector (V) without waiting for a ramp in progress (for status reports)."""
+        """The last confirmed vector (V), None while unknown; does not wait for a ramp in progress."""
         cur = self._current
         return None if cur is None else cur.copy()
 
     def status(self) -> dict[str, Any]:
-        cur = None if self._current is None else self._current
+        cur = self._current
         return {
             "name": self.name,
             "driver": self.driver.status(),
             "writes": self.writes,
+            "state": "known" if cur is not None else "unknown",
+            "unknown": self.unknown,
             "max_abs_v": None if cur is None else float(np.max(np.abs(cur))),
             "limits": self.limits.model_dump(),
+            "simulated": self.simulated,
         }
 
     # --- internals ---------------------------------------------------------------------
+    def _read_state(self, why: str) -> None:
+        """Learn what the controller holds; StateUnknown (nothing moves) if it cannot be read."""
+        try:
+            held = np.asarray(self.driver.read_back(), float)
+        except DeviceError as e:
+            self.unknown = f"{(self.unknown or why).split('; read-back failed')[0]}; read-back failed: {e}"
+            log.error("%s: state unknown, refusing to move: %s", self.name, self.unknown)
+            raise StateUnknown(
+                f"{self.name}: the controller's state is unknown ({self.unknown}); refusing to move"
+            ) from None
+        if held.shape != (self.n_electrodes,) or not np.all(np.isfinite(held)):
+            self.unknown = f"read-back gave {held.shape} non-finite or misshapen voltages"
+            raise StateUnknown(f"{self.name}: {self.unknown}; refusing to move")
+        self._current, self.unknown = held, None
+
     def _write(self, volts: np.ndarray, reason: str) -> None:
-        self.check(volts)  # defence in depth: every single write is checked
-        self.driver.write(volts)
-        self._current = np.array(volts, float)
+        """One write, checked against the limits and the known state, the state unknown until confirmed."""
+        v = np.asarray(volts, float)
+        if self._current is None:
+            raise StateUnknown(f"{self.name}: state unknown ({self.unknown}); refusing to move")
+        now = self._current
+        step = float(np.max(np.abs(v - now)))
+        if not step <= self.limits.max_step_v + 1e-9:
+            raise OutOfRange(f"{self.name}: refused: a step of {step:.2f} V, more than max_step_v")
+        excess, was = self.limits.excess(v, self.neighbours), self.limits.excess(now, self.neighbours)
+        # allowed, or (only on the way out of a state that already breaks a limit) no worse by a DAC step
+        if excess > 1e-9 and not (was > 1e-9 and excess <= was + self.resolution_v + 1e-9):
+            raise OutOfRange(f"{self.name}: refused: {self.limits.violations(v, self.neighbours)}")
+        self._current, self.unknown = None, f"write '{reason or 'command'}' not confirmed"
+        self.driver.write(v)  # whatever this raises (a device error, a signal), the state stays unknown
+        self._current, self.unknown = v.copy(), None
         self.writes += 1
         t = time.time()
-        self.history.append((t, self._current.copy()))
-        log.debug("%s: applied %s (max |V| %.1f)", self.name, reason or "command", float(np.max(np.abs(volts))))
+        self.history.append((t, v.copy()))
+        log.debug("%s: applied %s (max |V| %.1f)", self.name, reason or "command", float(np.max(np.abs(v))))
         if self.command_log is not None:
             with self.command_log.open("a") as f:
-                f.write(json.dumps({"t": t, "reason": reason, "volts": [round(float(x), 4) for x in volts]}) + "\n")
+                f.write(json.dumps({"t": t, "reason": reason, "volts": [round(float(x), 4) for x in v]}) + "\n")
 
     def _walk(self, target: np.ndarray, reason: str) -> None:
         """Write the ramp from the current vector to `target`, step_interval_s apart."""
@@ -337,19 +431,41 @@ class SafeMirror:
                 time.sleep(self.limits.step_interval_s)
 
     def _ramp(self, start: np.ndarray, target: np.ndarray) -> list[np.ndarray]:
-        """Vectors from start (exclusive) to target (inclusive), no electrode moving more than max_step_v.
-
-        A straight line between allowed vectors stays allowed (the limits are convex).
-        """
-        n = max(1, math.ceil(float(np.max(np.abs(target - start))) / self.limits.max_step_v - 1e-9))
-        return [target if k == n else start + (target - start) * (k / n) for k in range(1, n + 1)]
+        """Vectors the outputs can hold, from start (exclusive) to target (inclusive), no electrode moving
+        more than max_step_v.  A straight line between allowed vectors stays allowed (the limits are
+        convex); each point is rounded to the DAC inside the limits narrowed by one DAC step."""
+        if np.array_equal(start, target):
+            return []
+        lsb = self.resolution_v
+        room = max(self.limits.max_step_v - 4 * lsb, self.limits.max_step_v / 2)
+        n = max(1, math.ceil(float(np.max(np.abs(target - start))) / room - 1e-9))
+        from_allowed = self.limits.excess(start, self.neighbours) <= 1e-9
+        out = []
+        for k in range(1, n):
+            p = start + (target - start) * (k / n)
+            if lsb:
+                q = np.asarray(self.driver.quantize(p), float)
+                if from_allowed and self.limits.excess(q, self.neighbours) > 1e-9:
+                    q = np.asarray(self.driver.quantize(self.command_limits.project(p, self.neighbours)), float)
+                p = q
+            out.append(p)
+        return out + [target]
 
     def _recover(self) -> None:
         """After a driver error: learn what the controller holds, then try to ramp it to safe."""
+        if self._current is not None:  # the error came before a write: still read what is held
+            self._current, self.unknown = None, "after a fault"
         try:
-            held = np.asarray(self.driver.read_back(), float)
-            if held.shape == (self.n_electrodes,) and np.all(np.isfinite(held)):
-                self._current = held
-            self._walk(self.safe_state, "recovery to safe")
+            self._read_state("after a fault")
+        except DeviceError as e:
+            log.error("%s: cannot ramp to the safe state after a fault: %s", self.name, e)
+            return
+        try:
+            self._walk(self.check(self.safe_state), "recovery to safe")
         except DeviceError as e:
             log.error("%s: could not ramp to the safe state after a fault: %s", self.name, e)
+            if self._current is None:  # a refused recovery step: the controller may have moved on its own
+                try:
+                    self._read_state("after a failed recovery")
+                except DeviceError:
+                    pass

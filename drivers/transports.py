@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import errno
-import time
 
 from .errors import DeviceDisconnected, DeviceError
 
@@ -33,10 +32,12 @@ class SerialTransport:
         except (self._serial_mod.SerialException, OSError, _TermiosError) as e:
             raise DeviceDisconnected(f"serial port {self.name}: write failed ({e})") from None
 
-    def read(self, n: int, timeout_s: float) -> bytes:
+    def read_some(self, timeout_s: float) -> bytes:
         try:
             self.port.timeout = max(timeout_s, 0.0)
-            return bytes(self.port.read(n))
+            first = bytes(self.port.read(1))
+            waiting = self.port.in_waiting if first else 0
+            return first + (bytes(self.port.read(waiting)) if waiting else b"")
         except (self._serial_mod.SerialException, OSError, _TermiosError) as e:
             raise DeviceDisconnected(f"serial port {self.name}: read failed ({e})") from None
 
@@ -119,20 +120,17 @@ class UsbTransport:
         if written != len(data):
             raise DeviceError(f"{self.name}: wrote {written} of {len(data)} bytes")
 
-    def read(self, n: int, timeout_s: float) -> bytes:
-        deadline = time.monotonic() + timeout_s
-        while len(self._buffer) < n:
-            left_ms = int((deadline - time.monotonic()) * 1000)
-            if left_ms <= 0:
-                break
+    def read_some(self, timeout_s: float) -> bytes:
+        """The bytes buffered, or else one bulk IN packet within timeout_s (replies may span packets)."""
+        if not self._buffer:
+            timeout_ms = max(int(timeout_s * 1000), 1)
             try:
-                packet = self.ep_in.read(self.ep_in.wMaxPacketSize, timeout=left_ms)
+                self._buffer = bytes(self.ep_in.read(self.ep_in.wMaxPacketSize, timeout=timeout_ms))
             except self._usb.core.USBTimeoutError:
-                break
+                return b""
             except self._usb.core.USBError as e:
                 raise self._failed(e) from None
-            self._buffer += bytes(packet)
-        out, self._buffer = self._buffer[:n], self._buffer[n:]
+        out, self._buffer = self._buffer, b""
         return out
 
     def discard_input(self) -> None:

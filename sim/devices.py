@@ -17,6 +17,8 @@ from .bench import SimulatedBench
 class SimMirror(MirrorDriver):
     """The bimorph's HV controller on the simulated bench."""
 
+    simulated = True
+
     def __init__(self, bench: SimulatedBench, voltage_range: tuple[float, float] = (-300.0, 300.0)) -> None:
         super().__init__()
         self.bench = bench

@@ -1,152 +1,109 @@
-"""An emulated bimorph HV controller on a pseudo-terminal, speaking drivers.hv_protocol.
+"""An emulated bimorph HV controller on a link: its firmware (sim/hv_firmware.py) behind a
+pseudo-terminal with the timing of a real one, or fed bytes directly (the fake USB backend).
 
 The driver opens `emulator.port` (the pty's slave side) exactly as it would open
-/dev/ttyUSB0.  `HVControllerEngine` is the same controller without a link (the fake USB
-backend of the tests drives it).  The emulator parses frames, checks CRC, length and code range, latches
-whole frames only, and can be told to misbehave for the next requests: no reply, NAK,
-garbled or short replies, a fault status, applying a frame without answering, or
-disconnecting in the middle of a reply.
+/dev/ttyUSB0.  Like a real controller the emulator answers after a latency (with jitter),
+one request after another, and at a baud rate bytes take their line time; misbehaviours
+(`misbehave`) make the next replies go missing, arrive late, twice, garbled, short, with a
+wrong sequence number, or the link drop mid-reply.  Its watchdog and firmware ramps run on
+their own clock, also when no host is connected (after a SIGKILL, say).
 """
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import os
 import select
-import struct
 import threading
+import time
 import tty
-from collections.abc import Callable
-from typing import Literal
 
 import numpy as np
 
-from drivers.hv_protocol import (
-    ACK,
-    NAK,
-    READ,
-    REQUEST_START,
-    SET,
-    STATUS,
-    crc16,
-    encode_reply,
-)
+from drivers.hv_frames import Frame, encode_reply, frame_time_s, request_scanner
 
-Misbehaviour = Literal[
-    "no_reply", "nak_checksum", "nak_busy", "nak_fault", "garbled", "short", "apply_silently", "disconnect", "bad_echo"
-]
+from .hv_firmware import HVFirmware, Misbehaviour
+
+__all__ = ["EmulatedHVController", "HVControllerEngine", "Misbehaviour"]
+
+INTER_BYTE_S = 0.05  # an unfinished request is dropped after this much silence
 
 
-class HVControllerEngine:
-    """The controller's logic, independent of the link: feed() request bytes, collect reply bytes."""
+class HVControllerEngine(HVFirmware):
+    """The firmware with its misbehaviours, answering request bytes at once (`feed`)."""
 
-    def __init__(self, n: int, bits: int = 16, fault_bits: int = 0) -> None:
-        self.n, self.max_code = n, 2**bits - 1
-        self.codes = np.full(n, (self.max_code + 1) // 2, dtype=np.int64)
-        self.fault_bits = fault_bits
-        self.frames_applied = 0
-        self.requests = 0
-        self.log: list[tuple[int, str]] = []  # (command, outcome)
-        self._plan: list[Misbehaviour] = []
-        self._lock = threading.Lock()
-        self._buffer = b""
-        self._out: list[bytes] = []
-        self.disconnected = False  # set by the "disconnect" misbehaviour: the link must drop
-        self.on_apply: Callable[[np.ndarray], None] | None = None
+    def __init__(self, n: int, bits: int = 16, fault_bits: int = 0, version: int = 2, **kw) -> None:
+        super().__init__(n, bits, fault_bits, version, now=time.monotonic(), **kw)
+        self._scanner = request_scanner()
+        self.late_s = 0.3
 
     def feed(self, data: bytes) -> bytes:
-        """Take request bytes; return the reply bytes they produce (possibly none)."""
-        self._buffer = self._handle(self._buffer + data)
-        out, self._out = b"".join(self._out), []
+        """Take request bytes; return the reply bytes they produce at once (possibly none)."""
+        now = time.monotonic()
+        self.tick(now)
+        return b"".join(data for _, data in self._take(data, now))
+
+    def _take(self, data: bytes, now: float) -> list[tuple[float, bytes]]:
+        frames = self._scanner.feed(data)
+        out = [(0.0, self.bad_checksum(seq)) for _, seq, _ in self._scanner.bad_checksums]
+        self._scanner.bad_checksums.clear()
+        for frame in frames:
+            out += self.respond(frame, now)
         return out
 
-    def misbehave(self, mode: Misbehaviour, times: int = 1) -> None:
-        """Misbehave in `mode` for the next `times` requests."""
-        with self._lock:
-            self._plan += [mode] * times
-
-    def volts(self, min_v: float = -300.0, max_v: float = 300.0) -> np.ndarray:
-        return min_v + self.codes * (max_v - min_v) / self.max_code
-
-    # --- protocol -----------------------------------------------------------------------
-    def _handle(self, buf: bytes) -> bytes:
-        while buf:
-            start = buf.find(bytes([REQUEST_START]))
-            if start < 0:
-                return b""
-            buf = buf[start:]
-            if len(buf) < 4:
-                return buf
-            cmd, seq, n = buf[1], buf[2], buf[3]
-            size = 4 + (2 * n if cmd == SET else 0) + 2
-            if len(buf) < size:
-                return buf
-            frame, buf = buf[:size], buf[size:]
-            self._request(cmd, seq, n, frame)
-        return buf
-
-    def _send(self, data: bytes) -> None:
-        self._out.append(data)
-
-    def _request(self, cmd: int, seq: int, n: int, frame: bytes) -> None:
-        self.requests += 1
-        with self._lock:
-            mode = self._plan.pop(0) if self._plan else None
-        body, crc = frame[1:-2], struct.unpack(">H", frame[-2:])[0]
-        if mode == "no_reply":
-            self.log.append((cmd, "ignored"))
-            return
-        if mode in ("nak_checksum", "nak_busy", "nak_fault") or crc16(body) != crc:
-            code = {"nak_busy": 4, "nak_fault": 5}.get(mode, 1)
-            self.log.append((cmd, f"nak {code}"))
-            self._send(encode_reply(NAK, seq, bytes([code]), 1))
-            return
-        if cmd == STATUS:
-            reply = encode_reply(ACK, seq, struct.pack(">H", self.fault_bits), 1)
-        elif cmd == READ:
-            reply = encode_reply(ACK, seq, self.codes.astype(">u2").tobytes(), self.n)
-        elif cmd == SET:
-            if n != self.n:
-                self._send(encode_reply(NAK, seq, bytes([2]), 1))
-                return
-            codes = np.frombuffer(frame[4:-2], dtype=">u2").astype(np.int64)
-            if np.any(codes > self.max_code):
-                self._send(encode_reply(NAK, seq, bytes([3]), 1))
-                return
-            self.codes = codes  # the whole frame at once
-            self.frames_applied += 1
-            if self.on_apply is not None:
-                self.on_apply(codes)
-            echo = codes.copy()
-            if mode == "bad_echo":
-                echo[0] ^= 1
-            reply = encode_reply(ACK, seq, echo.astype(">u2").tobytes(), self.n)
-        else:
-            self._send(encode_reply(NAK, seq, bytes([6]), 1))
-            return
-        self.log.append((cmd, mode or "ok"))
+    def respond(self, frame: Frame, now: float) -> list[tuple[float, bytes]]:
+        """(delay s, bytes) to send for one request, after any planned misbehaviour."""
+        mode = self.plan_next()
+        if mode == "no_reply":  # lost on the line: never seen
+            self.requests += 1
+            self.log.append((frame.kind, "ignored"))
+            return []
+        reply = self.handle(frame, now, mode)
         if mode == "apply_silently":
-            return
+            return []
         if mode == "garbled":
-            reply = bytes([reply[0]]) + bytes([reply[1] ^ 0xFF]) + reply[2:]
+            reply = reply[:1] + bytes([reply[1] ^ 0xFF]) + reply[2:]
         elif mode == "short":
             reply = reply[: len(reply) // 2]
+        elif mode == "wrong_seq":
+            reply = encode_reply(reply[1], frame.seq ^ 0x80, reply[4:-2], reply[3])
+        elif mode == "duplicate":
+            return [(0.0, reply), (0.0, reply)]
+        elif mode == "late":
+            return [(self.late_s, reply)]
         elif mode == "disconnect":
-            self._send(reply[: len(reply) // 2])
             self.disconnected = True
-            return
-        self._send(reply)
+            return [(0.0, reply[: len(reply) // 2])]
+        return [(0.0, reply)]
 
 
 class EmulatedHVController(HVControllerEngine):
-    """The engine behind a pseudo-terminal; `port` is the device path the driver opens."""
+    """The engine behind a pseudo-terminal with latency, jitter and line time; `port` is its device."""
 
-    def __init__(self, n: int, bits: int = 16, fault_bits: int = 0) -> None:
-        super().__init__(n, bits, fault_bits)
+    def __init__(
+        self,
+        n: int,
+        bits: int = 16,
+        fault_bits: int = 0,
+        version: int = 2,
+        latency_s: float = 0.0,
+        jitter_s: float = 0.0,
+        baudrate: int | None = None,
+        seed: int = 0,
+        max_reply_ms: int = 300,
+    ) -> None:
+        super().__init__(n, bits, fault_bits, version, max_reply_ms=max_reply_ms)
+        self.latency_s, self.jitter_s, self.baudrate = latency_s, jitter_s, baudrate
+        self._rng = np.random.default_rng(seed)
         self._master, slave = os.openpty()
         tty.setraw(slave)
         self.port = os.ttyname(slave)
-        self._slave = slave  # kept open so the pty survives until the driver opens it
+        self._slave = slave  # kept open: the pty survives hosts that come and go
         self._stop = threading.Event()
+        self._events: list = []
+        self._order = itertools.count()
+        self._busy_until = 0.0
         self._thread = threading.Thread(target=self._serve, name="hv-emulator", daemon=True)
 
     def __enter__(self) -> EmulatedHVController:
@@ -155,6 +112,9 @@ class EmulatedHVController(HVControllerEngine):
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def start(self) -> EmulatedHVController:
+        return self.__enter__()
 
     def close(self) -> None:
         self._stop.set()
@@ -170,17 +130,77 @@ class EmulatedHVController(HVControllerEngine):
                 pass
         self._master = self._slave = -1
 
+    def _line(self, n_bytes: int) -> float:
+        return 0.0 if self.baudrate is None else frame_time_s(n_bytes, self.baudrate)
+
+    def _latency(self) -> float:
+        jitter = self._rng.uniform(-self.jitter_s, self.jitter_s) if self.jitter_s else 0.0
+        return max(0.0, self.latency_s + jitter)
+
+    def _push(self, t: float, kind: str, data) -> None:
+        heapq.heappush(self._events, (t, next(self._order), kind, data))
+
+    def _receive(self, data: bytes, now: float) -> None:
+        """Frames that arrived: each processed after the ones before it and the controller's latency."""
+        arrived = now + self._line(len(data))
+        frames = self._scanner.feed(data)
+        for _, seq, _ in self._scanner.bad_checksums:
+            self._push(arrived + self._latency(), "send", [(0.0, self.bad_checksum(seq))])
+        self._scanner.bad_checksums.clear()
+        self._schedule(frames, arrived)
+
+    def _schedule(self, frames: list[Frame], arrived: float) -> None:
+        for frame in frames:
+            at = max(arrived, self._busy_until) + self._latency()
+            self._busy_until = at
+            self._push(at, "process", frame)
+
     def _serve(self) -> None:
+        last_rx = time.monotonic()
         while not self._stop.is_set():
-            r, _, _ = select.select([self._master], [], [], 0.02)
-            if not r:
-                continue
-            try:
-                reply = self.feed(os.read(self._master, 4096))
-                if reply:
-                    os.write(self._master, reply)
-            except OSError:
-                return
-            if self.disconnected:  # the cable is pulled mid-reply
+            now = time.monotonic()
+            due = [t for t in (self._events[0][0] if self._events else None, self.next_event()) if t is not None]
+            wait = min([0.02] + [max(0.0, t - now) for t in due])
+            link = self._master >= 0 and not self.disconnected
+            if link:
+                try:
+                    readable, _, _ = select.select([self._master], [], [], wait)
+                    now = time.monotonic()
+                    if readable:
+                        self._receive(os.read(self._master, 4096), now)
+                        last_rx = now
+                    elif self._scanner.partial() and now - last_rx > INTER_BYTE_S:
+                        self._schedule(self._scanner.drop(), now)
+                except OSError:
+                    link = False
+            else:
+                time.sleep(wait)
+                now = time.monotonic()
+            while self._events and self._events[0][0] <= now:
+                t, _, kind, data = heapq.heappop(self._events)
+                if kind == "process":
+                    for delay, reply in self.respond(data, t):
+                        if delay:
+                            self._busy_until = max(self._busy_until, t + delay)
+                        self._push(t + delay + self._line(len(reply)), "write", reply)
+                elif kind == "send":
+                    for delay, reply in data:
+                        self._push(t + delay + self._line(len(reply)), "write", reply)
+                elif link:
+                    try:
+                        os.write(self._master, data)
+                    except OSError:
+                        link = False
+            self.tick(now)
+            if self.disconnected and self._master >= 0:  # the cable is pulled mid-reply
+                self._flush_writes()
                 self._close_fds()
-                return
+
+    def _flush_writes(self) -> None:
+        for _, _, kind, data in sorted(self._events):
+            if kind == "write":
+                try:
+                    os.write(self._master, data)
+                except OSError:
+                    return
+        self._events.clear()

@@ -109,5 +109,7 @@ def test_config_opens_the_simulated_bench_and_refuses_bad_devices(tmp_path):
         mirror=MirrorConfig(safety=SafetyLimits(step_interval_s=0)),
         wfs_camera=CameraConfig(driver="replay", options={"path": str(tmp_path / "missing")}),
     )
-    with pytest.raises(InputError, match="missing"):
+    with pytest.raises(InputError, match="mixes real devices"):
         open_devices(mixed)
+    with pytest.raises(InputError, match="missing"):
+        open_devices(mixed.model_copy(update={"allow_simulated_with_real": True}))

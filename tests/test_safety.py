@@ -82,7 +82,7 @@ def test_no_command_sequence_drives_the_mirror_outside_its_limits(commands):
                 continue
             assert np.allclose(mirror.applied(), v)
     assert_every_write_safe(driver)
-    assert np.allclose(driver.writes[-1], LIMITS.safe_v)  # closed: safe state
+    assert np.allclose(driver.held, LIMITS.safe_v)  # closed: safe state
 
 
 @settings(max_examples=100, deadline=None)

@@ -94,7 +94,16 @@ def serve(config: Config, on_ready=None) -> int:
                                 state.dir,
                             )
                             notify("READY=1", f"STATUS=serving on {server.endpoint}")
-                            telemetry.event("daemon", "started", endpoint=server.endpoint)
+                            sims = list(devices.simulated)
+                            mixed = 0 < len(sims) < 3
+                            telemetry.event(
+                                "daemon",
+                                f"started with simulated {', '.join(sims)} beside real devices" if mixed else "started",
+                                "warning" if mixed else "info",
+                                endpoint=server.endpoint,
+                                simulated=sims,
+                                controller=devices.mirror.driver.safety_report(),
+                            )
                             if on_ready is not None:
                                 on_ready(server, telemetry)
 

@@ -162,6 +162,9 @@ class AOService:
             log.error("could not read the mirror after the fault: %s", e)
         self.telemetry.event("fault", f"loop stopped: {self.fault}", "error")
         self.telemetry.event("loop", "stopped", "warning", running=False)
+        mirror = self.devices.mirror
+        if mirror.last_applied is None:
+            self.telemetry.event("mirror", f"state unknown: {mirror.unknown}; the mirror will not move", "error")
 
     def _loop_stats(self) -> dict[str, Any]:
         s = self.loop.stats
@@ -235,9 +238,13 @@ class AOService:
             "mirror": {
                 "electrodes": mirror.n_electrodes,
                 "writes": mirror.writes,
+                "state": "known" if applied is not None else "unknown",
+                "unknown": mirror.unknown if applied is None else None,
                 "max_abs_v": None if applied is None else float(np.max(np.abs(applied))),
                 "safe_v": mirror.limits.safe_v,
+                "controller": mirror.driver.safety_report(),
             },
+            "simulated": list(self.devices.simulated),
             "reference": {
                 "rms_waves": float(np.sqrt(np.sum(ref[3:] ** 2))),
                 "source": self.state.state.reference.source,
@@ -305,8 +312,10 @@ class AOService:
 
     def mirror_get(self) -> dict:
         ch = self.devices.channels
+        applied = self.devices.mirror.last_applied
         return {
-            "applied_v": self.devices.mirror.last_applied.tolist(),
+            "applied_v": None if applied is None else applied.tolist(),
+            "state": "known" if applied is not None else "unknown",
             "channels": {name: ch.get(name).tolist() for name in ch.names},
         }
 
