@@ -21,6 +21,7 @@ from .heartbeat import Heartbeat
 from .hv_frames import (
     EVENT_BITS,
     FAULT_BITS,
+    FLAG_ARMED,
     FLAG_RAMPING,
     TABLE_HIGH,
     TABLE_LOW,
@@ -147,8 +148,9 @@ class HVController(MirrorDriver):
             p.timeout_s = 1.25 * v.max_reply_ms / 1000
         status = p.status()
         self._check_faults(status.fault_bits, clear=True)
-        if p.arm(False) or (status.flag_bits or 0) & FLAG_RAMPING:  # a previous host left it armed
+        if (status.flag_bits or 0) & (FLAG_ARMED | FLAG_RAMPING):  # a previous host left it armed
             log.warning("HV controller was still armed at open: disarmed, it ramps to its safe codes")
+        p.arm(False)  # the limit tables can only be set while disarmed
         self._wait_ramp()
         self._install_tables()
         watchdog_ms = round(c.watchdog_s * 1000)

@@ -44,6 +44,7 @@ def test_a_plain_req_client_gets_the_envelope_back(daemon):
     status = reply["result"]
     assert status["daemon"]["schema"] == messages.SCHEMA_VERSION
     assert status["loop"]["interaction_matrix"] is True and status["mirror"]["electrodes"] == 49
+    assert status["mirror"]["state"] == "known" and status["simulated"] == ["mirror", "wfs_camera", "focal_camera"]
 
 
 def test_loop_closes_and_publishes_statistics(daemon):
@@ -280,11 +281,17 @@ def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives
             before = d.service.loop.reference.copy()
             job = c.request("calibrate", iterations=2)
             time.sleep(1.0)
+            unknown = Listener(d.config, ["event"], timeout_s=20.0, until=lambda m: "state unknown" in m["message"])
             d.bench.faults.mirror_disconnect_after = d.service.devices.mirror.driver.commands
             info = c.wait_job(job["job"])
             assert info["state"] == "failed" and "DeviceDisconnected" in info["error"]["message"]
             status = c.request("status")
             assert "DeviceDisconnected" in status["fault"] and not status["loop"]["running"]
+            # the controller could not be read back: the daemon says so, loudly
+            assert status["mirror"]["state"] == "unknown" and "link lost" in status["mirror"]["unknown"]
+            assert status["mirror"]["max_abs_v"] is None and c.request("mirror.get")["applied_v"] is None
+            events = unknown.join()
+            assert events and events[-1]["level"] == "error" and events[-1]["kind"] == "mirror"
             assert np.allclose(d.service.loop.reference, before)
             assert c.request("reference.get")["coefficients"][3] == 0.01  # the saved one is untouched
             with pytest.raises(DaemonError, match="device_error"):

@@ -239,3 +239,17 @@ def test_a_disarmed_controller_refuses_sets_and_says_so():
             hv.protocol.set_codes(hv.calibration.to_codes(np.zeros(N)))
         assert e.value.code == NAK_NOT_ARMED
         hv.close()
+
+
+def test_a_controller_left_armed_by_a_dead_host_is_brought_to_safe_by_the_next(caplog):
+    with EmulatedHVController(N) as emu:
+        first = driver(emu)
+        m = SafeMirror(first, LIMITS).open()
+        m.apply(pattern(180.0))
+        first.heartbeat.stop()
+        first.transport.close()  # the host dies before its watchdog expires: still armed, at 180 V
+        assert emu.armed
+        with caplog.at_level(logging.WARNING), SafeMirror(driver(emu), LIMITS) as m2:
+            assert np.allclose(m2.applied(), 0.0, atol=0.01)
+        assert "still armed at open" in caplog.text
+        assert audit(emu, first) == []
