@@ -34,7 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from drivers.hv_protocol import ChannelCalibration  # noqa: E402
+from drivers.dac import ChannelCalibration  # noqa: E402
 from drivers.mirror import ElectrodeLayout  # noqa: E402
 from drivers.safety import SafetyLimits  # noqa: E402
 from sim.electrode_audit import audit_outputs  # noqa: E402
@@ -65,7 +65,10 @@ def trial(index: int, seed: int) -> dict:
     ending = ENDINGS[index % len(ENDINGS)]
     extra = str(rng.choice(["none", "none", "interlock", "disconnect"]))
     events: Counter = Counter()
-    settings = {"limits": LIMITS.model_dump(), "options": {}, "moves": 400, "seed": int(rng.integers(1 << 30))}
+    # a trial that ends by itself does a few moves; one that a signal ends is still moving then
+    moves = 4 if ending == "none" else 400
+    settings = {"limits": LIMITS.model_dump(), "options": {}, "moves": moves, "seed": int(rng.integers(1 << 30))}
+    started = time.monotonic()
     out = {"trial": index, "latency_ms": round(latency * 1e3, 1), "jitter_ms": round(jitter * 1e3, 1),
            "baud": baud, "ending": ending, "extra": extra}  # fmt: skip
     with EmulatedHVController(N, latency_s=latency, jitter_s=jitter, baudrate=baud, seed=index) as emu:
@@ -125,6 +128,7 @@ def trial(index: int, seed: int) -> dict:
             "n_breaches": len(breaches),
             "misbehaviours": dict(events),
             "error": (stderr.strip().splitlines() or [""])[-1][:300],
+            "seconds": round(time.monotonic() - started, 1),
         }
         unknown_said = bool(said) and said[-1].startswith("state unknown")
         out["good_ending"] = bool(safe or unknown_said)

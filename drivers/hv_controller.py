@@ -16,6 +16,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from .dac import ChannelCalibration
 from .errors import DeviceError, DeviceFault, DeviceTimeout
 from .heartbeat import Heartbeat
 from .hv_frames import (
@@ -30,7 +31,7 @@ from .hv_frames import (
     TABLE_SAFE,
     TABLE_SCALARS,
 )
-from .hv_protocol import MAX_ELECTRODES, V1, ChannelCalibration, ControllerVersion, HVProtocol, NakError, Transport
+from .hv_protocol import MAX_ELECTRODES, V1, ControllerVersion, HVProtocol, NakError, Transport
 from .mirror import ElectrodeLayout, FirmwareLimits, MirrorDriver
 from .transports import SerialTransport, UsbTransport
 

@@ -10,17 +10,12 @@ vector written to the driver is logged with its time.
 
 from __future__ import annotations
 
-import atexit
 import json
 import logging
 import math
-import signal
 import threading
 import time
-import weakref
 from collections import deque
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from aoctl.errors import InputError
 
+from . import exit_hooks
 from .errors import DeviceError, OutOfRange
 from .mirror import FirmwareLimits, MirrorDriver
 
@@ -144,64 +140,6 @@ class SafetyLimits(BaseModel):
         return fit.solve(target, start, iterations=iterations, tolerance=tolerance)
 
 
-_live: weakref.WeakSet[SafeMirror] = weakref.WeakSet()
-_hooks_lock = threading.Lock()
-_hooks_installed = False
-_shield = threading.local()  # per thread: inside a ramp to safe, signals wait until it ends
-
-
-def _make_all_safe() -> None:
-    for mirror in list(_live):
-        try:
-            mirror.close()
-        except Exception as e:  # noqa: BLE001 - at exit, report and go on with the others
-            log.error("could not bring %s to its safe state at exit: %s", mirror.name, e)
-
-
-def _on_signal(signum, frame) -> None:
-    """SIGTERM/SIGINT: unwind normally (context managers close their mirrors, atexit covers the rest);
-    during a ramp to safe the signal is held until the ramp has ended."""
-    if getattr(_shield, "depth", 0):
-        _shield.pending = signum
-        log.warning("signal %d during a ramp to safe: handled when the ramp ends", signum)
-        return
-    _raise_for(signum)
-
-
-def _raise_for(signum: int) -> None:
-    if signum == signal.SIGINT:
-        raise KeyboardInterrupt
-    raise SystemExit(128 + signum)
-
-
-@contextmanager
-def _shielded() -> Iterator[None]:
-    """Hold SIGTERM/SIGINT (with our handlers) until the block ends, then act on them."""
-    _shield.depth = getattr(_shield, "depth", 0) + 1
-    try:
-        yield
-    finally:
-        _shield.depth -= 1
-        pending = getattr(_shield, "pending", None)
-        if not _shield.depth and pending is not None:
-            _shield.pending = None
-            _raise_for(pending)
-
-
-def _install_hooks() -> None:
-    global _hooks_installed
-    with _hooks_lock:
-        if _hooks_installed:
-            return
-        atexit.register(_make_all_safe)
-        if threading.current_thread() is threading.main_thread():
-            if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
-                signal.signal(signal.SIGTERM, _on_signal)
-            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-                signal.signal(signal.SIGINT, _on_signal)
-        _hooks_installed = True
-
-
 class StateUnknown(DeviceError):
     """The controller may hold another vector than the host last confirmed, and no read-back said which."""
 
@@ -270,8 +208,8 @@ class SafeMirror:
         with self._lock:
             target = self.check(self.safe_state if start is None else start)
             self.driver.open()
-            _install_hooks()
-            _live.add(self)
+            exit_hooks.install()
+            exit_hooks.register(self)
             try:
                 self._read_state("open")
                 problem = self.limits.violations(self._current, self.neighbours)
@@ -279,7 +217,7 @@ class SafeMirror:
                     log.warning(
                         "%s: controller holds an unsafe state at open (%s); ramping to safe", self.name, problem
                     )
-                with _shielded():
+                with exit_hooks.shielded():
                     self._walk(target, "open")
             except BaseException:
                 self._close_driver()
@@ -292,7 +230,7 @@ class SafeMirror:
             if not self.driver.is_open:
                 return
             try:
-                with _shielded():
+                with exit_hooks.shielded():
                     self.go_safe()
             except DeviceError as e:  # a dead link cannot be ramped; closing must still succeed
                 self.last_error = e
@@ -301,7 +239,7 @@ class SafeMirror:
                 self._close_driver()
 
     def _close_driver(self) -> None:
-        _live.discard(self)
+        exit_hooks.unregister(self)
         try:
             self.driver.close()
         finally:
@@ -346,7 +284,7 @@ class SafeMirror:
                 self.last_error = e
                 if self._current is None:
                     self.unknown = f"{self.unknown} ({type(e).__name__}: {e})"
-                with _shielded():
+                with exit_hooks.shielded():
                     self._recover()
                 raise
             return self._current.copy()

@@ -10,7 +10,7 @@ import pytest
 
 from drivers.errors import DeviceFault, DeviceTimeout, OutOfRange
 from drivers.hv_controller import HVController, HVControllerConfig
-from drivers.hv_frames import NAK_LIMIT, NAK_NOT_ARMED, TABLE_SCALARS
+from drivers.hv_frames import NAK_ARMED, NAK_LENGTH, NAK_LIMIT, NAK_NOT_ARMED, NAK_VALUE, TABLE_PAIRS, TABLE_SCALARS
 from drivers.hv_protocol import NakError
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafeMirror, SafetyLimits, StateUnknown
@@ -253,3 +253,25 @@ def test_a_controller_left_armed_by_a_dead_host_is_brought_to_safe_by_the_next(c
             assert np.allclose(m2.applied(), 0.0, atol=0.01)
         assert "still armed at open" in caplog.text
         assert audit(emu, first) == []
+
+
+def test_every_refusal_of_a_limit_table_changes_nothing():
+    with EmulatedHVController(N) as emu:
+        hv = driver(emu)
+        hv.open()
+        held = hv.protocol.read_table(TABLE_SCALARS, 3)
+        with pytest.raises(NakError) as e:  # armed: tables are frozen
+            hv.protocol.set_table(TABLE_SCALARS, [1, 1])
+        assert e.value.code == NAK_ARMED
+        hv.protocol.arm(False)
+        for table, values, code in [
+            (TABLE_SCALARS, [5], NAK_LENGTH),  # two words expected
+            (TABLE_SCALARS, [0, 10], NAK_VALUE),  # a zero step
+            (TABLE_PAIRS, [(3 << 8) | 3], NAK_VALUE),  # an electrode paired with itself
+            (9, [1], NAK_VALUE),  # no such table
+        ]:
+            with pytest.raises(NakError) as e:
+                hv.protocol.set_table(table, values)
+            assert e.value.code == code
+        assert np.array_equal(hv.protocol.read_table(TABLE_SCALARS, 3), held)
+        hv.close()

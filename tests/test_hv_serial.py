@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from drivers.dac import ChannelCalibration
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout, OutOfRange
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.hv_frames import SET, crc16, encode_request
-from drivers.hv_protocol import ChannelCalibration
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafeMirror, SafetyLimits
 from sim.hv_emulator import EmulatedHVController

@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.hv_protocol import ChannelCalibration
+from drivers.dac import ChannelCalibration
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafetyLimits
 from sim.electrode_audit import audit_outputs

@@ -1,0 +1,83 @@
+"""The mirror's safe state at interpreter exit and on SIGTERM/SIGINT, whoever owns the process.
+
+`install()` registers an atexit hook that closes (ramps to safe) every open SafeMirror, and,
+where the process left SIGTERM and SIGINT at their defaults, handlers that unwind normally.
+Inside `shielded()` (a ramp to safe) those signals wait until the block has ended.
+"""
+
+from __future__ import annotations
+
+import atexit
+import logging
+import signal
+import threading
+import weakref
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+log = logging.getLogger("aoctl.mirror")
+
+_live: weakref.WeakSet = weakref.WeakSet()  # the open SafeMirrors
+_hooks_lock = threading.Lock()
+_hooks_installed = False
+_shield = threading.local()  # per thread: inside a ramp to safe, signals wait until it ends
+
+
+def _make_all_safe() -> None:
+    for mirror in list(_live):
+        try:
+            mirror.close()
+        except Exception as e:  # noqa: BLE001 - at exit, report and go on with the others
+            log.error("could not bring %s to its safe state at exit: %s", mirror.name, e)
+
+
+def _on_signal(signum, frame) -> None:
+    """SIGTERM/SIGINT: unwind normally (context managers close their mirrors, atexit covers the rest);
+    during a ramp to safe the signal is held until the ramp has ended."""
+    if getattr(_shield, "depth", 0):
+        _shield.pending = signum
+        log.warning("signal %d during a ramp to safe: handled when the ramp ends", signum)
+        return
+    _raise_for(signum)
+
+
+def _raise_for(signum: int) -> None:
+    if signum == signal.SIGINT:
+        raise KeyboardInterrupt
+    raise SystemExit(128 + signum)
+
+
+@contextmanager
+def shielded() -> Iterator[None]:
+    """Hold SIGTERM/SIGINT (with our handlers) until the block ends, then act on them."""
+    _shield.depth = getattr(_shield, "depth", 0) + 1
+    try:
+        yield
+    finally:
+        _shield.depth -= 1
+        pending = getattr(_shield, "pending", None)
+        if not _shield.depth and pending is not None:
+            _shield.pending = None
+            _raise_for(pending)
+
+
+def install() -> None:
+    global _hooks_installed
+    with _hooks_lock:
+        if _hooks_installed:
+            return
+        atexit.register(_make_all_safe)
+        if threading.current_thread() is threading.main_thread():
+            if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+                signal.signal(signal.SIGTERM, _on_signal)
+            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+                signal.signal(signal.SIGINT, _on_signal)
+        _hooks_installed = True
+
+
+def register(mirror) -> None:
+    _live.add(mirror)
+
+
+def unregister(mirror) -> None:
+    _live.discard(mirror)
