@@ -12,8 +12,9 @@ from .errors import InputError
 class DeviceLock:
     """`with DeviceLock(path):` or InputError naming the process that holds it."""
 
-    def __init__(self, path: str | os.PathLike) -> None:
+    def __init__(self, path: str | os.PathLike, holds: str = "is driving the devices") -> None:
         self.path = Path(path)
+        self.holds = holds
         self._fd: int | None = None
 
     def acquire(self) -> DeviceLock:
@@ -25,7 +26,7 @@ class DeviceLock:
             holder = os.read(fd, 64).decode(errors="replace").strip() or "unknown"
             os.close(fd)
             raise InputError(
-                f"another aoctl process (pid {holder}) is driving the devices (lock {self.path}); "
+                f"another aoctl process (pid {holder}) {self.holds} (lock {self.path}); "
                 "stop it, or send it commands (aoctl calibrate --daemon, aoctl status)"
             ) from None
         os.ftruncate(fd, 0)

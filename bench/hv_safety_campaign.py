@@ -13,7 +13,8 @@ An ending is good when the mirror is at safe_v (put there by the host, or by the
 watchdog after SIGKILL or a lost link) or the host said which state is unknown.
 
     python bench/hv_safety_campaign.py [--trials 100] [--seed 0] [--out bench/results/hv_safety_campaign.jsonl]
-    python bench/hv_safety_campaign.py --summary
+    python bench/hv_safety_campaign.py --calm --trials 60 --out bench/results/hv_safety_campaign_calm.jsonl
+    python bench/hv_safety_campaign.py --summary [--out ...]
 """
 
 from __future__ import annotations
@@ -50,20 +51,24 @@ ENDINGS = ["sigterm", "sigint", "sigkill", "none"]
 WATCHDOG_S = 2.0
 
 
-def chaos(emu: EmulatedHVController, rng: np.random.Generator, stop: threading.Event, events: Counter) -> None:
-    weights = np.array([3.0 if m != "nak_fault" else 1.0 for m in MODES])
-    while not stop.wait(rng.uniform(0.1, 1.0)):
+def chaos(
+    emu: EmulatedHVController, rng: np.random.Generator, stop: threading.Event, events: Counter, calm: bool
+) -> None:
+    """Misbehaviours at random times; `calm`: rarer, and only those the link repairs by itself."""
+    weights = np.array([0.0 if m == "nak_fault" and calm else 1.0 if m == "nak_fault" else 3.0 for m in MODES])
+    low, high = (1.0, 4.0) if calm else (0.1, 1.0)
+    while not stop.wait(rng.uniform(low, high)):
         mode = str(rng.choice(MODES, p=weights / weights.sum()))
         emu.misbehave(mode)
         events[mode] += 1
 
 
-def trial(index: int, seed: int) -> dict:
+def trial(index: int, seed: int, calm: bool = False) -> dict:
     rng = np.random.default_rng([seed, index])
     latency, jitter = float(rng.uniform(0.005, 0.25)), float(rng.uniform(0, 0.03))
     baud = int(rng.choice([115200, 57600]))
     ending = ENDINGS[index % len(ENDINGS)]
-    extra = str(rng.choice(["none", "none", "interlock", "disconnect"]))
+    extra = "none" if calm else str(rng.choice(["none", "none", "interlock", "disconnect"]))
     events: Counter = Counter()
     # a trial that ends by itself does a few moves; one that a signal ends is still moving then
     moves = 4 if ending == "none" else 400
@@ -79,7 +84,7 @@ def trial(index: int, seed: int) -> dict:
         )  # fmt: skip
         ready = host.stdout.readline().strip() == "ready"
         stop = threading.Event()
-        thread = threading.Thread(target=chaos, args=(emu, rng, stop, events), daemon=True)
+        thread = threading.Thread(target=chaos, args=(emu, rng, stop, events, calm), daemon=True)
         thread.start()
         t_end = float(rng.uniform(0.3, 6.0))
         t0 = time.monotonic()
@@ -144,6 +149,10 @@ def summary(path: Path) -> None:
     by = Counter((r["ending"], r["extra"], r["host_said"].split(":")[0] if r["host_said"] else "-") for r in rows)
     for (ending, extra, said), k in sorted(by.items()):
         print(f"  ending {ending:8s} extra {extra:10s} host: {said:14s} {k}")
+    for ending in ("sigterm", "sigint", "sigkill"):
+        sig = [r for r in rows if r["ending"] == ending and r["signalled"]]
+        print(f"{ending}: {len(sig)} signalled while the host was driving the mirror, safe at the end in "
+              f"{sum(r['safe_at_end'] for r in sig)}")  # fmt: skip
     kills = [r for r in rows if r["ending"] == "sigkill" and r["signalled"]]
     if kills:
         after = [r["watchdog_after_end_s"] for r in kills if r["watchdog_after_end_s"] is not None]
@@ -165,6 +174,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "hv_safety_campaign.jsonl")
     ap.add_argument("--summary", action="store_true")
+    ap.add_argument(
+        "--calm", action="store_true", help="rarer misbehaviours that the link repairs (signals land mid-ramp)"
+    )
     args = ap.parse_args()
     if args.summary:
         summary(args.out)
@@ -177,7 +189,7 @@ def main() -> None:
     for i in range(args.trials):
         if i in done:
             continue
-        row = trial(i, args.seed)
+        row = trial(i, args.seed, args.calm)
         with args.out.open("a") as f:
             f.write(json.dumps(row) + "\n")
         print(f"trial {i}: {row['ending']}/{row['extra']} lat {row['latency_ms']} ms -> safe {row['safe_at_end']}, "

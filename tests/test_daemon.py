@@ -68,7 +68,9 @@ def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
         assert saved["coefficients"][3:5] == [0.02, 0.01] and saved["note"] == "test"
         assert np.allclose(daemon.service.loop.reference[3:5], [0.02, 0.01])
         with pytest.raises(DaemonError, match="out_of_range"):
-            c.request("reference.set", coefficients=[0.0] * 300)
+            c.request("reference.set", coefficients=[0.0] * 100)  # more than this daemon's 45 modes
+        with pytest.raises(DaemonError, match="bad_request"):
+            c.request("reference.set", coefficients=[0.0] * 300)  # more than any daemon's
         with pytest.raises(DaemonError, match="bad_request"):
             c.request("reference.set", coefficients=[0, "x"])
         c.request("reference.reset")
@@ -318,3 +320,62 @@ def test_wfs_frames_on_request_on_the_telemetry_socket(daemon):
         assert pixels.shape == (shape[0] // 8, shape[1] // 8) and pixels.dtype == np.uint32
         assert pixels.max() > 4 * np.median(pixels)  # spots, binned
     assert got[1]["frame_number"] - got[0]["frame_number"] == 2
+
+
+@pytest.mark.parametrize(
+    "payload, where",
+    [
+        (b'{"id":"b1","cmd":"reference.set","coefficients":[0,true]}', "coefficients.1"),  # not a 1-wave tip
+        (b'{"id":"b2","cmd":"loop.gain","gain":true}', "gain"),
+        (b'{"id":"b3","cmd":"loop.gain","gain":"0.5"}', "gain"),
+        (b'{"id":"b4","cmd":"loop.gain","gain":NaN}', "gain"),  # the id is readable: it comes back
+        (b'{"id":"b5","cmd":"diversity.acquire","diversity":[1e9]}', "diversity.0"),
+        (b'{"id":"b6","cmd":"diversity.acquire","diversity":[1e400]}', "diversity.0"),
+        (b'{"id":"b7","cmd":"telemetry.frames","wfs_every":2.5}', "wfs_every"),
+        (b'{"id":"b8","cmd":"control.take","force":1}', "force"),
+    ],
+)
+def test_arguments_are_strictly_typed_finite_and_bounded(daemon, payload, where):
+    gain, writes = daemon.service.loop.config.gain, daemon.service.devices.mirror.writes
+    reply = json.loads(raw_exchange(daemon.config.daemon.command_endpoint, [b"", payload])[-1])
+    assert reply["ok"] is False and reply["error"]["code"] == "bad_request"
+    assert reply["id"] == json.loads(payload.replace(b"NaN", b"0"))["id"] and where in reply["error"]["message"]
+    assert daemon.service.loop.config.gain == gain and daemon.service.devices.mirror.writes == writes
+    assert daemon.service.jobs.running() is None
+
+
+def test_schema_null_is_no_schema_and_true_is_not_one(daemon):
+    ok = json.loads(
+        raw_exchange(daemon.config.daemon.command_endpoint, [b"", b'{"id":"s","cmd":"status","schema":null}'])[-1]
+    )
+    assert ok["ok"] is True
+    bad = json.loads(
+        raw_exchange(daemon.config.daemon.command_endpoint, [b"", b'{"id":"t","cmd":"status","schema":true}'])[-1]
+    )
+    assert bad["error"]["code"] == "schema_version" and bad["id"] == "t"
+
+
+def test_during_a_job_read_only_commands_answer_and_loop_settings_are_busy(daemon):
+    with daemon.client() as c:
+        c.request("wfs.slopes")  # a measurement exists
+        gain = daemon.service.loop.config.gain
+        job = c.request("calibrate", iterations=3)
+        time.sleep(0.3)
+        for cmd, args in (("loop.gain", {"gain": 0.2}), ("loop.stop", {}), ("loop.start", {})):
+            with pytest.raises(DaemonError, match="busy"):
+                c.request(cmd, **args)
+        assert len(c.request("wfs.slopes")["valid"]) > 0
+        assert "coefficients" in c.request("wfs.wavefront")
+        c.request("job.cancel", job=job["job"])
+        assert c.wait_job(job["job"])["state"] == "cancelled"
+    assert daemon.service.loop.config.gain == gain  # nothing sent mid-job persisted
+
+
+def test_reference_get_always_has_the_loops_length(daemon):
+    with daemon.client() as c:
+        n = daemon.service.loop.modal.n_modes
+        assert len(c.request("reference.get")["coefficients"]) == n
+        c.request("reference.set", coefficients=[0, 0, 0, 0.01])
+        assert len(c.request("reference.get")["coefficients"]) == n
+        c.request("reference.reset")
+        assert len(c.request("reference.get")["coefficients"]) == n

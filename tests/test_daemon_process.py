@@ -139,6 +139,36 @@ def test_an_unreadable_state_stops_the_start_and_is_left_untouched(tmp_path):
     assert state.read_text() == '{"version": 1, "reference": {"time": 0, "coeff'
 
 
+@pytest.mark.parametrize("coefficient", ["NaN", "Infinity", "1e6", "1e400"])
+def test_a_saved_reference_is_validated_like_a_request(tmp_path, coefficient):
+    state = tmp_path / "state.json"
+    coefficients = f"[0, 0, 0, {coefficient}]"
+    text = '{"version": 1, "reference": {"time": 1, "coefficients": ' + coefficients + ', "source": "set"}}'
+    state.write_text(text)
+    with pytest.raises(InputError, match="invalid state"):
+        StateStore(tmp_path).load()
+    assert state.read_text() == text  # left as it was
+
+
+def test_two_daemons_with_different_device_locks_cannot_share_a_state_directory(tmp_path):
+    cfg = write_config(tmp_path / "a")
+    other = tmp_path / "b" / "config.toml"
+    other.parent.mkdir()
+    text = cfg.read_text().replace(str(tmp_path / "a") + "/devices.lock", str(tmp_path / "b") + "/devices.lock")
+    text = text.replace(str(tmp_path / "a") + "/command.sock", str(tmp_path / "b") + "/command.sock")
+    other.write_text(text.replace(str(tmp_path / "a") + "/telemetry.sock", str(tmp_path / "b") + "/telemetry.sock"))
+    assert load_config(other).daemon.state_dir == load_config(cfg).daemon.state_dir
+    p = start_process(cfg)
+    try:
+        wait_ready(cfg, p)
+        second = aoctl("serve", "--config", str(other))
+        assert second.returncode == 2
+        line = second.stderr.strip().splitlines()[-1]
+        assert f"pid {p.pid}" in line and "serves this state directory" in line
+    finally:
+        assert stop(p) == 0
+
+
 def test_client_verbs_and_a_missing_daemon(tmp_path):
     cfg = write_config(tmp_path)
     r = aoctl("status", "--config", str(cfg), "--timeout", "0.5")
@@ -158,12 +188,26 @@ def test_client_verbs_and_a_missing_daemon(tmp_path):
         assert r.returncode == 0, r.stderr
         result = json.loads(r.stdout)
         assert len(result["iterations"]) == 1 and "true_strehl" in result["iterations"][0]
-        r = aoctl("history", "--config", str(cfg))
+        r = aoctl("history", "--json", "--config", str(cfg))
         assert json.loads(r.stdout)["runs"][0]["run_dir"] == result["run_dir"]
+        r = aoctl("history", "--config", str(cfg))  # a table with local times
+        assert r.returncode == 0 and result["run_dir"] in r.stdout and r.stdout.startswith("time")
+        assert time.strftime("%Y-%m-%d") in r.stdout
         r = aoctl("loop", "start", "--config", str(cfg))
         assert r.returncode == 0
-        r = aoctl("watch", "--count", "2", "--config", str(cfg), "loop", timeout=60)
+        r = aoctl("watch", "--count", "2", "--json", "--config", str(cfg), "loop", timeout=60)
         assert r.returncode == 0 and [json.loads(x)["topic"] for x in r.stdout.splitlines()] == ["loop", "loop"]
+        # frames on: readable lines by default, and --json carries a frame's shape, not its pixels
+        assert aoctl("send", "telemetry.frames", "wfs_every=2", "--config", str(cfg)).returncode == 0
+        r = aoctl("watch", "--count", "2", "--config", str(cfg), "frame", timeout=60)
+        assert r.returncode == 0, r.stderr
+        assert all(" frame " in x and "binned 4" in x for x in r.stdout.splitlines())
+        r = aoctl("watch", "--count", "1", "--json", "--config", str(cfg), "frame", timeout=60)
+        assert r.returncode == 0 and json.loads(r.stdout)["pixels"]["dtype"] == "uint32"
+        # a reader that goes away early is not an error
+        r = subprocess.run(f"{sys.executable} -m aoctl status --config {cfg} | head -c 10", shell=True,
+                           capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert r.returncode == 0 and "error" not in r.stderr, r.stderr
     finally:
         assert stop(p) == 0
 

@@ -14,6 +14,7 @@ import json
 from aoctl.errors import InputError
 
 from .common import add_config_flag, say, with_flags
+from .readable import for_json, history_table, telemetry_line
 
 
 def _connection_flags(p: argparse.ArgumentParser) -> None:
@@ -45,9 +46,10 @@ def add_parsers(sub) -> None:
     p.add_argument("--leak", type=float, help="for 'gain': the integrator leak per step")
     _connection_flags(p)
 
-    p = sub.add_parser("watch", help="print the daemon's telemetry, one JSON line per message")
-    p.add_argument("topics", nargs="*", help="loop, event, calibration, job (default: all)")
+    p = sub.add_parser("watch", help="print the daemon's telemetry, one readable line per message")
+    p.add_argument("topics", nargs="*", help="loop, event, calibration, job, frame (default: all)")
     p.add_argument("--count", type=int, help="stop after this many messages")
+    p.add_argument("--json", action="store_true", help="one JSON object per message (frames: shape, not pixels)")
     _connection_flags(p)
 
     p = sub.add_parser("send", help="send any command to the daemon and print the result (JSON)")
@@ -59,6 +61,7 @@ def add_parsers(sub) -> None:
     p = sub.add_parser("history", help="the daemon's calibration runs (or reference changes)")
     p.add_argument("--reference", action="store_true", help="reference changes instead of calibration runs")
     p.add_argument("--limit", type=int, default=20)
+    p.add_argument("--json", action="store_true", help="the raw reply")
     _connection_flags(p)
 
     p = sub.add_parser("keys", help="CURVE key pairs for the daemon and its clients")
@@ -97,8 +100,8 @@ def cmd_client(args: argparse.Namespace, config) -> int:
     if args.command == "watch":
         from aoctl.daemon.client import subscribe
 
-        for n, (_, message) in enumerate(subscribe(config.daemon, args.topics or [""]), 1):
-            print(json.dumps(message), flush=True)
+        for n, (topic, message) in enumerate(subscribe(config.daemon, args.topics or [""]), 1):
+            print(json.dumps(for_json(message)) if args.json else telemetry_line(topic, message), flush=True)
             if args.count is not None and n >= args.count:
                 break
         return 0
@@ -113,10 +116,9 @@ def cmd_client(args: argparse.Namespace, config) -> int:
             else:
                 _print(c.request(f"loop.{args.action}"))
         elif args.command == "history":
-            if args.reference:
-                _print(c.request("reference.history", limit=args.limit))
-            else:
-                _print(c.request("calibration.history", limit=args.limit))
+            cmd = "reference.history" if args.reference else "calibration.history"
+            result = c.request(cmd, limit=args.limit)
+            print(json.dumps(result, indent=2) if args.json else history_table(result, args.reference))
         elif args.command == "send":
             result = c.request(args.cmd, **_arguments(args.arguments))
             if args.wait and isinstance(result, dict) and "job" in result and result.get("state") == "running":

@@ -34,12 +34,17 @@ DEVICE_ERROR = "device_error"  # a driver reported a fault, timeout or lost link
 SHUTTING_DOWN = "shutting_down"
 INTERNAL = "internal"
 
+MAX_REFERENCE_MODES = 200  # loop.reference_modes can be at most this; the daemon refuses more than its own
 Coefficient = Annotated[float, Field(ge=-10.0, le=10.0, description="waves; beyond 10 is a mistake, not an NCPA")]
-Coefficients = Annotated[list[Coefficient], Field(max_length=1000, description="Noll coefficients j = 1.., waves")]
+Coefficients = Annotated[
+    list[Coefficient], Field(max_length=MAX_REFERENCE_MODES, description="Noll coefficients j = 1.., waves")
+]
+Diversity = Annotated[float, Field(ge=-5.0, le=5.0, description="waves of Z_4; the mirror makes a few at most")]
 
 
 class _Request(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # strict: a bool or a string is not a number, a number is not a string (no coercion at all)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
 
     id: str = Field(min_length=1, max_length=128, description="echoed in the reply")
     schema_: int | None = Field(None, alias="schema", description=f"protocol version; {SCHEMA_VERSION} if given")
@@ -130,7 +135,7 @@ class DiversityAcquire(_Request):
     """Job: the loop holds reference + alpha Z_4 for each alpha, focal frames are averaged and saved."""
 
     cmd: Literal["diversity.acquire"]
-    diversity: list[float] | None = Field(None, min_length=1, max_length=16, description="waves of Z_4")
+    diversity: list[Diversity] | None = Field(None, min_length=1, max_length=16, description="waves of Z_4")
     frames_per_plane: int | None = Field(None, ge=1, le=1000)
 
 
@@ -253,10 +258,40 @@ class ProtocolError(Exception):
         self.code, self.rid = code, rid
 
 
+class _NonFinite(float):
+    """A NaN/Infinity literal or an overflowing number, kept while parsing so the id can still be read."""
+
+
+def _constant(name: str) -> _NonFinite:
+    return _NonFinite("nan")
+
+
+def _number(text: str) -> float:
+    x = float(text)
+    return x if math.isfinite(x) else _NonFinite("nan")
+
+
+def _non_finite(doc: Any, where: str = "") -> str | None:
+    """The first field of `doc` holding a non-finite number, or None."""
+    if isinstance(doc, _NonFinite):
+        return where or "(top level)"
+    if isinstance(doc, dict):
+        items = doc.items()
+    elif isinstance(doc, list):
+        items = ((f"{i}", v) for i, v in enumerate(doc))
+    else:
+        return None
+    for key, value in items:
+        found = _non_finite(value, f"{where}.{key}" if where else str(key))
+        if found:
+            return found
+    return None
+
+
 def parse_request(payload: bytes) -> tuple[str | None, _Request]:
     """(id, request) from one frame; ProtocolError (with whatever id could be read) otherwise."""
     try:
-        doc = json.loads(payload, parse_constant=_refuse_constant)
+        doc = json.loads(payload, parse_constant=_constant, parse_float=_number, parse_int=int)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
         raise ProtocolError(BAD_REQUEST, f"not JSON: {e}") from None
     except ValueError as e:
@@ -264,21 +299,21 @@ def parse_request(payload: bytes) -> tuple[str | None, _Request]:
     if not isinstance(doc, dict):
         raise ProtocolError(BAD_REQUEST, f"a request is a JSON object, got {type(doc).__name__}")
     rid = doc.get("id") if isinstance(doc.get("id"), str) and 0 < len(doc["id"]) <= 128 else None
+    bad = _non_finite(doc)
+    if bad:
+        raise ProtocolError(BAD_REQUEST, f"{bad}: not a finite number; requests carry finite numbers only", rid)
     cmd = doc.get("cmd")
     if not isinstance(cmd, str):
         raise ProtocolError(BAD_REQUEST, "missing string field 'cmd'", rid)
     if cmd not in COMMANDS:
         raise ProtocolError(UNKNOWN_COMMAND, f"unknown command {cmd[:64]!r} (commands: {', '.join(COMMANDS)})", rid)
-    if "schema" in doc and doc["schema"] != SCHEMA_VERSION:
-        raise ProtocolError(SCHEMA_MISMATCH, f"this daemon speaks schema {SCHEMA_VERSION}, got {doc['schema']!r}", rid)
+    schema = doc.get("schema")
+    if schema is not None and (type(schema) is not int or schema != SCHEMA_VERSION):
+        raise ProtocolError(SCHEMA_MISMATCH, f"this daemon speaks schema {SCHEMA_VERSION}, got {schema!r}", rid)
     try:
         return rid, COMMANDS[cmd].model_validate(doc)
     except ValidationError as e:
         raise ProtocolError(BAD_REQUEST, f"{cmd}: {describe_validation_error(e)}", rid) from None
-
-
-def _refuse_constant(name: str):
-    raise ValueError(f"{name} is not a JSON number; requests carry finite numbers only")
 
 
 def ok_reply(rid: str | None, result: BaseModel | dict) -> bytes:

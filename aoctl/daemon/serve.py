@@ -11,6 +11,7 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 
 import zmq
 
@@ -71,7 +72,8 @@ def serve(config: Config, on_ready=None) -> int:
     context = zmq.Context()
     security = None
     try:
-        with DeviceLock(config.calibration.lock_file):
+        state_lock = Path(d.state_dir).expanduser() / "daemon.lock"  # one daemon per state, whatever its lock_file
+        with DeviceLock(config.calibration.lock_file), DeviceLock(state_lock, "serves this state directory"):
             state = StateStore(d.state_dir, d.history_limit).load()
             security = ServerSecurity(context, d, [d.command_endpoint, d.telemetry_endpoint])
             telemetry = _bind(

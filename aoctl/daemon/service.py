@@ -55,6 +55,7 @@ class AOService:
         self._resume_after_job = False  # the loop ran when the job started: it runs again after
         self._safe_after_job = False  # mirror.safe came during the job
         self._frames = (0, 4)  # WFS frames on telemetry: every N loop steps (0: off), binning
+        self._measured = None  # the latest WFS measurement a wfs.* command took itself
         self._restore()
         self._thread = threading.Thread(target=self._run_loop, name="aoctl-loop", daemon=True)
         self._thread.start()
@@ -140,7 +141,8 @@ class AOService:
                 )  # fmt: skip
             now = time.monotonic()
             if now >= next_publish:
-                next_publish = now + period
+                # a fixed rate: the next slot follows this one, not the time it was served
+                next_publish = next_publish + period if now - next_publish < period else now + period
                 self.telemetry.publish("loop", self._loop_stats())
 
     def _note_saturation(self, saturated: bool) -> None:
@@ -213,9 +215,13 @@ class AOService:
         return was
 
     def _measurement(self):
-        if self._loop_on.is_set() and self.loop.last is not None:
-            return self.loop.last
-        return self._devices(self.loop.measure)
+        """The latest WFS measurement: the running loop's, or during a job its last one (read-only
+        commands are never busy), or else a fresh frame."""
+        latest = self.loop.last if self.loop.last is not None else self._measured
+        if (self._loop_on.is_set() or self.jobs.running() is not None) and latest is not None:
+            return latest
+        self._measured = self._devices(self.loop.measure)
+        return self._measured
 
     # --- commands ----------------------------------------------------------------------
     def status(self) -> dict[str, Any]:
@@ -256,13 +262,13 @@ class AOService:
         }
 
     def loop_start(self) -> dict:
+        job = self.jobs.running()
+        if job is not None:
+            raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) holds the devices")
         if self.loop.control is None:
             raise ProtocolError(msg.NOT_READY, "no interaction matrix: run interaction.measure first")
         if self._loop_on.is_set():
             return {"running": True}
-        job = self.jobs.running()
-        if job is not None:
-            raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) holds the devices")
         self.fault = None
         self.loop._t_last = None
         self._loop_on.set()
@@ -270,10 +276,12 @@ class AOService:
         return {"running": True}
 
     def loop_stop(self) -> dict:
+        self._refuse_during_job()  # a job runs the loop its own way; mirror.safe is never refused
         self._stop_loop()
         return {"running": False}
 
     def loop_gain(self, gain: float, leak: float | None) -> dict:
+        self._refuse_during_job()
         try:
             self.loop.set_gain(gain, leak)
         except ValueError as e:
@@ -350,7 +358,10 @@ class AOService:
         return {"wfs_every": every, "binning": binning}
 
     def reference_get(self) -> dict:
-        return self.state.state.reference.model_dump()
+        """The saved reference record, its coefficients always the loop's full length (Noll j = 1..)."""
+        record = self.state.state.reference.model_dump()
+        record["coefficients"] = self.loop.reference.tolist()
+        return record
 
     def reference_set(self, coefficients: list[float], source: str = "set", note: str = "") -> dict:
         n = self.loop.modal.n_modes
@@ -532,6 +543,7 @@ class AOService:
         return self.start_job("calibrate", work)
 
     def _need_interaction(self) -> None:
+        self._refuse_during_job()  # busy before not_ready: the running job may be the first matrix
         if self.loop.control is None:
             raise ProtocolError(msg.NOT_READY, "no interaction matrix: run interaction.measure first")
 

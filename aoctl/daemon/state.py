@@ -22,14 +22,18 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from aoctl.errors import InputError, describe_validation_error
 from aoctl.files import atomic_write
 
+from .messages import Coefficients
+
 STATE_VERSION = 1
 
 
 class ReferenceRecord(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A reference as saved; validated on reading as strictly as `reference.set` validates a request."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     time: float = Field(description="Unix time of the change")
-    coefficients: list[float] = Field(description="Noll j = 1.., waves")
+    coefficients: Coefficients
     source: str = Field(description="set | reset | calibration | start")
     note: str = ""
 
@@ -121,6 +125,8 @@ class StateStore:
             raise InputError(f"{p}: unreadable matrices ({e}); move it away and measure again") from None
         if m.interaction.ndim != 2 or m.control.shape != m.interaction.shape[::-1]:
             raise InputError(f"{p}: matrix shapes {m.interaction.shape} and {m.control.shape} do not match")
+        if not np.all(np.isfinite(m.control)):
+            raise InputError(f"{p}: the control matrix holds non-finite values; move it away and measure again")
         return m
 
     # --- changes -----------------------------------------------------------------------
