@@ -379,3 +379,16 @@ def test_reference_get_always_has_the_loops_length(daemon):
         assert len(c.request("reference.get")["coefficients"]) == n
         c.request("reference.reset")
         assert len(c.request("reference.get")["coefficients"]) == n
+
+
+def test_loop_telemetry_keeps_its_configured_rate():
+    from aoctl.daemon.service import next_slot
+
+    period, slot, published = 0.1, 0.0, 0
+    for step in range(1, 1001):  # loop steps every 15 ms: each publish is served a little late
+        now = step * 0.015
+        if now >= slot:
+            slot = next_slot(slot, now, period)
+            published += 1
+    assert published == pytest.approx(15.0 / period, abs=2)  # 10 Hz over 15 s, not 1 / (0.1 + lateness)
+    assert next_slot(0.0, 5.0, period) == pytest.approx(5.1)  # after a stall: no burst to catch up

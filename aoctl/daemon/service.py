@@ -39,6 +39,12 @@ log = logging.getLogger("aoctl.service")
 CAMERA_TIMEOUTS_TO_STOP = 5  # consecutive WFS frame timeouts that stop the loop
 
 
+def next_slot(slot: float, now: float, period: float) -> float:
+    """The publish time after `slot`, served at `now`: a fixed rate (the next slot follows this one,
+    not the time it was served); after a stall of more than a period, one period from now."""
+    return slot + period if now - slot < period else now + period
+
+
 class AOService:
     def __init__(self, config: Config, devices: Devices, state: StateStore, telemetry: Telemetry) -> None:
         self.config, self.devices, self.state, self.telemetry = config, devices, state, telemetry
@@ -141,8 +147,7 @@ class AOService:
                 )  # fmt: skip
             now = time.monotonic()
             if now >= next_publish:
-                # a fixed rate: the next slot follows this one, not the time it was served
-                next_publish = next_publish + period if now - next_publish < period else now + period
+                next_publish = next_slot(next_publish, now, period)
                 self.telemetry.publish("loop", self._loop_stats())
 
     def _note_saturation(self, saturated: bool) -> None:
