@@ -55,6 +55,7 @@ def start(folder: Path, rate_hz: float, coarse: bool = False) -> tuple[subproces
         (COARSE if coarse else "") + f'[calibration]\nlock_file = "{folder}/lock"\nrun_root = "{folder}/runs"\n'
         f'[daemon]\ncommand_endpoint = "tcp://127.0.0.1:{free_port()}"\n'
         f'telemetry_endpoint = "tcp://127.0.0.1:{free_port()}"\nstate_dir = "{folder}/state-{rate_hz:g}"\n'
+        f'frame_endpoint = "tcp://127.0.0.1:{free_port()}"\n'
         f"telemetry_rate_hz = {rate_hz}\n"
     )
     log = (folder / "serve.log").open("ab")

@@ -51,6 +51,13 @@ ENDINGS = ["sigterm", "sigint", "sigkill", "none"]
 WATCHDOG_S = 2.0
 
 
+def default_signals() -> None:
+    """In the host: SIGINT and SIGTERM at their defaults, even if this campaign runs in the background
+    of a shell (which starts it with SIGINT ignored, and the host would inherit that)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def chaos(
     emu: EmulatedHVController, rng: np.random.Generator, stop: threading.Event, events: Counter, calm: bool
 ) -> None:
@@ -80,7 +87,7 @@ def trial(index: int, seed: int, calm: bool = False) -> dict:
         emu.late_s = float(rng.uniform(0.2, 0.8))
         host = subprocess.Popen(
             [sys.executable, "-m", "sim.hv_host", emu.port, json.dumps(settings)],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_signals,
         )  # fmt: skip
         ready = host.stdout.readline().strip() == "ready"
         stop = threading.Event()
@@ -124,6 +131,10 @@ def trial(index: int, seed: int, calm: bool = False) -> dict:
             "ready": ready,
             "signalled": signalled,
             "rc": host.returncode,
+            # the host ended by the signal it was sent (SIGINT: KeyboardInterrupt; SIGTERM: exit 143)
+            "ended_by_signal": signalled
+            and host.returncode
+            in {"sigterm": (143,), "sigint": (-2, 130), "sigkill": (-9,)}.get(ending, ()),  # fmt: skip
             "host_said": said[-1] if said else None,
             "safe_at_end": safe,
             "watchdog_fired": emu.watchdog_fired_at is not None,
@@ -151,7 +162,8 @@ def summary(path: Path) -> None:
         print(f"  ending {ending:8s} extra {extra:10s} host: {said:14s} {k}")
     for ending in ("sigterm", "sigint", "sigkill"):
         sig = [r for r in rows if r["ending"] == ending and r["signalled"]]
-        print(f"{ending}: {len(sig)} signalled while the host was driving the mirror, safe at the end in "
+        print(f"{ending}: {len(sig)} signalled while the host was driving the mirror, "
+              f"{sum(r['ended_by_signal'] for r in sig)} ended by it, safe at the end in "
               f"{sum(r['safe_at_end'] for r in sig)}")  # fmt: skip
     kills = [r for r in rows if r["ending"] == "sigkill" and r["signalled"]]
     if kills:

@@ -39,6 +39,7 @@ run_root = "{dir}/runs"
 [daemon]
 command_endpoint = "{command}"
 telemetry_endpoint = "ipc://{dir}/telemetry.sock"
+frame_endpoint = "ipc://{dir}/frames.sock"
 state_dir = "{dir}/state"
 telemetry_rate_hz = 20.0
 {extra}

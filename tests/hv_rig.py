@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -20,11 +21,16 @@ def wait_until(condition, timeout_s: float, poll_s: float = 0.01) -> bool:
     return bool(condition())
 
 
+def _default_signals() -> None:
+    """SIGINT at its default in the host, also when the tests run in a shell's background (SIGINT ignored)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def start_host(port: str, settings: dict) -> subprocess.Popen:
     """`python -m sim.hv_host` on `port`; returns once it printed "ready" (the mirror is open)."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "sim.hv_host", port, json.dumps(settings)],
-        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_default_signals,
     )  # fmt: skip
     line = proc.stdout.readline()
     if line.strip() != "ready":

@@ -297,3 +297,55 @@ def _free_port() -> int:
 
 if os.name != "posix":  # pragma: no cover
     pytest.skip("POSIX signals and sockets", allow_module_level=True)
+
+
+HUNG_SUBSCRIBER = """
+import os, signal, sys
+from aoctl.config import load_config
+from aoctl.daemon.client import subscribe
+frames = (m for t, m in subscribe(load_config(sys.argv[1]).daemon, [""], timeout_s=30) if t == "frame")
+first = next(frames)
+print("ready", first["seq"], *first["shape"], flush=True)
+os.kill(os.getpid(), signal.SIGSTOP)  # hangs, subscribed, while the daemon keeps publishing
+print(first["seq"], *[next(frames)["seq"] for _ in range(5)], flush=True)
+"""
+
+
+def rss_mb(pid: int) -> float:
+    for line in open(f"/proc/{pid}/status"):
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise RuntimeError("no VmRSS")
+
+
+def test_a_hung_subscriber_to_full_frames_costs_bounded_memory_and_sees_its_losses(tmp_path):
+    cfg = write_config(tmp_path)
+    p = start_process(cfg)
+    sub = None
+    try:
+        wait_ready(cfg, p)
+        config = load_config(cfg)
+        with DaemonClient(config.daemon) as c:
+            assert c.wait_job(c.request("interaction.measure")["job"])["state"] == "done"
+            c.request("loop.start")
+            c.request("telemetry.frames", wfs_every=1, binning=1)  # every frame, unbinned
+            sub = subprocess.Popen([sys.executable, "-c", HUNG_SUBSCRIBER, str(cfg)], stdout=subprocess.PIPE, text=True)
+            ready = sub.stdout.readline().split()
+            assert ready[0] == "ready"
+            frame_mb = int(ready[2]) * int(ready[3]) * 4 / 2**20
+            time.sleep(2.0)
+            before = rss_mb(p.pid)
+            steps_before = c.request("status")["loop"]["steps"]
+            time.sleep(8.0)
+            grown = rss_mb(p.pid) - before
+            steps = c.request("status")["loop"]["steps"] - steps_before
+            # kept for the hung subscriber, every frame would be steps x frame_mb
+            assert steps * frame_mb > 200, (steps, frame_mb)
+            assert grown < 100, f"the daemon grew by {grown:.0f} MB while {steps} frames of {frame_mb:.1f} MB went out"
+            sub.send_signal(signal.SIGCONT)
+            seqs = [int(x) for x in sub.stdout.readline().split()]
+            assert len(seqs) == 6 and max(np.diff(seqs)) > 1  # the subscriber sees its loss as a gap in seq
+    finally:
+        if sub is not None:
+            sub.kill()
+        assert stop(p) == 0

@@ -47,7 +47,7 @@ def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, delay_s):
         host.send_signal(signum)
         out, err = host.communicate(timeout=60)
         assert "state known" in out, err[-2000:]
-        assert host.returncode != 0  # stopped by the signal, not finished
+        assert host.returncode == {signal.SIGTERM: 143, signal.SIGINT: -signal.SIGINT}[signum]  # ended by it
         assert np.allclose(emu.volts(), LIMITS.safe_v, atol=0.01)
         assert not emu.armed  # and disarmed at close
         assert audit(emu) == []

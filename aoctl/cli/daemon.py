@@ -1,6 +1,6 @@
 """Daemon verbs: `aoctl serve` and the client verbs that talk to a running daemon.
 
-aoctl serve [--config F] [--command-endpoint E] [--telemetry-endpoint E] [--state-dir D]
+aoctl serve [--config F] [--command-endpoint E] [--telemetry-endpoint E] [--frame-endpoint E] [--state-dir D]
 aoctl status | aoctl loop start|stop|gain G | aoctl watch [TOPIC ...]
 aoctl send CMD [KEY=VALUE ...] [--wait]      # any command of docs/daemon_protocol.md
 aoctl history [--reference] | aoctl keys generate DIR --name NAME
@@ -21,6 +21,7 @@ def _connection_flags(p: argparse.ArgumentParser) -> None:
     add_config_flag(p)
     p.add_argument("--command-endpoint", help="the daemon's command socket (default from [daemon])")
     p.add_argument("--telemetry-endpoint", help="the daemon's telemetry socket (default from [daemon])")
+    p.add_argument("--frame-endpoint", help="the daemon's frame socket (default from [daemon])")
     p.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer")
 
 
@@ -34,6 +35,7 @@ def add_parsers(sub) -> None:
     add_config_flag(p)
     p.add_argument("--command-endpoint", help="ROUTER endpoint (default tcp://127.0.0.1:5555)")
     p.add_argument("--telemetry-endpoint", help="PUB endpoint (default tcp://127.0.0.1:5556)")
+    p.add_argument("--frame-endpoint", help="PUB endpoint for camera frames (default tcp://127.0.0.1:5557)")
     p.add_argument("--state-dir", help="reference, matrices and history (default ~/.local/state/aoctl)")
     p.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
 
@@ -72,7 +74,7 @@ def add_parsers(sub) -> None:
 
 def with_endpoints(config, args: argparse.Namespace):
     """config with [daemon] endpoints and state directory overridden by the flags given."""
-    daemon = with_flags(config.daemon, args, ("command_endpoint", "telemetry_endpoint", "state_dir"))
+    daemon = with_flags(config.daemon, args, ("command_endpoint", "telemetry_endpoint", "frame_endpoint", "state_dir"))
     return config.model_copy(update={"daemon": daemon})
 
 

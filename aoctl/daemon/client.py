@@ -93,24 +93,41 @@ class DaemonClient:
 def subscribe(
     config: DaemonConfig, topics: Iterable[str] = ("",), endpoint: str | None = None, timeout_s: float | None = None
 ) -> Iterator[tuple[str, dict]]:
-    """(topic, message) from the telemetry socket; stops after timeout_s without a message (None: never).
+    """(topic, message) from the telemetry socket, and from the frame socket when "frame" (or every
+    topic, "") is asked for; stops after timeout_s without a message (None: never).
 
     A "frame" message carries its pixels as a numpy array under "pixels"."""
+    topics = list(topics)
     context = zmq.Context.instance()
-    socket = context.socket(zmq.SUB)
-    socket.setsockopt(zmq.LINGER, 0)
-    client_configure(config)(socket)
-    socket.connect(endpoint or config.telemetry_endpoint)
-    for t in topics:
-        socket.setsockopt_string(zmq.SUBSCRIBE, t)
+    sockets = []
+    wanted = [(endpoint or config.telemetry_endpoint, [t for t in topics if t != "frame"])]
+    if endpoint is None and any(t in ("", "frame") for t in topics):
+        wanted.append((config.frame_endpoint, ["frame"]))
+    poller = zmq.Poller()
     try:
+        for address, subscriptions in wanted:
+            if not subscriptions:
+                continue
+            socket = context.socket(zmq.SUB)
+            socket.setsockopt(zmq.LINGER, 0)
+            client_configure(config)(socket)
+            socket.connect(address)
+            for t in subscriptions:
+                socket.setsockopt_string(zmq.SUBSCRIBE, t)
+            poller.register(socket, zmq.POLLIN)
+            sockets.append(socket)
         while True:
-            if not socket.poll(None if timeout_s is None else timeout_s * 1e3):
+            ready = dict(poller.poll(None if timeout_s is None else timeout_s * 1e3))
+            if not ready:
                 return
-            topic, body, *raw = socket.recv_multipart()
-            message = json.loads(body)
-            if raw:  # a frame: the pixels follow the header
-                message["pixels"] = np.frombuffer(raw[0], dtype=message["dtype"]).reshape(message["shape"])
-            yield topic.decode(), message
+            for socket in sockets:
+                if socket not in ready:
+                    continue
+                topic, body, *raw = socket.recv_multipart()
+                message = json.loads(body)
+                if raw:  # a frame: the pixels follow the header
+                    message["pixels"] = np.frombuffer(raw[0], dtype=message["dtype"]).reshape(message["shape"])
+                yield topic.decode(), message
     finally:
-        socket.close(linger=0)
+        for socket in sockets:
+            socket.close(linger=0)

@@ -75,10 +75,8 @@ def serve(config: Config, on_ready=None) -> int:
         state_lock = Path(d.state_dir).expanduser() / "daemon.lock"  # one daemon per state, whatever its lock_file
         with DeviceLock(config.calibration.lock_file), DeviceLock(state_lock, "serves this state directory"):
             state = StateStore(d.state_dir, d.history_limit).load()
-            security = ServerSecurity(context, d, [d.command_endpoint, d.telemetry_endpoint])
-            telemetry = _bind(
-                lambda: Telemetry(context, d.telemetry_endpoint, security.configure), d.telemetry_endpoint
-            )
+            security = ServerSecurity(context, d, [d.command_endpoint, d.telemetry_endpoint, d.frame_endpoint])
+            telemetry = Telemetry(context, d.telemetry_endpoint, security.configure, frame_endpoint=d.frame_endpoint)
             try:
                 with open_devices(config) as devices:
                     service = AOService(config, devices, state, telemetry)

@@ -22,6 +22,9 @@ class DaemonConfig(BaseModel):
 
     command_endpoint: str = Field("tcp://127.0.0.1:5555", description="ROUTER socket for JSON commands")
     telemetry_endpoint: str = Field("tcp://127.0.0.1:5556", description="PUB socket for telemetry")
+    frame_endpoint: str = Field(
+        "tcp://127.0.0.1:5557", description="PUB socket for camera frames (their own: they cannot crowd out telemetry)"
+    )
     state_dir: str = Field("~/.local/state/aoctl", description="reference, matrices and history (atomic writes)")
     telemetry_rate_hz: float = Field(10.0, gt=0, le=1000, description="loop statistics published at this rate")
     max_message_bytes: int = Field(65536, ge=1024, le=16 * 2**20, description="larger requests are refused")

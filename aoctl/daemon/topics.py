@@ -1,7 +1,8 @@
 """The telemetry messages, one model per topic (docs/schema/daemon.json is generated from them).
 
-Every message is two frames: the topic, then a JSON object with "topic" and "time" (Unix
-seconds) and the fields below.  Numbers not measured yet (before the first loop step) are null.
+Every message is two frames: the topic, then a JSON object with "topic", "time" (Unix
+seconds), "seq" (per topic, from 0: a subscriber sees its losses as gaps) and the fields
+below.  Numbers not measured yet (before the first loop step) are null.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ class _Message(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     time: float = Field(description="Unix time, seconds")
+    seq: int = Field(ge=0, description="per topic, counting from 0 at daemon start: a gap is a lost message")
 
 
 class LoopMessage(_Message):
