@@ -91,7 +91,7 @@ def test_nan_in_a_request_is_refused(daemon):
 
 def test_one_client_controls_others_read(daemon):
     with daemon.client() as a, daemon.client() as b:
-        assert a.request("control.take")["holder"].startswith("conn:")
+        assert a.request("control.take")["holder"].startswith("conn#")
         with pytest.raises(DaemonError, match="not_controller"):
             b.request("loop.gain", gain=0.3)
         with pytest.raises(DaemonError, match="not_controller"):
@@ -392,3 +392,32 @@ def test_loop_telemetry_keeps_its_configured_rate():
             published += 1
     assert published == pytest.approx(15.0 / period, abs=2)  # 10 Hz over 15 s, not 1 / (0.1 + lateness)
     assert next_slot(0.0, 5.0, period) == pytest.approx(5.1)  # after a stall: no burst to catch up
+
+
+def test_without_curve_no_client_can_learn_the_holders_routing_id_and_become_it(daemon):
+    import zmq
+
+    a = daemon.client()
+    a.request("control.take")
+    status = a.request("status")
+    assert status["control"]["you_hold"] and 0 < status["control"]["lease_left_s"] <= 600
+    a.close()  # the holder's connection goes; its routing id is free again
+    time.sleep(0.3)
+    with daemon.client() as b:
+        shown = b.request("status")["control"]["holder"]
+        # what a client could make of the shown name: the routing id itself (hex), or its bytes
+        guess = bytes.fromhex(shown.split(":", 1)[1]) if shown.startswith("conn:") else shown.encode()
+        spoof = zmq.Context.instance().socket(zmq.DEALER)
+        spoof.setsockopt(zmq.ROUTING_ID, guess)
+        spoof.setsockopt(zmq.LINGER, 0)
+        spoof.connect(daemon.config.daemon.command_endpoint)
+        try:
+            spoof.send_multipart([b"", json.dumps({"id": "s", "cmd": "loop.gain", "gain": 0.1}).encode()])
+            assert spoof.poll(5000)
+            reply = json.loads(spoof.recv_multipart()[-1])
+        finally:
+            spoof.close()
+            b.request("control.take", force=True)
+            b.request("control.release")
+        assert reply["ok"] is False and reply["error"]["code"] == "not_controller"
+        assert daemon.service.loop.config.gain != 0.1

@@ -180,6 +180,9 @@ def test_client_verbs_and_a_missing_daemon(tmp_path):
         assert r.returncode == 0 and json.loads(r.stdout)["daemon"]["pid"] == p.pid
         r = aoctl("loop", "start", "--config", str(cfg))
         assert r.returncode == 2 and "not_ready" in r.stderr
+        r = aoctl("send", "control.take", "--config", str(cfg))
+        assert r.returncode == 2 and "stays connected" in r.stderr
+        assert aoctl("send", "loop.stop", "--config", str(cfg)).returncode == 0  # nobody was locked out
         r = aoctl("send", "interaction.measure", "--wait", "--config", str(cfg))
         assert r.returncode == 0 and json.loads(r.stdout)["state"] == "done"
         r = aoctl("send", "reference.set", "coefficients=[0,0,0,0.01]", "note=cli", "--config", str(cfg))

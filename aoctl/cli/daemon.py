@@ -122,6 +122,12 @@ def cmd_client(args: argparse.Namespace, config) -> int:
             result = c.request(cmd, limit=args.limit)
             print(json.dumps(result, indent=2) if args.json else history_table(result, args.reference))
         elif args.command == "send":
+            if args.cmd == "control.take" and not config.daemon.client_secret_key:
+                raise InputError(
+                    "control.take from the command line would hold control for a connection that closes at once "
+                    "(and lock everyone out for control_lease_s): take it from a client that stays connected, "
+                    "or with CURVE keys, where control follows the key"
+                )
             result = c.request(args.cmd, **_arguments(args.arguments))
             if args.wait and isinstance(result, dict) and "job" in result and result.get("state") == "running":
                 result = c.wait_job(result["job"], on_progress=lambda e: say(json.dumps(e)))

@@ -9,7 +9,9 @@ error reply and never reach the devices.
 
 from __future__ import annotations
 
+import hashlib
 import logging
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -50,6 +52,7 @@ class CommandServer:
         self.socket.bind(endpoint)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.holder: Holder | None = None
+        self._salt = os.urandom(16)  # connection names shown to clients cannot be turned into routing ids
         self.shutdown_requested = False
         self.handled = 0
         self._handlers = self._make_handlers()
@@ -129,11 +132,19 @@ class CommandServer:
             return msg.error_reply(rid, msg.INTERNAL, f"{type(e).__name__}: {e}")
 
     # --- control -----------------------------------------------------------------------
+    def shown(self, key: str) -> str:
+        """A client as status and events name it: its CURVE key, or (without CURVE) an opaque name of
+        its connection; the routing id itself is never shown, so no client can take it over."""
+        if key.startswith("curve:"):
+            return key
+        return "conn#" + hashlib.sha256(self._salt + key.encode()).hexdigest()[:12]
+
     def _current_holder(self) -> Holder | None:
         h = self.holder
         if h is not None and time.monotonic() - h.last_seen > self.config.control_lease_s:
-            log.warning("control of %s lapsed after %.0f s without a request", h.key, self.config.control_lease_s)
-            self.service.telemetry.event("control", f"control of {h.key} lapsed", "warning")
+            who = self.shown(h.key)
+            log.warning("control of %s lapsed after %.0f s without a request", who, self.config.control_lease_s)
+            self.service.telemetry.event("control", f"control of {who} lapsed", "warning")
             self.holder = h = None
         return h
 
@@ -142,25 +153,29 @@ class CommandServer:
         if h is not None and h.key == client:
             h.last_seen = time.monotonic()
         elif h is not None and cmd in msg.CONTROLLING:
-            raise ProtocolError(msg.NOT_CONTROLLER, f"another client ({h.key}) holds control; {cmd} refused")
+            raise ProtocolError(
+                msg.NOT_CONTROLLER, f"another client ({self.shown(h.key)}) holds control; {cmd} refused"
+            )
 
     def _take(self, request: msg.ControlTake, client: str) -> dict:
         h = self._current_holder()
         if h is not None and h.key != client and not request.force:
-            raise ProtocolError(msg.NOT_CONTROLLER, f"another client ({h.key}) holds control; force to take it")
+            raise ProtocolError(
+                msg.NOT_CONTROLLER, f"another client ({self.shown(h.key)}) holds control; force to take it"
+            )
         if h is None or h.key != client:
             now = time.monotonic()
             self.holder = Holder(client, now, now)
-            self.service.telemetry.event("control", f"control taken by {client}", forced=h is not None)
-        return {"holder": client}
+            self.service.telemetry.event("control", f"control taken by {self.shown(client)}", forced=h is not None)
+        return {"holder": self.shown(client)}
 
     def _release(self, request: msg.ControlRelease, client: str) -> dict:
         h = self._current_holder()
         if h is not None and h.key != client:
-            raise ProtocolError(msg.NOT_CONTROLLER, f"control is held by {h.key}, not by this client")
+            raise ProtocolError(msg.NOT_CONTROLLER, f"control is held by {self.shown(h.key)}, not by this client")
         if h is not None:
             self.holder = None
-            self.service.telemetry.event("control", f"control released by {client}")
+            self.service.telemetry.event("control", f"control released by {self.shown(client)}")
         return {"holder": None}
 
     def _shutdown(self, request: msg.Shutdown, client: str) -> dict:
@@ -171,9 +186,12 @@ class CommandServer:
         h = self._current_holder()
         return self.service.status() | {
             "control": {
-                "holder": None if h is None else h.key,
-                "you": client,
+                "holder": None if h is None else self.shown(h.key),
+                "you": self.shown(client),
                 "you_hold": h is not None and h.key == client,
+                "lease_left_s": None
+                if h is None
+                else max(0.0, self.config.control_lease_s - (time.monotonic() - h.last_seen)),
             }
         }
 
