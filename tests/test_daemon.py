@@ -144,6 +144,8 @@ def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
         assert len(result["iterations"]) == 2 and result["iterations"][0]["true_strehl"] > 0
         ref = c.request("reference.get")
         runs = c.request("calibration.history", limit=1)["runs"]
+        strehl = c.request("status")["strehl"]
+    assert strehl["estimate"] == max(runs[0]["strehl"]) and strehl["job"] == job["job"] and strehl["age_s"] >= 0
     assert ref["source"] == "calibration" and np.allclose(ref["coefficients"], result["reference"])
     assert runs[0]["job"] == job["job"] and runs[0]["strehl"] == [r["strehl"] for r in result["iterations"]]
     published = listener.join(30)
@@ -152,7 +154,7 @@ def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
         TOPIC_MODELS[m["topic"]].model_validate(m)
     states = [m["state"] for m in published if m["topic"] == "calibration"]
     assert states == ["started", "iteration", "iteration", "done"]
-    assert {m["topic"] for m in published} == {"loop", "event", "calibration", "job"}
+    assert {m["topic"] for m in published} == {"heartbeat", "loop", "event", "calibration", "job"}
 
 
 def test_the_published_schema_is_generated_from_the_models():
@@ -421,3 +423,32 @@ def test_without_curve_no_client_can_learn_the_holders_routing_id_and_become_it(
             b.request("control.release")
         assert reply["ok"] is False and reply["error"]["code"] == "not_controller"
         assert daemon.service.loop.config.gain != 0.1
+
+
+def test_an_idle_daemon_sends_heartbeats_and_describes_itself(daemon):
+    beats = Listener(daemon.config, ["heartbeat"], count=3, timeout_s=10.0).join(30)
+    assert len(beats) == 3 and [b["seq"] for b in beats] == list(range(beats[0]["seq"], beats[0]["seq"] + 3))
+    for b in beats:
+        TOPIC_MODELS["heartbeat"].model_validate(b)
+        assert b["mirror_state"] == "known" and b["loop_thread_alive"]
+    with daemon.client() as c:
+        d = c.request("describe")
+    assert set(d["commands"]) == set(messages.COMMANDS) and d["schema"] == messages.SCHEMA_VERSION
+    assert "mirror.safe" not in d["controlling"] and "cancelled" in d["error_codes"]
+    reply = json.loads(raw_exchange(daemon.config.daemon.command_endpoint, [b"", b'{"id":"t","cmd":"status"}'])[-1])
+    assert abs(reply["time"] - time.time()) < 60  # replies carry their time
+
+
+def test_any_client_may_bring_the_mirror_to_safe_and_is_named(daemon):
+    events = Listener(daemon.config, ["event"], timeout_s=10.0, until=lambda m: "safe state requested" in m["message"])
+    with daemon.client() as a, daemon.client() as b:
+        a.request("control.take")
+        try:
+            with pytest.raises(DaemonError, match="not_controller"):
+                b.request("loop.gain", gain=0.3)
+            assert b.request("mirror.safe")["pending"] is False  # the emergency stop is never refused
+        finally:
+            a.request("control.release")
+        who = b.request("status")["control"]["you"]
+    asked = [m for m in events.join(30) if "safe state requested" in m["message"]]
+    assert asked and asked[-1]["by"] == who

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -33,6 +34,8 @@ OUT_OF_RANGE = "out_of_range"  # the safety layer refused
 DEVICE_ERROR = "device_error"  # a driver reported a fault, timeout or lost link
 SHUTTING_DOWN = "shutting_down"
 INTERNAL = "internal"
+ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, TOO_LARGE, SCHEMA_MISMATCH, NOT_CONTROLLER, BUSY, NOT_READY, NOT_FOUND,
+               OUT_OF_RANGE, DEVICE_ERROR, SHUTTING_DOWN, INTERNAL, "cancelled")  # fmt: skip
 
 MAX_REFERENCE_MODES = 200  # loop.reference_modes can be at most this; the daemon refuses more than its own
 Coefficient = Annotated[float, Field(ge=-10.0, le=10.0, description="waves; beyond 10 is a mistake, not an NCPA")]
@@ -54,6 +57,12 @@ class Status(_Request):
     """Daemon, loop, mirror, job and control state; never waits for the devices."""
 
     cmd: Literal["status"]
+
+
+class Describe(_Request):
+    """Discovery: the daemon's version and schema, its commands (with what each does), topics and error codes."""
+
+    cmd: Literal["describe"]
 
 
 class LoopStart(_Request):
@@ -193,6 +202,7 @@ class Shutdown(_Request):
 
 REQUESTS = (
     Status,
+    Describe,
     LoopStart,
     LoopStop,
     LoopGain,
@@ -218,13 +228,13 @@ REQUESTS = (
 )
 COMMANDS: dict[str, type[_Request]] = {r.model_fields["cmd"].annotation.__args__[0]: r for r in REQUESTS}
 # commands that move the mirror or change what it will do: refused while another client holds control
+# (mirror.safe is not among them: any client may bring the mirror to safe, and is logged doing so)
 CONTROLLING = frozenset(
     {
         "loop.start",
         "loop.stop",
         "loop.gain",
         "mirror.flat",
-        "mirror.safe",
         "reference.set",
         "reference.reset",
         "interaction.measure",
@@ -245,6 +255,7 @@ class Reply(BaseModel):
     """The reply envelope: `result` when ok, `error` when not."""
 
     id: str | None = Field(description="the request's id; null when the request had none readable")
+    time: float = Field(description="Unix time of the reply, seconds")
     ok: bool
     result: dict[str, Any] | None = None
     error: ErrorInfo | None = None
@@ -318,11 +329,12 @@ def parse_request(payload: bytes) -> tuple[str | None, _Request]:
 
 def ok_reply(rid: str | None, result: BaseModel | dict) -> bytes:
     body = result.model_dump(mode="json") if isinstance(result, BaseModel) else result
-    return json.dumps({"id": rid, "ok": True, "result": to_json(body)}, allow_nan=False).encode()
+    return json.dumps({"id": rid, "time": time.time(), "ok": True, "result": to_json(body)}, allow_nan=False).encode()
 
 
 def error_reply(rid: str | None, code: str, message: str) -> bytes:
-    return json.dumps({"id": rid, "ok": False, "error": {"code": code, "message": message[:2000]}}).encode()
+    error = {"code": code, "message": message[:2000]}
+    return json.dumps({"id": rid, "time": time.time(), "ok": False, "error": error}).encode()
 
 
 def to_json(x: Any) -> Any:

@@ -27,6 +27,7 @@ from .settings import DaemonConfig
 from .systemd import notify, watchdog_interval_s
 
 log = logging.getLogger("aoctl.server")
+HEARTBEAT_S = 1.0  # the "heartbeat" telemetry topic
 
 
 @dataclass
@@ -62,7 +63,7 @@ class CommandServer:
         poller = zmq.Poller()
         poller.register(self.socket, zmq.POLLIN)
         watchdog = watchdog_interval_s()
-        next_ping = 0.0
+        next_ping = next_heartbeat = 0.0
         if ready is not None:
             ready()
         while not self.shutdown_requested:
@@ -75,6 +76,9 @@ class CommandServer:
                     self._handle(frames)
                     if self.shutdown_requested:
                         break
+            if time.monotonic() >= next_heartbeat:
+                next_heartbeat = time.monotonic() + HEARTBEAT_S
+                self.service.publish_heartbeat()
             if watchdog is not None and time.monotonic() >= next_ping:
                 if self.service.alive():
                     notify("WATCHDOG=1")
@@ -199,11 +203,12 @@ class CommandServer:
         s = self.service
         return {
             "status": self._status,
+            "describe": lambda r, c: s.describe(),
             "loop.start": lambda r, c: s.loop_start(),
             "loop.stop": lambda r, c: s.loop_stop(),
             "loop.gain": lambda r, c: s.loop_gain(r.gain, r.leak),
             "mirror.flat": lambda r, c: s.mirror_flat(),
-            "mirror.safe": lambda r, c: s.mirror_safe(),
+            "mirror.safe": lambda r, c: s.mirror_safe(by=self.shown(c)),
             "mirror.get": lambda r, c: s.mirror_get(),
             "wfs.slopes": lambda r, c: s.wfs_slopes(),
             "wfs.wavefront": lambda r, c: s.wfs_wavefront(),

@@ -33,6 +33,7 @@ from .jobs import Cancelled, Job, JobTable
 from .messages import ProtocolError
 from .state import CalibrationRecord, StateStore
 from .telemetry import Telemetry
+from .topics import TOPIC_MODELS
 
 log = logging.getLogger("aoctl.service")
 
@@ -261,10 +262,44 @@ class AOService:
                 "source": self.state.state.reference.source,
                 "time": self.state.state.reference.time,
             },
+            "strehl": self._strehl(),
             "job": None if job is None else {"job": job.id, "kind": job.kind, "progress": job.progress},
             "fault": self.fault,
             "telemetry": {"sent": self.telemetry.sent, "dropped": self.telemetry.dropped},
         }
+
+    def publish_heartbeat(self) -> None:
+        job = self.jobs.running()
+        self.telemetry.publish(
+            "heartbeat",
+            {
+                "uptime_s": time.time() - self.started,
+                "loop_running": self._loop_on.is_set(),
+                "loop_thread_alive": self.alive(),
+                "mirror_state": "known" if self.devices.mirror.last_applied is not None else "unknown",
+                "job": None if job is None else job.id,
+                "fault": self.fault,
+            },
+        )
+
+    def describe(self) -> dict:
+        """What this daemon understands: a client checks it before sending a field or command it needs."""
+        return {
+            "version": __version__,
+            "schema": msg.SCHEMA_VERSION,
+            "commands": {name: (model.__doc__ or "").strip() for name, model in msg.COMMANDS.items()},
+            "controlling": sorted(msg.CONTROLLING),
+            "telemetry": {"topics": sorted(TOPIC_MODELS), "frame_topics": ["frame"]},
+            "error_codes": list(msg.ERROR_CODES),
+        }
+
+    def _strehl(self) -> dict | None:
+        """The latest calibration's Strehl estimate (its best iteration), with its age."""
+        runs = self.state.state.calibrations
+        if not runs or not runs[0].strehl:
+            return None
+        run = runs[0]
+        return {"estimate": max(run.strehl), "time": run.time, "age_s": time.time() - run.time, "job": run.job}
 
     def loop_start(self) -> dict:
         job = self.jobs.running()
@@ -300,15 +335,20 @@ class AOService:
         self._devices(lambda: self.devices.channels.update({"loop": np.zeros(n), "calibration": np.zeros(n)}))
         return self.mirror_get()
 
-    def mirror_safe(self) -> dict:
-        """Ramp to safe now; during a job, cancel it and ramp as soon as it has ended (never refused)."""
+    def mirror_safe(self, by: str = "") -> dict:
+        """Ramp to safe now; during a job, cancel it and ramp as soon as it has ended.  Never refused,
+        whoever holds control; who asked is logged."""
         job = self.jobs.running()
+        who = f" by {by}" if by else ""
         if job is not None:
             self._safe_after_job = True
             self._stop_loop()
             job.cancel_requested.set()
-            self.telemetry.event("mirror", f"safe state requested: job {job.id} cancelled, ramping when it ends")
+            self.telemetry.event(
+                "mirror", f"safe state requested{who}: job {job.id} cancelled, ramping when it ends", by=by
+            )
             return {"pending": True, "job": job.id}
+        self.telemetry.event("mirror", f"safe state requested{who}", by=by)
         self._stop_loop()
         self._devices(self._go_safe)
         return {"pending": False} | self.mirror_get()

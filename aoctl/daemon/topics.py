@@ -80,7 +80,20 @@ class FrameMessage(_Message):
     exposure_s: float
 
 
+class HeartbeatMessage(_Message):
+    """Topic "heartbeat": every second, whatever the daemon is doing (an idle daemon is not a dead one)."""
+
+    topic: Literal["heartbeat"]
+    uptime_s: float
+    loop_running: bool
+    loop_thread_alive: bool
+    mirror_state: Literal["known", "unknown"]
+    job: str | None = Field(description="the running job's id")
+    fault: str | None
+
+
 TOPIC_MODELS: dict[str, type[_Message]] = {
+    "heartbeat": HeartbeatMessage,
     "loop": LoopMessage,
     "event": EventMessage,
     "calibration": CalibrationMessage,
