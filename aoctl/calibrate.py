@@ -27,60 +27,14 @@ from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.metrics import strehl_from_image
 from calibration.dataset import PhaseDiversitySet
 
+from .calibration_settings import CalibrationConfig
 from .loop import ClosedLoop
+
+__all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "IterationResult"]
 
 
 class CalibrationAborted(Exception):
     """The run was asked to stop; the previous reference has been restored."""
-
-
-class CalibrationConfig(BaseModel):
-    """config.toml [calibration]."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    iterations: int = Field(9, ge=1, le=100)
-    modes: int = Field(25, ge=4, le=200, description="Noll modes reconstructed and corrected (what the DM corrects)")
-    gain: float = Field(1.0, gt=0, le=1.5, description="reference update = -gain x estimate")
-    later_gain: float | None = Field(
-        None, gt=0, le=1.5, description="gain from iteration 2 on (None: gain); lower damps estimation noise"
-    )
-    diversity: tuple[float, ...] = (-0.5, 0.0, 0.5)
-    frames_per_plane: int = Field(4, ge=1, le=1000)
-    stop_when_converged: bool = False
-    converged_strehl_change: float = Field(0.002, ge=0)
-    reject_worse: float | None = Field(
-        0.01,
-        ge=0,
-        description="an update whose Strehl falls this far below the best is undone (None: keep every update)",
-    )
-    run_root: str = Field("runs/calibration", description="run directories are made under this")
-    pixel_scale: float = Field(0.25, gt=0, description="focal camera, lambda F/D per pixel")
-    method: str = Field("hybrid", description="hybrid | lbfgs: the reconstruction of each iteration")
-    lock_file: str = Field("/tmp/aoctl-devices.lock", description="one process drives the devices")
-    torch_threads: int = Field(
-        1, ge=1, le=256, description="single frames and samples: one thread avoids thread wake-up latency"
-    )
-    realisable_update: bool = Field(
-        True, description="move the reference only by what the mirror can make within its limits"
-    )
-    hold_pointing: bool = Field(
-        True,
-        description="keep the focal spot where it was (the reference's tip/tilt stays); False lets the tip/tilt "
-        "the mirror makes along with a correction move it, for a higher Strehl where the mirror is at its limits",
-    )
-    auto_exposure: bool = Field(True, description="set the focal exposure per plane so its peak sits near target_peak")
-    target_peak: float = Field(0.6, gt=0.05, lt=1.0, description="brightest pixel / full scale after auto-exposure")
-    strehl_exposure_factor: float | None = Field(
-        8.0,
-        ge=2,
-        le=1000,
-        description="the in-focus plane is also recorded at this many times its exposure, and the Strehl ratio "
-        "measured on the combination (saturated core from the short frames): halo light under one ADU counts "
-        "(None: the short frames alone)",
-    )
-    min_exposure_s: float = Field(1e-5, gt=0)
-    max_exposure_s: float = Field(1.0, gt=0, le=60)
 
 
 class IterationResult(BaseModel):

@@ -16,7 +16,7 @@ from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafetyLimits
 from sim.settings import BenchSettings
 
-from .calibrate import CalibrationConfig
+from .calibration_settings import CalibrationConfig
 from .daemon.settings import DaemonConfig
 from .errors import InputError, describe_validation_error
 from .files import read_toml

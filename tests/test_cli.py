@@ -249,3 +249,13 @@ def test_dataset_generate_errors_and_augmented_sets(tmp_path, capsys):
     d = load_npz(out)
     assert d.kind == "amplitude" and d.metadata["augment_strength"] == 1.0
     assert np.allclose(d.images.max(axis=(-2, -1)), 1.0)
+
+
+def test_client_verbs_import_nothing_heavy():
+    import subprocess
+    import sys
+
+    heavy = "('torch', 'cv2', 'matplotlib')"
+    code = f"import sys, aoctl.cli.main, aoctl.daemon.client; print(sorted(m for m in {heavy} if m in sys.modules))"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
