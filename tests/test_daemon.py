@@ -452,3 +452,48 @@ def test_any_client_may_bring_the_mirror_to_safe_and_is_named(daemon):
         who = b.request("status")["control"]["you"]
     asked = [m for m in events.join(30) if "safe state requested" in m["message"]]
     assert asked and asked[-1]["by"] == who
+
+
+def _bad_values(annotation: str) -> list[tuple[str, str]]:
+    """(label, JSON text) of values a field of this type must refuse."""
+    out = [("string", '"x"'), ("object", "{}"), ("nan", "NaN"), ("infinity", "-Infinity"), ("overflow", "1e400")]
+    if "bool" not in annotation:
+        out.append(("bool", "true"))
+    if "list" not in annotation:
+        out.append(("list", "[1]"))
+    if "int" in annotation and "list" not in annotation:
+        out += [("fraction", "1.5"), ("huge", "1" + "0" * 30)]
+    if "float" in annotation and "list" not in annotation:
+        out.append(("huge", "1e300"))
+    if "list" in annotation:
+        out += [("list of strings", '["x"]'), ("list of bools", "[true]"), ("list with nan", "[0, NaN]")]
+    if "None" not in annotation:
+        out.append(("null", "null"))
+    if "str" in annotation and "list" not in annotation:
+        out = [(k, v) for k, v in out if k != "string"] + [("number", "5"), ("long", '"' + "y" * 300 + '"')]
+    return out
+
+
+FIELD_CASES = [
+    (cmd, field, label, text)
+    for cmd, model in messages.COMMANDS.items()
+    for field, info in model.model_fields.items()
+    if field not in ("cmd", "schema_")
+    for label, text in _bad_values(str(info.annotation))
+]
+
+
+@pytest.mark.parametrize("cmd, field, label, text", FIELD_CASES, ids=[f"{c}.{f}={lab}" for c, f, lab, _ in FIELD_CASES])
+def test_every_field_of_every_command_refuses_confused_and_non_finite_values(daemon, cmd, field, label, text):
+    writes = daemon.service.devices.mirror.writes
+    fields = {"id": '"fz"', "cmd": json.dumps(cmd)}
+    model = messages.COMMANDS[cmd]
+    for name, info in model.model_fields.items():  # the other required fields get valid values
+        if info.is_required() and name not in fields:
+            fields[name] = {"coefficients": "[0]", "wfs_every": "0", "job": '"none"', "gain": "0.5"}[name]
+    fields[field] = text
+    payload = ("{" + ", ".join(f'"{k}": {v}' for k, v in fields.items()) + "}").encode()
+    reply = json.loads(raw_exchange(daemon.config.daemon.command_endpoint, [b"", payload])[-1])
+    assert reply["ok"] is False and reply["error"]["code"] == "bad_request", reply
+    assert reply["id"] == (None if field == "id" else "fz")
+    assert daemon.service.devices.mirror.writes == writes and daemon.service.jobs.running() is None
