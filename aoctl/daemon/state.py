@@ -30,7 +30,7 @@ STATE_VERSION = 1
 class ReferenceRecord(BaseModel):
     """A reference as saved; validated on reading as strictly as `reference.set` validates a request."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
     time: float = Field(description="Unix time of the change")
     coefficients: Coefficients
@@ -52,7 +52,7 @@ class CalibrationRecord(BaseModel):
 
 
 class DaemonState(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", strict=True)
 
     version: int = STATE_VERSION
     reference: ReferenceRecord = ReferenceRecord(time=0.0, coefficients=[], source="start")
