@@ -29,6 +29,7 @@ from .errors import DeviceError, OutOfRange
 from .mirror import FirmwareLimits, MirrorDriver
 
 log = logging.getLogger("aoctl.mirror")
+CLOSE_READ_TRIES = 3  # read-backs at close before the state is given up as unknown
 
 
 class SafetyLimits(BaseModel):
@@ -231,7 +232,14 @@ class SafeMirror:
                 return
             try:
                 with exit_hooks.shielded():
-                    self.go_safe()
+                    for attempt in range(CLOSE_READ_TRIES):  # the last chance: ask again while nothing is known
+                        try:
+                            self.go_safe()
+                            break
+                        except StateUnknown:
+                            if attempt == CLOSE_READ_TRIES - 1:
+                                raise
+                            time.sleep(0.1)
             except DeviceError as e:  # a dead link cannot be ramped; closing must still succeed
                 self.last_error = e
                 log.error("%s: could not ramp to the safe state on close: %s", self.name, e)

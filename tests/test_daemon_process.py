@@ -139,7 +139,7 @@ def test_an_unreadable_state_stops_the_start_and_is_left_untouched(tmp_path):
     assert state.read_text() == '{"version": 1, "reference": {"time": 0, "coeff'
 
 
-@pytest.mark.parametrize("coefficient", ["NaN", "Infinity", "1e6", "1e400", "\"0.01\"", "true"])
+@pytest.mark.parametrize("coefficient", ["NaN", "Infinity", "1e6", "1e400", '"0.01"', "true"])
 def test_a_saved_reference_is_validated_like_a_request(tmp_path, coefficient):
     state = tmp_path / "state.json"
     coefficients = f"[0, 0, 0, {coefficient}]"
