@@ -259,3 +259,16 @@ def test_client_verbs_import_nothing_heavy():
     code = f"import sys, aoctl.cli.main, aoctl.daemon.client; print(sorted(m for m in {heavy} if m in sys.modules))"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+
+
+def test_ci_runs_the_readme_test_command_and_then_the_slow_tests():
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    readme = (root / "README.md").read_text()
+    ci = [
+        ln for ln in (root / ".ci" / "run").read_text().splitlines() if ln and not ln.startswith(("#", "set ", "cd "))
+    ]
+    command = ci[0].strip()
+    assert f"    {command}\n" in readme and command.endswith('python -m pytest -m "not slow"')
+    assert ci[1].strip() == "python -m pytest -m slow"

@@ -126,6 +126,7 @@ def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
     assert np.allclose(daemon.service.loop.reference, before)
 
 
+@pytest.mark.slow
 def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
     def loop_stopped(m: dict) -> bool:  # the test's last action below
         return m["topic"] == "event" and m["kind"] == "loop" and m["message"] == "stopped"

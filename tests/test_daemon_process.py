@@ -34,6 +34,7 @@ def stop(p: subprocess.Popen) -> int:
     return p.wait(60)
 
 
+@pytest.mark.slow
 def test_sigterm_stops_cleanly_with_the_mirror_safe_and_a_second_daemon_is_refused(tmp_path):
     cfg = write_config(tmp_path)
     p = start_process(cfg)
@@ -92,6 +93,7 @@ def test_kill_9_during_state_writes_leaves_a_readable_state(tmp_path):
         assert s.matrices is not None and np.all(s.matrices.interaction == s.matrices.interaction[0, 0])
 
 
+@pytest.mark.slow
 def test_kill_9_of_the_daemon_mid_writes_keeps_the_last_acknowledged_reference(tmp_path):
     cfg = write_config(tmp_path)
     config = load_config(cfg)
@@ -150,6 +152,7 @@ def test_a_saved_reference_is_validated_like_a_request(tmp_path, coefficient):
     assert state.read_text() == text  # left as it was
 
 
+@pytest.mark.slow
 def test_two_daemons_with_different_device_locks_cannot_share_a_state_directory(tmp_path):
     cfg = write_config(tmp_path / "a")
     other = tmp_path / "b" / "config.toml"
@@ -169,6 +172,7 @@ def test_two_daemons_with_different_device_locks_cannot_share_a_state_directory(
         assert stop(p) == 0
 
 
+@pytest.mark.slow
 def test_client_verbs_and_a_missing_daemon(tmp_path):
     cfg = write_config(tmp_path)
     r = aoctl("status", "--config", str(cfg), "--timeout", "0.5")
@@ -215,6 +219,7 @@ def test_client_verbs_and_a_missing_daemon(tmp_path):
         assert stop(p) == 0
 
 
+@pytest.mark.slow
 def test_systemd_notify_ready_watchdog_and_stopping(tmp_path):
     cfg = write_config(tmp_path)
     address = str(tmp_path / "notify.sock")
@@ -243,6 +248,7 @@ def test_systemd_notify_ready_watchdog_and_stopping(tmp_path):
     assert "<6>aoctl.serve: ready" in log  # journal priority prefixes
 
 
+@pytest.mark.slow
 def test_curve_admits_only_authorised_clients(tmp_path):
     keys = tmp_path / "keys"
     generate_keys(keys, "daemon")
@@ -321,6 +327,7 @@ def rss_mb(pid: int) -> float:
     raise RuntimeError("no VmRSS")
 
 
+@pytest.mark.slow
 def test_a_hung_subscriber_to_full_frames_costs_bounded_memory_and_sees_its_losses(tmp_path):
     cfg = write_config(tmp_path)
     p = start_process(cfg)

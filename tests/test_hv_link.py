@@ -43,6 +43,7 @@ def pattern(scale: float) -> np.ndarray:
     return LIMITS.narrowed(600 / 65535).project(scale * x, PAIRS)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("latency_s", [0.005, 0.2])
 def test_a_slow_controller_with_jitter_stays_in_sync(latency_s):
     with EmulatedHVController(N, latency_s=latency_s, jitter_s=0.02, baudrate=115200, seed=3) as emu:
@@ -70,6 +71,7 @@ def test_stray_late_and_broken_replies_never_desynchronise_the_link(mode):
         assert audit(emu, hv) == []
 
 
+@pytest.mark.slow
 def test_a_controller_answering_after_its_timeout_is_answered_by_a_later_try():
     with EmulatedHVController(N, latency_s=0.35, baudrate=115200) as emu:
         hv = driver(emu, timeout_s=0.2)

@@ -96,6 +96,7 @@ def test_loop_converges_to_a_given_reference(rig):
     loop.converge(40)
 
 
+@pytest.mark.slow
 def test_calibration_raises_the_strehl_and_reports_it(rig, tmp_path):
     cfg, dev, loop = rig
     loop.converge(40)
@@ -144,6 +145,7 @@ def test_fault_mid_calibration_restores_the_reference(rig, tmp_path):
     loop.set_reference(np.zeros(25))
 
 
+@pytest.mark.slow
 def test_zero_ncpa_calibration_keeps_the_strehl(rig, tmp_path):
     cfg, dev, loop = rig
     bench = dev.bench
@@ -181,6 +183,7 @@ def test_only_one_process_drives_the_devices(tmp_path):
         pass
 
 
+@pytest.mark.slow
 def test_auto_exposure_brings_every_plane_near_the_target_peak(rig, tmp_path):
     cfg, dev, loop = rig
     cam = dev.focal_camera
@@ -272,6 +275,7 @@ def test_modal_control_drives_the_corrected_modes_to_the_reference(rig):
     loop.converge(40)
 
 
+@pytest.mark.slow
 def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
     cfg, dev, loop = rig
     loop.set_reference(np.zeros(25))
@@ -340,6 +344,7 @@ def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
     loop.converge(40)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2])
 def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
     cfg = config(seed=seed, ncpa=0.25)

@@ -42,6 +42,7 @@ def _deadline():
     signal.alarm(0)
 
 
+@pytest.mark.slow
 def test_concurrent_producers_never_tear_a_sample():
     buf = CircularBuffer(capacity=4 * CHUNK, chunk=CHUNK, image_shape=(2, SIDE, SIDE), n_coefficients=3)
     total = 60
@@ -108,6 +109,7 @@ def _weights(run_dir: Path) -> dict:
     return torch.load(run_dir / "model.pt", weights_only=True)
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_to_the_same_weights(tmp_path):
     straight, killed = tmp_path / "straight", tmp_path / "killed"
     ref = _train(straight, "--steps", "14")
@@ -149,6 +151,7 @@ def test_train_refuses_bad_settings(tmp_path, capsys):
     assert "validation_seed must differ" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_changed_settings_on_resume_are_refused(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", str(run), *TINY, "--steps", "2"]) == 0
@@ -158,6 +161,7 @@ def test_changed_settings_on_resume_are_refused(tmp_path, capsys):
     assert main(["train", str(run), "--steps", "3"]) == 0  # only the length may change
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(sys.platform != "linux", reason="torchrun with gloo on loopback")
 def test_torchrun_two_ranks_on_cpu(tmp_path):
     """DistributedDataParallel under torchrun: two CPU ranks (gloo) train one model."""
