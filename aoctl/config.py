@@ -6,7 +6,6 @@ Unknown keys are refused so a typo never silently falls back to a default.
 from __future__ import annotations
 
 import os
-from pathlib import Path
 from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -17,13 +16,11 @@ from drivers.safety import SafetyLimits
 from sim.settings import BenchSettings
 
 from .calibration_settings import CalibrationConfig
+from .config_file import config_document
 from .daemon.settings import DaemonConfig
 from .errors import InputError, describe_validation_error
-from .files import read_toml
 from .loop import LoopConfig
 from .wfs import WfsGeometry
-
-ENV_VAR = "AOCTL_CONFIG"
 
 
 class _Section(BaseModel):
@@ -93,30 +90,11 @@ class Config(_Section):
     daemon: DaemonConfig = DaemonConfig()
 
 
-PLACEHOLDER = "<fill in"
-
-
-def placeholders(raw: object, where: str = "") -> list[str]:
-    """Dotted keys whose value is still a placeholder ("<fill in: ...>") of systemd/config.lab.toml."""
-    if isinstance(raw, dict):
-        return [k for key, value in raw.items() for k in placeholders(value, f"{where}.{key}" if where else key)]
-    if isinstance(raw, list):
-        return [k for i, value in enumerate(raw) for k in placeholders(value, f"{where}[{i}]")]
-    if isinstance(raw, str) and raw.strip().lower().startswith(PLACEHOLDER):
-        return [where]
-    return []
-
-
 def load_config(path: str | os.PathLike | None = None) -> Config:
     """`path`, else $AOCTL_CONFIG, else the built-in defaults (which the shipped config.toml repeats)."""
-    path = path if path is not None else os.environ.get(ENV_VAR)
-    if path is None:
+    p, raw = config_document(path)
+    if p is None:
         return Config()
-    p = Path(path)
-    raw = read_toml(p, "configuration file")
-    left = placeholders(raw)
-    if left:
-        raise InputError(f"{p}: fill in the placeholders first: {', '.join(left)}")
     try:
         return Config.model_validate(raw)
     except ValidationError as e:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-import tomllib
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
@@ -35,19 +34,6 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
         Path(tmp).unlink(missing_ok=True)
         raise
     return p
-
-
-def read_toml(path: str | os.PathLike, what: str = "file") -> dict:
-    """The parsed TOML document at `path`; InputError naming the file on any problem."""
-    p = Path(path)
-    try:
-        return tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise InputError(f"{p}: no such {what}") from None
-    except (OSError, UnicodeDecodeError) as e:
-        raise InputError(f"{p}: unreadable ({e})") from None
-    except tomllib.TOMLDecodeError as e:
-        raise InputError(f"{p}: not valid TOML ({e})") from None
 
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png")

@@ -255,10 +255,15 @@ def test_client_verbs_import_nothing_heavy():
     import subprocess
     import sys
 
-    heavy = "('torch', 'cv2', 'matplotlib')"
-    code = f"import sys, aoctl.cli.main, aoctl.daemon.client; print(sorted(m for m in {heavy} if m in sys.modules))"
+    heavy = "('torch', 'cv2', 'matplotlib', 'numpy', 'drivers', 'sim')"
+    code = (
+        "import sys; from aoctl.cli.main import main; "
+        "main(['status', '--timeout', '0.05', '--command-endpoint', 'ipc:///nonexistent/aoctl']); "
+        f"print(sorted(m for m in {heavy} if m in sys.modules))"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
+    assert "no answer from the daemon" in r.stderr
 
 
 def test_ci_runs_the_readme_test_command_and_then_the_slow_tests():

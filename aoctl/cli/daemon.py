@@ -14,7 +14,6 @@ import json
 from aoctl.errors import InputError
 
 from .common import add_config_flag, say, with_flags
-from .readable import for_json, history_table, telemetry_line
 
 
 def _connection_flags(p: argparse.ArgumentParser) -> None:
@@ -102,6 +101,8 @@ def cmd_client(args: argparse.Namespace, config) -> int:
     if args.command == "watch":
         from aoctl.daemon.client import subscribe
 
+        from .readable import for_json, telemetry_line
+
         for n, (topic, message) in enumerate(subscribe(config.daemon, args.topics or [""]), 1):
             print(json.dumps(for_json(message)) if args.json else telemetry_line(topic, message), flush=True)
             if args.count is not None and n >= args.count:
@@ -118,6 +119,8 @@ def cmd_client(args: argparse.Namespace, config) -> int:
             else:
                 _print(c.request(f"loop.{args.action}"))
         elif args.command == "history":
+            from .readable import history_table
+
             cmd = "reference.history" if args.reference else "calibration.history"
             result = c.request(cmd, limit=args.limit)
             print(json.dumps(result, indent=2) if args.json else history_table(result, args.reference))

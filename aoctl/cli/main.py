@@ -12,17 +12,21 @@ import os
 import sys
 import time
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
 from aoctl import __version__
-from aoctl.config import Config, ReconstructionConfig, load_config
 from aoctl.errors import AoctlError, InputError, NotBuiltError, describe_validation_error
 
 from . import calibrate, daemon, train
 from .common import say, with_flags
 
+if TYPE_CHECKING:
+    from aoctl.config import Config, ReconstructionConfig
+
 EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
+CLIENT_VERBS = ("status", "loop", "watch", "send", "history")  # they read [daemon] only: a fast start
 
 
 def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: bool = False) -> None:
@@ -255,6 +259,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if args.command in CLIENT_VERBS:
+            from aoctl.daemon.settings import load_client_config
+
+            return daemon.cmd_client(args, load_client_config(args.config))
+        from aoctl.config import load_config
+
         config = load_config(args.config)
         if args.command == "reconstruct":
             return cmd_reconstruct(args, config)
@@ -268,8 +278,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             return calibrate.cmd_calibrate(args, config)
         if args.command == "serve":
             return daemon.cmd_serve(args, config)
-        if args.command in ("status", "loop", "watch", "send", "history"):
-            return daemon.cmd_client(args, config)
         if args.command == "keys":
             return daemon.cmd_keys(args)
         parser.error(f"unknown command {args.command}")  # pragma: no cover

@@ -13,7 +13,6 @@ import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
 
-import numpy as np
 import zmq
 
 from aoctl.errors import AoctlError
@@ -126,6 +125,8 @@ def subscribe(
                 topic, body, *raw = socket.recv_multipart()
                 message = json.loads(body)
                 if raw:  # a frame: the pixels follow the header
+                    import numpy as np  # only a frame subscriber pays for numpy
+
                     message["pixels"] = np.frombuffer(raw[0], dtype=message["dtype"]).reshape(message["shape"])
                 yield topic.decode(), message
     finally:

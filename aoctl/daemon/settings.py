@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
-from pydantic import BaseModel, ConfigDict, Field
+import os
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from aoctl.config_file import config_document
+from aoctl.errors import InputError, describe_validation_error
 
 
 class CurveSettings(BaseModel):
@@ -38,3 +43,20 @@ class DaemonConfig(BaseModel):
     curve: CurveSettings = CurveSettings()
     client_secret_key: str | None = Field(None, description="clients: this client's NAME.key_secret (CURVE)")
     server_public_key: str | None = Field(None, description="clients: the daemon's NAME.key (CURVE)")
+
+
+class ClientConfig(BaseModel):
+    """What a thin client verb needs of config.toml: its [daemon] section (the rest is not read)."""
+
+    model_config = ConfigDict(frozen=True)
+
+    daemon: DaemonConfig = DaemonConfig()
+
+
+def load_client_config(path: str | os.PathLike | None = None) -> ClientConfig:
+    """The [daemon] section of `path` (or $AOCTL_CONFIG, or the defaults), without importing the devices."""
+    p, raw = config_document(path)
+    try:
+        return ClientConfig(daemon=DaemonConfig.model_validate(raw.get("daemon", {})))
+    except ValidationError as e:
+        raise InputError(f"{p}: daemon.{describe_validation_error(e)}") from None
