@@ -36,10 +36,6 @@ class Heartbeat:
         if self._thread.is_alive() and self._thread is not threading.current_thread():
             self._thread.join(5.0)
 
-    @property
-    def alive(self) -> bool:
-        return self._thread.is_alive()
-
     def _run(self) -> None:
         while not self._stop.wait(self.period_s / 4):
             if time.monotonic() - self._quiet_since() < self.period_s:

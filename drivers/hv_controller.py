@@ -22,6 +22,7 @@ from .heartbeat import Heartbeat
 from .hv_frames import (
     EVENT_BITS,
     FAULT_BITS,
+    FAULT_POWER_ON,
     FLAG_ARMED,
     FLAG_RAMPING,
     TABLE_HIGH,
@@ -31,7 +32,7 @@ from .hv_frames import (
     TABLE_SAFE,
     TABLE_SCALARS,
 )
-from .hv_protocol import MAX_ELECTRODES, V1, ControllerVersion, HVProtocol, NakError, Transport
+from .hv_protocol import MAX_ELECTRODES, V1, ControllerVersion, HVProtocol, NakError, Transport, named_bits
 from .mirror import ElectrodeLayout, FirmwareLimits, MirrorDriver
 from .transports import SerialTransport, UsbTransport
 
@@ -165,16 +166,17 @@ class HVController(MirrorDriver):
         self.heartbeat = Heartbeat(p.heartbeat, lambda: p.last_exchange, c.watchdog_s / 4, "hv").start()
 
     def _check_faults(self, bits: int, clear: bool) -> None:
-        names = _fault_names(bits)
+        names = named_bits(bits, FAULT_BITS, "unknown fault bit")
         refusing = [name for b, name in names if b not in EVENT_BITS or not clear]
         if refusing:
             raise DeviceFault(f"HV controller reports: {', '.join(refusing)}")
         if names:
-            level = logging.INFO if bits == 1 << 5 else logging.WARNING  # power-on reset alone: news, no worry
+            level = logging.INFO if bits == FAULT_POWER_ON else logging.WARNING  # power-on alone: news, no worry
             log.log(level, "HV controller reports at open: %s (cleared)", ", ".join(n for _, n in names))
             left = self.protocol.clear(bits)
             if left:
-                raise DeviceFault(f"HV controller could not clear: {', '.join(n for _, n in _fault_names(left))}")
+                still = ", ".join(n for _, n in named_bits(left, FAULT_BITS, "unknown fault bit"))
+                raise DeviceFault(f"HV controller could not clear: {still}")
 
     def _wait_ramp(self, limit_s: float = 60.0) -> None:
         deadline = time.monotonic() + limit_s
@@ -296,7 +298,3 @@ class HVController(MirrorDriver):
             out["link"] = {"requests": c.requests, "retries": c.retries, "stale_replies": c.stale_replies,
                            "naks": {str(k): v for k, v in c.naks.items()}}  # fmt: skip
         return out
-
-
-def _fault_names(bits: int) -> list[tuple[int, str]]:
-    return [(b, FAULT_BITS.get(b, f"unknown fault bit {b}")) for b in range(16) if bits >> b & 1]

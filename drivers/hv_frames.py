@@ -57,6 +57,7 @@ FAULT_BITS = {
     5: "power-on reset",
 }
 EVENT_BITS = frozenset({4, 5})  # reports of what happened, cleared by the host at open; the rest refuse
+FAULT_WATCHDOG, FAULT_POWER_ON = 1 << 4, 1 << 5
 # STATUS word 1 (v2): state flags
 FLAG_BITS = {0: "armed", 1: "ramping", 2: "watchdog enabled", 3: "limits set"}
 FLAG_ARMED, FLAG_RAMPING, FLAG_WATCHDOG, FLAG_LIMITS = (1 << b for b in range(4))
@@ -193,16 +194,12 @@ def reply_size(status: int, n: int) -> int | None:
     return None
 
 
-def request_size(cmd: int, n: int) -> int | None:
-    return request_payload_size(cmd, n)
-
-
 def reply_scanner() -> FrameScanner:
     return FrameScanner(REPLY_START, reply_size)
 
 
 def request_scanner() -> FrameScanner:
-    return FrameScanner(REQUEST_START, request_size)
+    return FrameScanner(REQUEST_START, request_payload_size)
 
 
 def frame_time_s(n_bytes: int, baudrate: int) -> float:

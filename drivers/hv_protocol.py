@@ -36,8 +36,8 @@ from .hv_frames import (
     FLAG_BITS,
     HEARTBEAT,
     LIMITS,
+    NAK_BUSY,
     NAK_CODES,
-    NAK_FAULT,
     NAK_RANGE,
     NAK_UNKNOWN,
     READ,
@@ -105,15 +105,16 @@ class ControllerStatus:
 
     @property
     def faults(self) -> list[str]:
-        return describe_bits(self.fault_bits, FAULT_BITS)
+        return [name for _, name in named_bits(self.fault_bits, FAULT_BITS, "unknown fault bit")]
 
     @property
     def flags(self) -> list[str]:
-        return [] if self.flag_bits is None else describe_bits(self.flag_bits, FLAG_BITS)
+        return [] if self.flag_bits is None else [name for _, name in named_bits(self.flag_bits, FLAG_BITS)]
 
 
-def describe_bits(bits: int, names: dict[int, str]) -> list[str]:
-    return [names.get(b, f"unknown bit {b}") for b in range(16) if bits >> b & 1]
+def named_bits(bits: int, names: dict[int, str], unknown: str = "unknown bit") -> list[tuple[int, str]]:
+    """(bit, name) of each bit set in a 16-bit word; a bit with no name is `unknown` and its number."""
+    return [(b, names.get(b, f"{unknown} {b}")) for b in range(16) if bits >> b & 1]
 
 
 @dataclass
@@ -225,7 +226,7 @@ class HVProtocol:
                 what = NAK_CODES.get(code, f"error {code}")
                 if code in RETRY_NAKS:
                     last = DeviceFault(f"HV controller refused {name}: {what}")
-                    time.sleep(0.01 if code == 4 else 0)
+                    time.sleep(0.01 if code == NAK_BUSY else 0)
                     continue
                 if code == NAK_RANGE:
                     raise OutOfRange(f"HV controller refused {name}: {what}")
@@ -266,10 +267,6 @@ class HVProtocol:
         if len(w) == 0:
             raise DeviceFault("HV controller: STATUS reply without fault bits")
         return ControllerStatus(int(w[0]), int(w[1]) if len(w) > 1 else None)
-
-    def status_bits(self) -> list[str]:
-        """Faults the controller reports (empty when healthy)."""
-        return self.status().faults
 
     def version(self) -> ControllerVersion:
         """VERSION; a v1 controller (which NAKs it as an unknown command) gives `V1`."""
@@ -313,7 +310,3 @@ class NakError(DeviceFault):
     def __init__(self, code: int, message: str) -> None:
         super().__init__(message)
         self.code = code
-
-    @property
-    def is_fault(self) -> bool:
-        return self.code == NAK_FAULT

@@ -25,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from aoctl.errors import InputError
 
 from . import exit_hooks
+from .constrained_fit import ConstrainedFit
 from .errors import DeviceError, OutOfRange
 from .mirror import FirmwareLimits, MirrorDriver
 
@@ -135,8 +136,6 @@ class SafetyLimits(BaseModel):
         beyond the limits for a small gain; this is the best the mirror can really do.  The result
         is always allowed.
         """
-        from .constrained_fit import ConstrainedFit
-
         fit = ConstrainedFit(a, self, neighbours)
         return fit.solve(target, start, iterations=iterations, tolerance=tolerance)
 
@@ -352,10 +351,11 @@ class SafeMirror:
         step = float(np.max(np.abs(v - now)))
         if not step <= self.limits.max_step_v + 1e-9:
             raise OutOfRange(f"{self.name}: refused: a step of {step:.2f} V, more than max_step_v")
-        excess, was = self.limits.excess(v, self.neighbours), self.limits.excess(now, self.neighbours)
-        # allowed, or (only on the way out of a state that already breaks a limit) no worse by a DAC step
-        if excess > 1e-9 and not (was > 1e-9 and excess <= was + self.resolution_v + 1e-9):
-            raise OutOfRange(f"{self.name}: refused: {self.limits.violations(v, self.neighbours)}")
+        excess = self.limits.excess(v, self.neighbours)
+        if excess > 1e-9:  # only on the way out of a state that already breaks a limit: no worse by a DAC step
+            was = self.limits.excess(now, self.neighbours)
+            if not (was > 1e-9 and excess <= was + self.resolution_v + 1e-9):
+                raise OutOfRange(f"{self.name}: refused: {self.limits.violations(v, self.neighbours)}")
         self._current, self.unknown = None, f"write '{reason or 'command'}' not confirmed"
         self.driver.write(v)  # whatever this raises (a device error, a signal), the state stays unknown
         self._current, self.unknown = v.copy(), None

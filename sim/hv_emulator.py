@@ -33,8 +33,9 @@ INTER_BYTE_S = 0.05  # an unfinished request is dropped after this much silence
 class HVControllerEngine(HVFirmware):
     """The firmware with its misbehaviours, answering request bytes at once (`feed`)."""
 
-    def __init__(self, n: int, bits: int = 16, fault_bits: int = 0, version: int = 2, **kw) -> None:
-        super().__init__(n, bits, fault_bits, version, now=time.monotonic(), **kw)
+    def __init__(self, n: int, **firmware) -> None:
+        """`firmware`: the settings of HVFirmware (bits, fault_bits, version, max_reply_ms)."""
+        super().__init__(n, now=time.monotonic(), **firmware)
         self._scanner = request_scanner()
         self.late_s = 0.3
 
@@ -84,16 +85,15 @@ class EmulatedHVController(HVControllerEngine):
     def __init__(
         self,
         n: int,
-        bits: int = 16,
-        fault_bits: int = 0,
-        version: int = 2,
         latency_s: float = 0.0,
         jitter_s: float = 0.0,
         baudrate: int | None = None,
         seed: int = 0,
-        max_reply_ms: int = 300,
+        **firmware,
     ) -> None:
-        super().__init__(n, bits, fault_bits, version, max_reply_ms=max_reply_ms)
+        """Replies after latency_s (+- jitter_s, uniform) and the line time at `baudrate` (None: none);
+        `firmware`: the settings of HVFirmware (bits, fault_bits, version, max_reply_ms)."""
+        super().__init__(n, **firmware)
         self.latency_s, self.jitter_s, self.baudrate = latency_s, jitter_s, baudrate
         self._rng = np.random.default_rng(seed)
         self._master, slave = os.openpty()

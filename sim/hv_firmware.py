@@ -28,6 +28,8 @@ from drivers.hv_frames import (
     CAP_WATCHDOG,
     CLEAR,
     EVENT_BITS,
+    FAULT_POWER_ON,
+    FAULT_WATCHDOG,
     FLAG_ARMED,
     FLAG_LIMITS,
     FLAG_RAMPING,
@@ -74,7 +76,6 @@ Misbehaviour = Literal[
     "duplicate",
     "late",
 ]
-WATCHDOG_BIT, POWER_ON_BIT = 1 << 4, 1 << 5
 EVENT_MASK = sum(1 << b for b in EVENT_BITS)
 
 
@@ -103,7 +104,7 @@ class HVFirmware:
         self.pairs = np.zeros((0, 2), np.int64)
         self.tables_set: set[int] = set()
         self.armed = version == 1  # a v1 controller has no arming: it always drives its outputs
-        self.faults = fault_bits | (POWER_ON_BIT if version == 2 else 0)
+        self.faults = fault_bits | (FAULT_POWER_ON if version == 2 else 0)
         self.causes = fault_bits  # fault conditions still present (CLEAR cannot clear those)
         self.watchdog_ms, self.ramp_interval_ms = 0, 10
         self.last_valid = now
@@ -150,7 +151,7 @@ class HVFirmware:
         """The watchdog, and a step of the firmware's own ramp when one is due."""
         with self.lock:
             if self.armed and self.watchdog_ms and now - self.last_valid > self.watchdog_ms / 1000:
-                self.faults |= WATCHDOG_BIT
+                self.faults |= FAULT_WATCHDOG
                 self.watchdog_fired_at = now
                 self._disarm(now)
             while self._ramp is not None and now >= self._next_ramp:
@@ -204,8 +205,7 @@ class HVFirmware:
                 code = {"nak_checksum": NAK_CHECKSUM, "nak_busy": NAK_BUSY, "nak_fault": NAK_FAULT}[mode]
                 self.log.append((frame.kind, f"nak {code}"))
                 return nak(frame.seq, code)
-            reply = self._answer(frame, now, mode)
-            return reply
+            return self._answer(frame, now, mode)
 
     def _answer(self, f: Frame, now: float, mode: Misbehaviour | None) -> bytes:
         cmd, seq, w = f.kind, f.seq, f.words()

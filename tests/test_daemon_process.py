@@ -28,6 +28,13 @@ def aoctl(*args, timeout=120):
     return subprocess.run([sys.executable, "-m", "aoctl", *args], capture_output=True, text=True, timeout=timeout)
 
 
+def refused_serve(cfg) -> str:
+    """`aoctl serve` that must be refused (exit 2): its last line on stderr."""
+    second = aoctl("serve", "--config", str(cfg))
+    assert second.returncode == 2
+    return second.stderr.strip().splitlines()[-1]
+
+
 def stop(p: subprocess.Popen) -> int:
     if p.poll() is None:
         p.send_signal(signal.SIGTERM)
@@ -40,9 +47,7 @@ def test_sigterm_stops_cleanly_with_the_mirror_safe_and_a_second_daemon_is_refus
     p = start_process(cfg)
     try:
         wait_ready(cfg, p)
-        second = aoctl("serve", "--config", str(cfg))
-        assert second.returncode == 2
-        line = second.stderr.strip().splitlines()[-1]
+        line = refused_serve(cfg)
         assert f"pid {p.pid}" in line and "devices.lock" in line
         config = load_config(cfg)
         with DaemonClient(config.daemon) as c:
@@ -134,9 +139,7 @@ def test_an_unreadable_state_stops_the_start_and_is_left_untouched(tmp_path):
     state = tmp_path / "state" / "state.json"
     state.parent.mkdir(parents=True)
     state.write_text('{"version": 1, "reference": {"time": 0, "coeff')
-    r = aoctl("serve", "--config", str(cfg))
-    assert r.returncode == 2
-    line = r.stderr.strip().splitlines()[-1]
+    line = refused_serve(cfg)
     assert "state.json" in line and "unreadable" in line
     assert state.read_text() == '{"version": 1, "reference": {"time": 0, "coeff'
 
@@ -164,9 +167,7 @@ def test_two_daemons_with_different_device_locks_cannot_share_a_state_directory(
     p = start_process(cfg)
     try:
         wait_ready(cfg, p)
-        second = aoctl("serve", "--config", str(other))
-        assert second.returncode == 2
-        line = second.stderr.strip().splitlines()[-1]
+        line = refused_serve(other)
         assert f"pid {p.pid}" in line and "serves this state directory" in line
     finally:
         assert stop(p) == 0
