@@ -32,6 +32,11 @@ class ReconstructionConfig(_Section):
 
     modes: int = Field(25, ge=4, le=1000, description="Noll modes j = 1..modes (piston/tilt reported 0)")
     method: Literal["lbfgs", "nn", "hybrid"] = "lbfgs"
+    objective: Literal["auto", "frames", "ncc"] = Field(
+        "auto",
+        description="frames: model the recorded frames (flux, background, position, masks, noise); "
+        "ncc: the paper's NCC of preprocessed amplitudes; auto: frames for intensities, ncc for amplitudes",
+    )
     init: Literal["zero", "random"] = "zero"
     starts: int = Field(1, ge=1, le=1000)
     shared_shift: bool = Field(True, description="one focal shift for all planes (False: the paper's per plane)")

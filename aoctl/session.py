@@ -5,6 +5,7 @@ One code path for `aoctl calibrate` in-process and for the daemon's calibrate jo
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,6 +20,8 @@ from .errors import InputError
 from .loop import ClosedLoop
 from .wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 
+log = logging.getLogger("aoctl.calibration")
+
 
 def build_loop(devices: Devices, config: Config) -> ClosedLoop:
     """The Shack-Hartmann processing and the loop on these devices (interaction matrix not measured)."""
@@ -32,14 +35,23 @@ def build_loop(devices: Devices, config: Config) -> ClosedLoop:
 def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[PhaseDiversitySet], np.ndarray]:
     """data -> Noll coefficients (waves) of its one sample: [reconstruction] settings, with the
     calibration's modes and method."""
-    from calibration.reconstruct import make_reconstructor
+    from calibration.quality import warnings
+    from calibration.reconstruct import make_reconstructor, objective_kind, prepared_input
 
     c = config.calibration
     if c.method not in ("hybrid", "lbfgs"):
         raise InputError(f"calibration.method must be 'hybrid' or 'lbfgs', got {c.method!r}")
     settings = config.reconstruction.model_copy(update={"modes": c.modes, "method": c.method})
     run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
-    return lambda data: run(data.amplitudes(), 0)[0].coefficients
+
+    def reconstruct(data: PhaseDiversitySet) -> np.ndarray:
+        inputs, notes = prepared_input(data, objective_kind(settings, data))
+        result = run(inputs, 0)[0]
+        for line in [*notes[0], *warnings(result, data.diversity)]:
+            log.warning("focal reconstruction: %s", line)
+        return result.coefficients
+
+    return reconstruct
 
 
 def calibration_config(config: Config) -> Config:

@@ -7,6 +7,8 @@ An .npz holds:
 - `kind` (optional): "intensity" (default, what a camera records) or "amplitude" (|E|);
 - `coefficients` (optional): (S, N) true Noll coefficients in waves, index 0 = j=1;
 - `saturation` (optional): the camera's saturation level, in the units of `images`;
+- `gain` (optional): the camera's gain in electrons per ADU, and `read_noise` (optional,
+  with `gain`): its read noise in electrons; without them the noise is measured in the frames;
 - `metadata` (optional): a JSON string describing how the file was made.
 """
 
@@ -41,6 +43,8 @@ class PhaseDiversitySet(BaseModel):
     kind: Kind = "intensity"
     coefficients: np.ndarray | None = None
     saturation: float | None = Field(None, gt=0, allow_inf_nan=False)
+    gain: float | None = Field(None, gt=0, allow_inf_nan=False, description="electrons per ADU")
+    read_noise: float | None = Field(None, ge=0, allow_inf_nan=False, description="electrons")
     metadata: dict[str, Any] = Field(default_factory=dict)
 
     @field_validator("images", mode="before")
@@ -91,6 +95,8 @@ class PhaseDiversitySet(BaseModel):
             raise ValueError(f"{self.diversity.size} diversity values for {k} planes")
         if self.coefficients is not None and self.coefficients.shape[0] != s:
             raise ValueError(f"{self.coefficients.shape[0]} coefficient rows for {s} samples")
+        if (self.gain is None) != (self.read_noise is None):
+            raise ValueError("gain and read_noise come together (electrons per ADU, electrons)")
         return self
 
     @property
@@ -101,8 +107,9 @@ class PhaseDiversitySet(BaseModel):
     def shape(self) -> tuple[int, int]:
         return tuple(self.images.shape[-2:])
 
-    def check_frames(self) -> None:
-        """Refuse all-zero, flat and saturated frames with the sample and plane that failed."""
+    def check_frames(self, refuse_saturated: bool = True) -> None:
+        """Refuse all-zero and flat frames, and saturated ones unless asked not to, naming
+        the sample and plane that failed (the frame objective masks saturated pixels)."""
         full = self.saturation
         if full is None and self.images.dtype.kind == "u":
             full = float(np.iinfo(self.images.dtype).max)
@@ -112,14 +119,15 @@ class PhaseDiversitySet(BaseModel):
                 peak = frame.max()
                 if not peak > frame.min():
                     raise InputError(f"{where} is flat (every pixel {peak:g}): no spot recorded")
-                if full is not None and self.kind == "intensity":
+                if refuse_saturated and full is not None and self.kind == "intensity":
                     n_sat = int(np.count_nonzero(frame >= full))
                     if n_sat:
                         raise InputError(f"{where} is saturated: {n_sat} pixels at or above {full:g}")
 
-    def amplitudes(self) -> np.ndarray:
-        """Normalised field amplitudes (S, K, H, W): intensity frames are preprocessed first."""
-        self.check_frames()
+    def amplitudes(self, refuse_saturated: bool = True) -> np.ndarray:
+        """Normalised field amplitudes (S, K, H, W): intensity frames are preprocessed first
+        (the paper's path: background, clip, centring, square root; see preprocess.py)."""
+        self.check_frames(refuse_saturated)
         out = np.empty(self.images.shape, dtype=float)
         for s, sample in enumerate(self.images):
             for k, frame in enumerate(sample):
@@ -156,12 +164,15 @@ def load_npz(path: str | os.PathLike) -> PhaseDiversitySet:
         fields["pixel_scale"] = float(np.asarray(data["pixel_scale"]).reshape(()))
         if "kind" in data:
             fields["kind"] = str(np.asarray(data["kind"]).reshape(()))
-        if "saturation" in data:
-            fields["saturation"] = float(np.asarray(data["saturation"]).reshape(()))
+        for key in ("saturation", "gain", "read_noise"):
+            if key in data:
+                fields[key] = float(np.asarray(data[key]).reshape(()))
         if "metadata" in data:
             fields["metadata"] = json.loads(str(np.asarray(data["metadata"]).reshape(())))
     except (ValueError, TypeError) as e:
-        raise InputError(f"{p}: pixel_scale, kind, saturation and metadata must be scalars ({e})") from None
+        raise InputError(
+            f"{p}: pixel_scale, kind, saturation, gain, read_noise and metadata must be scalars ({e})"
+        ) from None
     if "coefficients" in data:
         fields["coefficients"] = data["coefficients"]
     return _validated(**fields)
@@ -182,8 +193,9 @@ def save_npz(path: str | os.PathLike, data: PhaseDiversitySet) -> Path:
     }
     if data.coefficients is not None:
         arrays["coefficients"] = data.coefficients
-    if data.saturation is not None:
-        arrays["saturation"] = np.float64(data.saturation)
+    for key in ("saturation", "gain", "read_noise"):
+        if getattr(data, key) is not None:
+            arrays[key] = np.float64(getattr(data, key))
     return atomic_write(p, lambda f: np.savez(f, **arrays))
 
 

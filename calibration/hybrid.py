@@ -1,10 +1,12 @@
 """The hybrid method of paper 3.5: network first guess -> Zernike projection -> L-BFGS on all planes.
 
 The network takes its two planes (-0.5 and 0 waves of Z_4) from whatever planes are
-given; L-BFGS then matches every given plane.  Where the refined start still matches the
-data poorly (mean NCC per plane under `accept_ncc`), a few more starts scattered around
-the network's guess, plus zero, run as one batch and the best objective wins: a start
-outside the basin costs a retry, not a wrong answer.
+given, as normalised amplitudes (what it was trained on); L-BFGS then matches every given
+plane, on the recorded frames themselves where there are any (`RecordedFrames.preview`
+holds the network's view of them).  Where the refined start still matches the data
+poorly (`quality.matches`), a few more starts scattered around the network's guess, plus
+zero, run as one batch and the best objective wins: a start outside the basin costs a
+retry, not a wrong answer.
 """
 
 from __future__ import annotations
@@ -14,9 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .lbfgs import FIRST_FREE, LbfgsReconstructor, Reconstruction
+from .lbfgs import FIRST_FREE, LbfgsReconstructor, Reconstruction, RecordedFrames
 from .network import TrainedNetwork
 from .protocol import radial_orders
+from .quality import matches
 
 
 @dataclass(frozen=True)
@@ -29,15 +32,24 @@ class HybridOptions:
     seed: int = 0
 
 
+def network_view(data: np.ndarray | RecordedFrames) -> np.ndarray:
+    """Normalised amplitudes (S, K, H, W) for the network."""
+    if isinstance(data, RecordedFrames):
+        if data.preview is None:
+            raise ValueError("recorded frames need their normalised-amplitude preview for the network")
+        return data.preview
+    return np.asarray(data)
+
+
 class NetworkReconstructor:
     """Net alone: the network's map projected on Noll modes."""
 
     def __init__(self, network: TrainedNetwork, n_modes: int, pixel_scale: float) -> None:
         self.network, self.n_modes, self.pixel_scale = network, n_modes, pixel_scale
 
-    def reconstruct_batch(self, amplitudes: np.ndarray, diversity) -> list[Reconstruction]:
+    def reconstruct_batch(self, data: np.ndarray | RecordedFrames, diversity) -> list[Reconstruction]:
         t0 = time.perf_counter()
-        c = self.network.coefficients(amplitudes, diversity, self.n_modes, self.pixel_scale)
+        c = self.network.coefficients(network_view(data), diversity, self.n_modes, self.pixel_scale)
         seconds = (time.perf_counter() - t0) / max(len(c), 1)
         return [Reconstruction(coefficients=ci, objective=float("nan"), seconds=seconds, evaluations=0) for ci in c]
 
@@ -65,14 +77,16 @@ class HybridReconstructor:
         starts[:, :FIRST_FREE] = 0.0
         return starts
 
-    def reconstruct_batch(self, amplitudes: np.ndarray, diversity, seed_offset: int = 0) -> list[Reconstruction]:
+    def reconstruct_batch(
+        self, data: np.ndarray | RecordedFrames, diversity, seed_offset: int = 0
+    ) -> list[Reconstruction]:
         t0 = time.perf_counter()
-        a = np.asarray(amplitudes)
-        n_planes = a.shape[1]
-        guess = self.network.coefficients(a, diversity, self.n_modes, self.pixel_scale)
+        a = data if isinstance(data, RecordedFrames) else np.asarray(data)
+        n_planes = network_view(a).shape[1]
+        guess = self.network.coefficients(network_view(a), diversity, self.n_modes, self.pixel_scale)
         results = self.lbfgs.reconstruct_starts(a, diversity, guess[:, None])
         o = self.options
-        poor = [i for i, r in enumerate(results) if -r.objective / n_planes < o.accept_ncc]
+        poor = [i for i, r in enumerate(results) if not matches(r, n_planes, o.accept_ncc)]
         if poor and o.fallback_starts > 0:
             starts = np.stack(
                 [self.fallback_starts(guess[i], np.random.default_rng([o.seed, seed_offset + i])) for i in poor]

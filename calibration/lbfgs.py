@@ -3,8 +3,11 @@
 All samples and starts run as one batch of independent L-BFGS problems
 (`batched_lbfgs`), whose objective evaluations are batched through the imaging model.
 
-Only Noll modes j >= 4 are optimised; piston and tip/tilt are not sensed by the
-shift-invariant objective and are reported as 0.
+Field amplitudes go to the paper's NCC objective, which is blind to the spot's position:
+only Noll modes j >= 4 are optimised there.  Recorded frames (`RecordedFrames`) go to the
+frame objective, which also fits tip and tilt (the spot's sub-pixel position on the
+camera); those are nuisance parameters, returned as `shift_px`.  Either way piston and
+tip/tilt are reported as 0 in the coefficients.
 """
 
 from __future__ import annotations
@@ -22,10 +25,35 @@ from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.pupil import PupilSpec
 
 from .batched_lbfgs import LbfgsOptions, minimise_batch
+from .frame_objective import TILT, TIP, FrameObjective, PlaneFit, tilt_per_pixel
 from .objective import NCCObjective
 from .protocol import sample_coefficients
 
 FIRST_FREE = 3  # coefficient index of Noll j = 4
+FIRST_FREE_FRAMES = TIP  # frames: tip and tilt are fitted too
+
+
+@dataclass(frozen=True)
+class RecordedFrames:
+    """Camera frames (S, K, H, W) in ADU and the weight of each pixel (1 / variance, 0 = masked).
+
+    `preview`: the same frames as normalised amplitudes, for a network's first guess.
+    """
+
+    images: np.ndarray
+    weights: np.ndarray
+    preview: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.images.ndim != 4 or self.weights.shape != self.images.shape:
+            raise ValueError(f"frames and weights must be (S, K, H, W), got {self.images.shape}, {self.weights.shape}")
+
+    def __len__(self) -> int:
+        return self.images.shape[0]
+
+    def __getitem__(self, index) -> RecordedFrames:
+        preview = None if self.preview is None else self.preview[index]
+        return RecordedFrames(self.images[index], self.weights[index], preview)
 
 
 class ReconstructionError(AoctlError):
@@ -54,6 +82,8 @@ class Reconstruction:
     evaluations: int
     start: int = 0
     all_objectives: list[float] = field(default_factory=list)
+    shift_px: tuple[float, float] | None = None  # frames: the spot's fitted (rows, cols) offset from the axis
+    fit: dict | None = None  # frames: per plane flux, background, r2, inside (lists of K floats)
 
 
 class LbfgsReconstructor:
@@ -82,23 +112,26 @@ class LbfgsReconstructor:
         pupil = PupilSpec(n_pixels=pupil_pixels or default_pupil_pixels(n_modes))
         self.model = PhaseDiversityModel(n_modes, pupil, shape, pixel_scale, method, dtype, device)
 
-    def objective(self, amplitudes: np.ndarray, diversity: np.ndarray) -> NCCObjective:
-        return NCCObjective(self.model, torch.as_tensor(amplitudes), diversity, self.shared_shift)
+    def objective(self, data: np.ndarray | RecordedFrames, diversity: np.ndarray) -> NCCObjective | FrameObjective:
+        """The frame objective for recorded frames, the paper's NCC for field amplitudes."""
+        if isinstance(data, RecordedFrames):
+            return FrameObjective(self.model, data.images, data.weights, diversity)
+        return NCCObjective(self.model, torch.as_tensor(data), diversity, self.shared_shift)
 
-    def _evaluator(self, objective: NCCObjective, sample_of: np.ndarray):
-        """The batched objective over free coefficients (j >= 4) for minimise_batch."""
+    def _evaluator(self, objective: NCCObjective | FrameObjective, sample_of: np.ndarray, first: int):
+        """The batched objective over free coefficients (index >= first) for minimise_batch."""
         m = self.model
 
         def evaluate(problems: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             f = np.empty(len(problems))
-            g = np.empty((len(problems), self.n_modes - FIRST_FREE))
+            g = np.empty((len(problems), self.n_modes - first))
             for lo in range(0, len(problems), self.chunk):
                 hi = min(lo + self.chunk, len(problems))
                 a = torch.zeros(hi - lo, self.n_modes, dtype=m.dtype, device=m.device)
-                a[:, FIRST_FREE:] = torch.as_tensor(free[lo:hi], dtype=m.dtype, device=m.device)
+                a[:, first:] = torch.as_tensor(free[lo:hi], dtype=m.dtype, device=m.device)
                 value, grad = objective.value_and_grad(a, rows=sample_of[problems[lo:hi]].tolist())
                 f[lo:hi] = value.double().cpu().numpy()
-                g[lo:hi] = grad[:, FIRST_FREE:].double().cpu().numpy()
+                g[lo:hi] = grad[:, first:].double().cpu().numpy()
             return f, g
 
         return evaluate
@@ -130,20 +163,20 @@ class LbfgsReconstructor:
 
     def reconstruct_batch(
         self,
-        amplitudes: np.ndarray,
+        data: np.ndarray | RecordedFrames,
         diversity: np.ndarray,
         init: Init | np.ndarray = "zero",
         n_starts: int = 1,
         seed: int = 0,
     ) -> list[Reconstruction]:
-        """Best of `n_starts` runs for each sample of (S, K, H, W) amplitudes, all run as one batch.
+        """Best of `n_starts` runs for each sample of (S, K, H, W) amplitudes or frames, as one batch.
 
         Sample i draws its random starts from seed + i.  `seconds` is the batch's wall time
         divided by S.
         """
-        a = np.asarray(amplitudes)
+        a = data.images if isinstance(data, RecordedFrames) else np.asarray(data)
         if a.ndim != 4:
-            raise ValueError(f"a batch of amplitudes must be (S, K, H, W), got {a.shape}")
+            raise ValueError(f"a batch of data must be (S, K, H, W), got {a.shape}")
         if n_starts < 1:
             raise ValueError(f"starts must be >= 1, got {n_starts}")
         inits = np.asarray(init, float) if not isinstance(init, str) else None
@@ -153,28 +186,34 @@ class LbfgsReconstructor:
                 for i in range(a.shape[0])
             ]
         )
-        return self.reconstruct_starts(a, diversity, starts)
+        return self.reconstruct_starts(data, diversity, starts)
 
     def reconstruct_starts(
-        self, amplitudes: np.ndarray, diversity: np.ndarray, starts: np.ndarray
+        self, data: np.ndarray | RecordedFrames, diversity: np.ndarray, starts: np.ndarray
     ) -> list[Reconstruction]:
         """Best of the given starts (S, P, n_modes) for each sample of (S, K, H, W), as one batch.
 
+        `data` is field amplitudes (NCC objective) or `RecordedFrames` (frame objective).
         `seconds` is the batch's wall time divided by S.
         """
         t0 = time.perf_counter()
-        a = np.asarray(amplitudes)
+        frames = isinstance(data, RecordedFrames)
+        shape = data.images.shape if frames else np.shape(data)
         starts = np.asarray(starts, float)
-        n_samples = a.shape[0]
-        if a.ndim != 4 or starts.ndim != 3 or starts.shape[0] != n_samples or starts.shape[2] != self.n_modes:
+        n_samples = shape[0]
+        if len(shape) != 4 or starts.ndim != 3 or starts.shape[0] != n_samples or starts.shape[2] != self.n_modes:
             raise ValueError(
-                f"need amplitudes (S, K, H, W) and starts (S, P, {self.n_modes}); got {a.shape} and {starts.shape}"
+                f"need data (S, K, H, W) and starts (S, P, {self.n_modes}); got {shape} and {starts.shape}"
             )
         n_starts = starts.shape[1]
-        objective = self.objective(a, diversity)
+        objective = self.objective(data if frames else np.asarray(data), diversity)
         sample_of = np.repeat(np.arange(n_samples), n_starts)
         flat = starts.reshape(-1, self.n_modes)
-        solutions = minimise_batch(self._evaluator(objective, sample_of), flat[:, FIRST_FREE:], self.settings)
+        first = FIRST_FREE_FRAMES if frames else FIRST_FREE
+        if frames:  # measured (60 samples, spots moved up to 7 px): starting on the axis beats
+            flat = flat.copy()  # placing the start by centroid or cross-correlation
+            flat[:, TIP] = flat[:, TILT] = 0.0
+        solutions = minimise_batch(self._evaluator(objective, sample_of, first), flat[:, first:], self.settings)
         seconds = (time.perf_counter() - t0) / n_samples
         results = []
         for i in range(n_samples):
@@ -182,16 +221,30 @@ class LbfgsReconstructor:
             if not all(np.isfinite(sol.f) and np.all(np.isfinite(sol.x)) for sol in mine):
                 raise ReconstructionError(f"L-BFGS produced a non-finite result for sample {i}")
             best = int(np.argmin([sol.f for sol in mine]))
-            coefficients = np.zeros(self.n_modes)
-            coefficients[FIRST_FREE:] = mine[best].x
-            results.append(
-                Reconstruction(
-                    coefficients=coefficients,
-                    objective=mine[best].f,
-                    seconds=seconds,
-                    evaluations=sum(sol.evaluations for sol in mine),
-                    start=best,
-                    all_objectives=[sol.f for sol in mine],
-                )
+            full = np.zeros(self.n_modes)
+            full[first:] = mine[best].x
+            coefficients = full.copy()
+            coefficients[:FIRST_FREE] = 0.0
+            result = Reconstruction(
+                coefficients=coefficients,
+                objective=mine[best].f,
+                seconds=seconds,
+                evaluations=sum(sol.evaluations for sol in mine),
+                start=best,
+                all_objectives=[sol.f for sol in mine],
             )
+            if frames:
+                self._describe_fit(result, objective, full, i)
+            results.append(result)
         return results
+
+    def _describe_fit(self, result: Reconstruction, objective: FrameObjective, full: np.ndarray, sample: int) -> None:
+        """The spot's position and the closed-form part of the fit, for the quality report."""
+        step = tilt_per_pixel(self.model.pixel_scale)
+        result.shift_px = (float(full[TILT] / step), float(full[TIP] / step))
+        a = torch.as_tensor(full[None], dtype=self.model.dtype, device=self.model.device)
+        fit: PlaneFit = objective.fit(a, rows=[sample])
+        result.fit = {
+            name: [float(v) for v in getattr(fit, name)[0].double().cpu()]
+            for name in ("flux", "background", "chi2", "r2", "inside", "pixels")
+        }

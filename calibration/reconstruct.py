@@ -2,7 +2,8 @@
 
 The result is the JSON document of `aoctl reconstruct --json`:
 {"convention": "noll", "units": "waves", "results": [{"coefficients": [...], "rms": ..., "seconds": ...}]}
-with, where the input carries true coefficients, each result's residual RMS and efficiency.
+with, where the input carries true coefficients, each result's residual RMS and efficiency;
+for fits to recorded frames the quality of the match per plane and a `warnings` list.
 """
 
 from __future__ import annotations
@@ -20,9 +21,25 @@ from aoctl.optics.torch_device import resolve_device
 
 from .batched_lbfgs import LbfgsOptions
 from .dataset import PhaseDiversitySet
+from .frames import CameraNoise, prepare_set
 from .hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
-from .lbfgs import LbfgsReconstructor, Reconstruction
+from .lbfgs import LbfgsReconstructor, Reconstruction, RecordedFrames
 from .network import TrainedNetwork, resolve_model_path
+from .quality import plane_quality, warnings
+
+ObjectiveKind = Literal["frames", "ncc"]
+
+
+class PlaneQuality(BaseModel):
+    """How one plane's frame is explained by the fit (frame objective only)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    chi2_per_pixel: float
+    unexplained: float
+    light_outside: float
+    flux: float
+    background: float
 
 
 class SampleResult(BaseModel):
@@ -35,6 +52,9 @@ class SampleResult(BaseModel):
     evaluations: int
     residual_rms: float | None = None
     efficiency: float | None = None
+    shift_px: list[float] | None = None  # the spot's fitted (rows, cols) offset from pixel (H // 2, W // 2)
+    planes: list[PlaneQuality] | None = None
+    warnings: list[str] = []
 
 
 class ReconstructionReport(BaseModel):
@@ -43,17 +63,28 @@ class ReconstructionReport(BaseModel):
     convention: Literal["noll"] = "noll"
     units: Literal["waves"] = "waves"
     method: str
+    objective: ObjectiveKind
     modes: int
     results: list[SampleResult]
 
 
-def _result(r, truth: np.ndarray | None) -> SampleResult:
+def objective_kind(settings: ReconstructionConfig, data: PhaseDiversitySet) -> ObjectiveKind:
+    if settings.objective != "auto":
+        return settings.objective
+    return "frames" if data.kind == "intensity" else "ncc"
+
+
+def _result(r, truth: np.ndarray | None, notes: list[str], diversity) -> SampleResult:
+    planes = plane_quality(r)
     item = SampleResult(
         coefficients=[float(c) for c in r.coefficients],
         rms=float(wavefront_rms(r.coefficients)),
         seconds=r.seconds,
         objective=r.objective if np.isfinite(r.objective) else None,
         evaluations=r.evaluations,
+        shift_px=None if r.shift_px is None else list(r.shift_px),
+        planes=None if planes is None else [PlaneQuality(**p) for p in planes],
+        warnings=[*notes, *warnings(r, diversity)],
     )
     if truth is not None:
         item.residual_rms = float(residual_rms(r.coefficients, truth))
@@ -65,7 +96,10 @@ def _result(r, truth: np.ndarray | None) -> SampleResult:
 def make_reconstructor(
     settings: ReconstructionConfig, shape: tuple[int, int], pixel_scale: float, diversity
 ) -> Callable[[np.ndarray, int], list[Reconstruction]]:
-    """(amplitudes (S, K, H, W), index of their first sample) -> results, by `settings.method`.
+    """(data, index of its first sample) -> results, by `settings.method`.
+
+    The data are normalised amplitudes (S, K, H, W) for the NCC objective or
+    `RecordedFrames` for the frame objective.
 
     Built once (models, network) and reused for every batch.  Sample i draws its random
     starts from seed + i, whatever the batches.
@@ -98,25 +132,43 @@ def make_reconstructor(
     return lambda amplitudes, first: hybrid.reconstruct_batch(amplitudes, diversity, seed_offset=first)
 
 
+def prepared_input(
+    data: PhaseDiversitySet,
+    kind: ObjectiveKind,
+    saturation: float | None = None,
+    camera: CameraNoise | None = None,
+) -> tuple[np.ndarray | RecordedFrames, list[list[str]]]:
+    """What the objective `kind` takes from `data`, and notes per sample (masked pixels, noise)."""
+    if kind == "ncc":
+        return data.amplitudes(), [[] for _ in range(data.n_samples)]
+    prep = prepare_set(data, saturation, camera)
+    return prep.frames, prep.notes
+
+
 def reconstruct_set(
     data: PhaseDiversitySet,
     settings: ReconstructionConfig,
     progress: Callable[[int, int], None] | None = None,
     batch_size: int = 16,
+    saturation: float | None = None,
+    camera: CameraNoise | None = None,
 ) -> ReconstructionReport:
-    """Reconstruct every sample of `data` with `settings` (method, modes, init, starts, ...).
+    """Reconstruct every sample of `data` with `settings` (method, objective, modes, init, ...).
 
     Samples run in batches of `batch_size` (all their starts at once); sample i draws its
-    random starts from seed + i whatever the batch size.
+    random starts from seed + i whatever the batch size.  `saturation` (units of the
+    images) and `camera` override what the set carries.
     """
-    amplitudes = data.amplitudes()
+    kind = objective_kind(settings, data)
+    inputs, notes = prepared_input(data, kind, saturation, camera)
     run = make_reconstructor(settings, data.shape, data.pixel_scale, data.diversity)
     results = []
     for lo in range(0, data.n_samples, batch_size):
         hi = min(lo + batch_size, data.n_samples)
-        batch = run(amplitudes[lo:hi], lo)
+        batch = run(inputs[lo:hi], lo)
         for i, r in zip(range(lo, hi), batch, strict=True):
-            results.append(_result(r, None if data.coefficients is None else data.coefficients[i]))
+            truth = None if data.coefficients is None else data.coefficients[i]
+            results.append(_result(r, truth, notes[i], data.diversity))
         if progress is not None:
             progress(hi, data.n_samples)
-    return ReconstructionReport(method=settings.method, modes=settings.modes, results=results)
+    return ReconstructionReport(method=settings.method, objective=kind, modes=settings.modes, results=results)

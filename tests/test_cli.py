@@ -136,11 +136,15 @@ def test_bad_npz_gives_one_line_and_exit_2(tmp_path, capsys, arrays, match):
     assert match in err and err.count("\n") == 1 and "Traceback" not in err
 
 
-def test_saturated_frames_are_refused(tmp_path, capsys):
+def test_saturated_pixels_are_masked_and_said_or_refused_by_ncc(tmp_path, capsys):
     img = np.zeros((3, 32, 32), dtype=np.uint8)
     img[:, 14:18, 14:18] = 255
     img[:, 10, 10] = 3
-    code, _, err = run(["reconstruct", write_npz(tmp_path / "sat.npz", images=img), "--modes", "10"], capsys)
+    path = write_npz(tmp_path / "sat.npz", images=img)
+    code, out, err = run(["reconstruct", path, "--modes", "10", "--json"], capsys)
+    assert code == 0 and "16 saturated pixels" in err and "masked" in err
+    assert all("16 saturated pixels" in w for w in json.loads(out)["results"][0]["warnings"][:3])
+    code, _, err = run(["reconstruct", path, "--modes", "10", "--objective", "ncc"], capsys)
     assert code == 2 and "saturated" in err
 
 

@@ -32,6 +32,12 @@ CLIENT_VERBS = ("status", "loop", "watch", "send", "history")  # they read [daem
 def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: bool = False) -> None:
     p.add_argument("--modes", type=int, required=with_modes_required, help="Noll modes j = 1..N")
     p.add_argument("--method", choices=["lbfgs", "nn", "hybrid"], help="reconstruction method")
+    p.add_argument(
+        "--objective",
+        choices=["auto", "frames", "ncc"],
+        help="frames: model the recorded frames; ncc: the paper's NCC of preprocessed amplitudes "
+        "(default auto: frames for intensities, ncc for amplitudes)",
+    )
     p.add_argument("--init", choices=["zero", "random"], help="L-BFGS starting point")
     p.add_argument("--starts", type=int, help="best of K L-BFGS starts")
     shift = p.add_mutually_exclusive_group()
@@ -103,6 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--diversity", type=float, nargs="+", help="waves of Z_4 per image file")
     rec.add_argument("--pixel-scale", type=float, help="lambda F/D per pixel, for image files")
     rec.add_argument("--kind", choices=["intensity", "amplitude"], help="what image files hold (default intensity)")
+    rec.add_argument(
+        "--saturation", type=float, metavar="ADU", help="the camera's full scale: pixels at or above are masked"
+    )
+    rec.add_argument("--gain", type=float, help="camera gain, electrons per ADU (default: noise from the frames)")
+    rec.add_argument("--read-noise", type=float, help="camera read noise, electrons RMS (with --gain)")
     rec.add_argument("--json", action="store_true", help="print one JSON document on stdout")
     train.add_parser(sub)
     calibrate.add_parser(sub)
@@ -114,6 +125,7 @@ def _reconstruction_settings(args: argparse.Namespace, config: Config) -> Recons
     keys = (
         "modes",
         "method",
+        "objective",
         "init",
         "starts",
         "shared_shift",
@@ -131,9 +143,11 @@ def _reconstruction_settings(args: argparse.Namespace, config: Config) -> Recons
 
 def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
     from calibration.dataset import from_image_files, load_npz
+    from calibration.frames import CameraNoise
     from calibration.reconstruct import reconstruct_set
 
     settings = _reconstruction_settings(args, config)
+    camera = _camera_noise(args, CameraNoise)
     if len(args.inputs) == 1 and args.inputs[0].lower().endswith(".npz"):
         if args.diversity is not None or args.pixel_scale is not None or args.kind is not None:
             raise InputError("--diversity, --pixel-scale and --kind are for image files; an .npz carries its own")
@@ -144,7 +158,16 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
         if args.diversity is None or args.pixel_scale is None:
             raise InputError("image files need --diversity (one value per file) and --pixel-scale")
         data = from_image_files(args.inputs, args.diversity, args.pixel_scale, args.kind or "intensity")
-    report = reconstruct_set(data, settings, progress=None if args.json else lambda i, n: say(f"sample {i}/{n} done"))
+    report = reconstruct_set(
+        data,
+        settings,
+        progress=None if args.json else lambda i, n: say(f"sample {i}/{n} done"),
+        saturation=args.saturation,
+        camera=camera,
+    )
+    for i, r in enumerate(report.results):
+        for line in r.warnings:
+            say(f"warning: sample {i}: {line}")
     if args.json:
         print(report.model_dump_json(exclude_none=True))
         return 0
@@ -155,6 +178,19 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
         print(f"{i:>6} {r.rms:10.4f} {res} {eff} {r.objective:10.5f} {r.seconds:7.2f}")
     print("coefficients (Noll, waves, index 0 = j=1): use --json for the full vectors")
     return 0
+
+
+def _camera_noise(args: argparse.Namespace, kind):
+    """--gain and --read-noise as the camera's noise, checked; None where not given."""
+    if args.saturation is not None and not args.saturation > 0:
+        raise InputError(f"--saturation must be > 0 ADU, got {args.saturation}")
+    if args.gain is None:
+        if args.read_noise is not None:
+            raise InputError("--read-noise needs --gain (electrons per ADU)")
+        return None
+    if not args.gain > 0 or not (args.read_noise or 0.0) >= 0:
+        raise InputError("--gain must be > 0 electrons per ADU and --read-noise >= 0 electrons")
+    return kind(args.gain, args.read_noise or 0.0)
 
 
 def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
