@@ -24,7 +24,7 @@ import numpy as np
 OUT = Path(__file__).resolve().parent / "results" / "calibration_protocol.jsonl"
 
 
-def run_seed(seed: int, iterations: int, later_gain: float | None = None) -> dict:
+def run_seed(seed: int, iterations: int, later_gain: float | None = None, objective: str | None = None) -> dict:
     import torch
 
     from aoctl.calibrate import Calibration
@@ -42,6 +42,9 @@ def run_seed(seed: int, iterations: int, later_gain: float | None = None) -> dic
                 update={"seed": seed, "aberrations": AberrationSettings(ncpa_rms_waves=ncpa, ncpa_modes=25)}
             ),
             "calibration": base.calibration.model_copy(update={"iterations": iterations, "later_gain": later_gain}),
+            "reconstruction": base.reconstruction.model_copy(
+                update={} if objective is None else {"objective": objective}
+            ),
         }
     )
     t0 = time.perf_counter()
@@ -57,6 +60,7 @@ def run_seed(seed: int, iterations: int, later_gain: float | None = None) -> dic
         "seed": seed,
         "ncpa_rms": ncpa,
         "later_gain": later_gain,
+        "objective": cfg.reconstruction.objective,
         "setup_s": t_setup,
         "initial_true_strehl": result.initial_true_strehl,
         "fitting_limit": result.fitting_limit_strehl,
@@ -94,6 +98,7 @@ def main() -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=list(range(10)))
     p.add_argument("--iterations", type=int, default=9)
     p.add_argument("--later-gain", type=float, help="calibration gain from iteration 2 on (default: config)")
+    p.add_argument("--objective", choices=["auto", "frames", "ncc"], help="reconstruction objective (default: config)")
     p.add_argument("--out", default=str(OUT))
     p.add_argument("--summary", action="store_true")
     args = p.parse_args()
@@ -104,7 +109,7 @@ def main() -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     for seed in args.seeds:
         t = time.perf_counter()
-        row = run_seed(seed, args.iterations, args.later_gain)
+        row = run_seed(seed, args.iterations, args.later_gain, args.objective)
         with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
         strehls = " ".join(f"{x:.3f}" for x in row["true"])

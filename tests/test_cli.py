@@ -281,3 +281,30 @@ def test_ci_runs_the_readme_test_command_and_then_the_slow_tests():
     command = ci[0].strip()
     assert f"    {command}\n" in readme and command.endswith('python -m pytest -m "not slow"')
     assert ci[1].strip() == "python -m pytest -m slow"
+
+
+@pytest.mark.parametrize(
+    "flags, match",
+    [
+        (["--read-noise", "3"], "needs --gain"),
+        (["--gain", "0"], "--gain must be > 0"),
+        (["--gain", "2", "--read-noise", "-1"], "--read-noise >= 0"),
+        (["--saturation", "-5"], "--saturation must be > 0"),
+    ],
+)
+def test_bad_camera_flags_give_one_line_and_exit_2(tmp_path, capsys, flags, match):
+    img = np.zeros((3, 32, 32))
+    img[:, 14:18, 14:18] = 100.0
+    path = write_npz(tmp_path / "f.npz", images=img)
+    code, out, err = run(["reconstruct", path, "--modes", "10", *flags], capsys)
+    assert code == 2 and out == "" and match in err and err.count("\n") == 1
+
+
+def test_camera_keys_of_the_file_are_read_and_checked(tmp_path, capsys):
+    img = np.zeros((3, 32, 32))
+    img[:, 14:18, 14:18] = 100.0
+    ok = write_npz(tmp_path / "ok.npz", images=img, gain=np.float64(2.0), read_noise=np.float64(3.0))
+    assert load_npz(ok).gain == 2.0 and load_npz(ok).read_noise == 3.0
+    half = write_npz(tmp_path / "half.npz", images=img, gain=np.float64(2.0))
+    code, _, err = run(["reconstruct", half, "--modes", "10"], capsys)
+    assert code == 2 and "gain and read_noise come together" in err

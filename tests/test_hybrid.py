@@ -118,3 +118,21 @@ def test_files_that_could_run_code_or_do_not_match_are_refused(tmp_path, capsys)
     (tmp_path / "m.json").write_text("{}")
     with pytest.raises(InputError, match="m.json"):
         TrainedNetwork(path)
+
+
+def test_hybrid_on_camera_frames_matches_its_amplitude_accuracy(shipped, fixed_set):
+    """The same 12 samples as 12-bit camera frames (1e6 photons, read noise, background)."""
+    from aoctl.optics.camera import CameraModel
+    from calibration.frames import prepare_frames
+    from calibration.preprocess import intensity_to_amplitude
+
+    truth, amps = fixed_set
+    cam = CameraModel(photons=1e6, background=20.0, read_noise=3.0, bit_depth=12)
+    frames = np.stack([cam.expose(a.astype(float) ** 2, np.random.default_rng(i)) for i, a in enumerate(amps)])
+    prep = prepare_frames(frames.astype(np.uint16), 0.25)
+    preview = np.stack([[intensity_to_amplitude(f) for f in s] for s in frames])
+    data = type(prep.frames)(prep.frames.images, prep.frames.weights, preview)
+    rs = HybridReconstructor(shipped, LbfgsReconstructor(25), 0.25).reconstruct_batch(data, DIV)
+    res = np.array([residual_rms(r.coefficients, t) for r, t in zip(rs, truth, strict=True)])
+    assert np.median(res) < 2e-3 and np.mean(res) < 1e-2, res
+    assert all(r.fit is not None and r.shift_px is not None for r in rs)
