@@ -5,11 +5,18 @@ the frame down to its noise, with the noise measured in the frames or given), th
 fraction of the frame's weighted variance left unexplained, and the fraction of the
 model's light that falls outside the frame.  For the NCC objective: the mean NCC.
 
-Thresholds, chosen on 30 draws of the paper protocol at 25 modes in 12-bit frames with
-1e6 photons per plane (seed 11, not a benchmark set): converged fits had chi2 per pixel
-0.92-1.03 and local minima 15-43, so 2 separates them with room on both sides.
-Noiseless frames have no measurable noise and a chi2 without meaning; there a converged
-fit leaves a fraction below 1e-4 unexplained (floor of the model's pupil sampling).
+The noise alone leaves N / V unexplained (chi2 = N for N usable pixels when the weights are
+1 / variance), so the fraction the model itself fails to explain is
+excess = unexplained x (1 - 1 / chi2 per pixel).  A plane whose excess is over 2 % is a
+poor match: a wrong solution, where the hybrid method tries its fallback starts.  One
+whose chi2 per pixel is over 2 with an excess over 0.1 % is explained well, but not down
+to its noise: the optics differ from the model (the diversity the mirror really makes,
+modes beyond the model's, the camera's pixels), which is worth knowing but no wrong answer.
+
+Chosen on 30 draws of the paper protocol at 25 modes in 12-bit frames with 1e6 photons per
+plane (seed 11, not a benchmark set: converged fits had chi2 0.92-1.03 per pixel and
+an excess under 0.001, local minima an excess of 0.3-0.9) and on the simulated bench's calibration
+(averaged frames, mirror-made diversity: chi2 2.4-512 per pixel, excess 0.003-0.008).
 """
 
 from __future__ import annotations
@@ -17,7 +24,8 @@ from __future__ import annotations
 from .lbfgs import Reconstruction
 
 CHI2_GOOD = 2.0  # chi2 per usable pixel of a fit that explains the frame down to its noise
-UNEXPLAINED_GOOD = 1e-4  # ... or the fraction of weighted variance left unexplained
+EXCESS_WRONG = 0.02  # the model's own unexplained fraction above which a fit is a wrong solution
+EXCESS_MISMATCH = 1e-3  # ... above which (with chi2 over CHI2_GOOD) the optics differ from the model
 OUTSIDE_WARN = 0.05  # warn when the model puts more than this fraction of a plane's light off the frame
 
 
@@ -40,8 +48,14 @@ def plane_quality(result: Reconstruction) -> list[dict] | None:
     ]
 
 
+def excess(plane: dict) -> float:
+    """The fraction of the plane the model fails to explain beyond its noise."""
+    chi2 = plane["chi2_per_pixel"]
+    return plane["unexplained"] * max(0.0, 1.0 - 1.0 / chi2) if chi2 > 0 else 0.0
+
+
 def plane_matches(plane: dict) -> bool:
-    return plane["chi2_per_pixel"] <= CHI2_GOOD or plane["unexplained"] <= UNEXPLAINED_GOOD
+    return excess(plane) <= EXCESS_WRONG
 
 
 def matches(result: Reconstruction, n_planes: int, accept_ncc: float) -> bool:
@@ -62,8 +76,13 @@ def warnings(result: Reconstruction, diversity) -> list[str]:
         where = f"plane {k} (diversity {float(diversity[k]):+g})"
         if not plane_matches(p):
             out.append(
-                f"{where}: poor match (chi2 {p['chi2_per_pixel']:.3g} per pixel, "
-                f"{p['unexplained']:.1%} of the frame unexplained): the result may be a wrong solution"
+                f"{where}: poor match ({excess(p):.1%} of the frame unexplained beyond its noise, "
+                f"chi2 {p['chi2_per_pixel']:.3g} per pixel): the result may be a wrong solution"
+            )
+        elif p["chi2_per_pixel"] > CHI2_GOOD and excess(p) > EXCESS_MISMATCH:
+            out.append(
+                f"{where}: explained to {excess(p):.1%} but not down to its noise (chi2 "
+                f"{p['chi2_per_pixel']:.3g} per pixel): the optics differ from the model"
             )
         if p["light_outside"] > OUTSIDE_WARN:
             out.append(f"{where}: the model puts {p['light_outside']:.0%} of its light outside the frame")
