@@ -81,7 +81,7 @@ def warnings(result: Reconstruction, diversity) -> list[str]:
             )
         elif p["chi2_per_pixel"] > CHI2_GOOD and excess(p) > EXCESS_MISMATCH:
             out.append(
-                f"{where}: explained to {excess(p):.1%} but not down to its noise (chi2 "
+                f"{where}: {excess(p):.1%} of the frame unexplained beyond its noise (chi2 "
                 f"{p['chi2_per_pixel']:.3g} per pixel): the optics differ from the model"
             )
         if p["light_outside"] > OUTSIDE_WARN:
