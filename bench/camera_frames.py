@@ -6,7 +6,9 @@ Test sets follow the paper protocol (seed 2026, never used to choose a setting),
 - `clean`: |E|^2, what a noiseless camera records;
 - `bB_pP`: a B-bit camera, P photo-electrons per plane, read noise 3 e-, a background of
   20 e- per pixel, auto exposure (peak at 80 % of full scale), rounding; the spot moved by
-  up to +-7 pixels in x and y (the paper's augmentation range), sub-pixel, by tip/tilt.
+  up to +-7 pixels in x and y (the paper's augmentation range), sub-pixel, by tip/tilt;
+- `hcipy_clean`, `hcipy_b12_p1e6`: the same made by HCIPy (bench/hcipy_render.py), an
+  optics package we did not write; its camera pixels integrate over their area.
 Rows: L-BFGS from zero and the hybrid (25 modes), with the frame objective (`frames`,
 the default for intensities) and the paper's NCC of preprocessed amplitudes (`ncc`).
 `--crb` measures the error at 0.1 waves RMS against the Cramer-Rao bound, 1e4-1e7 photons.
@@ -35,13 +37,23 @@ RESULTS = HERE / "results"
 DEFAULT_OUT = RESULTS / "camera_frames.jsonl"
 SEED = 2026
 MAX_SHIFT_PX = 7.0
-VARIANTS = ("amplitude", "clean", "b8_p1e6", "b12_p1e4", "b12_p1e6", "b16_p1e7")
+VARIANTS = (
+    "amplitude",
+    "clean",
+    "b8_p1e6",
+    "b12_p1e4",
+    "b12_p1e6",
+    "b16_p1e7",
+    "hcipy_clean",
+    "hcipy_b12_p1e6",
+)
+INTEGRATE = 3  # hcipy camera variants: each pixel integrates 3 x 3 sub-samples
 
 
 def camera_of(variant: str):
     from aoctl.optics.camera import CameraModel
 
-    bits, photons = variant.split("_")
+    bits, photons = variant.removeprefix("hcipy_").split("_")
     return CameraModel(photons=float(photons[1:]), background=20.0, read_noise=3.0, bit_depth=int(bits[1:]))
 
 
@@ -59,15 +71,21 @@ def test_set(modes: int, count: int, variant: str) -> Path:
         return path
     rng = np.random.default_rng([SEED, modes])
     truth = sample_coefficients(modes, count, rng)
-    moved = variant not in ("amplitude", "clean")
-    if moved:
+    clean = variant in ("amplitude", "clean", "hcipy_clean")
+    if not clean:
         truth[:, 1:3] = rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX, (count, 2)) * tilt_per_pixel(0.25)
     spec = SyntheticSpec(n_modes=modes, count=count, pupil_pixels=512)
     torch.set_num_threads(2)
-    amplitudes = Renderer(spec)(truth)
+    if variant.startswith("hcipy_"):
+        from hcipy_render import intensities
+
+        integrate = 1 if clean else INTEGRATE
+        amplitudes = np.sqrt(intensities(truth, spec.diversity, integrate=integrate))
+    else:
+        amplitudes = Renderer(spec)(truth)
     if variant == "amplitude":
         images, kind = amplitudes, "amplitude"
-    elif variant == "clean":
+    elif clean:
         images, kind = amplitudes.astype(np.float64) ** 2, "intensity"
     else:
         camera = camera_of(variant)
@@ -84,7 +102,7 @@ def test_set(modes: int, count: int, variant: str) -> Path:
         pixel_scale=0.25,
         kind=kind,
         coefficients=truth,
-        saturation=None if kind == "amplitude" or variant == "clean" else float(2 ** camera_of(variant).bit_depth - 1),
+        saturation=None if clean else float(2 ** camera_of(variant).bit_depth - 1),
     )
     save_npz(path, data)
     return path

@@ -69,8 +69,8 @@ class FrameObjective:
         weights: np.ndarray | torch.Tensor,
         diversity: Sequence[float] | torch.Tensor,
     ) -> None:
-        as_t = lambda x: torch.as_tensor(np.asarray(x), dtype=model.dtype, device=model.device)  # noqa: E731
-        data, w = as_t(frames), as_t(weights)
+        as_t = lambda x: torch.as_tensor(x, dtype=model.dtype, device=model.device)  # noqa: E731
+        data, w = np.asarray(frames, dtype=np.float64), np.asarray(weights, dtype=np.float64)
         if data.ndim == 3:
             data, w = data[None], w[None]
         if data.ndim != 4 or tuple(data.shape[-2:]) != model.shape or w.shape != data.shape:
@@ -82,6 +82,13 @@ class FrameObjective:
         self.factor = model.diversity_factor(diversity)
         if self.factor.shape[0] != data.shape[1]:
             raise ValueError(f"{self.factor.shape[0]} diversities for {data.shape[1]} planes")
+        # Scales keep float32 sums far from overflow whatever the units: the frames of a
+        # sample divided by their peak (weights times its square: chi2 unchanged), the
+        # model's |E|^2 by the unaberrated peak (the flux takes it back).
+        scale = np.maximum(np.abs(data).reshape(len(data), -1).max(axis=1), np.finfo(float).tiny)
+        data, w = as_t(data / scale[:, None, None, None]), as_t(w * (scale**2)[:, None, None, None])
+        self._scale = as_t(scale)
+        self._model_scale = 1.0 / float(np.sum(model.pupil.amplitude)) ** 2
         self.data, self.weights = data, w
         sw = w.sum(dim=(-2, -1))
         if torch.any(sw <= 0):
@@ -118,12 +125,14 @@ class FrameObjective:
         w, data = self.weights[idx], self.data[idx]
         sw, si = self._sw[idx], self._si[idx]
         wm = w * intensity
-        sm = wm.sum(dim=(-2, -1))
-        smm = (wm * intensity).sum(dim=(-2, -1))
-        smi = (wm * data).sum(dim=(-2, -1))
-        det = (smm * sw - sm * sm).clamp_min(torch.finfo(intensity.dtype).tiny)
-        flux = (smi * sw - sm * si) / det
-        background = (smm * si - sm * smi) / det
+        # the 2 x 2 normal equations in float64: their determinant cancels
+        sm = wm.sum(dim=(-2, -1)).double()
+        smm = (wm * intensity).sum(dim=(-2, -1)).double()
+        smi = (wm * data).sum(dim=(-2, -1)).double()
+        sw, si = sw.double(), si.double()
+        det = (smm * sw - sm * sm).clamp_min(torch.finfo(torch.float64).tiny)
+        flux = ((smi * sw - sm * si) / det).to(intensity.dtype)
+        background = ((smm * si - sm * smi) / det).to(intensity.dtype)
         residual = intensity * flux[..., None, None] + background[..., None, None] - data
         return flux, background, residual, w, idx
 
@@ -131,13 +140,22 @@ class FrameObjective:
         """The closed-form flux and background and the quality of the match, per plane."""
         with torch.no_grad():
             amp = self.model.amplitude(coefficients, self.factor)
-            intensity = amp * amp
+            intensity = amp * amp * self._model_scale
             rows = self._rows(rows, intensity.shape[0])
             flux, background, residual, w, idx = self._solve(intensity, rows)
             chi2 = (w * residual * residual).sum(dim=(-2, -1))
             variance = self._variance[idx].clamp_min(torch.finfo(intensity.dtype).tiny)
-            inside = intensity.sum(dim=(-2, -1)) / self._total
-        return PlaneFit(flux, background, chi2, 1.0 - chi2 / variance, inside, self._pixels[idx])
+            inside = intensity.sum(dim=(-2, -1)) / (self._total * self._model_scale)
+            scale = self._scale[idx][:, None]
+        # in the frames' units: flux per unit |E|^2, background per pixel
+        return PlaneFit(
+            flux * scale * self._model_scale,
+            background * scale,
+            chi2,
+            1.0 - chi2 / variance,
+            inside,
+            self._pixels[idx],
+        )
 
     def __call__(self, coefficients: torch.Tensor, rows: Sequence[int] | None = None) -> torch.Tensor:
         """f per row, (S,): 0 at a perfect match, 1 for a model that explains nothing."""
@@ -149,12 +167,12 @@ class FrameObjective:
         """f (S,) and df/da (S, n_modes), computed directly (no autograd graph)."""
         amp, vjp = self.model.amplitude_vjp(coefficients, self.factor)
         with torch.no_grad():
-            intensity = amp * amp
+            intensity = amp * amp * self._model_scale
             rows = self._rows(rows, intensity.shape[0])
             flux, _, residual, w, idx = self._solve(intensity, rows)
             weighted = w * residual
             norm = self._norm[idx]
             f = (weighted * residual).sum(dim=(-3, -2, -1)) / norm
-            # dI/dA = 2 A: df/dA = 4 w flux r A / V
-            grad_amp = weighted.mul_((4.0 * flux / norm[:, None])[..., None, None]).mul_(amp)
+            # dI/dA = 2 c A: df/dA = 4 c w flux r A / V
+            grad_amp = weighted.mul_((4.0 * self._model_scale * flux / norm[:, None])[..., None, None]).mul_(amp)
         return f, vjp(grad_amp)

@@ -182,3 +182,16 @@ def test_the_bound_agrees_with_the_scatter_of_noisy_reconstructions():
     # photon noise alone: the bound falls as 1 / sqrt(photons)
     poisson = crb_rms(model, truth, DIV, photons)
     assert crb_rms(model, truth, DIV, 10 * photons) == pytest.approx(poisson / np.sqrt(10), rel=1e-3)
+
+
+@pytest.mark.parametrize("units", [1e-12, 1.0, 1e12])
+def test_any_units_of_the_frames_give_the_same_fit(units):
+    """Frames in any units (an HCIPy power, ADU, photons): float32 sums must neither overflow nor underflow."""
+    truth = truth_of(10, 0.2, 11)
+    inten = intensities(truth, 64)
+    offset = 1e-3 * inten.max()
+    prep = prepare_frames((inten + offset) * units, 0.25)
+    rec = LbfgsReconstructor(10, shape=(64, 64), pupil_pixels=64)  # float32, as by default
+    r = rec.reconstruct_batch(prep.frames, DIV)[0]
+    assert residual_rms(r.coefficients, truth) < 2e-3
+    assert r.fit["background"] == pytest.approx([offset * units] * 3, abs=1e-4 * inten.max() * units)
