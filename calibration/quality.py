@@ -7,7 +7,7 @@ model's light that falls outside the frame.  For the NCC objective: the mean NCC
 
 The noise alone leaves N / V unexplained (chi2 = N for N usable pixels when the weights are
 1 / variance), so the fraction the model itself fails to explain is
-excess = unexplained x (1 - 1 / chi2 per pixel).  A plane whose excess is over 2 % is a
+excess = unexplained x (1 - 1 / chi2 per pixel).  A plane whose excess is over 5 % is a
 poor match: a wrong solution, where the hybrid method tries its fallback starts.  One
 whose chi2 per pixel is over 2 with an excess over 0.1 % is explained well, but not down
 to its noise: the optics differ from the model (the diversity the mirror really makes,
@@ -16,7 +16,8 @@ modes beyond the model's, the camera's pixels), which is worth knowing but no wr
 Chosen on 30 draws of the paper protocol at 25 modes in 12-bit frames with 1e6 photons per
 plane (seed 11, not a benchmark set: converged fits had chi2 0.92-1.03 per pixel and
 an excess under 0.001, local minima an excess of 0.3-0.9) and on the simulated bench's calibration
-(averaged frames, mirror-made diversity: chi2 2.4-512 per pixel, excess 0.003-0.008).
+(averaged frames, mirror-made diversity, seeds 0-9 of bench/calibration_protocol.py: chi2
+up to 950 per pixel, excess up to 0.021).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from __future__ import annotations
 from .lbfgs import Reconstruction
 
 CHI2_GOOD = 2.0  # chi2 per usable pixel of a fit that explains the frame down to its noise
-EXCESS_WRONG = 0.02  # the model's own unexplained fraction above which a fit is a wrong solution
+EXCESS_WRONG = 0.05  # the model's own unexplained fraction above which a fit is a wrong solution
 EXCESS_MISMATCH = 1e-3  # ... above which (with chi2 over CHI2_GOOD) the optics differ from the model
 OUTSIDE_WARN = 0.05  # warn when the model puts more than this fraction of a plane's light off the frame
 
