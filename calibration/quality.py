@@ -6,18 +6,22 @@ fraction of the frame's weighted variance left unexplained, and the fraction of 
 model's light that falls outside the frame.  For the NCC objective: the mean NCC.
 
 The noise alone leaves N / V unexplained (chi2 = N for N usable pixels when the weights are
-1 / variance), so the fraction the model itself fails to explain is
-excess = unexplained x (1 - 1 / chi2 per pixel).  A plane whose excess is over 5 % is a
-poor match: a wrong solution, where the hybrid method tries its fallback starts.  One
-whose chi2 per pixel is over 2 with an excess over 0.1 % is explained well, but not down
-to its noise: the optics differ from the model (the diversity the mirror really makes,
-modes beyond the model's, the camera's pixels), which is worth knowing but no wrong answer.
+1 / variance), so the fraction of the frame's signal (its variance V - N beyond the noise)
+that the model fails to explain is excess = (chi2 - N) / (V - N).  A plane whose excess is
+over 20 % is a poor match: a wrong solution, where the hybrid method tries its fallback
+starts.  One whose chi2 per pixel is over 2 with an excess over 0.1 % is explained well,
+but not down to its noise: the optics differ from the model (the diversity the mirror
+really makes, modes beyond the model's, the camera's pixels), worth knowing but no wrong
+answer.
 
-Chosen on 30 draws of the paper protocol at 25 modes in 12-bit frames with 1e6 photons per
-plane (seed 11, not a benchmark set: converged fits had chi2 0.92-1.03 per pixel and
-an excess under 0.001, local minima an excess of 0.3-0.9) and on the simulated bench's calibration
-(averaged frames, mirror-made diversity, seeds 0-9 of bench/calibration_protocol.py: chi2
-up to 950 per pixel, excess up to 0.021).
+Chosen on protocol draws at 25 modes in 12-bit frames (seed 11, not a benchmark set; the
+spots moved by up to 7 px): with 1e5 and 1e6 photons per plane converged fits had an
+excess under 0.012 and local minima 0.25-0.91; with 1e4 photons converged fits (residual
+under 0.025 waves) reached 0.19 and wrong ones started at 0.24; the simulated bench's own
+calibration (averaged frames, mirror-made diversity, seeds 0-9 of
+bench/calibration_protocol.py) reached chi2 950 per pixel at an excess of 0.021.  A
+fraction of the whole frame's variance instead of its signal's would hide every wrong
+solution at 1e4 photons under the noise.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from __future__ import annotations
 from .lbfgs import Reconstruction
 
 CHI2_GOOD = 2.0  # chi2 per usable pixel of a fit that explains the frame down to its noise
-EXCESS_WRONG = 0.05  # the model's own unexplained fraction above which a fit is a wrong solution
+EXCESS_WRONG = 0.2  # unexplained fraction of the signal above which a fit is a wrong solution
 EXCESS_MISMATCH = 1e-3  # ... above which (with chi2 over CHI2_GOOD) the optics differ from the model
 OUTSIDE_WARN = 0.05  # warn when the model puts more than this fraction of a plane's light off the frame
 
@@ -50,9 +54,16 @@ def plane_quality(result: Reconstruction) -> list[dict] | None:
 
 
 def excess(plane: dict) -> float:
-    """The fraction of the plane the model fails to explain beyond its noise."""
-    chi2 = plane["chi2_per_pixel"]
-    return plane["unexplained"] * max(0.0, 1.0 - 1.0 / chi2) if chi2 > 0 else 0.0
+    """The fraction of the plane's signal (its variance beyond the noise) the model fails to explain.
+
+    With c = chi2 / N and u = chi2 / V: (chi2 - N) / (V - N) = (1 - 1/c) / (1/u - 1/c);
+    0 where the fit is within the noise or the plane shows no signal above it.
+    """
+    c, u = plane["chi2_per_pixel"], plane["unexplained"]
+    if c <= 1.0 or u <= 0.0:
+        return 0.0
+    signal = 1.0 / u - 1.0 / c
+    return (1.0 - 1.0 / c) / signal if signal > 0 else 0.0
 
 
 def plane_matches(plane: dict) -> bool:
@@ -77,12 +88,12 @@ def warnings(result: Reconstruction, diversity) -> list[str]:
         where = f"plane {k} (diversity {float(diversity[k]):+g})"
         if not plane_matches(p):
             out.append(
-                f"{where}: poor match ({excess(p):.1%} of the frame unexplained beyond its noise, "
+                f"{where}: poor match ({excess(p):.1%} of the frame's signal unexplained, "
                 f"chi2 {p['chi2_per_pixel']:.3g} per pixel): the result may be a wrong solution"
             )
         elif p["chi2_per_pixel"] > CHI2_GOOD and excess(p) > EXCESS_MISMATCH:
             out.append(
-                f"{where}: {excess(p):.1%} of the frame unexplained beyond its noise (chi2 "
+                f"{where}: {excess(p):.1%} of the frame's signal unexplained (chi2 "
                 f"{p['chi2_per_pixel']:.3g} per pixel): the optics differ from the model"
             )
         if p["light_outside"] > OUTSIDE_WARN:
