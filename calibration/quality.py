@@ -19,7 +19,10 @@ spots moved by up to 7 px): with 1e5 and 1e6 photons per plane converged fits ha
 excess under 0.012 and local minima 0.25-0.91; with 1e4 photons converged fits (residual
 under 0.025 waves) reached 0.19 and wrong ones started at 0.24; the simulated bench's own
 calibration (averaged frames, mirror-made diversity, seeds 0-9 of
-bench/calibration_protocol.py) reached chi2 950 per pixel at an excess of 0.021.  A
+bench/calibration_protocol.py) reached an excess of 0.184 on the first iteration of its
+hardest seeds (chi2 up to 4e3 per pixel: 0.4-0.6 waves with content beyond the model's 25
+modes and 7 % of the light off the frame) with answers that then raised the Strehl from
+0.29 to 0.92: so the line is drawn at 0.2, and a poor match names both causes.  A
 fraction of the whole frame's variance instead of its signal's would hide every wrong
 solution at 1e4 photons under the noise.
 """
@@ -89,7 +92,7 @@ def warnings(result: Reconstruction, diversity) -> list[str]:
         if not plane_matches(p):
             out.append(
                 f"{where}: poor match ({excess(p):.1%} of the frame's signal unexplained, "
-                f"chi2 {p['chi2_per_pixel']:.3g} per pixel): the result may be a wrong solution"
+                f"chi2 {p['chi2_per_pixel']:.3g} per pixel): a wrong solution, or optics unlike the model"
             )
         elif p["chi2_per_pixel"] > CHI2_GOOD and excess(p) > EXCESS_MISMATCH:
             out.append(
