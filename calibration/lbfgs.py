@@ -210,9 +210,9 @@ class LbfgsReconstructor:
         sample_of = np.repeat(np.arange(n_samples), n_starts)
         flat = starts.reshape(-1, self.n_modes)
         first = FIRST_FREE_FRAMES if frames else FIRST_FREE
-        if frames:  # measured (60 samples, spots moved up to 7 px): starting on the axis beats
-            flat = flat.copy()  # placing the start by centroid or cross-correlation
-            flat[:, TIP] = flat[:, TILT] = 0.0
+        # Frames: the starts' tip/tilt place the spot (0: on the axis).  Measured on 60 samples
+        # moved by up to 7 px: starting on the axis beat placing the start by centroid or by
+        # cross-correlation.
         solutions = minimise_batch(self._evaluator(objective, sample_of, first), flat[:, first:], self.settings)
         seconds = (time.perf_counter() - t0) / n_samples
         results = []
