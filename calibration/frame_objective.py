@@ -26,6 +26,8 @@ import torch
 
 from aoctl.optics.imaging import PhaseDiversityModel
 
+from .objective import sample_rows
+
 TIP, TILT = 1, 2  # coefficient indices of Noll j = 2 (x, columns) and j = 3 (y, rows)
 
 
@@ -110,14 +112,7 @@ class FrameObjective:
         return self.data.shape[1]
 
     def _rows(self, rows: Sequence[int] | None, count: int) -> list[int]:
-        if rows is None:
-            if self.n_samples not in (1, count):
-                raise ValueError(f"{count} coefficient rows for {self.n_samples} samples: say which rows")
-            return [0] * count if self.n_samples == 1 else list(range(count))
-        rows = [int(r) for r in rows]
-        if len(rows) != count or min(rows) < 0 or max(rows) >= self.n_samples:
-            raise ValueError(f"rows must give one sample index in [0, {self.n_samples}) per coefficient row")
-        return rows
+        return sample_rows(rows, count, self.n_samples)
 
     def _solve(self, intensity: torch.Tensor, rows: list[int]):
         """Flux, background (S, K) and residual model - frame (S, K, H, W) for model |E|^2."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from aoctl.errors import InputError
@@ -44,14 +45,11 @@ class FramePreparation:
     notes: list[list[str]] = field(default_factory=list)  # per sample
 
 
-def _dilate(mask: np.ndarray, radius: int) -> np.ndarray:
-    out = mask.copy()
-    for axis in (-2, -1):
-        grown = out.copy()
-        for step in range(1, radius + 1):
-            grown |= np.roll(out, step, axis=axis) | np.roll(out, -step, axis=axis)
-        out = grown
-    return out
+def _dilate(masks: np.ndarray, radius: int) -> np.ndarray:
+    """Each (H, W) mask of (..., H, W) grown by `radius` pixels in x and y (a square)."""
+    kernel = np.ones((2 * radius + 1, 2 * radius + 1), np.uint8)
+    flat = masks.reshape(-1, *masks.shape[-2:]).astype(np.uint8)
+    return np.stack([cv2.dilate(m, kernel) for m in flat]).reshape(masks.shape).astype(bool)
 
 
 def _robust_sigma(frames: np.ndarray, pixel_scale: float) -> float:

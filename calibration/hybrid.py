@@ -82,8 +82,9 @@ class HybridReconstructor:
     ) -> list[Reconstruction]:
         t0 = time.perf_counter()
         a = data if isinstance(data, RecordedFrames) else np.asarray(data)
-        n_planes = network_view(a).shape[1]
-        guess = self.network.coefficients(network_view(a), diversity, self.n_modes, self.pixel_scale)
+        view = network_view(a)
+        n_planes = view.shape[1]
+        guess = self.network.coefficients(view, diversity, self.n_modes, self.pixel_scale)
         results = self.lbfgs.reconstruct_starts(a, diversity, guess[:, None])
         o = self.options
         poor = [i for i, r in enumerate(results) if not matches(r, n_planes, o.accept_ncc)]

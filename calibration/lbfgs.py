@@ -116,7 +116,7 @@ class LbfgsReconstructor:
         """The frame objective for recorded frames, the paper's NCC for field amplitudes."""
         if isinstance(data, RecordedFrames):
             return FrameObjective(self.model, data.images, data.weights, diversity)
-        return NCCObjective(self.model, torch.as_tensor(data), diversity, self.shared_shift)
+        return NCCObjective(self.model, torch.as_tensor(np.asarray(data)), diversity, self.shared_shift)
 
     def _evaluator(self, objective: NCCObjective | FrameObjective, sample_of: np.ndarray, first: int):
         """The batched objective over free coefficients (index >= first) for minimise_batch."""
@@ -206,7 +206,7 @@ class LbfgsReconstructor:
                 f"need data (S, K, H, W) and starts (S, P, {self.n_modes}); got {shape} and {starts.shape}"
             )
         n_starts = starts.shape[1]
-        objective = self.objective(data if frames else np.asarray(data), diversity)
+        objective = self.objective(data, diversity)
         sample_of = np.repeat(np.arange(n_samples), n_starts)
         flat = starts.reshape(-1, self.n_modes)
         first = FIRST_FREE_FRAMES if frames else FIRST_FREE

@@ -20,6 +20,19 @@ import torch
 from aoctl.optics.imaging import PhaseDiversityModel
 
 
+def sample_rows(rows: Sequence[int] | None, count: int, n_samples: int) -> list[int]:
+    """The data sample compared with each of `count` coefficient rows; None: one sample for
+    all rows, or one sample per row."""
+    if rows is None:
+        if n_samples not in (1, count):
+            raise ValueError(f"{count} coefficient rows for {n_samples} samples: say which rows")
+        return [0] * count if n_samples == 1 else list(range(count))
+    rows = [int(r) for r in rows]
+    if len(rows) != count or min(rows) < 0 or max(rows) >= n_samples:
+        raise ValueError(f"rows must give one sample index in [0, {n_samples}) per coefficient row")
+    return rows
+
+
 def standardise(images: torch.Tensor) -> torch.Tensor:
     """(x - mean) / std over the last two axes (population std)."""
     centred = images - images.mean(dim=(-2, -1), keepdim=True)
@@ -62,14 +75,7 @@ class NCCObjective:
         return self._tiled.shape[1]
 
     def _rows(self, rows: Sequence[int] | None, count: int) -> list[int]:
-        if rows is None:
-            if self.n_samples not in (1, count):
-                raise ValueError(f"{count} coefficient rows for {self.n_samples} samples: say which rows")
-            return [0] * count if self.n_samples == 1 else list(range(count))
-        rows = [int(r) for r in rows]
-        if len(rows) != count or min(rows) < 0 or max(rows) >= self.n_samples:
-            raise ValueError(f"rows must give one sample index in [0, {self.n_samples}) per coefficient row")
-        return rows
+        return sample_rows(rows, count, self.n_samples)
 
     def best_shifts(self, amplitudes: torch.Tensor, sigma: torch.Tensor, rows: list[int]) -> list[list[tuple]]:
         """Circular shift (rows, cols) maximising the NCC, per batch row and plane."""
