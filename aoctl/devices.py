@@ -20,6 +20,7 @@ from drivers.camera import Camera
 from drivers.channels import MirrorChannels
 from drivers.registry import make_camera, make_mirror
 from drivers.safety import SafeMirror
+from drivers.truth import BenchTruth
 
 from .config import CameraConfig, Config
 from .errors import InputError
@@ -34,7 +35,8 @@ class Devices:
     channels: MirrorChannels
     wfs_camera: Camera
     focal_camera: Camera
-    bench: object | None = None  # the SimulatedBench when any device is simulated
+    truth: BenchTruth | None = None  # what the simulator knows (None on hardware): for results
+    bench: object | None = None  # the SimulatedBench itself, for tests and benchmarks (faults, drift)
     simulated: tuple[str, ...] = ()  # the roles of ROLES that are simulated
     _stack: ExitStack = field(default_factory=ExitStack, repr=False)
 
@@ -102,7 +104,7 @@ def open_devices(config: Config) -> Devices:
 
         wfs = camera(config.wfs_camera, "wfs")
         focal = camera(config.focal_camera, "focal")
-        return Devices(mirror, MirrorChannels(mirror), wfs, focal, bench, sims, stack)
+        return Devices(mirror, MirrorChannels(mirror), wfs, focal, bench, bench, sims, stack)
     except BaseException:
         stack.close()
         raise

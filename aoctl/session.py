@@ -13,12 +13,12 @@ import numpy as np
 
 from calibration.dataset import PhaseDiversitySet
 
-from .calibrate import Calibration, CalibrationResult, IterationResult, new_run_dir, write_config
 from .config import Config
+from .control.calibrate import Calibration, CalibrationResult, IterationResult, new_run_dir, write_config
+from .control.loop import ClosedLoop
+from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 from .devices import Devices
 from .errors import InputError
-from .loop import ClosedLoop
-from .wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 
 log = logging.getLogger("aoctl.calibration")
 
@@ -74,12 +74,12 @@ def run_calibration(
     should_abort: Callable[[], bool] | None = None,
 ) -> tuple[CalibrationResult, list[Path]]:
     """A calibration run in a new run directory (config, frames, numbers, report plots) on a closed loop."""
-    from .report import write_report
+    from .control.report import write_report
 
     settings = calibration_config(config).calibration
     run_dir = new_run_dir(settings.run_root)
     write_config(run_dir, config)
-    cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, bench=devices.bench)
+    cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, truth=devices.truth)
     if should_abort is not None:
         cal.should_abort = should_abort
     result = cal.run(progress=progress)

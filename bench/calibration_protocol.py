@@ -27,8 +27,8 @@ OUT = Path(__file__).resolve().parent / "results" / "calibration_protocol.jsonl"
 def run_seed(seed: int, iterations: int, later_gain: float | None = None, objective: str | None = None) -> dict:
     import torch
 
-    from aoctl.calibrate import Calibration
     from aoctl.config import Config
+    from aoctl.control.calibrate import Calibration
     from aoctl.devices import open_devices
     from aoctl.session import build_loop, build_reconstructor
     from sim.settings import AberrationSettings
@@ -54,7 +54,7 @@ def run_seed(seed: int, iterations: int, later_gain: float | None = None, object
         loop.converge()
         t_setup = time.perf_counter() - t0
         cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, dev.focal_camera.sensor_shape),
-                          cfg.calibration, Path(tmp) / "run", bench=dev.bench)  # fmt: skip
+                          cfg.calibration, Path(tmp) / "run", truth=dev.truth)  # fmt: skip
         result = cal.run()
     return {
         "seed": seed,

@@ -109,8 +109,8 @@ def test_set(modes: int, count: int, variant: str) -> Path:
 
 
 def _reconstructor(method: str, modes: int, objective: str, data):
-    from aoctl.config import ReconstructionConfig
     from calibration.reconstruct import make_reconstructor
+    from calibration.settings import ReconstructionConfig
 
     settings = ReconstructionConfig(
         modes=modes, method="lbfgs" if method == "zero" else "hybrid", objective=objective, seed=10_000

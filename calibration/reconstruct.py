@@ -15,7 +15,6 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict
 
-from aoctl.config import ReconstructionConfig
 from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
 from aoctl.optics.torch_device import resolve_device
 
@@ -26,6 +25,7 @@ from .hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
 from .lbfgs import LbfgsReconstructor, Reconstruction, RecordedFrames
 from .network import TrainedNetwork, resolve_model_path
 from .quality import plane_quality, warnings
+from .settings import ReconstructionConfig
 
 ObjectiveKind = Literal["frames", "ncc"]
 

@@ -25,7 +25,6 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from aoctl.errors import InputError
 
 from . import exit_hooks
-from .constrained_fit import ConstrainedFit
 from .errors import DeviceError, OutOfRange
 from .mirror import FirmwareLimits, MirrorDriver
 
@@ -119,25 +118,6 @@ class SafetyLimits(BaseModel):
             counts = np.bincount(i, hit, n) + np.bincount(j, hit, n)
             v = np.clip(v + corr / np.maximum(counts, 1), self.min_v, self.max_v)
         return v
-
-    def lstsq(
-        self,
-        a: np.ndarray,
-        target: np.ndarray,
-        neighbours: np.ndarray,
-        start: np.ndarray | None = None,
-        iterations: int = 2000,
-        tolerance: float = 1e-4,
-    ) -> np.ndarray:
-        """Volts v within these limits that minimise |a v - target|^2 (a quadratic programme).
-
-        `a` maps volts to anything linear (a wavefront map, Noll coefficients, slopes).  An
-        unconstrained fit of a bimorph to high-order shapes asks for neighbour differences far
-        beyond the limits for a small gain; this is the best the mirror can really do.  The result
-        is always allowed.
-        """
-        fit = ConstrainedFit(a, self, neighbours)
-        return fit.solve(target, start, iterations=iterations, tolerance=tolerance)
 
 
 class StateUnknown(DeviceError):

@@ -19,6 +19,7 @@ import time
 import numpy as np
 import torch
 
+from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.optics.allocator import keep_freed_memory
 from aoctl.optics.propagation import Propagator
 from aoctl.optics.pupil import Pupil, PupilSpec
@@ -239,6 +240,10 @@ class SimulatedBench:
         return adu.to(torch.int32).numpy().astype(np.uint16)
 
     # --- what calibration can reach -----------------------------------------------------
+    def fitting_limit_strehl(self, limits=None, neighbours=None, free_pointing: bool = True) -> float:
+        """drivers.truth.BenchTruth: the Strehl of `fitting_limit` (common path included)."""
+        return self.fitting_limit(limits=limits, neighbours=neighbours, free_pointing=free_pointing)[1]
+
     def fitting_limit(
         self,
         include_common: bool = True,
@@ -266,7 +271,7 @@ class SimulatedBench:
         v, *_ = np.linalg.lstsq(a, target, rcond=None)
         if limits is not None:
             nb = np.zeros((0, 2), int) if neighbours is None else np.asarray(neighbours)
-            v = limits.lstsq(a, target, nb, start=v, iterations=3000)
+            v = constrained_lstsq(a, target, limits, nb, start=v, iterations=3000)
         w = np.zeros(m.shape)
         w[m] = a @ v - target
         strehl = self._strehl(w)

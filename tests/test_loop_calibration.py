@@ -5,15 +5,17 @@ import json
 import numpy as np
 import pytest
 
-from aoctl.calibrate import Calibration, CalibrationConfig
 from aoctl.config import Config
+from aoctl.control.calibrate import Calibration, CalibrationConfig
+from aoctl.control.constrained_fit import constrained_lstsq
+from aoctl.control.loop import ClosedLoop, LoopConfig
+from aoctl.control.planning import realisable
+from aoctl.control.wfs import WfsGeometry
 from aoctl.devices import open_devices
 from aoctl.errors import InputError
 from aoctl.lock import DeviceLock
-from aoctl.loop import ClosedLoop, LoopConfig
 from aoctl.optics.zernike import fit_zernike
 from aoctl.session import build_loop, build_reconstructor
-from aoctl.wfs import WfsGeometry
 from drivers.errors import DeviceTimeout
 from drivers.safety import SafetyLimits
 from sim.settings import AberrationSettings, BenchSettings, WfsSettings
@@ -101,7 +103,7 @@ def test_calibration_raises_the_strehl_and_reports_it(rig, tmp_path):
     cfg, dev, loop = rig
     loop.converge(40)
     cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                      tmp_path / "run", bench=dev.bench)  # fmt: skip
+                      tmp_path / "run", truth=dev.truth)  # fmt: skip
     result = cal.run()
     last = result.iterations[-1]
     assert result.initial_true_strehl < 0.6 < last.true_strehl
@@ -123,7 +125,7 @@ def test_fault_mid_calibration_restores_the_reference(rig, tmp_path):
     before[4] = 0.02
     loop.set_reference(before)
     cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                      tmp_path / "run", bench=dev.bench)  # fmt: skip
+                      tmp_path / "run", truth=dev.truth)  # fmt: skip
     dev.bench.faults.camera_timeout("focal", frames=1)
     grabs = {"n": 0}
     original = dev.focal_camera.grab
@@ -155,7 +157,7 @@ def test_zero_ncpa_calibration_keeps_the_strehl(rig, tmp_path):
         loop.set_reference(np.zeros(25))
         loop.converge(40)
         cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                          tmp_path / "run", bench=bench)  # fmt: skip
+                          tmp_path / "run", truth=bench)  # fmt: skip
         result = cal.run()
     finally:
         bench.ncpa[:] = ncpa
@@ -190,14 +192,14 @@ def test_auto_exposure_brings_every_plane_near_the_target_peak(rig, tmp_path):
     full = 2**cam.bit_depth - 1
     for start_s in (1e-5, 0.5):  # far too dim, and saturated
         cam.configure(exposure_s=start_s)
-        cal = Calibration(loop, cam, lambda data: None, cfg.calibration, tmp_path / "run", bench=dev.bench)
+        cal = Calibration(loop, cam, lambda data: None, cfg.calibration, tmp_path / "run", truth=dev.truth)
         acq = cal.acquire(np.zeros(25))
         peaks = acq.frames.max(axis=(1, 2, 3))
         assert np.all(peaks < full) and np.all(peaks > 0.4 * full), (start_s, peaks)
         assert len(set(np.round(acq.exposures_s, 9))) > 1  # each plane has its own exposure
     manual = cfg.calibration.model_copy(update={"auto_exposure": False})
     cam.configure(exposure_s=1e-5)
-    acq = Calibration(loop, cam, lambda data: None, manual, tmp_path / "run", bench=dev.bench).acquire(np.zeros(25))
+    acq = Calibration(loop, cam, lambda data: None, manual, tmp_path / "run", truth=dev.truth).acquire(np.zeros(25))
     assert np.all(acq.exposures_s == 1e-5) and acq.frames.max() < 0.1 * full
     cam.configure(exposure_s=1e-3)
 
@@ -251,7 +253,7 @@ def test_a_saturated_loop_settles_near_the_best_command_within_the_limits(rig):
         errors.append(np.where(valid, slopes - loop.reference_slopes(), 0.0))
     error = np.mean(errors, axis=0)
     d = np.nan_to_num(loop.interaction)
-    best = mirror.limits.lstsq(d, d @ now - error, mirror.neighbours, start=now)
+    best = constrained_lstsq(d, d @ now - error, mirror.limits, mirror.neighbours, start=now)
     least = np.sum((d @ (best - now) + error) ** 2)
     assert np.sum(error**2) < 1.5 * least
     loop.set_reference(np.zeros(25))
@@ -291,7 +293,7 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
         return estimate
 
     settings = cfg.calibration.model_copy(update={"iterations": 3})
-    cal = Calibration(loop, dev.focal_camera, sometimes_wrong, settings, tmp_path / "run", bench=dev.bench)
+    cal = Calibration(loop, dev.focal_camera, sometimes_wrong, settings, tmp_path / "run", truth=dev.truth)
     result = cal.run()
     it = result.iterations
     assert [r.rejected for r in it] == [False, True, False]
@@ -307,11 +309,11 @@ def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     loop.converge(40)
     small = np.zeros(25)
     small[4] = 0.02  # 0.02 waves of Z5: well within reach, made as asked
-    out = loop.realisable(small, 25)
+    out = realisable(loop, small, 25)
     assert abs(out[4] - 0.02) < 0.002 and np.abs(np.delete(out[3:25], 1)).max() < 0.003
     moderate = np.zeros(25)
     moderate[10] = 0.5  # half a wave of spherical: within reach, and the loop gets there unsaturated
-    out = loop.realisable(moderate, 25)
+    out = realisable(loop, moderate, 25)
     assert abs(out[10] - 0.5) < 0.05
     saturations = loop.stats.saturations
     loop.set_reference(out)
@@ -319,7 +321,7 @@ def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     assert loop.stats.saturations == saturations and loop.stats.residual_rms_px < 0.3
     huge = np.zeros(25)
     huge[10] = 10.0  # far beyond the limits: cut to what the mirror can make
-    assert loop.realisable(huge, 25)[10] < 5.0
+    assert realisable(loop, huge, 25)[10] < 5.0
     loop.set_reference(np.zeros(25))
     loop.converge(40)
 
@@ -333,7 +335,7 @@ def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
     before = seen_at_wfs(dev.bench, 25)
     ask = np.zeros(25)
     ask[[10, 11, 12]] = [0.8, -0.8, 0.6]
-    out = loop.realisable(ask, 25)
+    out = realisable(loop, ask, 25)
     assert np.abs(out[3:25] - ask[3:25]).max() > 0.05  # cut: beyond the limits
     loop.set_reference(out)
     loop.converge(60)
@@ -353,7 +355,7 @@ def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
         loop.measure_interaction_matrix()
         loop.converge()
         cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                          tmp_path / "run", bench=dev.bench)  # fmt: skip
+                          tmp_path / "run", truth=dev.truth)  # fmt: skip
         result = cal.run()
     best = max(r.true_strehl for r in result.iterations)
     assert result.initial_true_strehl < 0.5 and best > 0.9

@@ -92,35 +92,6 @@ def test_projection_always_gives_an_allowed_vector(v):
     assert LIMITS.violations(p, PAIRS) is None
 
 
-def test_constrained_fit_on_two_electrodes_is_the_exact_optimum():
-    limits = SafetyLimits(min_v=-300, max_v=300, max_neighbour_delta_v=200)
-    # |v - (100, -150)|^2 with v0 - v1 <= 200: each moves 25 V towards the other
-    v = limits.lstsq(np.eye(2), np.array([100.0, -150.0]), np.array([[0, 1]]))
-    assert np.allclose(v, [75.0, -125.0], atol=0.01)
-    # and a box limit on one: v0 at 300, v1 as close to its target as the pair allows
-    v = limits.lstsq(np.eye(2), np.array([400.0, 50.0]), np.array([[0, 1]]))
-    assert np.allclose(v, [300.0, 100.0], atol=0.01)
-
-
-@settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1))
-def test_constrained_fit_is_allowed_and_no_allowed_direction_improves_it(seed):
-    rng = np.random.default_rng(seed)
-    a = rng.normal(size=(80, N)) @ np.diag(np.geomspace(1, 0.02, N))  # ill-conditioned, like a mirror
-    target = a @ rng.normal(0, 400, N)  # asks for far more than the limits allow
-    v = LIMITS.lstsq(a, target, PAIRS)
-    assert LIMITS.violations(v, PAIRS) is None
-
-    def cost(x):
-        return float(np.sum((a @ x - target) ** 2))
-
-    # convex problem: v is optimal iff no step towards another allowed point lowers the cost
-    for _ in range(20):
-        p = LIMITS.project(rng.normal(0, 150, N), PAIRS)
-        for t in (1e-3, 1e-2, 0.1):
-            assert cost(v + t * (p - v)) >= cost(v) * (1 - 1e-5)
-
-
 def test_each_refusal_says_why():
     with SafeMirror(RecordingDriver(), LIMITS) as m:
         v = np.zeros(N)

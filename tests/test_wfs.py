@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from aoctl.wfs import ModalReconstructor, ShackHartmann, WfsGeometry, ZonalReconstructor, find_subapertures
+from aoctl.control.wfs import ModalReconstructor, ShackHartmann, WfsGeometry, ZonalReconstructor, find_subapertures
 from sim.bench import SimulatedBench
 from sim.devices import SimShackHartmannCamera
 from sim.settings import AberrationSettings, BenchSettings

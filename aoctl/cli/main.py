@@ -23,7 +23,8 @@ from . import calibrate, daemon, train
 from .common import say, with_flags
 
 if TYPE_CHECKING:
-    from aoctl.config import Config, ReconstructionConfig
+    from aoctl.config import Config
+    from calibration.settings import ReconstructionConfig
 
 EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
 CLIENT_VERBS = ("status", "loop", "watch", "send", "history")  # they read [daemon] only: a fast start

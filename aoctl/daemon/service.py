@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from aoctl import __version__
-from aoctl.calibrate import Calibration, CalibrationAborted, new_run_dir
 from aoctl.config import Config
+from aoctl.control.calibrate import Calibration, CalibrationAborted, new_run_dir
 from aoctl.devices import Devices
 from aoctl.errors import InputError
 from aoctl.files import atomic_write
@@ -509,7 +509,7 @@ class AOService:
             lambda data: None,
             config.calibration,
             new_run_dir(config.calibration.run_root),
-            bench=self.devices.bench,
+            truth=self.devices.truth,
         )
 
     def diversity_acquire(self, diversity: list[float] | None, frames_per_plane: int | None) -> dict:

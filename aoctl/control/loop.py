@@ -18,9 +18,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
-from drivers.constrained_fit import ConstrainedFit
 
+from .constrained_fit import ConstrainedFit
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
+
+# Tuned once on the project's simulator (seeds 0-9 of bench/calibration_protocol.py, see
+# docs/decisions.md); constants, not settings, since nothing about a lab changes them.
+DM_FIT_MODES = 105  # Noll modes fitted to the slopes: a fit to 25 aliases the mirror's finer shapes
+DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may make room at this cost
 
 
 class LoopConfig(BaseModel):
@@ -44,30 +49,9 @@ class LoopConfig(BaseModel):
     control: Literal["zonal", "modal"] = Field(
         "zonal",
         description="zonal: truncated SVD of the interaction matrix on all slopes; modal: Noll modes 2..modal_modes "
-        "of the slopes (fitted with dm_fit_modes) driven through the DM-to-Zernike matrix",
+        "of the slopes (fitted with DM_FIT_MODES) driven through the DM-to-Zernike matrix",
     )
     modal_modes: int = Field(25, ge=3, le=200, description="modal control: the Noll modes the loop corrects")
-    dropped_mode_weight: float = Field(
-        0.002,
-        gt=0,
-        description="when the limits bind, the loop and realisable changes may use the mirror modes the SVD "
-        "drops to stay within them, at this cost (share of the strongest mode's) away from the other channels' "
-        "values; unsaturated, the loop never moves them",
-    )
-    realisable_fraction: float = Field(
-        1.0,
-        gt=0,
-        le=1,
-        description="realisable reference changes keep the mirror within this share of its limits (1: all of "
-        "them; the loop's saturated step takes the diversity planes and drift at the limits)",
-    )
-    dm_fit_modes: int = Field(
-        105,
-        ge=4,
-        le=200,
-        description="Noll modes fitted to the interaction matrix for the DM-to-Zernike matrix: more than the "
-        "reference, since a fit to 25 aliases the mirror's finer shapes (a fifth of its influence lies beyond)",
-    )
     converge_rms_px: float = Field(0.01, gt=0, description="converged when the RMS slope error is below this ...")
     settle_fraction: float = Field(
         0.01, ge=0, description="... or changed by less than this share over `settle_steps` steps (the floor)"
@@ -146,7 +130,7 @@ class ClosedLoop:
         self.stats = LoopStats()
         self.last: Measurement | None = None  # the measurement of the latest step
         self.last_frame = None  # and its camera frame
-        self._fit_basis: np.ndarray | None = None  # Zernike slopes of dm_fit_modes modes (2S, M)
+        self._fit_basis: np.ndarray | None = None  # Zernike slopes of DM_FIT_MODES modes (2S, M)
         self._fit: tuple[bytes, np.ndarray] | None = None  # (valid set, its modal fit matrix)
         self._t_last: float | None = None  # when the last command went out
         self._saturated_fit: tuple | None = None  # (Q^T of the slopes, of the dropped modes, R, its fit)
@@ -185,10 +169,10 @@ class ClosedLoop:
         self._saturated_fit = None
 
     def modal_fit_matrix(self) -> np.ndarray:
-        """(M, 2S): stacked slopes -> Noll j = 2..dm_fit_modes over the subapertures valid in the interaction
+        """(M, 2S): stacked slopes -> Noll j = 2..DM_FIT_MODES over the subapertures valid in the interaction
         matrix and the latest frame (rows of invalid ones are zero).  Kept while that valid set holds."""
         if self._fit_basis is None:
-            n = max(self.config.dm_fit_modes, self.config.modal_modes, self.modal.n_modes)
+            n = max(DM_FIT_MODES, self.config.modal_modes, self.modal.n_modes)
             self._fit_basis = ModalReconstructor(self.modal.sub, self.modal.geometry, n).slopes_per_wave[:, 1:]
         basis = self._fit_basis
         valid = np.ones(basis.shape[0], bool)
@@ -202,67 +186,6 @@ class ClosedLoop:
             fit[:, valid] = np.linalg.pinv(basis[valid])
             self._fit = (key, fit)
         return self._fit[1]
-
-    def dm_to_zernike(self) -> np.ndarray:
-        """(M, E): Noll coefficients j = 1..M (waves) per volt of each electrode, M = dm_fit_modes (at
-        least reference_modes), from the interaction matrix fitted with that many modes (so finer
-        shapes do not alias into the first ones)."""
-        if self.interaction is None:
-            raise RuntimeError("measure the interaction matrix first")
-        fit = self.modal_fit_matrix()  # slopes -> Noll 2..M
-        d = np.zeros((fit.shape[0] + 1, self.interaction.shape[1]))
-        d[1:] = fit @ np.nan_to_num(self.interaction)
-        return d
-
-    def realisable(
-        self,
-        change: np.ndarray,
-        modes: int,
-        fine: np.ndarray | None = None,
-        pointing: np.ndarray | None = None,
-    ) -> np.ndarray:
-        """The part of a wavefront change (Noll, waves) the mirror can make from where it stands.
-
-        Voltages within realisable_fraction of the safety limits, by least squares of the mirror's
-        change (the interaction matrix fitted with dm_fit_modes Noll modes, in waves) against:
-        `change` in Noll 4..modes, `fine` (or no change) in the finer modes up to N, no change beyond
-        N (the mirror's finer shapes cost Strehl like any other); the modes the loop's SVD drops are
-        used at the cost the loop's saturated step gives them, so the loop lands where this plans.
-        Returns the Noll change j = 1..N those voltages make, tip/tilt included (piston 0): the loop
-        holds what they make rather than spend volts on tilt.
-        """
-        fitted = self.dm_to_zernike()
-        n = self.modal.n_modes
-        mirror = self.channels.mirror
-        now = self.channels.total()
-        want = np.zeros(len(fitted))
-        want[:modes] = np.asarray(change, float)[:modes]
-        if fine is not None:
-            want[modes:n] = np.asarray(fine, float)[: n - modes] - self.reference[modes:n]
-        lim = mirror.command_limits
-        f = self.config.realisable_fraction  # room for the loop's own moves and the diversity planes
-        inner = lim.model_copy(
-            update={
-                "min_v": lim.safe_v + f * (lim.min_v - lim.safe_v),
-                "max_v": lim.safe_v + f * (lim.max_v - lim.safe_v),
-                "max_neighbour_delta_v": f * lim.max_neighbour_delta_v,
-            }
-        )
-        # the mirror modes the loop's SVD drops cost as they do in the loop's saturated step, so that
-        # the loop lands where this plans
-        dropped = self.config.dropped_mode_weight * np.linalg.norm(fitted[3:], 2) * self.control.dropped
-        others = now - self.channels.get("loop")
-        first = 3  # Noll 4 on; with `pointing`, tip/tilt too
-        if pointing is not None:
-            first = 1
-            want[1:3] = np.asarray(pointing, float)[:2] - self.reference[1:3]
-        a = np.vstack([fitted[first:], dropped])
-        target = np.concatenate([fitted[first:] @ now + want[first:], dropped @ others])
-        q, r = np.linalg.qr(a)
-        v = inner.lstsq(r, q.T @ target, mirror.neighbours, start=now)
-        out = fitted[:n] @ (v - now)
-        out[0] = 0.0  # piston: nothing to see; tip/tilt kept, so the loop holds what the volts make
-        return out
 
     # --- the reference -----------------------------------------------------------------
     def set_reference(self, coefficients: np.ndarray) -> None:
@@ -316,7 +239,7 @@ class ClosedLoop:
     def _best_within_limits(self, now: np.ndarray, others: np.ndarray, error: np.ndarray) -> np.ndarray:
         """Volts within the safety limits that minimise the predicted error |W (D (v - now) + error)|^2 of
         what the loop controls (W: all slopes, or the modes of modal control).  The mirror modes the
-        loop's SVD drops may move to make room within the limits, at dropped_mode_weight of the
+        loop's SVD drops may move to make room within the limits, at DROPPED_MODE_WEIGHT of the
         strongest mode's cost away from where the other channels put them (the unsaturated loop
         never moves them).
 
@@ -326,7 +249,7 @@ class ClosedLoop:
         if self._saturated_fit is None:
             w = self.control.controlled
             d = np.nan_to_num(self.interaction) if w is None else w @ np.nan_to_num(self.interaction)
-            dropped = self.config.dropped_mode_weight * self.control.singular_values[0] * self.control.dropped
+            dropped = DROPPED_MODE_WEIGHT * self.control.singular_values[0] * self.control.dropped
             q, r = np.linalg.qr(np.vstack([d, dropped]))
             qt = q[: d.shape[0]].T
             fit = ConstrainedFit(r, self.channels.mirror.command_limits, self.channels.mirror.neighbours)

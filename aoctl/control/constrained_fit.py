@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .safety import SafetyLimits
+    from drivers.safety import SafetyLimits
 
 
 class ConstrainedFit:
@@ -58,3 +58,22 @@ class ConstrainedFit:
                 break
         self._dual = u
         return self.limits.project(v, self.pairs)
+
+
+def constrained_lstsq(
+    a: np.ndarray,
+    target: np.ndarray,
+    limits: SafetyLimits,
+    neighbours: np.ndarray,
+    start: np.ndarray | None = None,
+    iterations: int = 2000,
+    tolerance: float = 1e-4,
+) -> np.ndarray:
+    """Volts v within `limits` that minimise |a v - target|^2, for one target.
+
+    `a` maps volts to anything linear (a wavefront map, Noll coefficients, slopes).  An
+    unconstrained fit of a bimorph to high-order shapes asks for neighbour differences far
+    beyond the limits for a small gain; this is the best the mirror can really do.  The result
+    is always allowed.
+    """
+    return ConstrainedFit(a, limits, neighbours).solve(target, start, iterations=iterations, tolerance=tolerance)

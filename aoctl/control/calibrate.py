@@ -26,9 +26,11 @@ from aoctl.files import atomic_write
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.metrics import strehl_from_image
 from calibration.dataset import PhaseDiversitySet
+from drivers.truth import BenchTruth
 
 from .calibration_settings import CalibrationConfig
 from .loop import ClosedLoop
+from .planning import realisable
 
 __all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "IterationResult"]
 
@@ -63,7 +65,7 @@ class CalibrationResult(BaseModel):
     run_dir: str
     fitting_limit_strehl: float | None = Field(
         None,
-        description="simulator: the best Strehl of a least-squares mirror fit within the safety limits "
+        description="simulated bench only: the best Strehl of a least-squares mirror fit within the safety limits "
         "(holding the focal spot where it is when hold_pointing is set)",
     )
     fitting_limit_unlimited_strehl: float | None = Field(None, description="the same fit without the limits")
@@ -79,7 +81,7 @@ class Acquisition(BaseModel):
     exposures_s: np.ndarray  # (K,) the focal exposure of each plane
     long_frames: np.ndarray | None = None  # (M, H, W) the in-focus plane at long_exposure_s
     long_exposure_s: float | None = None
-    true_strehl: float | None = None  # the simulator's, while the in-focus frames were taken
+    true_strehl: float | None = None  # the truth's (a simulator), while the in-focus frames were taken
 
     @property
     def averaged(self) -> np.ndarray:
@@ -96,11 +98,11 @@ class Calibration:
         reconstruct: Callable[[PhaseDiversitySet], np.ndarray],
         config: CalibrationConfig,
         run_dir: Path,
-        bench=None,
+        truth: BenchTruth | None = None,
     ) -> None:
         self.loop, self.camera, self.reconstruct, self.config = loop, focal_camera, reconstruct, config
         self.run_dir = Path(run_dir)
-        self.bench = bench
+        self.truth = truth  # a simulator's truth (drivers.truth), None on hardware
         self._strehl_model = PhaseDiversityModel(4, 128, focal_camera.sensor_shape, config.pixel_scale)
         self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
         self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
@@ -130,8 +132,8 @@ class Calibration:
                 frames.append(np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]))
                 if k == self.focus:
                     long_frames, long_exposure = self._long_exposure()
-                    if self.bench is not None:
-                        true_strehl = self.bench.true_strehl()
+                    if self.truth is not None:
+                        true_strehl = self.truth.true_strehl()
         finally:
             self.loop.set_reference(reference)
         if c.realisable_update:
@@ -235,8 +237,12 @@ class Calibration:
                 change = np.zeros_like(reference)
                 change[: c.modes] = -g * estimate[: c.modes]
                 if c.realisable_update:
-                    change = self.loop.realisable(
-                        change, c.modes, fine=initial[c.modes :], pointing=initial[1:3] if c.hold_pointing else None
+                    change = realisable(
+                        self.loop,
+                        change,
+                        c.modes,
+                        fine=initial[c.modes :],
+                        pointing=initial[1:3] if c.hold_pointing else None,
                     )
                 reference += change
                 if not c.realisable_update:
@@ -295,15 +301,15 @@ class Calibration:
         return result
 
     def _fitting_limit(self, within_limits: bool) -> float | None:
-        """The simulator's best Strehl for this mirror (None on hardware): within the safety limits, or not;
+        """The truth's best Strehl for this mirror (None on hardware): within the safety limits, or not;
         with the focal spot held where it is when hold_pointing is set, as the calibration holds it."""
-        if self.bench is None:
+        if self.truth is None:
             return None
         mirror = self.loop.channels.mirror
         free = not self.config.hold_pointing
         if within_limits:
-            return self.bench.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, free_pointing=free)[1]
-        return self.bench.fitting_limit(free_pointing=free)[1]
+            return self.truth.fitting_limit_strehl(mirror.limits, mirror.neighbours, free)
+        return self.truth.fitting_limit_strehl(None, None, free)
 
     def _check_abort(self) -> None:
         if self.should_abort():
