@@ -21,6 +21,7 @@ from .control.loop import LoopConfig
 from .control.wfs import WfsGeometry
 from .daemon.settings import DaemonConfig
 from .errors import InputError, describe_validation_error
+from .process import ProcessSettings
 
 
 class _Section(BaseModel):
@@ -49,6 +50,7 @@ class Config(_Section):
     allow_simulated_with_real: bool = Field(
         False, description="open simulated devices beside real ones (status and telemetry say which)"
     )
+    process: ProcessSettings = ProcessSettings()
     wfs: WfsGeometry = WfsGeometry()
     loop: LoopConfig = LoopConfig()
     calibration: CalibrationConfig = CalibrationConfig()
@@ -61,11 +63,32 @@ class Config(_Section):
     daemon: DaemonConfig = DaemonConfig()
 
 
+# Keys that moved, so that an older config.toml gets the new place, not just "extra inputs".
+MOVED = {
+    ("calibration", "lock_file"): "[process] device_lock_file",
+    ("calibration", "torch_threads"): "[process] torch_threads",
+    ("loop", "dm_fit_modes"): "nothing (a constant of aoctl/control/loop.py)",
+    ("loop", "dropped_mode_weight"): "nothing (a constant of aoctl/control/loop.py)",
+    ("loop", "realisable_fraction"): "nothing (a constant of aoctl/control/planning.py)",
+}
+
+
+def _moved_keys(raw: dict) -> list[str]:
+    return [
+        f"[{section}] {key} is now {where}"
+        for (section, key), where in MOVED.items()
+        if isinstance(raw.get(section), dict) and key in raw[section]
+    ]
+
+
 def load_config(path: str | os.PathLike | None = None) -> Config:
     """`path`, else $AOCTL_CONFIG, else the built-in defaults (which the shipped config.toml repeats)."""
     p, raw = config_document(path)
     if p is None:
         return Config()
+    moved = _moved_keys(raw)
+    if moved:
+        raise InputError(f"{p}: {'; '.join(moved)}")
     try:
         return Config.model_validate(raw)
     except ValidationError as e:

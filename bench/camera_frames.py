@@ -294,4 +294,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from aoctl.process import ProcessSettings, applied
+
+    with applied(ProcessSettings(torch_threads=None)):  # as aoctl's entry points do; threads set in main
+        main()

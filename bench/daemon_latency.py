@@ -52,7 +52,8 @@ COARSE = "[wfs]\npitch_um = 272.0\n[sim.wfs]\npitch_um = 272.0\nphotons = 1.2e6\
 def start(folder: Path, rate_hz: float, coarse: bool = False) -> tuple[subprocess.Popen, Path]:
     cfg = folder / f"config-{rate_hz:g}.toml"
     cfg.write_text(
-        (COARSE if coarse else "") + f'[calibration]\nlock_file = "{folder}/lock"\nrun_root = "{folder}/runs"\n'
+        (COARSE if coarse else "")
+        + f'[process]\ndevice_lock_file = "{folder}/lock"\n[calibration]\nrun_root = "{folder}/runs"\n'
         f'[daemon]\ncommand_endpoint = "tcp://127.0.0.1:{free_port()}"\n'
         f'telemetry_endpoint = "tcp://127.0.0.1:{free_port()}"\nstate_dir = "{folder}/state-{rate_hz:g}"\n'
         f'frame_endpoint = "tcp://127.0.0.1:{free_port()}"\n'
@@ -241,4 +242,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from aoctl.process import ProcessSettings, applied
+
+    with applied(ProcessSettings(torch_threads=None)):  # as aoctl's entry points do; threads set in main
+        sys.exit(main())

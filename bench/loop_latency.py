@@ -102,4 +102,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from aoctl.process import ProcessSettings, applied
+
+    with applied(ProcessSettings(torch_threads=None)):  # as aoctl's entry points do; threads set in main
+        sys.exit(main())

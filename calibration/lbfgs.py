@@ -20,7 +20,6 @@ import numpy as np
 import torch
 
 from aoctl.errors import AoctlError
-from aoctl.optics.allocator import keep_freed_memory
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.pupil import PupilSpec
 
@@ -104,7 +103,6 @@ class LbfgsReconstructor:
     ) -> None:
         if n_modes < 4:
             raise ValueError(f"reconstruction needs at least 4 modes (defocus and up), got {n_modes}")
-        keep_freed_memory()
         self.n_modes = n_modes
         self.shared_shift = shared_shift
         self.settings = settings or LbfgsOptions()

@@ -14,7 +14,6 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from aoctl.optics.allocator import keep_freed_memory
 from aoctl.optics.camera import CameraModel
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.pupil import PupilSpec
@@ -62,7 +61,6 @@ class Renderer:
     """Field amplitudes of a spec's geometry for any coefficients; builds the model once."""
 
     def __init__(self, spec: SyntheticSpec) -> None:
-        keep_freed_memory()
         self.spec = spec
         self.model = _model(spec)
         self.factor = self.model.diversity_factor(spec.diversity)

@@ -1,8 +1,11 @@
 """The mirror's safe state at interpreter exit and on SIGTERM/SIGINT, whoever owns the process.
 
-`install()` registers an atexit hook that closes (ramps to safe) every open SafeMirror, and,
-where the process left SIGTERM and SIGINT at their defaults, handlers that unwind normally.
-Inside `shielded()` (a ramp to safe) those signals wait until the block has ended.
+`install()` (called by every SafeMirror that opens) registers an atexit hook that closes (ramps
+to safe) every open SafeMirror.  Signal handlers are the process's business: its entry point
+calls `install_signal_handlers()` (aoctl's do, through aoctl.process.applied), after which
+SIGTERM and SIGINT unwind normally and the same hook runs.  A script of its own that opens a
+mirror should call it too.  Inside `shielded()` (a ramp to safe) those signals wait until the
+block has ended.
 """
 
 from __future__ import annotations
@@ -62,17 +65,24 @@ def shielded() -> Iterator[None]:
 
 
 def install() -> None:
+    """The atexit hook that brings every open mirror to its safe state; once per process."""
     global _hooks_installed
     with _hooks_lock:
-        if _hooks_installed:
-            return
-        atexit.register(_make_all_safe)
-        if threading.current_thread() is threading.main_thread():
-            if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
-                signal.signal(signal.SIGTERM, _on_signal)
-            if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-                signal.signal(signal.SIGINT, _on_signal)
-        _hooks_installed = True
+        if not _hooks_installed:
+            atexit.register(_make_all_safe)
+            _hooks_installed = True
+
+
+def install_signal_handlers() -> dict:
+    """SIGTERM/SIGINT unwind normally (mirrors go safe), where the process left them at their defaults.
+    Main thread only.  Returns the handlers replaced, for the caller to put back."""
+    install()
+    previous = {}
+    if signal.getsignal(signal.SIGTERM) in (signal.SIG_DFL, None):
+        previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, _on_signal)
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        previous[signal.SIGINT] = signal.signal(signal.SIGINT, _on_signal)
+    return previous
 
 
 def register(mirror) -> None:

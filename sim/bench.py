@@ -20,10 +20,11 @@ import numpy as np
 import torch
 
 from aoctl.control.constrained_fit import constrained_lstsq
-from aoctl.optics.allocator import keep_freed_memory
+from aoctl.optics.metrics import strehl_from_field
 from aoctl.optics.propagation import Propagator
 from aoctl.optics.pupil import Pupil, PupilSpec
 from aoctl.optics.zernike import fit_zernike, zernike_basis
+from calibration.protocol import sample_coefficients
 from drivers.mirror import ElectrodeLayout
 
 from .bimorph import BimorphMirror
@@ -34,11 +35,8 @@ DRIFT_MODES = range(3, 10)  # Noll 4..10, 0-based
 
 
 def _protocol_like(n_modes: int, rms: float, rng: np.random.Generator) -> np.ndarray:
-    """Noll coefficients 4..n with amplitudes ~ 1/n_j, scaled to `rms` waves."""
-    from aoctl.optics.zernike import radial_order
-
-    c = np.zeros(n_modes)
-    c[3:] = rng.uniform(-1, 1, n_modes - 3) / np.array([radial_order(j) for j in range(4, n_modes + 1)])
+    """Noll coefficients 1..n of the paper protocol's shape (calibration.protocol), scaled to `rms` waves."""
+    c = sample_coefficients(n_modes, 1, rng, scale=1.0)[0]
     norm = np.sqrt(np.sum(c**2))
     return c * (rms / norm if norm > 0 else 0.0)
 
@@ -69,7 +67,6 @@ class SimulatedBench:
     """The bench's optics, mirror state and clock; devices come from `sim.devices`."""
 
     def __init__(self, settings: BenchSettings | None = None, layout: ElectrodeLayout | None = None) -> None:
-        keep_freed_memory()
         self.settings = s = settings or BenchSettings()
         self.layout = layout or ElectrodeLayout()
         self._lock = threading.RLock()
@@ -188,7 +185,7 @@ class SimulatedBench:
     def _strehl(self, w: np.ndarray) -> float:
         """Strehl of wavefront map w (waves) on the focal pupil, tip/tilt removed."""
         a = self.pupil.amplitude
-        return float(np.abs((a * np.exp(2j * np.pi * self._without_tilt(w))).sum()) ** 2 / a.sum() ** 2)
+        return float(strehl_from_field(a * np.exp(2j * np.pi * self._without_tilt(w)), a))
 
     def true_strehl(self) -> float:
         """Strehl of the focus path, tip/tilt removed (the camera's peak wherever it lands)."""

@@ -15,6 +15,7 @@ import sys
 
 import numpy as np
 
+from drivers import exit_hooks
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafeMirror, SafetyLimits
@@ -40,4 +41,5 @@ def main(port: str, settings: dict) -> int:
 
 
 if __name__ == "__main__":
+    exit_hooks.install_signal_handlers()  # an entry point: SIGTERM/SIGINT unwind, the mirror ramps to safe
     sys.exit(main(sys.argv[1], json.loads(sys.argv[2])))

@@ -280,7 +280,7 @@ def test_ci_runs_the_readme_test_command_and_then_the_slow_tests():
     ]
     command = ci[0].strip()
     assert f"    {command}\n" in readme and command.endswith('python -m pytest -m "not slow"')
-    assert ci[1].strip() == "python -m pytest -m slow"
+    assert [ln.strip() for ln in ci[1:]] == ["lint-imports", "python -m pytest -m slow"]
 
 
 @pytest.mark.parametrize(

@@ -385,7 +385,7 @@ def test_reference_get_always_has_the_loops_length(daemon):
 
 
 def test_loop_telemetry_keeps_its_configured_rate():
-    from aoctl.daemon.service import next_slot
+    from aoctl.daemon.loop_runner import next_slot
 
     period, slot, published = 0.1, 0.0, 0
     for step in range(1, 1001):  # loop steps every 15 ms: each publish is served a little late

@@ -172,7 +172,9 @@ import os, signal, sys, time
 import numpy as np
 sys.path.insert(0, {root!r})
 from tests.test_safety import RecordingDriver, LIMITS, N
+from drivers import exit_hooks
 from drivers.safety import SafeMirror
+exit_hooks.install_signal_handlers()  # what every aoctl entry point does
 m = SafeMirror(RecordingDriver(), LIMITS, command_log={log!r}).open()
 m.apply(np.full(N, 90.0))
 if {how!r} == "sigterm":
@@ -182,6 +184,14 @@ if {how!r} == "sigterm":
 elif {how!r} == "exception":
     raise RuntimeError("crash")
 """
+
+
+def test_opening_a_mirror_leaves_the_signal_handlers_alone():
+    import signal
+
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    with SafeMirror(RecordingDriver(), LIMITS):
+        assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
 
 
 @pytest.mark.parametrize("how", ["sigterm", "exception", "exit"])

@@ -53,11 +53,8 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
             raise InputError("--daemon takes --iterations, --modes and --gain; the rest is the daemon's config")
         return calibrate_via_daemon(args, with_endpoints(config, args), settings)
     config = calibration_config(config.model_copy(update={"calibration": settings}))
-    import torch
-
-    torch.set_num_threads(settings.torch_threads)
     t0 = time.perf_counter()
-    with DeviceLock(settings.lock_file), open_devices(config) as devices:
+    with DeviceLock(config.process.device_lock_file), open_devices(config) as devices:
         loop = build_loop(devices, config)
         reconstruct = build_reconstructor(config, devices.focal_camera.sensor_shape)
         say(

@@ -292,6 +292,24 @@ def cmd_demo(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace, config, parser: argparse.ArgumentParser) -> int:
+    """The device and compute commands, inside the process settings."""
+    if args.command == "reconstruct":
+        return cmd_reconstruct(args, config)
+    if args.command == "dataset":
+        return cmd_dataset_generate(args, config)
+    if args.command == "demo":
+        return cmd_demo(args, config)
+    if args.command == "train":
+        return train.cmd_train(args)
+    if args.command == "calibrate":
+        return calibrate.cmd_calibrate(args, config)
+    if args.command == "serve":
+        return daemon.cmd_serve(args, config)
+    parser.error(f"unknown command {args.command}")  # pragma: no cover
+    return 2
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -303,21 +321,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         from aoctl.config import load_config
 
         config = load_config(args.config)
-        if args.command == "reconstruct":
-            return cmd_reconstruct(args, config)
-        if args.command == "dataset":
-            return cmd_dataset_generate(args, config)
-        if args.command == "demo":
-            return cmd_demo(args, config)
-        if args.command == "train":
-            return train.cmd_train(args)
-        if args.command == "calibrate":
-            return calibrate.cmd_calibrate(args, config)
-        if args.command == "serve":
-            return daemon.cmd_serve(args, config)
         if args.command == "keys":
             return daemon.cmd_keys(args)
-        parser.error(f"unknown command {args.command}")  # pragma: no cover
+        from aoctl.process import applied
+
+        process = config.process
+        if args.command == "train":  # the trainer sets its own threads ([training] threads)
+            process = process.model_copy(update={"torch_threads": None})
+        with applied(process):
+            return _run(args, config, parser)
     except NotBuiltError as e:
         print(f"aoctl: not built yet: {e}", file=sys.stderr)
         return EXIT_NOT_BUILT

@@ -7,6 +7,8 @@ from typing import Any
 
 import numpy as np
 
+from aoctl.optics.metrics import wavefront_rms
+
 
 def local_time(t: float | None) -> str:
     return "-" if not t else time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(t))
@@ -60,7 +62,7 @@ def history_table(result: dict, reference: bool) -> str:
         lines = [f"{'time':19s}  {'source':11s}  {'rms waves':>9s}  note"]
         for r in rows:
             c = np.asarray(r.get("coefficients") or [0.0], float)
-            rms = float(np.sqrt(np.sum(c[3:] ** 2)))
+            rms = float(wavefront_rms(c))
             lines.append(f"{local_time(r.get('time')):19s}  {r.get('source', ''):11s}  {rms:9.4f}  {r.get('note', '')}")
         return "\n".join(lines)
     lines = [f"{'time':19s}  {'job':12s}  {'Strehl':>13s}  {'best':>4s}  run"]

@@ -14,8 +14,10 @@ restored (and the loop converged on it) before the error goes up.
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -24,13 +26,15 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from aoctl.files import atomic_write
 from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.metrics import strehl_from_image
+from aoctl.optics.metrics import strehl_from_image, wavefront_rms
 from calibration.dataset import PhaseDiversitySet
 from drivers.truth import BenchTruth
 
 from .calibration_settings import CalibrationConfig
 from .loop import ClosedLoop
 from .planning import realisable
+
+log = logging.getLogger("aoctl.calibration")
 
 __all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "IterationResult"]
 
@@ -86,6 +90,35 @@ class Acquisition(BaseModel):
     @property
     def averaged(self) -> np.ndarray:
         return self.frames.astype(float).mean(axis=1)
+
+
+class BestSoFar:
+    """The best Strehl ratio measured so far, its iteration and its reference."""
+
+    def __init__(self, strehl: float, iteration: int, reference: np.ndarray) -> None:
+        self.strehl, self.iteration, self.reference = strehl, iteration, reference.copy()
+
+    def accepts(self, strehl: float, reject_worse: float | None) -> bool:
+        """Whether an update that measured `strehl` stands: not more than reject_worse below the best."""
+        return reject_worse is None or strehl >= self.strehl - reject_worse
+
+    def offer(self, strehl: float, iteration: int, reference: np.ndarray) -> None:
+        if strehl > self.strehl:
+            self.strehl, self.iteration, self.reference = strehl, iteration, reference.copy()
+
+
+@dataclass
+class _Measured:
+    strehl: float
+    true_strehl: float | None
+
+
+@dataclass
+class _RunState:
+    reference: np.ndarray  # on the loop now, Noll waves
+    estimate: np.ndarray  # of the focus wavefront at that reference, Noll waves
+    best: BestSoFar
+    damping: float = 1.0  # halved after each rejected update, back to 1 after an accepted one
 
 
 class Calibration:
@@ -216,89 +249,105 @@ class Calibration:
 
     # --- the run -----------------------------------------------------------------------
     def run(self, progress: Callable[[IterationResult], None] | None = None) -> CalibrationResult:
-        c = self.config
+        """Iterate; the best reference stays on the loop.  On any error or abort the reference that
+        was there before is restored (and the loop converged on it) before the error goes up."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         initial = self.loop.reference.copy()
-        reference = initial.copy()
-        results: list[IterationResult] = []
         try:
-            acq = self.acquire(reference)
-            self._save_frames(0, acq)
-            initial_strehl = self.strehl(acq)
-            initial_true = acq.true_strehl
-            estimate = self.estimate(acq)
-            best = (initial_strehl, 0, reference.copy())
-            damping = 1.0  # halved after each rejected update, back to 1 after an accepted one
-            for k in range(1, c.iterations + 1):
-                self._check_abort()
-                t0 = time.perf_counter()
-                reference = reference.copy()
-                g = damping * (c.gain if k == 1 or c.later_gain is None else c.later_gain)
-                change = np.zeros_like(reference)
-                change[: c.modes] = -g * estimate[: c.modes]
-                if c.realisable_update:
-                    change = realisable(
-                        self.loop,
-                        change,
-                        c.modes,
-                        fine=initial[c.modes :],
-                        pointing=initial[1:3] if c.hold_pointing else None,
-                    )
-                reference += change
-                if not c.realisable_update:
-                    reference[:3] = 0.0
-                acq = self.acquire(reference)
-                self._save_frames(k, acq)
-                strehl = self.strehl(acq)
-                rejected = c.reject_worse is not None and strehl < best[0] - c.reject_worse
-                if rejected:  # a failed estimate made it worse: back to the best reference, measured afresh
-                    reference = best[2].copy()
-                    acq = self.acquire(reference)
-                    self._save_frames(k, acq, "rejected_retry")
-                    strehl = self.strehl(acq)
-                damping = 0.5 * damping if rejected else 1.0
-                self.loop.set_reference(reference)
-                estimate = self.estimate(acq)
-                item = IterationResult(
-                    iteration=k,
-                    strehl=strehl,
-                    residual_rms=float(np.sqrt(np.sum(estimate[3:] ** 2))),
-                    coefficients=estimate.tolist(),
-                    reference=reference.tolist(),
-                    seconds=time.perf_counter() - t0,
-                    true_strehl=acq.true_strehl,
-                    rejected=rejected,
-                )
-                results.append(item)
-                with (self.run_dir / "iterations.jsonl").open("a") as f:
-                    f.write(item.model_dump_json() + "\n")
-                if progress is not None:
-                    progress(item)
-                if strehl > best[0]:
-                    best = (strehl, k, reference.copy())
-                if c.stop_when_converged and len(results) > 1:
-                    if abs(results[-1].strehl - results[-2].strehl) < c.converged_strehl_change:
-                        break
-        except BaseException:
-            self.loop.set_reference(initial)
-            try:
-                self.loop.converge()
-            finally:
-                raise
-        self.loop.set_reference(best[2])
+            first, state, results = self._iterate(initial, progress)
+        except BaseException as error:
+            self._restore(initial, error)
+            raise
+        self.loop.set_reference(state.best.reference)
         self.loop.converge()
         result = CalibrationResult(
-            initial_strehl=initial_strehl,
-            initial_true_strehl=initial_true,
+            initial_strehl=first.strehl,
+            initial_true_strehl=first.true_strehl,
             iterations=results,
-            reference=best[2].tolist(),
-            best_iteration=best[1],
+            reference=state.best.reference.tolist(),
+            best_iteration=state.best.iteration,
             run_dir=str(self.run_dir),
             fitting_limit_strehl=self._fitting_limit(within_limits=True),
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
         )
         atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
         return result
+
+    def _iterate(
+        self, initial: np.ndarray, progress: Callable[[IterationResult], None] | None
+    ) -> tuple[_Measured, _RunState, list[IterationResult]]:
+        c = self.config
+        acq = self.acquire(initial)
+        self._save_frames(0, acq)
+        first = _Measured(self.strehl(acq), acq.true_strehl)
+        state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl, 0, initial.copy()))
+        results: list[IterationResult] = []
+        for k in range(1, c.iterations + 1):
+            self._check_abort()
+            item = self.iteration(k, state, initial)
+            results.append(item)
+            with (self.run_dir / "iterations.jsonl").open("a") as f:
+                f.write(item.model_dump_json() + "\n")
+            if progress is not None:
+                progress(item)
+            if c.stop_when_converged and len(results) > 1:
+                if abs(results[-1].strehl - results[-2].strehl) < c.converged_strehl_change:
+                    break
+        return first, state, results
+
+    def iteration(self, k: int, state: _RunState, initial: np.ndarray) -> IterationResult:
+        """Move the reference against the estimate, measure, keep or undo (`accepts`), estimate again."""
+        t0 = time.perf_counter()
+        reference = self.next_reference(k, state, initial)
+        acq = self.acquire(reference)
+        self._save_frames(k, acq)
+        strehl = self.strehl(acq)
+        rejected = not state.best.accepts(strehl, self.config.reject_worse)
+        if rejected:  # a failed estimate made it worse: back to the best reference, measured afresh
+            reference = state.best.reference.copy()
+            acq = self.acquire(reference)
+            self._save_frames(k, acq, "rejected_retry")
+            strehl = self.strehl(acq)
+        state.damping = 0.5 * state.damping if rejected else 1.0
+        self.loop.set_reference(reference)
+        state.reference = reference
+        state.estimate = self.estimate(acq)
+        state.best.offer(strehl, k, reference)
+        return IterationResult(
+            iteration=k,
+            strehl=strehl,
+            residual_rms=float(wavefront_rms(state.estimate)),
+            coefficients=state.estimate.tolist(),
+            reference=reference.tolist(),
+            seconds=time.perf_counter() - t0,
+            true_strehl=acq.true_strehl,
+            rejected=rejected,
+        )
+
+    def next_reference(self, k: int, state: _RunState, initial: np.ndarray) -> np.ndarray:
+        """The reference of iteration k: the last one moved by -gain x the estimate in Noll 4..modes (as far
+        as the mirror can make it with realisable_update, keeping the finer modes and the pointing)."""
+        c = self.config
+        g = state.damping * (c.gain if k == 1 or c.later_gain is None else c.later_gain)
+        change = np.zeros_like(state.reference)
+        change[: c.modes] = -g * state.estimate[: c.modes]
+        if c.realisable_update:
+            pointing = initial[1:3] if c.hold_pointing else None
+            change = realisable(self.loop, change, c.modes, fine=initial[c.modes :], pointing=pointing)
+        reference = state.reference + change
+        if not c.realisable_update:
+            reference[:3] = 0.0
+        return reference
+
+    def _restore(self, initial: np.ndarray, error: BaseException) -> None:
+        """Put the previous reference back after `error`; a failure here is logged and noted on `error`,
+        never raised in its place."""
+        try:
+            self.loop.set_reference(initial)
+            self.loop.converge()
+        except Exception as failure:  # noqa: BLE001 - the original error is the one to report
+            log.error("after %s, restoring the previous reference failed too: %s", error, failure)
+            error.add_note(f"restoring the previous reference failed too: {failure}")
 
     def _fitting_limit(self, within_limits: bool) -> float | None:
         """The truth's best Strehl for this mirror (None on hardware): within the safety limits, or not;

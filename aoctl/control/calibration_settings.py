@@ -29,10 +29,6 @@ class CalibrationConfig(BaseModel):
     run_root: str = Field("runs/calibration", description="run directories are made under this")
     pixel_scale: float = Field(0.25, gt=0, description="focal camera, lambda F/D per pixel")
     method: str = Field("hybrid", description="hybrid | lbfgs: the reconstruction of each iteration")
-    lock_file: str = Field("/tmp/aoctl-devices.lock", description="one process drives the devices")
-    torch_threads: int = Field(
-        1, ge=1, le=256, description="single frames and samples: one thread avoids thread wake-up latency"
-    )
     realisable_update: bool = Field(
         True, description="move the reference only by what the mirror can make within its limits"
     )

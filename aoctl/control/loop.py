@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from aoctl.optics.metrics import wavefront_rms
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
 
@@ -232,7 +233,7 @@ class ClosedLoop:
         s.steps += 1
         s.residual_rms_px = rms
         s.valid_subapertures = int(m.valid.sum())
-        s.residual_rms_waves = float(np.sqrt(np.sum(self.modal.fit(error, valid)[3:] ** 2)))
+        s.residual_rms_waves = float(wavefront_rms(self.modal.fit(error, valid)))
         s.history.append(rms)
         return rms
 
@@ -259,6 +260,10 @@ class ClosedLoop:
         # rows of d: D (v - now) = -error; rows of dropped: their modes at those of the other channels
         target = (r @ now) - qd @ now + qd @ others - qt @ error
         return fit.solve(target, start)
+
+    def restart_clock(self) -> None:
+        """Forget when the last command went out (the loop starts again: no rate from the pause)."""
+        self._t_last = None
 
     def set_gain(self, gain: float, leak: float | None = None) -> None:
         update = {"gain": gain} if leak is None else {"gain": gain, "leak": leak}

@@ -54,11 +54,6 @@ def setup_logging(level: int = logging.INFO) -> None:
 
 def serve(config: Config, on_ready=None) -> int:
     """Run the daemon until shutdown; 0 on a clean stop.  Startup problems are InputError (one line)."""
-    import torch
-
-    torch.set_num_threads(config.calibration.torch_threads)
-    # short GIL hand-over so a status request never waits behind a busy loop step
-    sys.setswitchinterval(0.0005)
     d = config.daemon
     server: CommandServer | None = None
 
@@ -73,7 +68,7 @@ def serve(config: Config, on_ready=None) -> int:
     security = None
     try:
         state_lock = Path(d.state_dir).expanduser() / "daemon.lock"  # one daemon per state, whatever its lock_file
-        with DeviceLock(config.calibration.lock_file), DeviceLock(state_lock, "serves this state directory"):
+        with DeviceLock(config.process.device_lock_file), DeviceLock(state_lock, "serves this state directory"):
             state = StateStore(d.state_dir, d.history_limit).load()
             security = ServerSecurity(context, d, [d.command_endpoint, d.telemetry_endpoint, d.frame_endpoint])
             telemetry = Telemetry(context, d.telemetry_endpoint, security.configure, frame_endpoint=d.frame_endpoint)

@@ -6,11 +6,13 @@ are not sensed by focal images and are excluded from every RMS here.
 
 from __future__ import annotations
 
-import numpy as np
-import torch
+from typing import TYPE_CHECKING
 
-from .imaging import PhaseDiversityModel
-from .pupil import Pupil
+import numpy as np
+
+if TYPE_CHECKING:  # torch only where an image is measured: a thin client may use the coefficient metrics
+    from .imaging import PhaseDiversityModel
+    from .pupil import Pupil
 
 PISTON_TILT = 3  # number of leading Noll modes removed (j = 1, 2, 3)
 
@@ -88,6 +90,8 @@ def _diffraction_limited(model: PhaseDiversityModel, rows: np.ndarray, cols: np.
     c = np.zeros((len(rows), model.n_modes))
     c[:, 1] = (np.asarray(cols) - w // 2) * model.pixel_scale / 4.0
     c[:, 2] = (np.asarray(rows) - h // 2) * model.pixel_scale / 4.0
+    import torch
+
     with torch.no_grad():
         return model.intensity(c, [0.0])[:, 0].double().cpu().numpy()
 

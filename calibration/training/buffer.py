@@ -20,6 +20,7 @@ import torch
 import torch.multiprocessing as tmp
 
 from aoctl.errors import AoctlError
+from aoctl.optics.allocator import keep_freed_memory
 
 
 class GeneratorDiedError(AoctlError):
@@ -111,7 +112,8 @@ class CircularBuffer:
 
 
 def _produce(buffer: CircularBuffer, make: ChunkMaker, first: int, stride: int, threads: int) -> None:
-    torch.set_num_threads(threads)
+    torch.set_num_threads(threads)  # a generator process: its own entry point
+    keep_freed_memory()
     k = first
     while not buffer.stopped:
         images, coefficients = make(k)

@@ -1,0 +1,142 @@
+"""interaction.measure, diversity.acquire, calibrate, calibration.history: jobs on the devices."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from aoctl.config import Config
+from aoctl.control.calibrate import Calibration, new_run_dir
+from aoctl.errors import InputError
+from aoctl.files import atomic_write
+from aoctl.session import build_reconstructor, calibration_config, run_calibration
+
+from .. import messages as msg
+from ..jobs import Job
+from ..messages import ProtocolError
+from ..state import CalibrationRecord
+from . import ServiceParts
+from .reference import ReferenceCommands
+
+
+class CalibrationCommands:
+    def __init__(self, parts: ServiceParts, reference: ReferenceCommands) -> None:
+        self.p = parts
+        self.reference = reference
+        self._reconstructors: dict[tuple, Callable] = {}  # built once per setting: the network loads once
+
+    def _need_interaction(self) -> None:
+        self.p.jobs.refuse_while_running()  # busy before not_ready: the running job may be the first matrix
+        if self.p.loop.control is None:
+            raise ProtocolError(msg.NOT_READY, "no interaction matrix: run interaction.measure first")
+
+    def interaction_measure(self) -> dict:
+        p = self.p
+
+        def work(job: Job) -> dict:
+            def progress(done: int, total: int) -> None:
+                job.check_cancel()
+                job.report(done / total, f"electrode {done}/{total}")
+
+            p.loop.measure_interaction_matrix(progress=progress)
+            c = p.loop.control
+            p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept)
+            return {"modes_kept": c.modes_kept, "singular_values": c.singular_values.tolist()}
+
+        return p.jobs.start("interaction.measure", work)
+
+    def diversity_acquire(self, diversity: list[float] | None, frames_per_plane: int | None) -> dict:
+        p = self.p
+        self._need_interaction()
+        update = {k: v for k, v in {"diversity": diversity, "frames_per_plane": frames_per_plane}.items() if v}
+        settings = p.config.calibration.model_copy(update=update)
+        config = calibration_config(p.config.model_copy(update={"calibration": settings}))
+
+        def work(job: Job) -> dict:
+            cal = Calibration(  # acquisitions only: no reconstruction
+                p.loop,
+                p.devices.focal_camera,
+                lambda data: None,
+                config.calibration,
+                new_run_dir(config.calibration.run_root),
+                truth=p.devices.truth,
+            )
+            cal.should_abort = job.cancel_requested.is_set
+            acq = cal.acquire(p.loop.reference.copy())
+            path = cal.run_dir / "planes.npz"
+            averaged = acq.averaged
+            atomic_write(
+                path,
+                lambda f: np.savez_compressed(
+                    f, images=averaged, frames=acq.frames, diversity=np.asarray(settings.diversity)
+                ),
+            )
+            return {
+                "path": str(path),
+                "diversity": list(settings.diversity),
+                "background_adu": acq.backgrounds.tolist(),
+                "exposures_s": acq.exposures_s.tolist(),
+                "strehl": cal.strehl(acq),
+                "true_strehl": acq.true_strehl,
+            }
+
+        return p.jobs.start("diversity.acquire", work)
+
+    def calibrate(self, iterations: int | None, modes: int | None, gain: float | None) -> dict:
+        p = self.p
+        self._need_interaction()
+        update = {k: v for k, v in {"iterations": iterations, "modes": modes, "gain": gain}.items() if v is not None}
+        try:
+            settings = type(p.config.calibration).model_validate({**p.config.calibration.model_dump(), **update})
+            config = calibration_config(p.config.model_copy(update={"calibration": settings}))
+        except (ValueError, InputError) as e:
+            raise ProtocolError(msg.BAD_REQUEST, str(e).splitlines()[0]) from None
+
+        def work(job: Job) -> dict:
+            reconstruct = self._reconstructor(config)
+            before = p.loop.reference.copy()
+
+            def progress(item) -> None:
+                event = item.model_dump(exclude_none=True)
+                job.report(item.iteration / settings.iterations, f"iteration {item.iteration}", event)
+                p.telemetry.publish("calibration", {"job": job.id, "state": "iteration", **event})
+
+            p.telemetry.publish("calibration", {"job": job.id, "state": "started", **update})
+            try:
+                result, plots = run_calibration(
+                    p.devices, p.loop, config, reconstruct, progress, job.cancel_requested.is_set
+                )
+            except BaseException:
+                p.loop.set_reference(before)
+                p.telemetry.publish("calibration", {"job": job.id, "state": "ended without a result"})
+                raise
+            self.reference.set(result.reference, "calibration", note=f"job {job.id}, {result.run_dir}")
+            p.state.add_calibration(
+                CalibrationRecord(
+                    time=time.time(),
+                    job=job.id,
+                    run_dir=result.run_dir,
+                    initial_strehl=result.initial_strehl,
+                    strehl=[r.strehl for r in result.iterations],
+                    best_iteration=result.best_iteration,
+                    reference=result.reference,
+                    coefficients=[r.coefficients for r in result.iterations],
+                )
+            )
+            doc = result.model_dump(exclude_none=True) | {"plots": [str(path) for path in plots]}
+            p.telemetry.publish("calibration", {"job": job.id, "state": "done", "result": doc})
+            return doc
+
+        return p.jobs.start("calibrate", work)
+
+    def history(self, limit: int) -> dict:
+        return {"runs": [r.model_dump() for r in self.p.state.state.calibrations[:limit]]}
+
+    def _reconstructor(self, config: Config) -> Callable:
+        c = config.calibration
+        key = (c.modes, c.method, c.pixel_scale, tuple(c.diversity))
+        if key not in self._reconstructors:
+            self._reconstructors[key] = build_reconstructor(config, self.p.devices.focal_camera.sensor_shape)
+        return self._reconstructors[key]

@@ -1,0 +1,42 @@
+"""loop.start, loop.stop, loop.gain, telemetry.frames."""
+
+from __future__ import annotations
+
+from .. import messages as msg
+from ..messages import ProtocolError
+from . import ServiceParts
+
+
+class LoopCommands:
+    def __init__(self, parts: ServiceParts) -> None:
+        self.p = parts
+
+    def start(self) -> dict:
+        p = self.p
+        job = p.jobs.running()
+        if job is not None:
+            raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) holds the devices")
+        if p.loop.control is None:
+            raise ProtocolError(msg.NOT_READY, "no interaction matrix: run interaction.measure first")
+        if not p.runner.running:
+            p.runner.switch_on()
+        return {"running": True}
+
+    def stop(self) -> dict:
+        self.p.jobs.refuse_while_running()  # a job runs the loop its own way; mirror.safe is never refused
+        self.p.runner.switch_off()
+        return {"running": False}
+
+    def gain(self, gain: float, leak: float | None) -> dict:
+        self.p.jobs.refuse_while_running()
+        loop = self.p.loop
+        try:
+            loop.set_gain(gain, leak)
+        except ValueError as e:
+            raise ProtocolError(msg.OUT_OF_RANGE, str(e).splitlines()[0]) from None
+        return {"gain": loop.config.gain, "leak": loop.config.leak}
+
+    def frames(self, every: int, binning: int) -> dict:
+        """WFS frames on the frame socket every `every` loop steps (0: off), binned."""
+        self.p.runner.frames = (every, binning)
+        return {"wfs_every": every, "binning": binning}

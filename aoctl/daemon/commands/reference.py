@@ -1,0 +1,41 @@
+"""reference.get, reference.set, reference.reset, reference.history."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .. import messages as msg
+from ..messages import ProtocolError
+from . import ServiceParts
+
+
+class ReferenceCommands:
+    def __init__(self, parts: ServiceParts) -> None:
+        self.p = parts
+
+    def get(self) -> dict:
+        """The saved reference record, its coefficients always the loop's full length (Noll j = 1..)."""
+        record = self.p.state.state.reference.model_dump()
+        record["coefficients"] = self.p.loop.reference.tolist()
+        return record
+
+    def set(self, coefficients: list[float], source: str = "set", note: str = "") -> dict:
+        """Save the reference, then let the loop follow it; `source` "calibration" is the calibration job's."""
+        p = self.p
+        n = p.loop.modal.n_modes
+        if len(coefficients) > n:
+            raise ProtocolError(msg.OUT_OF_RANGE, f"the reference holds {n} Noll modes, got {len(coefficients)}")
+        job = p.jobs.running()
+        if job is not None and source != "calibration":
+            raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) is using the reference")
+        c = np.zeros(n)
+        c[: len(coefficients)] = coefficients
+        record = p.state.set_reference(c, source, note)  # saved before the loop follows it
+        p.loop.set_reference(c)
+        p.telemetry.event("reference", f"reference {source}", coefficients=record.coefficients)
+        return record.model_dump()
+
+    def history(self, limit: int) -> dict:
+        s = self.p.state.state
+        items = [s.reference, *s.reference_history][:limit]
+        return {"history": [r.model_dump() for r in items]}

@@ -1,0 +1,227 @@
+"""The closed loop on its own thread, and the hardware lock every device command and job takes.
+
+Whoever touches the hardware holds `hardware`.  The loop thread steps the loop while it is
+switched on and no job holds the devices; it publishes the loop's telemetry at a fixed rate
+and, when asked, WFS frames.  A driver error stops the loop: the safety layer has already
+ramped the mirror to its safe state, the channels are re-synchronised, an event goes out.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from aoctl.control.loop import ClosedLoop
+from aoctl.devices import Devices
+from drivers.errors import DeviceError, DeviceTimeout, OutOfRange
+
+from . import messages as msg
+from .messages import ProtocolError
+from .telemetry import Telemetry
+
+log = logging.getLogger("aoctl.service")
+
+CAMERA_TIMEOUTS_TO_STOP = 5  # consecutive WFS frame timeouts that stop the loop
+IDLE_POLL_S = 0.05  # how often a stopped or held loop thread looks again
+
+
+def next_slot(slot: float, now: float, period: float) -> float:
+    """The publish time after `slot`, served at `now`: a fixed rate (the next slot follows this one,
+    not the time it was served); after a stall of more than a period, one period from now."""
+    return slot + period if now - slot < period else now + period
+
+
+def bin_frame(pixels: np.ndarray, binning: int) -> np.ndarray:
+    """Sum `binning` x `binning` blocks (rows and columns beyond a whole block are dropped), uint32."""
+    h, w = (pixels.shape[0] // binning) * binning, (pixels.shape[1] // binning) * binning
+    p = pixels[:h, :w].astype(np.uint32)
+    return p.reshape(h // binning, binning, w // binning, binning).sum(axis=(1, 3), dtype=np.uint32)
+
+
+class LoopRunner:
+    """Runs `loop` on a thread of its own while switched on; `held()` says a job has the devices."""
+
+    def __init__(
+        self, loop: ClosedLoop, devices: Devices, telemetry: Telemetry, rate_hz: float, held: Callable[[], bool]
+    ) -> None:
+        self.loop, self.devices, self.telemetry = loop, devices, telemetry
+        self.hardware = threading.RLock()
+        self.fault: str | None = None
+        self.heartbeat = time.monotonic()  # the loop thread's; the watchdog checks it
+        self.frames = (0, 4)  # WFS frames on telemetry: every N loop steps (0: off), binning
+        self._period = 1.0 / rate_hz
+        self._held = held
+        self._on = threading.Event()
+        self._stop = threading.Event()
+        self._resume = False  # the loop ran when a job took the devices: it runs again after
+        self._saturated = False
+        self._thread = threading.Thread(target=self._run, name="aoctl-loop", daemon=True)
+
+    # --- the thread --------------------------------------------------------------------
+    def start_thread(self) -> None:
+        self._thread.start()
+
+    def close(self) -> None:
+        """Switch off and end the thread (waits up to 5 s)."""
+        self._on.clear()
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(timeout=5.0)
+
+    @property
+    def closing(self) -> bool:
+        return self._stop.is_set()
+
+    def alive(self, stale_s: float = 5.0) -> bool:
+        """The loop thread is running and not stuck."""
+        return self._thread.is_alive() and time.monotonic() - self.heartbeat < stale_s
+
+    def _run(self) -> None:
+        next_publish = 0.0
+        timeouts = 0
+        while not self._stop.is_set():
+            self.heartbeat = time.monotonic()
+            if not self._on.is_set():
+                self._on.wait(IDLE_POLL_S)
+                continue
+            if self._held():
+                self._stop.wait(IDLE_POLL_S)
+                continue
+            if not self.hardware.acquire(timeout=0.1):
+                continue
+            try:
+                if not self._on.is_set():
+                    continue
+                saturations = self.loop.stats.saturations
+                self.loop.step()
+                timeouts = 0
+                self._note_saturation(self.loop.stats.saturations > saturations)
+            except DeviceTimeout as e:
+                timeouts += 1
+                self.telemetry.event("fault", f"WFS frame timed out ({timeouts} in a row): {e}", "warning")
+                if timeouts >= CAMERA_TIMEOUTS_TO_STOP:
+                    self.on_fault(e)
+            except DeviceError as e:
+                self.on_fault(e)
+            except Exception as e:  # noqa: BLE001 - the loop stops, the daemon lives
+                log.exception("loop step failed")
+                self.on_fault(e)
+            finally:
+                self.hardware.release()
+            self._publish_frame()
+            now = time.monotonic()
+            if now >= next_publish:
+                next_publish = next_slot(next_publish, now, self._period)
+                self.telemetry.publish("loop", self.stats())
+
+    def _publish_frame(self) -> None:
+        every, binning = self.frames
+        last = self.loop.last_frame
+        if every and last is not None and self.loop.stats.steps % every == 0:
+            self.telemetry.publish_frame(
+                {"camera": "wfs", "frame_number": last.frame_number, "binning": binning,
+                 "exposure_s": last.exposure_s},
+                bin_frame(last.pixels, binning),
+            )  # fmt: skip
+
+    def _note_saturation(self, saturated: bool) -> None:
+        """An event when the loop starts hitting the safety limits and when it stops (not every step)."""
+        if saturated != self._saturated:
+            self._saturated = saturated
+            if saturated:
+                self.telemetry.event("limits", "loop commands projected into the safety limits", "warning")
+            else:
+                self.telemetry.event("limits", "loop commands within the safety limits again")
+
+    # --- switching -----------------------------------------------------------------------
+    @property
+    def running(self) -> bool:
+        return self._on.is_set()
+
+    def switch_on(self) -> None:
+        self.fault = None
+        self.loop.restart_clock()
+        self._on.set()
+        self.telemetry.event("loop", "started", running=True)
+
+    def switch_off(self) -> bool:
+        """Stop the loop (and keep a running job from restarting it); True if it was running.
+
+        Without a job, waits until the loop thread is out of its step; with one, the loop is not
+        stepping anyway and waiting would block the command thread for the job's length.
+        """
+        was = self._on.is_set() or self._resume
+        self._on.clear()
+        self._resume = False
+        if not self._held() and self.hardware.acquire(timeout=2.0):
+            self.hardware.release()
+        if was:
+            self.telemetry.event("loop", "stopped", running=False)
+        return was
+
+    def suspend(self) -> None:
+        """A job takes the devices (holding `hardware`): the loop pauses, to resume after it."""
+        self._resume = self._on.is_set()
+        self._on.clear()
+
+    def resume(self) -> None:
+        """The job has ended: the loop runs again if it ran before and nothing stopped it since."""
+        if self._resume and self.loop.control is not None and not self._stop.is_set():
+            self._on.set()
+        self._resume = False
+
+    def on_fault(self, error: Exception) -> None:
+        """Stop the loop (no resume after a job); the channels follow what the safety layer left."""
+        self._on.clear()
+        self._resume = False
+        self.fault = f"{type(error).__name__}: {error}"
+        try:
+            self.devices.channels.resync()
+        except DeviceError as e:
+            log.error("could not read the mirror after the fault: %s", e)
+        self.telemetry.event("fault", f"loop stopped: {self.fault}", "error")
+        self.telemetry.event("loop", "stopped", "warning", running=False)
+        mirror = self.devices.mirror
+        if mirror.last_applied is None:
+            self.telemetry.event("mirror", f"state unknown: {mirror.unknown}; the mirror will not move", "error")
+
+    # --- the devices for a command -------------------------------------------------------
+    def with_devices(self, fn: Callable[[], Any], wait_s: float = 2.0) -> Any:
+        """Run fn holding the hardware; busy if it stays held; driver errors as error replies."""
+        if not self.hardware.acquire(timeout=wait_s):
+            raise ProtocolError(msg.BUSY, "the devices are busy")
+        try:
+            return fn()
+        except OutOfRange as e:
+            raise ProtocolError(msg.OUT_OF_RANGE, str(e)) from None
+        except DeviceError as e:
+            self.on_fault(e)
+            raise ProtocolError(msg.DEVICE_ERROR, str(e)) from None
+        finally:
+            self.hardware.release()
+
+    def go_safe(self) -> None:
+        """Ramp the mirror to its safe state (the caller holds the hardware)."""
+        self.devices.mirror.go_safe()
+        self.devices.channels.resync()
+        self.telemetry.event("mirror", "ramped to the safe state")
+
+    def stats(self) -> dict[str, Any]:
+        s = self.loop.stats
+        return {
+            "running": self._on.is_set(),
+            "steps": s.steps,
+            "residual_rms_px": s.residual_rms_px,
+            "residual_rms_waves": s.residual_rms_waves,
+            "rate_hz": s.rate_hz,
+            "latency_ms": s.latency_s * 1e3,
+            "saturations": s.saturations,
+            "valid_subapertures": s.valid_subapertures,
+            "gain": self.loop.config.gain,
+            "leak": self.loop.config.leak,
+        }
