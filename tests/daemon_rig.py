@@ -153,22 +153,39 @@ def request_doc(cmd: str, **arguments) -> bytes:
 
 class Listener:
     """Telemetry collected on a thread: `messages` fills until `count` arrive, a message satisfies `until`,
-    or `timeout_s` passes quietly."""
+    or `timeout_s` passes without one of the topics asked for.
+
+    Returns once the subscription is live: the daemon's heartbeat (1 Hz, subscribed to as well) or
+    any message asked for has come through it, so nothing published after the constructor is missed.
+    """
 
     def __init__(self, config, topics: list[str], count: int | None = None, timeout_s: float = 3.0, until=None) -> None:
         from aoctl.daemon.client import subscribe
 
         self.messages: list[dict] = []
+        self.live = threading.Event()
+        wanted = set(topics)
+
+        def asked_for(topic: str) -> bool:
+            return "" in wanted or topic in wanted
 
         def listen() -> None:
-            for _topic, m in subscribe(config.daemon, topics, timeout_s=timeout_s):
+            last = time.monotonic()
+            for topic, m in subscribe(config.daemon, [*topics, "heartbeat"], timeout_s=timeout_s):
+                self.live.set()
+                if not asked_for(topic):
+                    if time.monotonic() - last > timeout_s:
+                        return
+                    continue
+                last = time.monotonic()
                 self.messages.append(m)
                 if (count is not None and len(self.messages) >= count) or (until is not None and until(m)):
                     return
 
         self.thread = threading.Thread(target=listen)
         self.thread.start()
-        time.sleep(0.3)  # the subscription reaches the publisher
+        if not self.live.wait(10.0):
+            raise RuntimeError("no telemetry within 10 s: is the daemon publishing its heartbeat?")
 
     def join(self, timeout_s: float = 30.0) -> list[dict]:
         self.thread.join(timeout_s)

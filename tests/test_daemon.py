@@ -109,8 +109,9 @@ def test_one_client_controls_others_read(daemon):
 def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
     with daemon.client() as c:
         before = daemon.service.loop.reference.copy()
+        started = Listener(daemon.config, ["calibration"], timeout_s=30.0, until=lambda m: m["state"] == "started")
         job = c.request("calibrate", iterations=3)
-        time.sleep(0.5)
+        assert started.join(60) and started.messages[-1]["job"] == job["job"]  # the job holds the devices
         t0 = time.perf_counter()
         status = c.request("status")
         waited = time.perf_counter() - t0
@@ -241,9 +242,8 @@ def test_camera_timeout_mid_calibration_restores_the_reference(daemon):
     with daemon.client() as c:
         c.request("reference.set", coefficients=[0, 0, 0, 0.01])
         before = daemon.service.loop.reference.copy()
+        daemon.bench.faults.camera_timeout("focal", frames=50)  # only the calibration grabs focal frames
         job = c.request("calibrate", iterations=2)
-        time.sleep(1.0)
-        daemon.bench.faults.camera_timeout("focal", frames=50)
         info = c.wait_job(job["job"])
         daemon.bench.faults.camera_timeouts.clear()
         assert info["state"] == "failed" and info["error"]["code"] == "device_error"
@@ -259,9 +259,8 @@ def test_camera_timeout_mid_calibration_restores_the_reference(daemon):
 def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
     faults = daemon.bench.faults
     with daemon.client() as c:
+        faults.mirror_naks_after = daemon.service.devices.mirror.driver.commands + 3  # the loop's 3rd step on
         c.request("loop.start")
-        time.sleep(0.3)
-        faults.mirror_naks_after = daemon.service.devices.mirror.driver.commands + 3
         deadline = time.monotonic() + 10
         while c.request("status")["loop"]["running"] and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -284,10 +283,10 @@ def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives
             assert c.wait_job(c.request("interaction.measure")["job"])["state"] == "done"
             c.request("reference.set", coefficients=[0, 0, 0, 0.01])
             before = d.service.loop.reference.copy()
-            job = c.request("calibrate", iterations=2)
-            time.sleep(1.0)
             unknown = Listener(d.config, ["event"], timeout_s=20.0, until=lambda m: "state unknown" in m["message"])
-            d.bench.faults.mirror_disconnect_after = d.service.devices.mirror.driver.commands
+            # the daemon is idle (loop off): only the calibration's loop steps command the mirror
+            d.bench.faults.mirror_disconnect_after = d.service.devices.mirror.driver.commands + 10
+            job = c.request("calibrate", iterations=2)
             info = c.wait_job(job["job"])
             assert info["state"] == "failed" and "DeviceDisconnected" in info["error"]["message"]
             status = c.request("status")
@@ -362,8 +361,7 @@ def test_during_a_job_read_only_commands_answer_and_loop_settings_are_busy(daemo
     with daemon.client() as c:
         c.request("wfs.slopes")  # a measurement exists
         gain = daemon.service.loop.config.gain
-        job = c.request("calibrate", iterations=3)
-        time.sleep(0.3)
+        job = c.request("calibrate", iterations=3)  # running (holding the devices) from this reply on
         for cmd, args in (("loop.gain", {"gain": 0.2}), ("loop.stop", {}), ("loop.start", {})):
             with pytest.raises(DaemonError, match="busy"):
                 c.request(cmd, **args)

@@ -49,12 +49,28 @@ def seen_at_wfs(bench, n_modes: int) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def rig():
+def devices_and_loop():
     cfg = config()
     with open_devices(cfg) as dev:
         loop = build_loop(dev, cfg)
         loop.measure_interaction_matrix()
         yield cfg, dev, loop
+
+
+@pytest.fixture
+def rig(devices_and_loop):
+    """The module's bench and closed loop, put back after each test whatever it did: faults cleared,
+    the loop's settings as built, the reference at zero and the loop converged on it."""
+    cfg, dev, loop = devices_and_loop
+    settings = loop.config
+    yield cfg, dev, loop
+    faults = dev.bench.faults
+    faults.camera_timeouts.clear()
+    faults.saturate.clear()
+    faults.mirror_naks_after = faults.mirror_disconnect_after = None
+    loop.config = settings
+    loop.set_reference(np.zeros(loop.modal.n_modes))
+    loop.converge(40)
 
 
 def test_interaction_matrix_matches_the_true_gradients(rig):
@@ -94,8 +110,6 @@ def test_loop_converges_to_a_given_reference(rig):
     loop.converge(40)
     seen = seen_at_wfs(dev.bench, 10)
     assert np.abs(seen[3:10] - target[3:10]).max() < 0.02
-    loop.set_reference(np.zeros(25))
-    loop.converge(40)
 
 
 @pytest.mark.slow
@@ -116,7 +130,6 @@ def test_calibration_raises_the_strehl_and_reports_it(rig, tmp_path):
     with np.load(tmp_path / "run" / "frames" / "iteration_02.npz") as saved_frames:
         assert saved_frames["long_frames"].shape == saved_frames["frames"].shape[1:]
         assert saved_frames["long_exposure_s"] > saved_frames["exposures_s"][1]
-    loop.set_reference(np.zeros(25))
 
 
 def test_fault_mid_calibration_restores_the_reference(rig, tmp_path):
@@ -144,7 +157,6 @@ def test_fault_mid_calibration_restores_the_reference(rig, tmp_path):
     finally:
         del dev.focal_camera.grab
     assert np.array_equal(loop.reference[:25], before) and not loop.reference[25:].any()
-    loop.set_reference(np.zeros(25))
 
 
 @pytest.mark.slow
@@ -165,7 +177,6 @@ def test_zero_ncpa_calibration_keeps_the_strehl(rig, tmp_path):
     # near the diffraction limit the halo is faint: the long exposure keeps it in the estimate
     for r in result.iterations:
         assert abs(r.strehl - r.true_strehl) < 0.01
-    loop.set_reference(np.zeros(25))
 
 
 def test_devices_close_to_the_safe_state():
@@ -234,7 +245,7 @@ def test_fitting_limit_with_free_pointing_spends_no_volts_on_tip_and_tilt(rig):
 
 def test_a_saturated_loop_settles_near_the_best_command_within_the_limits(rig):
     """A reference beyond the limits: the loop holds a command within them whose slope error is near
-    the least the limits allow (clipping each command, it was 2.7 times that)."""
+    the least the limits allow (clipping each command instead would let it wander along them)."""
     _, dev, loop = rig
     mirror = dev.mirror
     beyond = np.zeros(25)
@@ -256,8 +267,6 @@ def test_a_saturated_loop_settles_near_the_best_command_within_the_limits(rig):
     best = constrained_lstsq(d, d @ now - error, mirror.limits, mirror.neighbours, start=now)
     least = np.sum((d @ (best - now) + error) ** 2)
     assert np.sum(error**2) < 1.5 * least
-    loop.set_reference(np.zeros(25))
-    loop.converge(40)
 
 
 def test_modal_control_drives_the_corrected_modes_to_the_reference(rig):
@@ -274,7 +283,6 @@ def test_modal_control_drives_the_corrected_modes_to_the_reference(rig):
     seen = seen_at_wfs(dev.bench, 10)
     assert np.abs(seen[3:10] - target[3:10]).max() < 0.02
     dev.channels.clear("loop")
-    loop.converge(40)
 
 
 @pytest.mark.slow
@@ -300,7 +308,6 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
     assert it[1].reference == it[0].reference  # back to the best one
     assert it[1].true_strehl > it[0].true_strehl - 0.02  # and measured there again
     assert (tmp_path / "run" / "frames" / "iteration_02_rejected_retry.npz").exists()
-    loop.set_reference(np.zeros(25))
 
 
 def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
@@ -322,8 +329,6 @@ def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     huge = np.zeros(25)
     huge[10] = 10.0  # far beyond the limits: cut to what the mirror can make
     assert realisable(loop, huge, 25)[10] < 5.0
-    loop.set_reference(np.zeros(25))
-    loop.converge(40)
 
 
 def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
@@ -342,8 +347,6 @@ def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
     made = seen_at_wfs(dev.bench, 25) - before
     assert dev.mirror.limits.violations(dev.channels.total(), dev.mirror.neighbours) is None
     assert np.sqrt(np.sum((made[3:25] - out[3:25]) ** 2)) < 0.12 * np.sqrt(np.sum(out[3:25] ** 2))  # clipped: 0.15
-    loop.set_reference(np.zeros(25))
-    loop.converge(40)
 
 
 @pytest.mark.slow

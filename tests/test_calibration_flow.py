@@ -1,0 +1,152 @@
+"""The calibration's control flow with a scripted bench: which update is kept, which undone, what is
+restored after an error.  No optics: the Strehl ratio is a function of the reference, the
+reconstructor a stub, so each rule is checked alone and fast (the slow tests run the real thing)."""
+
+import numpy as np
+import pytest
+
+from aoctl.control.calibrate import Acquisition, Calibration, CalibrationAborted, CalibrationConfig
+from drivers.errors import DeviceError
+
+N = 45
+NCPA = np.zeros(N)
+NCPA[[3, 4, 7, 10]] = [0.12, -0.08, 0.05, 0.04]  # waves: what the reference must cancel
+
+
+def strehl_of(reference: np.ndarray) -> float:
+    """Marechal: the focus sees NCPA + reference."""
+    residual = NCPA + reference
+    return float(np.exp(-((2 * np.pi) ** 2) * np.sum(residual[3:] ** 2)))
+
+
+class StubLoop:
+    def __init__(self) -> None:
+        self.reference = np.zeros(N)
+        self.converges = 0
+        self.fail_converge = False
+
+    def set_reference(self, coefficients) -> None:
+        self.reference = np.array(coefficients, float)
+
+    def converge(self, max_steps=None) -> bool:
+        if self.fail_converge:
+            raise DeviceError("the mirror stopped answering")
+        self.converges += 1
+        return True
+
+
+class StubCamera:
+    sensor_shape = (32, 32)
+    bit_depth = 12
+
+
+class ScriptedCalibration(Calibration):
+    """Acquisitions carry the Strehl ratio of the reference they were taken at."""
+
+    def acquire(self, reference: np.ndarray) -> Acquisition:
+        self.acquired.append(reference.copy())
+        k = len(self.config.diversity)
+        acq = Acquisition(
+            frames=np.ones((k, 1, 8, 8), np.uint16),
+            backgrounds=np.zeros(k),
+            exposures_s=np.full(k, 1e-3),
+        )
+        acq.true_strehl = strehl_of(reference)
+        return acq
+
+    def strehl(self, acq: Acquisition) -> float:
+        return acq.true_strehl
+
+
+def calibration(tmp_path, estimates, **settings) -> tuple[ScriptedCalibration, StubLoop]:
+    """`estimates(k, reference)` gives the reconstruction after the k-th acquisition (k = 0 first)."""
+    loop = StubLoop()
+    calls = []
+
+    def reconstruct(data) -> np.ndarray:
+        calls.append(1)
+        return estimates(len(calls) - 1, loop.reference.copy())
+
+    config = CalibrationConfig(realisable_update=False, auto_exposure=False, strehl_exposure_factor=None, **settings)
+    cal = ScriptedCalibration(loop, StubCamera(), reconstruct, config, tmp_path / "run")
+    cal.acquired = []
+    return cal, loop
+
+
+def perfect(k, reference):
+    return NCPA + reference  # the focus wavefront, exactly
+
+
+def test_a_perfect_estimate_lands_in_one_step_and_the_best_reference_stays(tmp_path):
+    cal, loop = calibration(tmp_path, perfect, iterations=3)
+    result = cal.run()
+    assert result.initial_strehl < 0.5
+    assert result.iterations[0].strehl == pytest.approx(1.0)
+    assert not any(r.rejected for r in result.iterations)
+    assert np.allclose(loop.reference[3:], -NCPA[3:]) and np.allclose(result.reference, loop.reference)
+    assert (tmp_path / "run" / "result.json").exists()
+    assert len((tmp_path / "run" / "iterations.jsonl").read_text().splitlines()) == 3
+
+
+def test_an_update_that_lowers_the_strehl_is_undone_and_the_next_gain_halved(tmp_path):
+    def wrong_once(k, reference):
+        if k == 1:
+            return -3 * (NCPA + reference)  # a failed estimate: the next update triples the error
+        return NCPA + reference
+
+    cal, loop = calibration(tmp_path, lambda k, r: 0.5 * perfect(k, r) if k == 0 else wrong_once(k, r), iterations=3)
+    result = cal.run()
+    first, second, third = result.iterations
+    assert not first.rejected and second.rejected and not third.rejected
+    assert np.allclose(second.reference, first.reference)  # back on the best reference, measured again
+    assert np.allclose(cal.acquired[3], first.reference)  # the retry
+    # the update after a rejection has half the gain: half of the remaining error is left
+    remaining = NCPA + np.array(third.reference)
+    assert np.allclose(remaining[3:], 0.5 * (NCPA + np.array(first.reference))[3:])
+    assert result.best_iteration == 3
+
+
+def test_reject_worse_none_keeps_every_update(tmp_path):
+    cal, _ = calibration(tmp_path, lambda k, r: -3 * perfect(k, r) if k == 1 else perfect(k, r), reject_worse=None)
+    assert not any(r.rejected for r in cal.run().iterations)
+
+
+def test_an_error_mid_run_restores_the_previous_reference_and_goes_up(tmp_path):
+    def fails(k, reference):
+        if k == 2:
+            raise RuntimeError("reconstruction failed")
+        return 0.5 * (NCPA + reference)
+
+    cal, loop = calibration(tmp_path, fails, iterations=5)
+    before = np.zeros(N)
+    before[5] = 0.01
+    loop.set_reference(before)
+    with pytest.raises(RuntimeError, match="reconstruction failed"):
+        cal.run()
+    assert np.allclose(loop.reference, before)
+
+
+def test_when_the_restore_fails_too_the_original_error_surfaces(tmp_path):
+    def fails(k, reference):
+        if k == 1:
+            loop.fail_converge = True
+            raise RuntimeError("reconstruction failed")
+        return NCPA + reference
+
+    cal, loop = calibration(tmp_path, fails, iterations=3)
+    with pytest.raises(RuntimeError, match="reconstruction failed") as e:
+        cal.run()
+    assert any("restoring the previous reference failed too" in note for note in e.value.__notes__)
+
+
+def test_an_abort_restores_the_reference(tmp_path):
+    cal, loop = calibration(tmp_path, perfect, iterations=5)
+    cal.should_abort = lambda: len(cal.acquired) >= 2
+    with pytest.raises(CalibrationAborted):
+        cal.run()
+    assert np.allclose(loop.reference, 0.0)
+
+
+def test_stop_when_converged_ends_early(tmp_path):
+    cal, _ = calibration(tmp_path, perfect, iterations=9, stop_when_converged=True)
+    assert len(cal.run().iterations) == 2  # the second changes nothing
