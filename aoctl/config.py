@@ -13,12 +13,12 @@ from calibration.settings import DatasetConfig, ReconstructionConfig
 from drivers.camera import CameraSettings
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafetyLimits
+from drivers.wfs_geometry import WfsGeometry
 from sim.settings import BenchSettings
 
 from .config_file import config_document
 from .control.calibration_settings import CalibrationConfig
 from .control.loop import LoopConfig
-from .control.wfs import WfsGeometry
 from .daemon.settings import DaemonConfig
 from .errors import InputError, describe_validation_error
 from .process import ProcessSettings
@@ -70,14 +70,24 @@ MOVED = {
     ("loop", "dm_fit_modes"): "nothing (a constant of aoctl/control/loop.py)",
     ("loop", "dropped_mode_weight"): "nothing (a constant of aoctl/control/loop.py)",
     ("loop", "realisable_fraction"): "nothing (a constant of aoctl/control/planning.py)",
+    **{
+        ("sim.wfs", key): "[wfs] (one geometry for the loop and the simulator)"
+        for key in ("wavelength_um", "beam_mm", "pitch_um", "focal_mm", "pixel_um")
+    },
+    ("sim.wfs", "adu_per_e"): "[sim.wfs] e_per_adu (electrons per ADU, 1 / the old value)",
+    ("sim.focal", "adu_per_e"): "[sim.focal] e_per_adu (electrons per ADU, 1 / the old value)",
 }
+
+
+def _section(raw: dict, dotted: str) -> dict:
+    for part in dotted.split("."):
+        raw = raw.get(part) if isinstance(raw, dict) else None
+    return raw if isinstance(raw, dict) else {}
 
 
 def _moved_keys(raw: dict) -> list[str]:
     return [
-        f"[{section}] {key} is now {where}"
-        for (section, key), where in MOVED.items()
-        if isinstance(raw.get(section), dict) and key in raw[section]
+        f"[{section}] {key} is now {where}" for (section, key), where in MOVED.items() if key in _section(raw, section)
     ]
 
 

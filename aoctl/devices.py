@@ -79,7 +79,7 @@ def open_devices(config: Config) -> Devices:
     if uses_sim:
         from sim.bench import SimulatedBench
 
-        bench = SimulatedBench(config.sim, config.mirror.layout)
+        bench = SimulatedBench(config.sim, config.mirror.layout, config.wfs)
     stack = ExitStack()
     try:
         if config.mirror.driver == "sim":

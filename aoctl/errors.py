@@ -9,10 +9,6 @@ class InputError(AoctlError, ValueError):
     """Bad input: a file, an array, a configuration value or a message that cannot be used."""
 
 
-class NotBuiltError(AoctlError):
-    """A feature that is not built yet: it answers with this, never with a stand-in value."""
-
-
 def describe_validation_error(error, flag: bool = False) -> str:
     """One line for the first problem of a pydantic ValidationError: 'where: what'.
 

@@ -39,8 +39,6 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
     from calibration.reconstruct import make_reconstructor, objective_kind, prepared_input
 
     c = config.calibration
-    if c.method not in ("hybrid", "lbfgs"):
-        raise InputError(f"calibration.method must be 'hybrid' or 'lbfgs', got {c.method!r}")
     settings = config.reconstruction.model_copy(update={"modes": c.modes, "method": c.method})
     run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
 

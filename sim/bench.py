@@ -26,6 +26,7 @@ from aoctl.optics.pupil import Pupil, PupilSpec
 from aoctl.optics.zernike import fit_zernike, zernike_basis
 from calibration.protocol import sample_coefficients
 from drivers.mirror import ElectrodeLayout
+from drivers.wfs_geometry import WfsGeometry
 
 from .bimorph import BimorphMirror
 from .settings import BenchSettings
@@ -66,8 +67,14 @@ class Faults:
 class SimulatedBench:
     """The bench's optics, mirror state and clock; devices come from `sim.devices`."""
 
-    def __init__(self, settings: BenchSettings | None = None, layout: ElectrodeLayout | None = None) -> None:
+    def __init__(
+        self,
+        settings: BenchSettings | None = None,
+        layout: ElectrodeLayout | None = None,
+        wfs: WfsGeometry | None = None,
+    ) -> None:
         self.settings = s = settings or BenchSettings()
+        self.wfs_geometry = wfs or WfsGeometry()  # [wfs]: the optics the loop assumes are the ones simulated
         self.layout = layout or ElectrodeLayout()
         self._lock = threading.RLock()
         self.rng = np.random.default_rng(np.random.SeedSequence([s.seed, 1]))
@@ -97,10 +104,10 @@ class SimulatedBench:
     def _wavefront_per_volt(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """DM wavefront (waves per volt) at pupil points (beam radii): reflection doubles the surface."""
         r = self.aperture_radius_mm
-        return 2.0 * self.dm.sample(x * r, y * r) / self.settings.wfs.wavelength_um
+        return 2.0 * self.dm.sample(x * r, y * r) / self.wfs_geometry.wavelength_um
 
     def _build_wfs(self) -> None:
-        self.wfs = ShackHartmannRenderer(self.settings.wfs)
+        self.wfs = ShackHartmannRenderer(self.wfs_geometry, self.settings.wfs)
         x, y = self.wfs.sample_x, self.wfs.sample_y
         dm = self._wavefront_per_volt(x, y).reshape(self.dm.n_electrodes, -1).T  # (P, E)
         zern = zernike_basis(self.n_modes, x, y).reshape(self.n_modes, -1).T  # (P, Z)
@@ -191,11 +198,6 @@ class SimulatedBench:
         """Strehl of the focus path, tip/tilt removed (the camera's peak wherever it lands)."""
         return self._strehl(self.focus_wavefront())
 
-    def true_residual_rms(self) -> float:
-        """RMS (waves) over the pupil of the focus-path wavefront, piston and tip/tilt removed."""
-        r = self._without_tilt(self.focus_wavefront())[self.pupil.mask]
-        return float(np.sqrt(np.mean(r**2)))
-
     # --- rendering ---------------------------------------------------------------------
     def wfs_electrons(self, exposure_s: float) -> torch.Tensor:
         """Noiseless Shack-Hartmann frame (photo-electrons) for this exposure."""
@@ -217,11 +219,12 @@ class SimulatedBench:
         electrons: torch.Tensor,
         read_noise_e: float,
         background_e: float,
-        adu_per_e: float,
+        e_per_adu: float,
         bit_depth: int,
         poisson: bool,
     ) -> np.ndarray:
-        """Camera: photon noise (Poisson, or its normal limit), background, read noise, ADC, clipping."""
+        """Camera: photon noise (Poisson, or its normal limit), background, read noise, ADC at `e_per_adu`
+        electrons per ADU, clipping."""
         e = electrons + background_e
         if poisson:
             e = torch.poisson(e, generator=self.noise_rng)
@@ -231,7 +234,7 @@ class SimulatedBench:
             sigma = e.add(read_noise_e**2).sqrt_()
             e.add_(torch.randn(e.shape, generator=self.noise_rng).mul_(sigma))
         full = 2**bit_depth - 1
-        adu = e.mul_(adu_per_e).add_(0.5).clamp_(0, full)  # then truncation: round half up
+        adu = e.mul_(1.0 / e_per_adu).add_(0.5).clamp_(0, full)  # then truncation: round half up
         if bit_depth <= 15:  # fits int16: reinterpret, no second pass
             return adu.to(torch.int16).numpy().view(np.uint16)
         return adu.to(torch.int32).numpy().astype(np.uint16)

@@ -121,7 +121,7 @@ class SimShackHartmannCamera(_SimCamera):
 
     def _expose(self, electrons) -> np.ndarray:
         w = self.bench.settings.wfs
-        return self.bench.expose(electrons, w.read_noise_e, 0.0, w.adu_per_e * self._settings.gain, w.bit_depth, False)
+        return self.bench.expose(electrons, w.read_noise_e, 0.0, w.e_per_adu / self._settings.gain, w.bit_depth, False)
 
 
 class SimFocalCamera(_SimCamera):
@@ -143,5 +143,5 @@ class SimFocalCamera(_SimCamera):
 
     def _expose(self, electrons) -> np.ndarray:
         f = self.bench.settings.focal
-        gain = f.adu_per_e * self._settings.gain
-        return self.bench.expose(electrons, f.read_noise_e, f.background_e, gain, f.bit_depth, True)
+        e_per_adu = f.e_per_adu / self._settings.gain  # the camera's gain setting multiplies the ADU
+        return self.bench.expose(electrons, f.read_noise_e, f.background_e, e_per_adu, f.bit_depth, True)

@@ -1,4 +1,4 @@
-"""Settings of the simulated bench (config.toml [sim]); defaults are the paper's bench (DESIGN.md)."""
+"""Settings of the simulated bench (config.toml [sim]); defaults are the paper's bench (docs/conventions.md)."""
 
 from __future__ import annotations
 
@@ -23,18 +23,14 @@ class AberrationSettings(_Section):
 
 
 class WfsSettings(_Section):
-    """Shack-Hartmann geometry (paper 4.2.1) and its camera."""
+    """The Shack-Hartmann camera and its rendering; the optics are [wfs] (drivers.wfs_geometry), read by
+    the loop and this simulator alike."""
 
-    wavelength_um: float = Field(0.91, gt=0)
-    beam_mm: float = Field(5.0, gt=0)
-    pitch_um: float = Field(136.0, gt=0)
-    focal_mm: float = Field(3.2, gt=0)
-    pixel_um: float = Field(5.5, gt=0)
     sensor_px: int = Field(1024, ge=64, le=4096, description="square ROI centred on the beam")
     samples_per_lenslet: int = Field(8, ge=2, le=32)
     photons: float = Field(2e7, gt=0, description="photo-electrons per frame at 1 ms exposure, whole beam")
     read_noise_e: float = Field(3.0, ge=0)
-    adu_per_e: float = Field(1.0, gt=0, description="at gain 1")
+    e_per_adu: float = Field(1.0, gt=0, description="conversion gain at camera gain 1, electrons per ADU")
     bit_depth: int = Field(12, ge=8, le=16)
 
 
@@ -47,7 +43,7 @@ class FocalSettings(_Section):
     photons: float = Field(5e6, gt=0, description="photo-electrons per frame at 1 ms exposure")
     background_e: float = Field(2.0, ge=0)
     read_noise_e: float = Field(2.0, ge=0)
-    adu_per_e: float = Field(0.01, gt=0, description="at gain 1")
+    e_per_adu: float = Field(100.0, gt=0, description="conversion gain at camera gain 1, electrons per ADU")
     bit_depth: int = Field(12, ge=8, le=16)
     jitter_lambda_d: float = Field(0.0, ge=0, description="RMS pointing jitter per frame, lambda/D")
 

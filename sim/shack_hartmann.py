@@ -14,20 +14,23 @@ import math
 import numpy as np
 import torch
 
+from drivers.wfs_geometry import WfsGeometry
+
 from .settings import WfsSettings
 
 
 class ShackHartmannRenderer:
     """Noiseless spot images (photo-electrons) of wavefront samples at `sample_x, sample_y`."""
 
-    def __init__(self, s: WfsSettings) -> None:
-        self.s = s
-        radius_um = s.beam_mm * 500.0
-        n_side = math.ceil(s.beam_mm * 1000.0 / s.pitch_um)
+    def __init__(self, optics: WfsGeometry, camera: WfsSettings) -> None:
+        self.optics, self.s = optics, camera
+        s, o = camera, optics
+        radius_um = o.beam_mm * 500.0
+        n_side = math.ceil(o.beam_mm * 1000.0 / o.pitch_um)
         n_side += n_side % 2  # even: the beam centre falls on a lenslet corner
-        centres = (np.arange(n_side) - (n_side - 1) / 2) * s.pitch_um  # um from the beam centre
+        centres = (np.arange(n_side) - (n_side - 1) / 2) * o.pitch_um  # um from the beam centre
         m = s.samples_per_lenslet
-        sub = ((np.arange(m) + 0.5) / m - 0.5) * s.pitch_um
+        sub = ((np.arange(m) + 0.5) / m - 0.5) * o.pitch_um
         cy, cx = np.meshgrid(centres, centres, indexing="ij")
         sy = cy[:, :, None, None] + sub[None, None, :, None] + 0.0 * sub[None, None, None, :]
         sx = cx[:, :, None, None] + sub[None, None, None, :] + 0.0 * sub[None, None, :, None]
@@ -39,10 +42,10 @@ class ShackHartmannRenderer:
         self.sample_y, self.sample_x = sy[lit] / radius_um, sx[lit] / radius_um  # (L, m, m), beam radii
         self.amplitude = amplitude[lit]
         # camera pixels under each lenslet
-        px = s.pixel_um
-        self.window = math.ceil(s.pitch_um / px) + 1
+        px = o.pixel_um
+        self.window = math.ceil(o.pitch_um / px) + 1
         half = s.sensor_px / 2
-        spot_unit = s.wavelength_um * s.focal_mm * 1000.0 / s.pitch_um  # lambda f / p in um
+        spot_unit = o.wavelength_um * o.focal_mm * 1000.0 / o.pitch_um  # lambda f / p in um
         starts, offsets = [], []
         for axis in (0, 1):
             centre_px = self.centres_um[:, axis] / px + half  # continuous pixel coordinate
@@ -61,7 +64,7 @@ class ShackHartmannRenderer:
         self._my = torch.as_tensor(my, dtype=torch.complex64)  # (L, w, m)
         self._mxt = torch.as_tensor(np.swapaxes(mx, 1, 2).copy(), dtype=torch.complex64)  # (L, m, w)
         pixel_area = (px / spot_unit) ** 2
-        photons_per_lenslet = s.photons * s.pitch_um**2 / (math.pi * radius_um**2)
+        photons_per_lenslet = s.photons * o.pitch_um**2 / (math.pi * radius_um**2)
         self._scale = photons_per_lenslet * pixel_area
         idx = self.pixel_rows[:, :, None] * s.sensor_px + self.pixel_cols[:, None, :]
         self._index = torch.as_tensor(idx.reshape(-1))
@@ -74,7 +77,7 @@ class ShackHartmannRenderer:
 
     def spot_positions_um(self) -> np.ndarray:
         """Geometric spot centres (y, x) on the sensor, um from its top-left corner, for a flat wavefront."""
-        return self.centres_um + self.s.sensor_px * self.s.pixel_um / 2
+        return self.centres_um + self.s.sensor_px * self.optics.pixel_um / 2
 
     def render(self, wavefront_waves: np.ndarray | torch.Tensor, exposure_scale: float = 1.0) -> torch.Tensor:
         """Photo-electrons (sensor_px, sensor_px) for the wavefront at the sample points (L, m, m)."""

@@ -20,7 +20,6 @@ FAST_BENCH = """
 [wfs]
 pitch_um = 272.0
 [sim.wfs]
-pitch_um = 272.0
 photons = 1.2e6
 [sim.aberrations]
 drift_rms_waves = 0.0

@@ -10,7 +10,6 @@ from aoctl.control.calibrate import Calibration, CalibrationConfig
 from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop, LoopConfig
 from aoctl.control.planning import realisable
-from aoctl.control.wfs import WfsGeometry
 from aoctl.devices import open_devices
 from aoctl.errors import InputError
 from aoctl.lock import DeviceLock
@@ -18,6 +17,7 @@ from aoctl.optics.zernike import fit_zernike
 from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
 from drivers.safety import SafetyLimits
+from drivers.wfs_geometry import WfsGeometry
 from sim.settings import AberrationSettings, BenchSettings, WfsSettings
 
 PITCH = 272.0  # um: 18 lenslets across instead of 37
@@ -29,7 +29,7 @@ def config(seed=0, ncpa=0.15, **cal) -> Config:
         update={
             "sim": BenchSettings(
                 seed=seed,
-                wfs=WfsSettings(pitch_um=PITCH, photons=1.2e6),  # 4x the light in 1/4 the spot area
+                wfs=WfsSettings(photons=1.2e6),  # 4x the light in 1/4 the spot area
                 aberrations=AberrationSettings(ncpa_rms_waves=ncpa, drift_rms_waves=0.0),
             ),
             "wfs": WfsGeometry(pitch_um=PITCH),
@@ -76,7 +76,7 @@ def rig(devices_and_loop):
 def test_interaction_matrix_matches_the_true_gradients(rig):
     cfg, dev, loop = rig
     bench = dev.bench
-    w = bench.settings.wfs
+    w = bench.wfs_geometry
     sub = loop.wfs.sub
     # true slope (px per volt) of each subaperture: mean gradient of the DM wavefront over the lenslet
     radius_um = w.beam_mm * 500

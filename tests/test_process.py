@@ -36,6 +36,8 @@ def test_torch_threads_none_leaves_them_alone():
         ("[calibration]\nlock_file = '/tmp/x'\n", "[calibration] lock_file is now [process] device_lock_file"),
         ("[calibration]\ntorch_threads = 2\n", "[process] torch_threads"),
         ("[loop]\ndm_fit_modes = 60\n", "constant of aoctl/control/loop.py"),
+        ("[sim.wfs]\npitch_um = 272.0\n", "[sim.wfs] pitch_um is now [wfs]"),
+        ("[sim.focal]\nadu_per_e = 0.01\n", "[sim.focal] e_per_adu"),
     ],
 )
 def test_a_moved_key_says_where_it_went(tmp_path, text, says):

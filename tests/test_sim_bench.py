@@ -20,7 +20,7 @@ def bench(**kw) -> SimulatedBench:
 
 def centroids(frame: np.ndarray, b: SimulatedBench, half: int = 5) -> np.ndarray:
     """Thresholded centre of gravity (y, x) in um, in an 11 x 11 window around each reference spot."""
-    px = b.settings.wfs.pixel_um
+    px = b.wfs_geometry.pixel_um
     ref = np.floor(b.wfs.spot_positions_um() / px).astype(int)  # pixel holding each reference spot
     offs = np.arange(-half, half + 1)
     rows = ref[:, 0, None] + offs[None, :]
@@ -42,7 +42,7 @@ def test_flat_bench_gives_a_diffraction_limited_focus_and_spots_on_the_grid():
         spots = wfs.grab().pixels
     f = b.settings.focal
     model = PhaseDiversityModel(4, f.pupil_pixels, (f.size, f.size), f.pixel_scale)
-    assert strehl_from_image(frame - f.background_e * f.adu_per_e, model) == pytest.approx(1.0, abs=0.03)
+    assert strehl_from_image(frame - f.background_e / f.e_per_adu, model) == pytest.approx(1.0, abs=0.03)
     peak = np.unravel_index(np.argmax(frame), frame.shape)
     assert peak == (f.size // 2, f.size // 2)
     # the first dark ring of the Airy pattern at 1.22 lambda F/D from the axis
@@ -53,12 +53,12 @@ def test_flat_bench_gives_a_diffraction_limited_focus_and_spots_on_the_grid():
     c = centroids(spots, b)
     full = b.wfs.amplitude.all(axis=(1, 2))
     error = np.abs(c[full] - b.wfs.spot_positions_um()[full])
-    assert np.median(error) < 0.02 * b.settings.wfs.pixel_um and error.max() < 0.1 * b.settings.wfs.pixel_um
+    assert np.median(error) < 0.02 * b.wfs_geometry.pixel_um and error.max() < 0.1 * b.wfs_geometry.pixel_um
 
 
 def test_a_poke_moves_the_spots_by_the_gradient_of_its_influence_function():
     b = bench(aberrations=FLAT)
-    w = b.settings.wfs
+    w = b.wfs_geometry
     with SimShackHartmannCamera(b) as wfs, SimMirror(b) as dm:
         base = centroids(wfs.grab().pixels, b)
         volts = np.zeros(dm.n_electrodes)

@@ -1,7 +1,7 @@
 """`aoctl` command line: calibration, the daemon and its clients, demo, data sets, training, reconstruction.
 
-Errors the user can fix print one line on stderr and exit non-zero (2: bad input or
-usage, 3: a feature not built yet); `--debug` shows the traceback of unexpected ones.
+Errors the user can fix print one line on stderr and exit 2 (bad input or usage); anything
+unexpected prints one line and exits 70, and `--debug` shows its traceback.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from pydantic import ValidationError
 
 from aoctl import __version__
-from aoctl.errors import AoctlError, InputError, NotBuiltError, describe_validation_error
+from aoctl.errors import AoctlError, InputError, describe_validation_error
 
 from . import calibrate, daemon, train
 from .common import say, with_flags
@@ -26,7 +26,7 @@ if TYPE_CHECKING:
     from aoctl.config import Config
     from calibration.settings import ReconstructionConfig
 
-EXIT_INPUT, EXIT_NOT_BUILT, EXIT_INTERNAL = 2, 3, 70
+EXIT_INPUT, EXIT_INTERNAL = 2, 70
 CLIENT_VERBS = ("status", "loop", "watch", "send", "history")  # they read [daemon] only: a fast start
 
 
@@ -330,9 +330,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             process = process.model_copy(update={"torch_threads": None})
         with applied(process):
             return _run(args, config, parser)
-    except NotBuiltError as e:
-        print(f"aoctl: not built yet: {e}", file=sys.stderr)
-        return EXIT_NOT_BUILT
     except AoctlError as e:
         print(f"aoctl: error: {e}", file=sys.stderr)
         return EXIT_INPUT

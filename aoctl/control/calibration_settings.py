@@ -3,6 +3,8 @@ so that reading a configuration costs what pydantic costs."""
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import BaseModel, ConfigDict, Field
 
 
@@ -28,7 +30,7 @@ class CalibrationConfig(BaseModel):
     )
     run_root: str = Field("runs/calibration", description="run directories are made under this")
     pixel_scale: float = Field(0.25, gt=0, description="focal camera, lambda F/D per pixel")
-    method: str = Field("hybrid", description="hybrid | lbfgs: the reconstruction of each iteration")
+    method: Literal["hybrid", "lbfgs"] = Field("hybrid", description="the reconstruction of each iteration")
     realisable_update: bool = Field(
         True, description="move the reference only by what the mirror can make within its limits"
     )
