@@ -1,4 +1,4 @@
-"""Benchmark: one objective + gradient evaluation on three 128 x 128 planes (paper 3.4).
+"""Benchmark: one objective + gradient evaluation on three 128 x 128 planes (Rodimkov et al. sec. 3.4).
 
 Times the NCC objective and its gradient for the MFT and FFT propagation paths at the
 model's pupil sampling, float32 and float64, median of many calls after a warm-up.

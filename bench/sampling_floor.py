@@ -1,4 +1,4 @@
-"""Benchmark: the accuracy floor set by the model's pupil sampling (DESIGN.md facts).
+"""Benchmark: the accuracy floor set by the model's pupil sampling (docs/conventions.md).
 
 L-BFGS in float64 started at the true coefficients, on paper-protocol data made at 512
 pixels across the pupil; the residual it ends at is the floor of that model sampling.

@@ -1,4 +1,4 @@
-"""Augmentations of paper 3.2.1 on field amplitudes, batched in torch.
+"""Augmentations of Rodimkov et al. sec. 3.2.1 on field amplitudes, batched in torch.
 
 Each of the four transforms is applied to each image (sample x plane) independently with
 probability `p` (0.5 in the paper); one strength r in [0, 1] scales them all (the paper

@@ -3,7 +3,7 @@
 Each problem runs its own L-BFGS (its own history, line search and stopping) as a
 coroutine that yields the points it wants evaluated; the driver gathers the pending
 points of all problems into one batch, so the expensive objective is evaluated for all
-of them in one call.  The iteration is the one of torch.optim.LBFGS (paper 3.4: strong
+of them in one call.  The iteration is the one of torch.optim.LBFGS (Rodimkov et al. sec. 3.4: strong
 Wolfe line search with cubic interpolation, Nocedal & Wright algorithms 3.5-3.6, the
 two-loop recursion, stopping on the gradient's max-norm, on the change of the
 objective and on the step), so one problem alone follows torch's trajectory.

@@ -1,4 +1,4 @@
-"""The hybrid method of paper 3.5: network first guess -> Zernike projection -> L-BFGS on all planes.
+"""The hybrid method of Rodimkov et al. sec. 3.5: network first guess -> Zernike projection -> L-BFGS on all planes.
 
 The network takes its two planes (-0.5 and 0 waves of Z_4) from whatever planes are
 given, as normalised amplitudes (what it was trained on); L-BFGS then matches every given

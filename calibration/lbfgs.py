@@ -1,4 +1,4 @@
-"""Classical phase-diversity reconstruction: L-BFGS on the NCC objective (paper 3.4).
+"""Classical phase-diversity reconstruction: L-BFGS on the NCC objective (Rodimkov et al. sec. 3.4).
 
 All samples and starts run as one batch of independent L-BFGS problems
 (`batched_lbfgs`), whose objective evaluations are batched through the imaging model.

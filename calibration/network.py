@@ -35,7 +35,7 @@ class ModelCard(BaseModel):
     modes: int = Field(ge=4, description="Noll modes of the training protocol")
     pixel_scale: float = Field(gt=0, description="lambda F/D per pixel")
     diversity: tuple[float, float] = Field(description="waves of Z_4 of the two input planes")
-    protocol: str = "paper 3.1: a_j ~ U(-1,1)/n_j, j >= 4, times s ~ U(0,1)"
+    protocol: str = "Rodimkov et al. sec. 3.1: a_j ~ U(-1,1)/n_j, j >= 4, times s ~ U(0,1)"
     training_pupil_pixels: int
     samples_seen: int = 0
     steps: int = 0

@@ -1,4 +1,4 @@
-"""The paper's objective f(a) = -sum_k NCCmax(model_k(a), image_k) (paper 3.4), batched in torch.
+"""The paper's objective f(a) = -sum_k NCCmax(model_k(a), image_k) (Rodimkov et al. sec. 3.4), batched in torch.
 
 NCCmax is the maximum over circular shifts of the normalised cross-correlation, found by
 FFT.  With `shared_shift` the planes are matched at one common shift (they come from one

@@ -1,4 +1,4 @@
-"""Preprocessing of recorded focal frames into field amplitudes (DESIGN.md).
+"""Preprocessing of recorded focal frames into field amplitudes (docs/conventions.md).
 
 Subtract the median of a peripheral background region, clip negatives, centre on the
 centre of mass (whole pixels, zero fill), normalise by the maximum, take the square root.

@@ -1,4 +1,4 @@
-"""The paper protocol's distribution of Zernike coefficients (DESIGN.md, paper 3.1)."""
+"""The paper protocol's distribution of Zernike coefficients (Rodimkov et al. sec. 3.1; docs/method.md)."""
 
 from __future__ import annotations
 

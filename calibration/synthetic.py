@@ -1,9 +1,9 @@
-"""Synthetic phase-diversity data for the paper protocol (DESIGN.md), reproducible by seed.
+"""Synthetic phase-diversity data for the paper's protocol (docs/method.md), reproducible by seed.
 
 Images are computed on a finer pupil grid (512 pixels by default) than the reconstruction
 model uses, so no method is tested only on its own discretisation.  Without a camera the
 output is the paper's: field amplitudes, each normalised by its maximum, optionally
-augmented (paper 3.2.1).  With a camera model the output is intensity frames in ADU.
+augmented (Rodimkov et al. sec. 3.2.1).  With a camera model the output is intensity frames in ADU.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The modified U-Net of paper 3.2: two field amplitudes in, a pupil wavefront map out.
+"""The modified U-Net of Rodimkov et al. sec. 3.2: two field amplitudes in, a pupil wavefront map out.
 
 Five encoder blocks (two 3x3 convolutions with padding 1 and ReLU, then 2x2 max pooling),
 a bottleneck, five decoder blocks.  Only the three deepest encoder blocks feed skip

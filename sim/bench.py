@@ -1,6 +1,6 @@
 """The simulated bench: one optical model behind the driver interfaces (sim/devices.py).
 
-Light path (DESIGN.md): the beam takes a common-path aberration (static plus a slow
+Light path (docs/conventions.md): the beam takes a common-path aberration (static plus a slow
 drift), reflects off the bimorph DM (wavefront = 2 x surface / lambda), then splits: the
 Shack-Hartmann WFS sees common + DM; the focal CCD sees common + DM + NCPA.  The truth
 (NCPA, residual wavefront, Strehl) is read from this object, never through the drivers.

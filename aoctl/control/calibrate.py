@@ -1,4 +1,4 @@
-"""NCPA calibration (paper 4.2): DM-made phase diversity, hybrid reconstruction, reference update.
+"""NCPA calibration (Rodimkov et al. sec. 4.2): DM-made phase diversity, hybrid reconstruction, reference update.
 
 Iteration k: for each diversity alpha the loop holds reference + alpha Z_4 until it
 converges, the focal camera records M frames, averaged; the hybrid method reconstructs the

@@ -114,7 +114,7 @@ class LoopStats:
 
 
 class ClosedLoop:
-    """Measure, compute voltages, apply, repeat (paper 4.2.1)."""
+    """Measure, compute voltages, apply, repeat (Rodimkov et al. sec. 4.2.1)."""
 
     def __init__(
         self,

@@ -1,6 +1,6 @@
 """Pupil -> focal plane propagation (Fraunhofer), batched and differentiable in torch.
 
-Convention (DESIGN.md): E = fftshift(fft2(pad(U))) with numpy's forward sign
+Convention (docs/conventions.md): E = fftshift(fft2(pad(U))) with numpy's forward sign
 exp(-2 pi i f x).  The focal grid has `shape` = (H, W) pixels of `pixel_scale`
 lambda F/D; the optical axis falls on pixel (H // 2, W // 2).  Positive wavefront
 slope along +x moves light towards larger column index.

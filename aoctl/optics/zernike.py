@@ -1,6 +1,6 @@
 """Zernike polynomials in Noll ordering and normalisation (RMS = 1 over the unit pupil).
 
-Conventions (DESIGN.md): coefficient arrays are 0-based, index 0 = Noll j=1 (piston).
+Conventions (docs/conventions.md): coefficient arrays are 0-based, index 0 = Noll j=1 (piston).
 Coordinates are normalised to the pupil radius, angle theta counter-clockwise from +x.
 m > 0 is the cosine term, m < 0 the sine term.  ANSI/OSA and Fringe orderings are
 conversions at the edges only.

@@ -1,1 +1,1 @@
-"""Training of the U-Net first guess (paper 3.2): settings, circular buffer, trainer."""
+"""Training of the U-Net first guess (Rodimkov et al. sec. 3.2): settings, circular buffer, trainer."""

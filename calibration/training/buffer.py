@@ -1,4 +1,4 @@
-"""The circular training buffer of paper 3.2.2, refreshed by generator processes.
+"""The circular training buffer of Rodimkov et al. sec. 3.2.2, refreshed by generator processes.
 
 The buffer lives in shared memory.  Chunk k (a fixed number of samples, made from its own
 seed) always lands in slot k mod (capacity / chunk), and chunks are inserted strictly in

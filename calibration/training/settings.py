@@ -12,11 +12,11 @@ from aoctl.errors import InputError, describe_validation_error
 
 from ..unet import UNetSpec
 
-NETWORK_DIVERSITY = (-0.5, 0.0)  # the two planes the network takes (paper 3.2)
+NETWORK_DIVERSITY = (-0.5, 0.0)  # the two planes the network takes (Rodimkov et al. sec. 3.2)
 
 
 class DataSettings(BaseModel):
-    """The synthetic training data (paper 3.1 protocol)."""
+    """The synthetic training data (Rodimkov et al. sec. 3.1 protocol)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -27,7 +27,7 @@ class DataSettings(BaseModel):
 
 
 class BufferSettings(BaseModel):
-    """The circular buffer of paper 3.2.2 and its generator processes."""
+    """The circular buffer of Rodimkov et al. sec. 3.2.2 and its generator processes."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
