@@ -1,4 +1,4 @@
-"""Benchmark: NCPA calibration on the simulated bench over seeds (the loop-and-calibration issue's targets).
+"""Benchmark: NCPA calibration on the simulated bench over seeds (true and estimated Strehl per iteration).
 
 Seed k draws the bench (common path, NCPA shape, noise) from seed k and sets the NCPA RMS
 to 0.15 + 0.05 k waves over Noll 4..25 (0.15 to 0.6 for k = 0..9); camera noise as in

@@ -1,1 +1,1 @@
-"""Device interfaces and hardware drivers (the device-layer issue builds them)."""
+"""L1 device layer: the mirror and camera interfaces, the safety interlock, the HV controller and camera drivers."""

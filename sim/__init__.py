@@ -1,1 +1,1 @@
-"""Simulated bench behind the driver interfaces (the device-layer issue builds it)."""
+"""L2 simulated bench: optics, bimorph mirror, cameras and HV controller behind the driver interfaces."""

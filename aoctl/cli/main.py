@@ -91,7 +91,7 @@ def build_parser() -> argparse.ArgumentParser:
     gen.add_argument("--size", type=int, help="focal image side in pixels (default 128)")
     gen.add_argument("--pixel-scale", type=float, help="lambda F/D per pixel (default 0.25)")
     gen.add_argument("--diversity", type=float, nargs="+", help="waves of Z_4 per plane (default -0.5 0 0.5)")
-    gen.add_argument("--augment", type=float, metavar="R", help="Rodimkov et al. sec. 3.2.1 augmentations at strength R (0..1)")
+    gen.add_argument("--augment", type=float, metavar="R", help="the paper's augmentations at strength R (0..1)")
     cam = gen.add_argument_group("camera model (any of these writes intensity frames in ADU)")
     cam.add_argument("--photons", type=float, help="total photo-electrons per frame")
     cam.add_argument("--read-noise", type=float, help="electrons RMS per pixel")
