@@ -28,6 +28,7 @@ from aoctl.files import atomic_write
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.metrics import strehl_from_image, wavefront_rms
 from calibration.dataset import PhaseDiversitySet
+from calibration.preprocess import background_level
 from drivers.truth import BenchTruth
 
 from .calibration_settings import CalibrationConfig
@@ -35,6 +36,7 @@ from .loop import ClosedLoop
 from .planning import realisable
 
 log = logging.getLogger("aoctl.calibration")
+BORDER_PX = 4  # the focal frame's background: the median of its outer 4 pixels (calibration.preprocess)
 
 __all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "IterationResult"]
 
@@ -172,7 +174,7 @@ class Calibration:
         if c.realisable_update:
             self.loop.converge()  # the mirror back on the reference: the base of the next update
         stack = np.stack(frames)
-        backgrounds = np.array([border_background(plane) for plane in stack])
+        backgrounds = np.array([background_level(plane, BORDER_PX) for plane in stack])
         self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
         return Acquisition(
             frames=stack,
@@ -193,7 +195,7 @@ class Calibration:
             exposure = float(np.clip(exposure, c.min_exposure_s, c.max_exposure_s))
             self.camera.configure(exposure_s=exposure)
             pixels = self.camera.grab().pixels
-            peak = float(pixels.max()) - border_background(pixels)
+            peak = float(pixels.max()) - background_level(pixels, BORDER_PX)
             if pixels.max() >= full:
                 factor = 0.3  # saturated: the peak says nothing about how much
             elif peak <= 0:
@@ -231,7 +233,7 @@ class Calibration:
         full = float(2**self.camera.bit_depth - 1)
         saturated = long.max(axis=0) >= full
         ratio = acq.long_exposure_s / acq.exposures_s[self.focus]
-        scaled = (long.mean(axis=0) - border_background(long)) / ratio
+        scaled = (long.mean(axis=0) - background_level(long, BORDER_PX)) / ratio
         return np.where(saturated, short, scaled)
 
     def strehl(self, acq: Acquisition) -> float:
@@ -378,11 +380,6 @@ class Calibration:
                 long_exposure_s=np.nan if acq.long_exposure_s is None else acq.long_exposure_s,
             ),
         )
-
-
-def border_background(frames: np.ndarray) -> float:
-    """Median of the top and bottom 4 rows of frames (..., H, W): the background level in ADU."""
-    return float(np.median(np.concatenate([frames[..., :4, :].ravel(), frames[..., -4:, :].ravel()])))
 
 
 def new_run_dir(root: str | Path) -> Path:
