@@ -9,7 +9,7 @@ import os
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from calibration.settings import DatasetConfig, ReconstructionConfig
+from calibration.settings import ReconstructionSettings
 from drivers.camera import CameraSettings
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafetyLimits
@@ -42,7 +42,7 @@ class CameraConfig(_Section):
     """[wfs_camera] / [focal_camera]: driver, its options, and the starting camera settings."""
 
     driver: str = Field("sim", description="sim | opencv | replay | genicam | an 'aoctl.cameras' entry point")
-    options: dict = Field(default_factory=dict)
+    options: dict = Field(default_factory=dict, description="driver options (drivers/cameras.py)")
     settings: CameraSettings = CameraSettings()
 
 
@@ -54,8 +54,7 @@ class Config(_Section):
     wfs: WfsGeometry = WfsGeometry()
     loop: LoopConfig = LoopConfig()
     calibration: CalibrationConfig = CalibrationConfig()
-    reconstruction: ReconstructionConfig = ReconstructionConfig()
-    dataset: DatasetConfig = DatasetConfig()
+    reconstruction: ReconstructionSettings = ReconstructionSettings()
     mirror: MirrorConfig = MirrorConfig()
     wfs_camera: CameraConfig = CameraConfig()
     focal_camera: CameraConfig = CameraConfig()
@@ -74,21 +73,40 @@ MOVED = {
         ("sim.wfs", key): "[wfs] (one geometry for the loop and the simulator)"
         for key in ("wavelength_um", "beam_mm", "pitch_um", "focal_mm", "pixel_um")
     },
+    **{
+        ("reconstruction", key): f"the flag {flag} of aoctl reconstruct"
+        for key, flag in {
+            "init": "--init",
+            "starts": "--starts",
+            "shared_shift": "--per-plane-shift",
+            "pupil_pixels": "--pupil-pixels",
+            "method_fourier": "--fourier",
+            "dtype": "--dtype",
+            "max_iter": "--max-iter",
+            "seed": "--seed",
+        }.items()
+    },
+    ("", "dataset"): "the flags of aoctl dataset generate",
+    ("loop", "settle_fraction"): "nothing (a constant of aoctl/control/loop.py)",
+    ("loop", "settle_steps"): "nothing (a constant of aoctl/control/loop.py)",
     ("sim.wfs", "adu_per_e"): "[sim.wfs] e_per_adu (electrons per ADU, 1 / the old value)",
     ("sim.focal", "adu_per_e"): "[sim.focal] e_per_adu (electrons per ADU, 1 / the old value)",
 }
 
 
 def _section(raw: dict, dotted: str) -> dict:
-    for part in dotted.split("."):
+    for part in filter(None, dotted.split(".")):
         raw = raw.get(part) if isinstance(raw, dict) else None
     return raw if isinstance(raw, dict) else {}
 
 
 def _moved_keys(raw: dict) -> list[str]:
-    return [
-        f"[{section}] {key} is now {where}" for (section, key), where in MOVED.items() if key in _section(raw, section)
-    ]
+    """One phrase per key of an older config.toml that now lives elsewhere."""
+    out = []
+    for (section, key), where in MOVED.items():
+        if key in _section(raw, section):
+            out.append(f"[{section}] {key} is now {where}" if section else f"[{key}] is now {where}")
+    return out
 
 
 def load_config(path: str | os.PathLike | None = None) -> Config:

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from calibration.dataset import PhaseDiversitySet
+from calibration.settings import ReconstructionConfig
 
 from .config import Config
 from .control.calibrate import Calibration, CalibrationResult, IterationResult, new_run_dir, write_config
@@ -39,7 +40,7 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
     from calibration.reconstruct import make_reconstructor, objective_kind, prepared_input
 
     c = config.calibration
-    settings = config.reconstruction.model_copy(update={"modes": c.modes, "method": c.method})
+    settings = ReconstructionConfig.of(config.reconstruction, modes=c.modes, method=c.method)
     run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
 
     def reconstruct(data: PhaseDiversitySet) -> np.ndarray:

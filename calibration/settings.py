@@ -1,6 +1,10 @@
-"""Settings the calibration package owns: [reconstruction] and [dataset] of config.toml.
+"""Settings the calibration package owns.
 
-The application assembles them into its Config; this package reads them alone.
+`ReconstructionSettings` is config.toml [reconstruction]: what a lab chooses once.
+`ReconstructionConfig` adds the options of a single `aoctl reconstruct` run (flags only: starts,
+sampling, precision, iteration limits), with their defaults here.  `DatasetConfig` holds the
+defaults of `aoctl dataset generate` (flags only).  The application assembles the first into
+its Config; this package reads them alone.
 """
 
 from __future__ import annotations
@@ -14,35 +18,47 @@ class _Settings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class ReconstructionConfig(_Settings):
-    """Defaults of `aoctl reconstruct` and of the calibration's reconstruction step."""
+class ReconstructionSettings(_Settings):
+    """config.toml [reconstruction]: the reconstruction of `aoctl reconstruct` and of each calibration step."""
 
-    modes: int = Field(25, ge=4, le=1000, description="Noll modes j = 1..modes (piston/tilt reported 0)")
-    method: Literal["lbfgs", "nn", "hybrid"] = "lbfgs"
+    modes: int = Field(25, ge=4, le=1000, description="Noll modes j = 1..modes reconstructed (piston, tilt: 0)")
+    method: Literal["lbfgs", "nn", "hybrid"] = Field(
+        "lbfgs", description="lbfgs; nn: the network alone; hybrid: the network's start, then L-BFGS"
+    )
     objective: Literal["auto", "frames", "ncc"] = Field(
         "auto",
         description="frames: model the recorded frames (flux, background, position, masks, noise); "
         "ncc: the paper's NCC of preprocessed amplitudes; auto: frames for intensities, ncc for amplitudes",
     )
-    init: Literal["zero", "random"] = "zero"
-    starts: int = Field(1, ge=1, le=1000)
-    shared_shift: bool = Field(True, description="one focal shift for all planes (False: the paper's per plane)")
-    pupil_pixels: int | None = Field(None, ge=16, le=4096, description="model sampling; None: by mode count")
-    method_fourier: Literal["mft", "fft"] = "mft"
-    dtype: Literal["float32", "float64"] = "float32"
-    device: str = "cpu"
-    max_iter: int = Field(500, ge=1)
-    seed: int = Field(0, ge=0)
     model: str | None = Field(None, description="nn/hybrid network: a shipped name or a .pt path; None: by modes")
     fallback_starts: int = Field(
         6, ge=0, le=100, description="hybrid: extra starts where the network's start fits poorly"
     )
+    device: str = Field("cpu", description="torch device of the reconstruction: cpu, cuda or cuda:N")
+
+
+class ReconstructionConfig(ReconstructionSettings):
+    """[reconstruction] and the options of one run (command-line flags of `aoctl reconstruct`)."""
+
+    init: Literal["zero", "random"] = Field("zero", description="first start: zero, or drawn from the protocol")
+    starts: int = Field(1, ge=1, le=1000, description="L-BFGS starts; the best objective is kept")
+    shared_shift: bool = Field(True, description="one focal shift for all planes (False: the paper's per plane)")
+    pupil_pixels: int | None = Field(None, ge=16, le=4096, description="model sampling; None: by mode count")
+    method_fourier: Literal["mft", "fft"] = Field("mft", description="matrix Fourier transform or padded FFT")
+    dtype: Literal["float32", "float64"] = Field("float32", description="precision of the model")
+    max_iter: int = Field(500, ge=1, description="L-BFGS iterations per start")
+    seed: int = Field(0, ge=0, description="seed of the random starts")
+
+    @classmethod
+    def of(cls, settings: ReconstructionSettings, **options) -> ReconstructionConfig:
+        """The run's full options: `settings` and the given options (the rest at their defaults)."""
+        return cls.model_validate({**settings.model_dump(), **options})
 
 
 class DatasetConfig(_Settings):
     """Defaults of `aoctl dataset generate` (the paper protocol)."""
 
-    pupil_pixels: int = Field(512, ge=16, le=4096, description="finer than any reconstruction model")
-    size: int = Field(128, ge=8, le=4096)
+    pupil_pixels: int = Field(512, ge=16, le=4096, description="pupil samples across; finer than any model")
+    size: int = Field(128, ge=8, le=4096, description="focal images are size x size pixels")
     pixel_scale: float = Field(0.25, gt=0, description="lambda F/D per pixel")
-    diversity: tuple[float, ...] = (-0.5, 0.0, 0.5)
+    diversity: tuple[float, ...] = Field((-0.5, 0.0, 0.5), description="waves of Noll Z_4 on each plane")

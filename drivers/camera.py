@@ -39,10 +39,10 @@ class CameraSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    exposure_s: float = Field(0.001, gt=0, le=60)
-    gain: float = Field(1.0, gt=0)
-    roi: Roi | None = None
-    trigger: Trigger = "software"
+    exposure_s: float = Field(0.001, gt=0, le=60, description="exposure, s")
+    gain: float = Field(1.0, gt=0, description="analogue gain, times the camera's base conversion gain")
+    roi: Roi | None = Field(None, description="region of interest, sensor pixels (None: the whole sensor)")
+    trigger: Trigger = Field("software", description="software (one exposure per grab), free_run or hardware")
 
 
 @dataclass(frozen=True)

@@ -39,16 +39,19 @@ class ElectrodeLayout(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    mirror_diameter_mm: float = Field(120.0, gt=0)
-    aperture_diameter_mm: float = Field(100.0, gt=0)
+    mirror_diameter_mm: float = Field(120.0, gt=0, description="the plate's diameter, mm")
+    aperture_diameter_mm: float = Field(100.0, gt=0, description="the beam's diameter on the mirror, mm")
     # 6 + 10 + 14 segments over the 100 mm aperture and 18 on the rim beyond it: of the
     # 48-segment layouts we compared on the Poisson plate model, this one fits Noll 4-25 best
-    # (BENCHMARKS.md, "NCPA calibration")
-    rings: tuple[Ring, ...] = (
-        Ring(inner_mm=0, outer_mm=22, count=6),
-        Ring(inner_mm=22, outer_mm=37, count=10, angle0_deg=18),
-        Ring(inner_mm=37, outer_mm=50, count=14),
-        Ring(inner_mm=50, outer_mm=60, count=18, angle0_deg=10),
+    # (docs/decisions.md, "The electrode layout")
+    rings: tuple[Ring, ...] = Field(
+        (
+            Ring(inner_mm=0, outer_mm=22, count=6),
+            Ring(inner_mm=22, outer_mm=37, count=10, angle0_deg=18),
+            Ring(inner_mm=37, outer_mm=50, count=14),
+            Ring(inner_mm=50, outer_mm=60, count=18, angle0_deg=10),
+        ),
+        description="rings of segments from the centre out (radii in mm, first segment's angle in degrees)",
     )
     solid: int = Field(1, ge=0, le=4, description="solid electrodes (whole-disc curvature)")
 

@@ -37,8 +37,8 @@ class SafetyLimits(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    min_v: float = -300.0
-    max_v: float = 300.0
+    min_v: float = Field(-300.0, description="lowest voltage of any electrode, V")
+    max_v: float = Field(300.0, description="highest voltage of any electrode, V")
     max_neighbour_delta_v: float = Field(200.0, gt=0, description="largest difference between adjacent segments")
     max_step_v: float = Field(50.0, gt=0, description="largest change of any electrode in one write; larger ramps")
     step_interval_s: float = Field(0.005, ge=0, description="pause between ramp steps")

@@ -11,11 +11,11 @@ class WfsGeometry(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    wavelength_um: float = Field(0.91, gt=0)
+    wavelength_um: float = Field(0.91, gt=0, description="the WFS light's wavelength, um")
     beam_mm: float = Field(5.0, gt=0, description="beam diameter on the lenslet array")
-    pitch_um: float = Field(136.0, gt=0)
+    pitch_um: float = Field(136.0, gt=0, description="lenslet pitch, um")
     focal_mm: float = Field(3.2, gt=0, description="lenslet focal length")
-    pixel_um: float = Field(5.5, gt=0)
+    pixel_um: float = Field(5.5, gt=0, description="WFS camera pixel, um")
     window_px: int = Field(16, ge=4, le=128, description="centroid window side around each reference spot")
     threshold: float = Field(0.15, ge=0, lt=1, description="fraction of the window maximum subtracted")
     min_flux_fraction: float = Field(0.2, ge=0, description="valid above this share of the median flux")

@@ -14,11 +14,11 @@ class _Section(BaseModel):
 class AberrationSettings(_Section):
     """Common-path aberration (both paths, static + slow drift) and the NCPA (focus path only)."""
 
-    common_rms_waves: float = Field(0.3, ge=0)
-    common_modes: int = Field(15, ge=4, le=200)
+    common_rms_waves: float = Field(0.3, ge=0, description="static common-path aberration, waves RMS")
+    common_modes: int = Field(15, ge=4, le=200, description="it holds Noll modes 4..common_modes")
     drift_rms_waves: float = Field(0.02, ge=0, description="RMS of the slow drift (modes 4-10)")
-    drift_period_s: float = Field(600.0, gt=0)
-    ncpa_rms_waves: float = Field(0.15, ge=0)
+    drift_period_s: float = Field(600.0, gt=0, description="period of the drift, s")
+    ncpa_rms_waves: float = Field(0.15, ge=0, description="the focus path's own aberration, waves RMS")
     ncpa_modes: int = Field(21, ge=4, le=200, description="the NCPA holds modes 4..ncpa_modes")
 
 
@@ -27,36 +27,36 @@ class WfsSettings(_Section):
     the loop and this simulator alike."""
 
     sensor_px: int = Field(1024, ge=64, le=4096, description="square ROI centred on the beam")
-    samples_per_lenslet: int = Field(8, ge=2, le=32)
+    samples_per_lenslet: int = Field(8, ge=2, le=32, description="pupil samples across a lenslet")
     photons: float = Field(2e7, gt=0, description="photo-electrons per frame at 1 ms exposure, whole beam")
-    read_noise_e: float = Field(3.0, ge=0)
+    read_noise_e: float = Field(3.0, ge=0, description="read noise, electrons RMS")
     e_per_adu: float = Field(1.0, gt=0, description="conversion gain at camera gain 1, electrons per ADU")
-    bit_depth: int = Field(12, ge=8, le=16)
+    bit_depth: int = Field(12, ge=8, le=16, description="ADC bits")
 
 
 class FocalSettings(_Section):
     """The focal-spot CCD behind L3."""
 
-    size: int = Field(128, ge=16, le=2048)
+    size: int = Field(128, ge=16, le=2048, description="the focal frame is size x size pixels")
     pixel_scale: float = Field(0.25, gt=0, description="lambda F/D per pixel")
-    pupil_pixels: int = Field(128, ge=16, le=1024)
+    pupil_pixels: int = Field(128, ge=16, le=1024, description="pupil samples across, focal path")
     photons: float = Field(5e6, gt=0, description="photo-electrons per frame at 1 ms exposure")
-    background_e: float = Field(2.0, ge=0)
-    read_noise_e: float = Field(2.0, ge=0)
+    background_e: float = Field(2.0, ge=0, description="background per pixel, electrons")
+    read_noise_e: float = Field(2.0, ge=0, description="read noise, electrons RMS")
     e_per_adu: float = Field(100.0, gt=0, description="conversion gain at camera gain 1, electrons per ADU")
-    bit_depth: int = Field(12, ge=8, le=16)
+    bit_depth: int = Field(12, ge=8, le=16, description="ADC bits")
     jitter_lambda_d: float = Field(0.0, ge=0, description="RMS pointing jitter per frame, lambda/D")
 
 
 class TimingSettings(_Section):
     realtime: bool = Field(False, description="sleep to frame rates and settling; False: a simulated clock")
-    wfs_fps: float = Field(100.0, gt=0)
-    focal_fps: float = Field(30.0, gt=0)
-    dm_settle_s: float = Field(0.01, ge=0)
+    wfs_fps: float = Field(100.0, gt=0, description="WFS frame rate, Hz")
+    focal_fps: float = Field(30.0, gt=0, description="focal camera frame rate, Hz")
+    dm_settle_s: float = Field(0.01, ge=0, description="mirror settling time after a command, s")
 
 
 class BenchSettings(_Section):
-    seed: int = Field(0, ge=0)
+    seed: int = Field(0, ge=0, description="draws the aberrations and the noise")
     mirror: BimorphSettings = BimorphSettings()
     aberrations: AberrationSettings = AberrationSettings()
     wfs: WfsSettings = WfsSettings()

@@ -52,3 +52,22 @@ def test_the_process_section_is_read(tmp_path):
     path = tmp_path / "config.toml"
     path.write_text("[process]\ntorch_threads = 3\ndevice_lock_file = '/tmp/lock'\n")
     assert load_config(path).process == ProcessSettings(torch_threads=3, device_lock_file="/tmp/lock")
+
+
+def test_every_setting_says_what_it_is():
+    from pydantic import BaseModel
+
+    from aoctl.config import Config
+
+    missing = []
+
+    def walk(model: type[BaseModel], prefix: str) -> None:
+        for name, field in model.model_fields.items():
+            ann = field.annotation
+            if isinstance(ann, type) and issubclass(ann, BaseModel):
+                walk(ann, f"{prefix}{name}.")
+            elif not field.description:
+                missing.append(prefix + name)
+
+    walk(Config, "")
+    assert missing == []

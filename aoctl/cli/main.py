@@ -139,7 +139,9 @@ def _reconstruction_settings(args: argparse.Namespace, config: Config) -> Recons
         "model",
         "fallback_starts",
     )
-    return with_flags(config.reconstruction, args, keys)
+    from calibration.settings import ReconstructionConfig
+
+    return with_flags(ReconstructionConfig.of(config.reconstruction), args, keys)
 
 
 def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
@@ -194,6 +196,12 @@ def _camera_noise(args: argparse.Namespace, kind):
     return kind(args.gain, args.read_noise or 0.0)
 
 
+def _dataset_defaults():
+    from calibration.settings import DatasetConfig
+
+    return DatasetConfig()
+
+
 def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
     from aoctl.optics.camera import CameraModel
     from calibration.dataset import save_npz
@@ -201,7 +209,7 @@ def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
 
     if not args.out.endswith(".npz"):
         raise InputError(f"{args.out}: the output file must end in .npz")
-    d = config.dataset
+    d = _dataset_defaults()
     camera_flags = {
         "photons": args.photons,
         "read_noise": args.read_noise,
@@ -250,7 +258,7 @@ def cmd_demo(args: argparse.Namespace, config: Config) -> int:
     settings = _reconstruction_settings(args, config)
     if not 0 < args.scale <= 1:
         raise InputError(f"--scale must lie in (0, 1], got {args.scale}")
-    d = config.dataset
+    d = _dataset_defaults()
     spec = SyntheticSpec(
         n_modes=settings.modes,
         count=1,

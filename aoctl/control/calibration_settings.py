@@ -13,16 +13,18 @@ class CalibrationConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    iterations: int = Field(9, ge=1, le=100)
+    iterations: int = Field(9, ge=1, le=100, description="reference updates")
     modes: int = Field(25, ge=4, le=200, description="Noll modes reconstructed and corrected (what the DM corrects)")
     gain: float = Field(1.0, gt=0, le=1.5, description="reference update = -gain x estimate")
     later_gain: float | None = Field(
         None, gt=0, le=1.5, description="gain from iteration 2 on (None: gain); lower damps estimation noise"
     )
-    diversity: tuple[float, ...] = (-0.5, 0.0, 0.5)
-    frames_per_plane: int = Field(4, ge=1, le=1000)
-    stop_when_converged: bool = False
-    converged_strehl_change: float = Field(0.002, ge=0)
+    diversity: tuple[float, ...] = Field((-0.5, 0.0, 0.5), description="waves of Z_4 the mirror adds per plane")
+    frames_per_plane: int = Field(4, ge=1, le=1000, description="focal frames averaged per plane")
+    stop_when_converged: bool = Field(
+        False, description="stop once the Strehl changes by under converged_strehl_change"
+    )
+    converged_strehl_change: float = Field(0.002, ge=0, description="Strehl change between iterations")
     reject_worse: float | None = Field(
         0.01,
         ge=0,
@@ -49,5 +51,5 @@ class CalibrationConfig(BaseModel):
         "measured on the combination (saturated core from the short frames): halo light under one ADU counts "
         "(None: the short frames alone)",
     )
-    min_exposure_s: float = Field(1e-5, gt=0)
-    max_exposure_s: float = Field(1.0, gt=0, le=60)
+    min_exposure_s: float = Field(1e-5, gt=0, description="auto-exposure's shortest focal exposure, s")
+    max_exposure_s: float = Field(1.0, gt=0, le=60, description="auto-exposure's longest focal exposure, s")

@@ -27,6 +27,8 @@ from .wfs import Measurement, ModalReconstructor, ShackHartmann
 # docs/decisions.md); constants, not settings, since nothing about a lab changes them.
 DM_FIT_MODES = 105  # Noll modes fitted to the slopes: a fit to 25 aliases the mirror's finer shapes
 DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may make room at this cost
+SETTLE_STEPS = 3  # converged, too, when the slope error changed by under SETTLE_FRACTION over this many steps
+SETTLE_FRACTION = 0.01
 
 
 class LoopConfig(BaseModel):
@@ -34,10 +36,10 @@ class LoopConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    gain: float = Field(0.5, gt=0, le=1.0)
+    gain: float = Field(0.5, gt=0, le=1.0, description="integrator gain per step")
     leak: float = Field(0.0, ge=0, lt=1, description="integrator leak per step")
     poke_v: float = Field(20.0, gt=0, description="push-pull amplitude of the interaction matrix, volts")
-    poke_averages: int = Field(1, ge=1, le=100)
+    poke_averages: int = Field(1, ge=1, le=100, description="WFS frames averaged per poke")
     modes_kept: int | None = Field(None, ge=1, description="truncated SVD: modes kept (None: by threshold)")
     svd_threshold: float = Field(0.05, ge=0, lt=1, description="drop singular values below this share of the largest")
     reference_modes: int = Field(
@@ -53,11 +55,9 @@ class LoopConfig(BaseModel):
         "of the slopes (fitted with DM_FIT_MODES) driven through the DM-to-Zernike matrix",
     )
     modal_modes: int = Field(25, ge=3, le=200, description="modal control: the Noll modes the loop corrects")
-    converge_rms_px: float = Field(0.01, gt=0, description="converged when the RMS slope error is below this ...")
-    settle_fraction: float = Field(
-        0.01, ge=0, description="... or changed by less than this share over `settle_steps` steps (the floor)"
+    converge_rms_px: float = Field(
+        0.01, gt=0, description="converged when the RMS slope error (px) is below this, or stops changing"
     )
-    settle_steps: int = Field(3, ge=1)
     max_steps: int = Field(60, ge=1, description="steps to wait for convergence")
 
 
@@ -277,8 +277,8 @@ class ClosedLoop:
             errors.append(self.step())
             if errors[-1] < c.converge_rms_px:
                 return True
-            if len(errors) > c.settle_steps:
-                window = errors[-c.settle_steps - 1 :]
-                if max(window) - min(window) <= c.settle_fraction * errors[-1]:
+            if len(errors) > SETTLE_STEPS:
+                window = errors[-SETTLE_STEPS - 1 :]
+                if max(window) - min(window) <= SETTLE_FRACTION * errors[-1]:
                     return True
         return False

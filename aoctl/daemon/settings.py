@@ -15,7 +15,7 @@ class CurveSettings(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    enabled: bool = False
+    enabled: bool = Field(False, description="CURVE encryption and client authentication")
     server_secret_key: str | None = Field(None, description="the daemon's NAME.key_secret file")
     authorized_clients: str | None = Field(None, description="folder of client NAME.key public-key files")
 
