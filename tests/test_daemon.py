@@ -12,12 +12,13 @@ import zmq
 from aoctl.daemon import messages, schema
 from aoctl.daemon.client import DaemonError
 from aoctl.daemon.topics import TOPIC_MODELS
+from tests.hv_rig import wait_until
 
 from .daemon_rig import Listener, ThreadDaemon, raw_exchange, request_doc, write_config
 
 
 @pytest.fixture(scope="module")
-def daemon(tmp_path_factory):
+def running_daemon(tmp_path_factory):
     d = ThreadDaemon(write_config(tmp_path_factory.mktemp("daemon")))
     with d.client() as c:
         job = c.request("interaction.measure")
@@ -25,6 +26,28 @@ def daemon(tmp_path_factory):
     yield d
     d.stop()
     assert not d.thread.is_alive() and d.error is None
+
+
+@pytest.fixture
+def daemon(running_daemon):
+    """The module's daemon, put back after each test whatever it did: no job, no faults armed, no
+    control held, the loop stopped at the configured gain, the reference reset, no frames published."""
+    d = running_daemon
+    yield d
+    s = d.service
+    job = s.jobs.running()
+    if job is not None:
+        job.cancel_requested.set()
+        assert wait_until(lambda: s.jobs.running() is None, 60.0), f"job {job.id} did not end"
+    f = d.bench.faults
+    f.camera_timeouts.clear()
+    f.saturate.clear()
+    f.mirror_naks_after = f.mirror_disconnect_after = None
+    d.server.holder = None
+    s.runner.switch_off()
+    s.loop_commands.frames(0, 4)
+    s.loop.set_gain(d.config.loop.gain, d.config.loop.leak)
+    s.reference.set([], "reset", "test clean-up")
 
 
 def test_every_command_has_a_handler_and_a_model(daemon):
