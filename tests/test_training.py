@@ -14,6 +14,7 @@ import torch
 from aoctl.cli.main import main
 from calibration.training.buffer import CircularBuffer, GeneratorDiedError, Generators
 from calibration.training.settings import load_settings
+from tests.hv_rig import wait_until
 
 CHUNK, SIDE = 8, 16
 
@@ -72,7 +73,7 @@ def test_generators_never_run_ahead_of_what_the_trainer_allowed():
         gens.start(5)
         buf.allow(7)
         buf.wait_for(7, gens.check)
-        time.sleep(0.5)
+        assert wait_until(lambda: buf.held_back == 7, 30.0)  # a generator has chunk 7 ready and waits
         assert buf.inserted == 7  # chunks 5 and 6 only; 7 waits for permission
         buf.allow(9)
         buf.wait_for(9, gens.check)

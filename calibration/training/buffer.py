@@ -48,6 +48,7 @@ class CircularBuffer:
         self._next = ctx.Value("q", 0, lock=False)  # next chunk to insert
         self._allowed = ctx.Value("q", 0, lock=False)  # chunks < allowed may be inserted
         self._stopped = ctx.Value("b", 0, lock=False)
+        self._held = ctx.Value("q", -1, lock=False)  # the chunk whose turn it is, held back for want of permission
         self._cond = ctx.Condition()
 
     @property
@@ -74,6 +75,12 @@ class CircularBuffer:
             self._cond.notify_all()
 
     @property
+    def held_back(self) -> int:
+        """The chunk whose turn it is but that waits for `allow` (-1: none has waited yet)."""
+        with self._cond:
+            return self._held.value
+
+    @property
     def stopped(self) -> bool:
         return bool(self._stopped.value)
 
@@ -84,6 +91,8 @@ class CircularBuffer:
         parent = os.getppid()
         with self._cond:
             while not (self._stopped.value or (self._next.value == k and k < self._allowed.value)):
+                if self._next.value == k:
+                    self._held.value = k
                 self._cond.wait(poll_s)
                 if os.getppid() != parent:  # the trainer died: nobody will ever allow this chunk
                     return False
