@@ -22,6 +22,7 @@ from aoctl.daemon.state import StateStore
 from aoctl.errors import InputError
 
 from .daemon_rig import log_of, start_process, wait_ready, write_config
+from .hv_rig import wait_until
 
 
 def aoctl(*args, timeout=120):
@@ -54,7 +55,7 @@ def test_sigterm_stops_cleanly_with_the_mirror_safe_and_a_second_daemon_is_refus
             job = c.request("interaction.measure")
             assert c.wait_job(job["job"])["state"] == "done"
             c.request("loop.start")
-            time.sleep(0.5)
+            assert wait_until(lambda: c.request("status")["loop"]["steps"] >= 5, 30.0)  # the loop drives the mirror
             assert np.max(np.abs(c.request("mirror.get")["applied_v"])) > 1.0
     finally:
         code = stop(p)
