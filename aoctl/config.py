@@ -87,6 +87,11 @@ MOVED = {
         }.items()
     },
     ("", "dataset"): "the flags of aoctl dataset generate",
+    ("loop", "reference_modes"): "nothing (a constant of aoctl/control/loop.py)",
+    **{
+        ("calibration", key): "nothing (a constant of aoctl/control/calibrate.py)"
+        for key in ("target_peak", "strehl_exposure_factor", "converged_strehl_change")
+    },
     ("loop", "settle_fraction"): "nothing (a constant of aoctl/control/loop.py)",
     ("loop", "settle_steps"): "nothing (a constant of aoctl/control/loop.py)",
     ("sim.wfs", "adu_per_e"): "[sim.wfs] e_per_adu (electrons per ADU, 1 / the old value)",

@@ -16,7 +16,7 @@ from calibration.settings import ReconstructionConfig
 
 from .config import Config
 from .control.calibrate import Calibration, CalibrationResult, IterationResult, new_run_dir, write_config
-from .control.loop import ClosedLoop
+from .control.loop import REFERENCE_MODES, ClosedLoop
 from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 from .devices import Devices
 from .errors import InputError
@@ -29,7 +29,7 @@ def build_loop(devices: Devices, config: Config) -> ClosedLoop:
     cam = devices.wfs_camera
     sub = grid_subapertures(config.wfs, cam.sensor_shape)
     wfs = ShackHartmann(sub, config.wfs, saturation=float(2**cam.bit_depth - 1))
-    modal = ModalReconstructor(sub, config.wfs, config.loop.reference_modes)
+    modal = ModalReconstructor(sub, config.wfs, REFERENCE_MODES)
     return ClosedLoop(devices.channels, cam, wfs, modal, config.loop)
 
 

@@ -67,7 +67,7 @@ def calibration(tmp_path, estimates, **settings) -> tuple[ScriptedCalibration, S
         calls.append(1)
         return estimates(len(calls) - 1, loop.reference.copy())
 
-    config = CalibrationConfig(realisable_update=False, auto_exposure=False, strehl_exposure_factor=None, **settings)
+    config = CalibrationConfig(realisable_update=False, auto_exposure=False, **settings)
     cal = ScriptedCalibration(loop, StubCamera(), reconstruct, config, tmp_path / "run")
     cal.acquired = []
     return cal, loop

@@ -37,6 +37,10 @@ from .planning import realisable
 
 log = logging.getLogger("aoctl.calibration")
 BORDER_PX = 4  # the focal frame's background: the median of its outer 4 pixels (calibration.preprocess)
+# Tuned on the simulated bench's seeds 0-9 (docs/decisions.md):
+TARGET_PEAK = 0.6  # auto-exposure: the brightest pixel at this share of full scale
+LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exposure: the halo counts
+CONVERGED_STREHL_CHANGE = 0.002  # stop_when_converged: a Strehl change below this between iterations
 
 __all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "IterationResult"]
 
@@ -186,7 +190,7 @@ class Calibration:
         )
 
     def _expose(self, plane: int, tries: int = 6) -> None:
-        """Set the focal exposure so the brightest pixel of plane `plane` sits near target_peak of full
+        """Set the focal exposure so the brightest pixel of plane `plane` sits near TARGET_PEAK of full
         scale: a bright spot is not saturated, a spread one is not lost in the quantisation."""
         c = self.config
         full = float(2**self.camera.bit_depth - 1)
@@ -201,20 +205,18 @@ class Calibration:
             elif peak <= 0:
                 factor = 10.0
             else:
-                factor = c.target_peak * full / peak
+                factor = TARGET_PEAK * full / peak
             if 0.8 < factor < 1.25 or (factor > 1 and exposure >= c.max_exposure_s):
                 break
             exposure *= float(np.clip(factor, 0.1, 10.0))
         self._exposures[plane] = self.camera.settings.exposure_s
 
     def _long_exposure(self) -> tuple[np.ndarray | None, float | None]:
-        """Frames of the in-focus plane at strehl_exposure_factor x its exposure (or None), then the
-        exposure put back."""
+        """Frames of the in-focus plane at LONG_EXPOSURE_FACTOR x its exposure (None where the camera cannot
+        make it twice as long), then the exposure put back."""
         c = self.config
         short = self.camera.settings.exposure_s
-        if c.strehl_exposure_factor is None:
-            return None, None
-        self.camera.configure(exposure_s=min(short * c.strehl_exposure_factor, c.max_exposure_s))
+        self.camera.configure(exposure_s=min(short * LONG_EXPOSURE_FACTOR, c.max_exposure_s))
         try:
             long_exposure = self.camera.settings.exposure_s
             if long_exposure < 2 * short:
@@ -293,7 +295,7 @@ class Calibration:
             if progress is not None:
                 progress(item)
             if c.stop_when_converged and len(results) > 1:
-                if abs(results[-1].strehl - results[-2].strehl) < c.converged_strehl_change:
+                if abs(results[-1].strehl - results[-2].strehl) < CONVERGED_STREHL_CHANGE:
                     break
         return first, state, results
 

@@ -22,9 +22,8 @@ class CalibrationConfig(BaseModel):
     diversity: tuple[float, ...] = Field((-0.5, 0.0, 0.5), description="waves of Z_4 the mirror adds per plane")
     frames_per_plane: int = Field(4, ge=1, le=1000, description="focal frames averaged per plane")
     stop_when_converged: bool = Field(
-        False, description="stop once the Strehl changes by under converged_strehl_change"
+        False, description="stop once the Strehl changes by under 0.002 between iterations"
     )
-    converged_strehl_change: float = Field(0.002, ge=0, description="Strehl change between iterations")
     reject_worse: float | None = Field(
         0.01,
         ge=0,
@@ -41,15 +40,8 @@ class CalibrationConfig(BaseModel):
         description="keep the focal spot where it was (the reference's tip/tilt stays); False lets the tip/tilt "
         "the mirror makes along with a correction move it, for a higher Strehl where the mirror is at its limits",
     )
-    auto_exposure: bool = Field(True, description="set the focal exposure per plane so its peak sits near target_peak")
-    target_peak: float = Field(0.6, gt=0.05, lt=1.0, description="brightest pixel / full scale after auto-exposure")
-    strehl_exposure_factor: float | None = Field(
-        8.0,
-        ge=2,
-        le=1000,
-        description="the in-focus plane is also recorded at this many times its exposure, and the Strehl ratio "
-        "measured on the combination (saturated core from the short frames): halo light under one ADU counts "
-        "(None: the short frames alone)",
+    auto_exposure: bool = Field(
+        True, description="set the focal exposure per plane so its peak sits near 60 % of full scale"
     )
     min_exposure_s: float = Field(1e-5, gt=0, description="auto-exposure's shortest focal exposure, s")
     max_exposure_s: float = Field(1.0, gt=0, le=60, description="auto-exposure's longest focal exposure, s")

@@ -29,6 +29,9 @@ DM_FIT_MODES = 105  # Noll modes fitted to the slopes: a fit to 25 aliases the m
 DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may make room at this cost
 SETTLE_STEPS = 3  # converged, too, when the slope error changed by under SETTLE_FRACTION over this many steps
 SETTLE_FRACTION = 0.01
+# Noll modes of the reference: more than the calibration corrects, so that a reference moved by what the
+# mirror makes (its finer shapes included) is one the loop can reach (seed 2: 25 modes stalled, 45 reached 0.992)
+REFERENCE_MODES = 45
 
 
 class LoopConfig(BaseModel):
@@ -42,13 +45,6 @@ class LoopConfig(BaseModel):
     poke_averages: int = Field(1, ge=1, le=100, description="WFS frames averaged per poke")
     modes_kept: int | None = Field(None, ge=1, description="truncated SVD: modes kept (None: by threshold)")
     svd_threshold: float = Field(0.05, ge=0, lt=1, description="drop singular values below this share of the largest")
-    reference_modes: int = Field(
-        45,
-        ge=4,
-        le=200,
-        description="Noll modes of the reference: more than the calibration corrects, so that a reference "
-        "moved by what the mirror makes (its finer shapes included) is one the loop can reach",
-    )
     control: Literal["zonal", "modal"] = Field(
         "zonal",
         description="zonal: truncated SVD of the interaction matrix on all slopes; modal: Noll modes 2..modal_modes "

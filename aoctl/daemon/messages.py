@@ -37,7 +37,7 @@ INTERNAL = "internal"
 ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, TOO_LARGE, SCHEMA_MISMATCH, NOT_CONTROLLER, BUSY, NOT_READY, NOT_FOUND,
                OUT_OF_RANGE, DEVICE_ERROR, SHUTTING_DOWN, INTERNAL, "cancelled")  # fmt: skip
 
-MAX_REFERENCE_MODES = 200  # loop.reference_modes can be at most this; the daemon refuses more than its own
+MAX_REFERENCE_MODES = 200  # the schema's bound; the daemon refuses more than its loop's REFERENCE_MODES
 Coefficient = Annotated[float, Field(ge=-10.0, le=10.0, description="waves; beyond 10 is a mistake, not an NCPA")]
 Coefficients = Annotated[
     list[Coefficient], Field(max_length=MAX_REFERENCE_MODES, description="Noll coefficients j = 1.., waves")

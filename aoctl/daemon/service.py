@@ -61,7 +61,7 @@ class AOService:
         if len(ref) > self.loop.modal.n_modes:
             raise InputError(
                 f"{self.state.state_file}: the saved reference has {len(ref)} modes, the loop holds "
-                f"{self.loop.modal.n_modes} (loop.reference_modes)"
+                f"{self.loop.modal.n_modes} (aoctl.control.loop.REFERENCE_MODES)"
             )
         self.loop.set_reference(np.asarray(ref, float))
         m = self.state.matrices
