@@ -55,6 +55,17 @@ def write_config(folder: Path, extra: str = "", command_endpoint: str | None = N
     return path
 
 
+class CheckedClient(DaemonClient):
+    """A client that checks every result against its published model (aoctl.daemon.results)."""
+
+    def request(self, cmd: str, timeout_s: float | None = None, **arguments) -> dict:
+        from aoctl.daemon.results import check_result
+
+        result = super().request(cmd, timeout_s, **arguments)
+        check_result(cmd, result)
+        return result
+
+
 class ThreadDaemon:
     """serve() in a thread of this process, so tests can reach the bench (faults, truth)."""
 
@@ -91,7 +102,7 @@ class ThreadDaemon:
         return self.server.service.devices.bench
 
     def client(self, timeout_s: float = 10.0) -> DaemonClient:
-        return DaemonClient(self.config.daemon, timeout_s=timeout_s)
+        return CheckedClient(self.config.daemon, timeout_s=timeout_s)
 
     def stop(self) -> None:
         if self.thread.is_alive():

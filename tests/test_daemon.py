@@ -51,7 +51,12 @@ def daemon(running_daemon):
 
 
 def test_every_command_has_a_handler_and_a_model(daemon):
-    assert set(daemon.server._handlers) == set(messages.COMMANDS)
+    from aoctl.daemon.jobs import JobInfo
+    from aoctl.daemon.results import JOB_RESULTS, RESULTS
+
+    assert set(daemon.server._handlers) == set(messages.COMMANDS) == set(RESULTS)
+    jobs = {cmd for cmd, model in RESULTS.items() if model is JobInfo and cmd != "job.cancel"}
+    assert jobs == set(JOB_RESULTS)  # every job's own result has its model too
     assert messages.CONTROLLING <= set(messages.COMMANDS)
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from .jobs import JobInfo
 from .messages import COMMANDS, CONTROLLING, SCHEMA_VERSION, Reply
+from .results import JOB_RESULTS, RESULTS, result_schema
 from .topics import TOPIC_MODELS
 
 
@@ -22,6 +23,8 @@ def document() -> dict:
             for cmd, model in COMMANDS.items()
         },
         "reply": Reply.model_json_schema(),
+        "results": {cmd: result_schema(cmd) for cmd in RESULTS},
+        "job_results": {kind: model.model_json_schema(by_alias=True) for kind, model in JOB_RESULTS.items()},
         "job": JobInfo.model_json_schema(),
         "telemetry": {topic: model.model_json_schema() for topic, model in TOPIC_MODELS.items()},
     }
