@@ -15,6 +15,7 @@ from aoctl.control.calibrate import CalibrationResult
 
 from .jobs import JobInfo
 from .state import CalibrationRecord, ReferenceRecord
+from .topics import LoopStats
 
 
 class _Result(BaseModel):
@@ -28,20 +29,7 @@ class DaemonInfo(_Result):
     uptime_s: float
 
 
-class LoopInfo(_Result):
-    running: bool
-    steps: int
-    residual_rms_px: float | None = Field(description="RMS slope error of the last step, px; null before one")
-    residual_rms_waves: float | None = Field(description="its wavefront RMS beyond tip/tilt, waves")
-    rate_hz: float | None
-    latency_ms: float | None = Field(description="frame delivered -> command applied, ms")
-    saturations: int
-    valid_subapertures: int
-    gain: float
-    leak: float
-
-
-class LoopStatus(LoopInfo):
+class LoopStatus(LoopStats):
     interaction_matrix: bool
     modes_kept: int | None
 

@@ -19,13 +19,14 @@ class _Message(BaseModel):
     seq: int = Field(ge=0, description="per topic, counting from 0 at daemon start: a gap is a lost message")
 
 
-class LoopMessage(_Message):
-    """Topic "loop": the loop statistics, at [daemon] telemetry_rate_hz while the loop runs."""
+class LoopStats(BaseModel):
+    """The loop statistics: on the "loop" topic and in `status`."""
 
-    topic: Literal["loop"]
+    model_config = ConfigDict(extra="forbid")
+
     running: bool
     steps: int
-    residual_rms_px: float | None = Field(description="RMS slope error before the command, px")
+    residual_rms_px: float | None = Field(description="RMS slope error before the command, px; null before a step")
     residual_rms_waves: float | None = Field(description="RMS of that error's Noll j >= 4 fit, waves")
     rate_hz: float | None
     latency_ms: float | None = Field(description="WFS frame delivered -> mirror command applied")
@@ -33,6 +34,12 @@ class LoopMessage(_Message):
     valid_subapertures: int
     gain: float
     leak: float
+
+
+class LoopMessage(_Message, LoopStats):
+    """Topic "loop": the loop statistics, at [daemon] telemetry_rate_hz while the loop runs."""
+
+    topic: Literal["loop"]
 
 
 class EventMessage(_Message):
