@@ -4,6 +4,7 @@ aoctl serve [--config F] [--command-endpoint E] [--telemetry-endpoint E] [--fram
 aoctl status | aoctl loop start|stop|gain G | aoctl watch [TOPIC ...]
 aoctl send CMD [KEY=VALUE ...] [--wait]      # any command of docs/daemon_protocol.md
 aoctl history [--reference] | aoctl keys generate DIR --name NAME
+aoctl bridge epics [--prefix AO:]            # an EPICS Channel Access IOC in front of the daemon
 """
 
 from __future__ import annotations
@@ -65,6 +66,12 @@ def add_parsers(sub) -> None:
     p.add_argument("--json", action="store_true", help="the raw reply")
     _connection_flags(p)
 
+    p = sub.add_parser("bridge", help="a facility control-system bridge to the running daemon (a process of its own)")
+    p.add_argument("system", choices=["epics"], help="epics: a Channel Access IOC (pip install 'aoctl[epics]')")
+    p.add_argument("--prefix", default="AO:", help="PV name prefix (default AO:)")
+    p.add_argument("--interface", action="append", help="address to serve on (default: EPICS_CAS_INTF_ADDR_LIST)")
+    _connection_flags(p)
+
     p = sub.add_parser("keys", help="CURVE key pairs for the daemon and its clients")
     p.add_argument("action", choices=["generate"])
     p.add_argument("folder", help="where NAME.key and NAME.key_secret are written")
@@ -98,6 +105,8 @@ def _print(doc) -> None:
 
 def cmd_client(args: argparse.Namespace, config) -> int:
     config = with_endpoints(config, args)
+    if args.command == "bridge":
+        return cmd_bridge(args, config)
     if args.command == "watch":
         from aoctl.daemon.client import subscribe
 
@@ -179,3 +188,14 @@ def calibrate_via_daemon(args: argparse.Namespace, config, settings) -> int:
     result = CalibrationResult.model_validate(doc)
     print_result(result, plots, args.json, (info["finished"] or 0) - info["started"])
     return 0
+
+
+def cmd_bridge(args: argparse.Namespace, config) -> int:
+    import logging
+
+    try:
+        from aoctl.bridge.epics import serve_ioc
+    except ImportError as e:
+        raise InputError(f"the EPICS bridge needs caproto: pip install 'aoctl[epics]' ({e})") from None
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    return serve_ioc(config.daemon, args.prefix, args.interface)

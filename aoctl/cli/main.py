@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from calibration.settings import ReconstructionConfig
 
 EXIT_INPUT, EXIT_INTERNAL = 2, 70
-CLIENT_VERBS = ("status", "loop", "watch", "send", "history")  # they read [daemon] only: a fast start
+CLIENT_VERBS = ("status", "loop", "watch", "send", "history", "bridge")  # they read [daemon] only: a fast start
 
 
 def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: bool = False) -> None:

@@ -1,0 +1,130 @@
+"""The EPICS bridge: a real daemon process, the IOC in a process of its own, read and written with
+caproto's Channel Access client over loopback (a port of its own, no broadcast)."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from tests.daemon_rig import start_process, wait_ready, write_config
+from tests.hv_rig import wait_until
+
+caproto = pytest.importorskip("caproto", reason="the EPICS bridge is an extra: pip install 'aoctl[epics]'")
+
+PREFIX = "TST:"
+
+
+def free_udp_tcp_port() -> int:
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
+            t.bind(("127.0.0.1", 0))
+            port = t.getsockname()[1]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
+            try:
+                u.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+        return port
+
+
+@pytest.fixture
+def channel_access(monkeypatch):
+    """EPICS variables for a server and client on loopback and a port of their own."""
+    port = free_udp_tcp_port()
+    env = {
+        "EPICS_CA_SERVER_PORT": str(port),
+        "EPICS_CAS_INTF_ADDR_LIST": "127.0.0.1",
+        "EPICS_CAS_BEACON_ADDR_LIST": "127.0.0.1",
+        "EPICS_CAS_AUTO_BEACON_ADDR_LIST": "NO",
+        "EPICS_CA_ADDR_LIST": "127.0.0.1",
+        "EPICS_CA_AUTO_ADDR_LIST": "NO",
+    }
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    return env
+
+
+def start_ioc(cfg, env) -> subprocess.Popen:
+    log = (cfg.parent / "ioc.log").open("ab")
+    cmd = [sys.executable, "-m", "aoctl", "bridge", "epics", "--config", str(cfg), "--prefix", PREFIX]
+    return subprocess.Popen(cmd, stdout=log, stderr=log, env={**os.environ, **env})
+
+
+def ioc_log(cfg) -> str:
+    path = cfg.parent / "ioc.log"
+    return path.read_text()[-3000:] if path.exists() else ""
+
+
+@pytest.mark.slow
+def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_access):
+    from caproto import AlarmSeverity
+    from caproto.sync.client import read, write
+
+    def value(pv: str):
+        data = read(PREFIX + pv, timeout=2.0, repeater=False).data
+        v = data[0]
+        return v.decode() if isinstance(v, bytes) else v
+
+    def text(pv: str) -> str:
+        data = read(PREFIX + pv, timeout=2.0, repeater=False).data
+        raw = data[0] if len(data) and isinstance(data[0], bytes) else bytes(data)
+        return raw.rstrip(b"\0").decode()
+
+    cfg = write_config(tmp_path)
+    daemon = start_process(cfg)
+    ioc = None
+    try:
+        wait_ready(cfg, daemon)
+        ioc = start_ioc(cfg, channel_access)
+
+        def connected() -> bool:
+            try:
+                return value("CONNECTED") == 1
+            except (TimeoutError, caproto.CaprotoError, OSError):
+                return False
+
+        assert wait_until(connected, 60.0), ioc_log(cfg)
+        assert value("LOOP:RUNNING") == 0 and value("MIRROR:STATE") == "known"
+        assert wait_until(lambda: value("HEARTBEAT") > 0, 10.0)  # the heartbeat topic reaches the PV
+
+        # a command the daemon refuses: the put fails and CMD:ERROR says why
+        with pytest.raises(caproto.ErrorResponseReceived):
+            write(PREFIX + "LOOP:START", 1, notify=True, timeout=10.0, repeater=False)
+        assert "not_ready" in text("CMD:ERROR")
+
+        # jobs: the interaction matrix, followed on JOB:STATE
+        write(PREFIX + "INTERACTION:MEASURE", 1, notify=True, timeout=10.0, repeater=False)
+        assert wait_until(lambda: value("JOB:STATE") == "done", 120.0), ioc_log(cfg)
+        assert value("JOB:KIND") == "interaction.measure"
+
+        write(PREFIX + "LOOP:GAIN", 0.4, notify=True, timeout=10.0, repeater=False)
+        assert wait_until(lambda: abs(value("LOOP:GAIN_RBV") - 0.4) < 1e-9, 10.0)
+        write(PREFIX + "LOOP:START", 1, notify=True, timeout=10.0, repeater=False)
+        assert wait_until(lambda: value("LOOP:RUNNING") == 1 and value("LOOP:STEPS") > 3, 30.0)
+        rms = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=2.0, repeater=False)
+        assert rms.metadata.severity == AlarmSeverity.NO_ALARM and rms.data[0] >= 0
+
+        write(PREFIX + "MIRROR:SAFE", 1, notify=True, timeout=10.0, repeater=False)
+        assert wait_until(lambda: value("LOOP:RUNNING") == 0, 10.0)
+        assert wait_until(lambda: "safe" in text("EVENT"), 10.0)  # the event topic reaches the PV
+
+        # the daemon goes away: every status PV turns INVALID with a COMM alarm
+        daemon.send_signal(signal.SIGTERM)
+        assert daemon.wait(60) == 0
+        assert wait_until(lambda: value("CONNECTED") == 0, 20.0)
+        gone = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=2.0, repeater=False)
+        assert gone.metadata.severity == AlarmSeverity.INVALID_ALARM
+        assert ioc.poll() is None  # the IOC lives on, waiting for the daemon
+    finally:
+        for p in (ioc, daemon):
+            if p is not None and p.poll() is None:
+                p.send_signal(signal.SIGINT if p is ioc else signal.SIGTERM)
+                try:
+                    p.wait(20)
+                except subprocess.TimeoutExpired:
+                    p.kill()
