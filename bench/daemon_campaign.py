@@ -48,6 +48,23 @@ for topic, m in subscribe(load_config(sys.argv[1]).daemon, [""], timeout_s=60):
 """
 
 
+POLLER = """
+import json, sys, time
+from aoctl.config import load_config
+from aoctl.daemon.client import DaemonClient
+config = load_config(sys.argv[1])
+stop_at = time.monotonic() + float(sys.argv[2])
+latencies = []
+with DaemonClient(config.daemon) as c:
+    while time.monotonic() < stop_at:
+        t = time.perf_counter()
+        c.request("status")
+        latencies.append(time.perf_counter() - t)
+        time.sleep(0.005)
+print(json.dumps(latencies))
+"""
+
+
 def rss_mb(pid: int) -> float:
     for line in open(f"/proc/{pid}/status"):
         if line.startswith("VmRSS:"):
@@ -68,7 +85,7 @@ def daemon(folder: Path):
     return cfg, p, load_config(cfg)
 
 
-def phase_load(folder: Path, seconds: float) -> dict:
+def phase_load(folder: Path, seconds: float, processes: bool = False) -> dict:
     cfg, p, config = daemon(folder)
     try:
         with DaemonClient(config.daemon) as c:
@@ -79,6 +96,13 @@ def phase_load(folder: Path, seconds: float) -> dict:
         stop_at = time.monotonic() + seconds
 
         def poll() -> None:
+            if processes:  # a client process of its own: its own interpreter lock, as separate clients have
+                out = subprocess.run(
+                    [sys.executable, "-c", POLLER, str(cfg), str(stop_at - time.monotonic())],
+                    capture_output=True, text=True, check=True,
+                )  # fmt: skip
+                latencies.extend(json.loads(out.stdout))
+                return
             with DaemonClient(config.daemon) as c:
                 while time.monotonic() < stop_at:
                     t = time.perf_counter()
@@ -250,6 +274,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--phases", nargs="*", default=["load", "hang", "kill", "corrupt"])
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "daemon_campaign.json")
+    ap.add_argument(
+        "--client-processes", action="store_true", help="load: each polling client a process of its own (not a thread)"
+    )
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
     results = {"machine": f"{platform.node()} {platform.machine()}", "args": vars(args) | {"out": str(args.out)}}
@@ -258,7 +285,7 @@ def main() -> None:
         for phase in args.phases:
             t = time.monotonic()
             if phase == "load":
-                results["load"] = phase_load(folder / "load", args.load_s)
+                results["load"] = phase_load(folder / "load", args.load_s, args.client_processes)
             elif phase == "hang":
                 results["hang"] = phase_hang(folder / "hang", args.hang_s)
             elif phase == "kill":
