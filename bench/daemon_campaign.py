@@ -78,15 +78,16 @@ def stop(p: subprocess.Popen) -> int:
     return p.wait(60)
 
 
-def daemon(folder: Path):
-    cfg = write_config(folder)
+def daemon(folder: Path, realtime: bool = False):
+    # realtime: the simulated cameras deliver frames at their frame rates, as hardware paces a lab's loop
+    cfg = write_config(folder, "[sim.timing]\nrealtime = true\n" if realtime else "")
     p = start_process(cfg)
     wait_ready(cfg, p)
     return cfg, p, load_config(cfg)
 
 
-def phase_load(folder: Path, seconds: float, processes: bool = False) -> dict:
-    cfg, p, config = daemon(folder)
+def phase_load(folder: Path, seconds: float, processes: bool = False, realtime: bool = False) -> dict:
+    cfg, p, config = daemon(folder, realtime)
     try:
         with DaemonClient(config.daemon) as c:
             assert c.wait_job(c.request("interaction.measure")["job"])["state"] == "done"
@@ -274,6 +275,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--phases", nargs="*", default=["load", "hang", "kill", "corrupt"])
     ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "daemon_campaign.json")
+    ap.add_argument("--realtime", action="store_true", help="load: cameras at their frame rates (simulated clock off)")
     ap.add_argument(
         "--client-processes", action="store_true", help="load: each polling client a process of its own (not a thread)"
     )
@@ -285,7 +287,7 @@ def main() -> None:
         for phase in args.phases:
             t = time.monotonic()
             if phase == "load":
-                results["load"] = phase_load(folder / "load", args.load_s, args.client_processes)
+                results["load"] = phase_load(folder / "load", args.load_s, args.client_processes, args.realtime)
             elif phase == "hang":
                 results["hang"] = phase_hang(folder / "hang", args.hang_s)
             elif phase == "kill":
