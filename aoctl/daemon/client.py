@@ -53,8 +53,16 @@ class DaemonClient:
 
     def raw(self, doc: dict, timeout_s: float | None = None) -> dict:
         """Send one request document, return the reply document with the same id."""
-        self._socket.send_multipart([b"", json.dumps(doc).encode()])
-        deadline = time.monotonic() + (timeout_s or self.timeout_s)
+        wait_s = timeout_s or self.timeout_s
+        deadline = time.monotonic() + wait_s
+        # a DEALER with no connected peer (a refused CURVE handshake, a daemon not up) blocks in send:
+        # wait for room as long as for an answer, then give up as on a missing answer
+        try:
+            if not self._socket.poll(wait_s * 1e3, zmq.POLLOUT):
+                raise zmq.Again()
+            self._socket.send_multipart([b"", json.dumps(doc).encode()], zmq.NOBLOCK)
+        except zmq.Again:
+            raise DaemonUnavailable(f"cannot reach the daemon at {self.endpoint} within {wait_s:g} s") from None
         while True:
             left = deadline - time.monotonic()
             if left <= 0 or not self._socket.poll(left * 1e3):
