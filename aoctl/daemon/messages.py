@@ -329,7 +329,12 @@ def parse_request(payload: bytes) -> tuple[str | None, _Request]:
 
 def ok_reply(rid: str | None, result: BaseModel | dict) -> bytes:
     body = result.model_dump(mode="json") if isinstance(result, BaseModel) else result
-    return json.dumps({"id": rid, "time": time.time(), "ok": True, "result": to_json(body)}, allow_nan=False).encode()
+    reply = {"id": rid, "time": time.time(), "ok": True, "result": body}
+    try:  # most results are plain JSON already: one pass, no conversion
+        return json.dumps(reply, allow_nan=False).encode()
+    except (TypeError, ValueError):  # numpy values, or NaN/inf (sent as null)
+        reply["result"] = to_json(body)
+        return json.dumps(reply, allow_nan=False).encode()
 
 
 def error_reply(rid: str | None, code: str, message: str) -> bytes:

@@ -53,6 +53,7 @@ class CommandServer:
         self.socket.bind(endpoint)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.holder: Holder | None = None
+        self._shown: dict[str, str] = {}  # connection key -> its shown name
         self._salt = os.urandom(16)  # connection names shown to clients cannot be turned into routing ids
         self.shutdown_requested = False
         self.handled = 0
@@ -141,7 +142,12 @@ class CommandServer:
         its connection; the routing id itself is never shown, so no client can take it over."""
         if key.startswith("curve:"):
             return key
-        return "conn#" + hashlib.sha256(self._salt + key.encode()).hexdigest()[:12]
+        name = self._shown.get(key)
+        if name is None:
+            if len(self._shown) > 4096:  # connections come and go: keep the cache bounded
+                self._shown.clear()
+            name = self._shown[key] = "conn#" + hashlib.sha256(self._salt + key.encode()).hexdigest()[:12]
+        return name
 
     def _current_holder(self) -> Holder | None:
         h = self.holder
