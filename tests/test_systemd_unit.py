@@ -80,3 +80,12 @@ def test_systemd_analyze_finds_nothing_but_the_missing_install():
     expected = ("is not executable", "No such file or directory")  # /opt/aoctl is not installed here
     problems = [x for x in (r.stdout + r.stderr).splitlines() if x.strip() and not any(e in x for e in expected)]
     assert not problems, problems
+
+
+def test_the_install_notes_put_the_units_documentation_where_it_points():
+    from pathlib import Path
+
+    root = Path(__file__).parents[1]
+    doc = unit()["Unit"]["Documentation"].removeprefix("file://")
+    assert doc.startswith("/opt/aoctl/docs/") and (root / "docs" / Path(doc).name).exists()
+    assert "cp -r /path/to/aoctl/docs/. /opt/aoctl/docs/" in (root / "systemd" / "README.md").read_text()

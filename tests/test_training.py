@@ -148,6 +148,7 @@ def test_train_refuses_bad_settings(tmp_path, capsys):
     assert "multiple of chunk" in capsys.readouterr().err
     assert main(["train", str(tmp_path / "nothing"), "--export"]) == 2
     assert "no checkpoint" in capsys.readouterr().err
+    assert not (tmp_path / "nothing").exists()  # the folder it failed on is not made
     assert main(["train", str(tmp_path / "r2"), "--validation-count", "4", "--seed", "1000003"]) == 2
     assert "validation_seed must differ" in capsys.readouterr().err
 

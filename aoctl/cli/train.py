@@ -80,6 +80,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     run_dir = Path(args.run_dir)
     if run_dir.exists() and not run_dir.is_dir():
         raise InputError(f"{run_dir}: not a directory")
+    if args.export and not (run_dir / "checkpoint.pt").exists():  # before the trainer makes the folder
+        raise InputError(f"{run_dir}: no checkpoint to export")
     trainer = Trainer(run_dir, _settings(args), progress=not args.quiet)
     resumed = trainer.step
     if args.export:
