@@ -210,10 +210,7 @@ class DaemonIOC(PVGroup):
         await self.FAULT.write(fault[:255], **(major if fault else ok))
         job = s.get("job")
         if job is not None:
-            await self.JOB_ID.write(job["job"])
-            await self.JOB_KIND.write(job["kind"])
-            await self.JOB_STATE.write("running")
-            await self.JOB_PROGRESS.write(float(job["progress"]))
+            await self._show_job({**job, "state": "running"})
 
     async def _show_job(self, info: dict[str, Any]) -> None:
         await self.JOB_ID.write(info["job"])

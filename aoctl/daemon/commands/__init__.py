@@ -12,8 +12,10 @@ from aoctl.config import Config
 from aoctl.control.loop import ClosedLoop
 from aoctl.devices import Devices
 
+from .. import messages as msg
 from ..job_runner import JobRunner
 from ..loop_runner import LoopRunner
+from ..messages import ProtocolError
 from ..state import StateStore
 from ..telemetry import Telemetry
 
@@ -30,3 +32,10 @@ class ServiceParts:
     runner: LoopRunner
     jobs: JobRunner
     started: float  # Unix time the service started
+
+
+def need_interaction(parts: ServiceParts) -> None:
+    """`busy` while a job runs (it may be the first matrix), else `not_ready` without an interaction matrix."""
+    parts.jobs.refuse_while_running()
+    if parts.loop.control is None:
+        raise ProtocolError(msg.NOT_READY, "no interaction matrix: run interaction.measure first")

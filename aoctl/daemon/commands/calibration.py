@@ -17,7 +17,7 @@ from .. import messages as msg
 from ..jobs import Job
 from ..messages import ProtocolError
 from ..state import CalibrationRecord
-from . import ServiceParts
+from . import ServiceParts, need_interaction
 from .reference import ReferenceCommands
 
 
@@ -26,11 +26,6 @@ class CalibrationCommands:
         self.p = parts
         self.reference = reference
         self._reconstructors: dict[tuple, Callable] = {}  # built once per setting: the network loads once
-
-    def _need_interaction(self) -> None:
-        self.p.jobs.refuse_while_running()  # busy before not_ready: the running job may be the first matrix
-        if self.p.loop.control is None:
-            raise ProtocolError(msg.NOT_READY, "no interaction matrix: run interaction.measure first")
 
     def interaction_measure(self) -> dict:
         p = self.p
@@ -49,7 +44,7 @@ class CalibrationCommands:
 
     def diversity_acquire(self, diversity: list[float] | None, frames_per_plane: int | None) -> dict:
         p = self.p
-        self._need_interaction()
+        need_interaction(p)
         update = {k: v for k, v in {"diversity": diversity, "frames_per_plane": frames_per_plane}.items() if v}
         settings = p.config.calibration.model_copy(update=update)
         config = calibration_config(p.config.model_copy(update={"calibration": settings}))
@@ -86,7 +81,7 @@ class CalibrationCommands:
 
     def calibrate(self, iterations: int | None, modes: int | None, gain: float | None) -> dict:
         p = self.p
-        self._need_interaction()
+        need_interaction(p)
         update = {k: v for k, v in {"iterations": iterations, "modes": modes, "gain": gain}.items() if v is not None}
         try:
             settings = type(p.config.calibration).model_validate({**p.config.calibration.model_dump(), **update})

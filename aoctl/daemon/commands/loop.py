@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from .. import messages as msg
 from ..messages import ProtocolError
-from . import ServiceParts
+from . import ServiceParts, need_interaction
 
 
 class LoopCommands:
@@ -13,11 +13,7 @@ class LoopCommands:
 
     def start(self) -> dict:
         p = self.p
-        job = p.jobs.running()
-        if job is not None:
-            raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) holds the devices")
-        if p.loop.control is None:
-            raise ProtocolError(msg.NOT_READY, "no interaction matrix: run interaction.measure first")
+        need_interaction(p)
         if not p.runner.running:
             p.runner.switch_on()
         return {"running": True}
