@@ -50,19 +50,23 @@ for topic, m in subscribe(load_config(sys.argv[1]).daemon, [""], timeout_s=60):
 
 POLLER = """
 import json, sys, time
+sys.path.insert(0, sys.argv[1])
 from aoctl.config import load_config
-from aoctl.daemon.client import DaemonClient
-config = load_config(sys.argv[1])
-stop_at = time.monotonic() + float(sys.argv[2])
+from daemon_campaign import poll_status
 latencies = []
-with DaemonClient(config.daemon) as c:
-    while time.monotonic() < stop_at:
-        t = time.perf_counter()
-        c.request("status")
-        latencies.append(time.perf_counter() - t)
-        time.sleep(0.005)
+poll_status(load_config(sys.argv[2]), time.monotonic() + float(sys.argv[3]), latencies)
 print(json.dumps(latencies))
 """
+
+
+def poll_status(config, stop_at: float, latencies: list[float]) -> None:
+    """`status` every 5 ms until `stop_at` (monotonic s); each round trip (s) appended to `latencies`."""
+    with DaemonClient(config.daemon) as c:
+        while time.monotonic() < stop_at:
+            t = time.perf_counter()
+            c.request("status")
+            latencies.append(time.perf_counter() - t)
+            time.sleep(0.005)
 
 
 def rss_mb(pid: int) -> float:
@@ -98,18 +102,14 @@ def phase_load(folder: Path, seconds: float, processes: bool = False, realtime: 
 
         def poll() -> None:
             if processes:  # a client process of its own: its own interpreter lock, as separate clients have
+                bench = str(Path(__file__).resolve().parent)
                 out = subprocess.run(
-                    [sys.executable, "-c", POLLER, str(cfg), str(stop_at - time.monotonic())],
+                    [sys.executable, "-c", POLLER, bench, str(cfg), str(stop_at - time.monotonic())],
                     capture_output=True, text=True, check=True,
                 )  # fmt: skip
                 latencies.extend(json.loads(out.stdout))
                 return
-            with DaemonClient(config.daemon) as c:
-                while time.monotonic() < stop_at:
-                    t = time.perf_counter()
-                    c.request("status")
-                    latencies.append(time.perf_counter() - t)
-                    time.sleep(0.005)
+            poll_status(config, stop_at, latencies)
 
         def control() -> None:
             with DaemonClient(config.daemon) as c:

@@ -21,24 +21,15 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from aoctl.config import load_config  # noqa: E402
+from daemon_campaign import daemon, poll_status, stop  # noqa: E402
+
 from aoctl.daemon.client import DaemonClient  # noqa: E402
-from tests.daemon_rig import start_process, wait_ready, write_config  # noqa: E402
 
 
 def load(config, seconds: float, clients: int) -> str:
     latencies: list[float] = []
     stop_at = time.monotonic() + seconds
-
-    def poll() -> None:
-        with DaemonClient(config.daemon) as c:
-            while time.monotonic() < stop_at:
-                t = time.perf_counter()
-                c.request("status")
-                latencies.append(time.perf_counter() - t)
-                time.sleep(0.005)
-
-    threads = [threading.Thread(target=poll) for _ in range(clients)]
+    threads = [threading.Thread(target=poll_status, args=(config, stop_at, latencies)) for _ in range(clients)]
     for t in threads:
         t.start()
     for t in threads:
@@ -54,11 +45,8 @@ def main() -> None:
     ap.add_argument("--clients", type=int, default=8)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as folder:
-        cfg = write_config(Path(folder))
-        p = start_process(cfg)
+        _, p, config = daemon(Path(folder))
         try:
-            wait_ready(cfg, p)
-            config = load_config(cfg)
             print(f"loop off, {args.clients} clients: {load(config, args.seconds, args.clients)}", flush=True)
             with DaemonClient(config.daemon) as c:
                 c.wait_job(c.request("interaction.measure")["job"])
@@ -66,8 +54,7 @@ def main() -> None:
             print(f"loop on, {args.clients} clients: {load(config, args.seconds, args.clients)}", flush=True)
             print(f"loop on, 1 client: {load(config, args.seconds / 2, 1)}", flush=True)
         finally:
-            p.terminate()
-            p.wait(30)
+            stop(p)
 
 
 if __name__ == "__main__":
