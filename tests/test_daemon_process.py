@@ -361,3 +361,17 @@ def test_a_hung_subscriber_to_full_frames_costs_bounded_memory_and_sees_its_loss
         if sub is not None:
             sub.kill()
         assert stop(p) == 0
+
+
+def test_the_interaction_matrix_noise_is_saved_beside_it_and_older_files_still_load(tmp_path):
+    s = StateStore(tmp_path).load()
+    noise = np.random.default_rng(0).normal(size=(40, 7))
+    s.set_matrices(np.ones((40, 7)), np.ones((7, 40)), 5, noise)
+    assert np.array_equal(StateStore(tmp_path).load().matrices.noise, noise)
+    s.set_matrices(np.ones((40, 7)), np.ones((7, 40)), 5)  # as an older aoctl wrote it: no noise
+    assert StateStore(tmp_path).load().matrices.noise is None
+    with np.load(tmp_path / "matrices.npz") as z:
+        bad = {k: z[k] for k in z.files}
+    np.savez(tmp_path / "matrices.npz", **bad, noise=np.ones((3, 3)))
+    with pytest.raises(InputError, match="noise matrix"):
+        StateStore(tmp_path).load()

@@ -102,6 +102,63 @@ def test_interaction_matrix_matches_the_true_gradients(rig):
     assert abs(np.median(gain) - 1) < 0.02 and np.all(corr > 0.7)
 
 
+def plate_null(bench) -> np.ndarray:
+    """The voltage pattern (unit norm) with no optical effect on the simulator's plate: the curvature
+    electrode against the sum of the segments (their charges cover the same disc)."""
+    f = bench._focal_dm[:, bench.pupil.mask].T
+    _, s, vt = np.linalg.svd(f, full_matrices=False)
+    assert s[-1] < 1e-6 * s[0]  # a true null of this plate
+    return vt[-1]
+
+
+def test_no_mode_within_the_matrix_noise_is_integrated(rig):
+    """Even with no relative threshold at all, the interaction matrix's own noise (two passes) drops the
+    plate's null pattern, and repeated convergences on changing references do not wind it up; without
+    the noise floor the same loop integrates it towards the limits."""
+    cfg, dev, loop = rig
+    settings, noise = loop.config, loop.interaction_noise
+    null = plate_null(dev.bench)
+
+    def null_volts_over_convergences() -> float:
+        rng = np.random.default_rng(5)
+        worst = 0.0
+        for _ in range(4):
+            ref = np.zeros(loop.modal.n_modes)
+            ref[3:25] = rng.normal(0, 0.03, 22)
+            loop.set_reference(ref)
+            loop.converge(15)
+            worst = max(worst, abs(float(null @ dev.channels.get("loop"))))
+        return worst
+
+    try:
+        loop.config = settings.model_copy(update={"svd_threshold": 0.0})
+        loop.update_control()
+        c = loop.control
+        kept = np.linalg.svd(np.nan_to_num(loop.interaction), full_matrices=False)[2][: c.modes_kept]
+        assert c.noise_floor > 0 and c.dropped_for_noise >= 1 and np.linalg.norm(kept @ null) < 0.3
+        assert null_volts_over_convergences() < 40.0
+        loop.interaction_noise = None  # no floor: the null is kept and integrated
+        loop.update_control()
+        assert loop.control.modes_kept == loop.interaction.shape[1]
+        assert null_volts_over_convergences() > 100.0
+    finally:
+        loop.config, loop.interaction_noise = settings, noise
+        loop.update_control()
+
+
+def test_a_loop_parked_at_the_limits_is_reported_and_clears(rig):
+    _, dev, loop = rig
+    assert not loop.parked()
+    far = np.zeros(loop.modal.n_modes)
+    far[10] = 8.0  # waves of spherical: far beyond the mirror's stroke
+    loop.set_reference(far)
+    loop.converge(30)
+    assert loop.stats.saturated_run >= 10 and loop.parked()
+    loop.set_reference(np.zeros(loop.modal.n_modes))
+    loop.converge(30)
+    assert not loop.parked()
+
+
 def test_loop_converges_to_a_given_reference(rig):
     _, dev, loop = rig
     target = np.zeros(25)

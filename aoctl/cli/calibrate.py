@@ -64,7 +64,9 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         say(f"measuring the interaction matrix ({devices.mirror.n_electrodes} electrodes, push-pull)")
         loop.measure_interaction_matrix()
         loop.converge()
-        say(f"loop closed: {loop.control.modes_kept} modes kept, slope error {loop.stats.residual_rms_px:.3f} px")
+        c = loop.control
+        noisy = f", {c.dropped_for_noise} more dropped as within the matrix's noise" if c.dropped_for_noise else ""
+        say(f"loop closed: {c.modes_kept} modes kept{noisy}, slope error {loop.stats.residual_rms_px:.3f} px")
         say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
         result, plots = run_calibration(devices, loop, config, reconstruct, progress=show_iteration)
     print_result(result, plots, args.json, time.perf_counter() - t0)
@@ -87,5 +89,7 @@ def print_result(result, plots, as_json: bool, seconds: float) -> None:
         + (f" (mirror fitting limit {result.fitting_limit_strehl:.3f})" if result.fitting_limit_strehl else "")
         + f"; {seconds:.0f} s"
     )
+    for line in result.warnings:
+        say(f"warning: {line}")
     names = ", ".join(Path(p).name for p in plots)
     say(f"report: {result.run_dir} ({names}, result.json, iterations.jsonl, frames/)")

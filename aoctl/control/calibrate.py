@@ -79,6 +79,7 @@ class CalibrationResult(BaseModel):
         "(holding the focal spot where it is when hold_pointing is set)",
     )
     fitting_limit_unlimited_strehl: float | None = Field(None, description="the same fit without the limits")
+    warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
 
 
 class Acquisition(BaseModel):
@@ -147,6 +148,7 @@ class Calibration:
         self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
         self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
         self.should_abort: Callable[[], bool] = lambda: False  # checked before every plane and iteration
+        self.warnings: list[str] = []
 
     def diffraction_limited_image(self) -> np.ndarray:
         """The unaberrated focal image (H, W) of the Strehl model (arbitrary flux)."""
@@ -165,6 +167,7 @@ class Calibration:
                 r[3] += alpha
                 self.loop.set_reference(r)
                 self.loop.converge()
+                self._note_parked(alpha)
                 if c.auto_exposure:
                     self._expose(k)
                 exposures.append(self.camera.settings.exposure_s)
@@ -188,6 +191,16 @@ class Calibration:
             long_exposure_s=long_exposure,
             true_strehl=true_strehl,
         )
+
+    def _note_parked(self, alpha: float) -> None:
+        """A warning (once per run) when the loop sits at the mirror's limits with no gain (ClosedLoop.parked)."""
+        if self.loop.parked() and not any(w.startswith("mirror held") for w in self.warnings):
+            line = (
+                f"mirror held at its safety limits with no gain in slope error (diversity {alpha:+g} waves): "
+                "the references ask for more stroke than the mirror has"
+            )
+            log.warning("%s", line)
+            self.warnings.append(line)
 
     def _expose(self, plane: int, tries: int = 6) -> None:
         """Set the focal exposure so the brightest pixel of plane `plane` sits near TARGET_PEAK of full
@@ -273,6 +286,7 @@ class Calibration:
             run_dir=str(self.run_dir),
             fitting_limit_strehl=self._fitting_limit(within_limits=True),
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
+            warnings=self.warnings,
         )
         atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
         return result

@@ -29,9 +29,14 @@ DM_FIT_MODES = 105  # Noll modes fitted to the slopes: a fit to 25 aliases the m
 DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may make room at this cost
 SETTLE_STEPS = 3  # converged, too, when the slope error changed by under SETTLE_FRACTION over this many steps
 SETTLE_FRACTION = 0.01
+PARKED_STEPS = 10  # saturated this many steps in a row with no gain: parked() reports a fault
 # Noll modes of the reference: more than the calibration corrects, so that a reference moved by what the
 # mirror makes (its finer shapes included) is one the loop can reach (seed 2: 25 modes stalled, 45 reached 0.992)
 REFERENCE_MODES = 45
+# A measured mode is kept only above this multiple of the interaction matrix's noise along one mode: the
+# plate's null pattern sits at 1.0 of it, its weakest real modes at 1.6-1.9 (the default bench, the
+# tests' coarse lenslets), so 1.25 drops only what the WFS cannot tell from noise (docs/decisions.md)
+NOISE_MARGIN = 1.25
 
 
 class LoopConfig(BaseModel):
@@ -66,19 +71,31 @@ class ControlMatrix:
     modes_kept: int
     dropped: np.ndarray  # (E - modes_kept, E) the mirror modes (volts, orthonormal) the SVD drops
     controlled: np.ndarray | None = None  # modal control: slopes -> the modes it drives (None: all slopes)
+    noise_floor: float = 0.0  # px/V: NOISE_MARGIN x the matrix's measurement noise along one mode (0: unknown)
+    dropped_for_noise: int = 0  # modes above svd_threshold dropped because they are within that noise
 
 
-def truncated_pinv(matrix: np.ndarray, config: LoopConfig) -> ControlMatrix:
-    """Pseudo-inverse keeping modes_kept singular values, or those above svd_threshold x the largest."""
+def truncated_pinv(matrix: np.ndarray, config: LoopConfig, noise_floor: float = 0.0) -> ControlMatrix:
+    """Pseudo-inverse keeping modes_kept singular values, or those above both svd_threshold x the largest
+    and `noise_floor` (a mode the measurement cannot tell from its noise is never integrated: its
+    volts would wind up on the noise, however small its optical effect)."""
     u, s, vt = np.linalg.svd(matrix, full_matrices=False)
-    keep = config.modes_kept or int(np.sum(s >= config.svd_threshold * s[0]))
+    by_threshold = int(np.sum(s >= config.svd_threshold * s[0]))
+    keep = config.modes_kept or int(np.sum((s >= config.svd_threshold * s[0]) & (s > noise_floor)))
     keep = min(keep, len(s))
     inv = np.zeros_like(s)
     inv[:keep] = 1.0 / s[:keep]
-    return ControlMatrix((vt.T * inv) @ u.T, s, keep, vt[keep:])
+    return ControlMatrix(
+        (vt.T * inv) @ u.T, s, keep, vt[keep:], noise_floor=noise_floor, dropped_for_noise=max(by_threshold - keep, 0)
+    )
 
 
-def control_matrix(interaction: np.ndarray, config: LoopConfig, modal_fit: np.ndarray | None = None) -> ControlMatrix:
+def control_matrix(
+    interaction: np.ndarray,
+    config: LoopConfig,
+    modal_fit: np.ndarray | None = None,
+    noise: np.ndarray | None = None,
+) -> ControlMatrix:
     """Slopes (2S,) px -> volts (E,).
 
     zonal: the truncated pseudo-inverse of the interaction matrix.  modal: `modal_fit` (M, 2S)
@@ -86,15 +103,32 @@ def control_matrix(interaction: np.ndarray, config: LoopConfig, modal_fit: np.nd
     the mirror's finer shapes do not alias into the corrected ones); the DM-to-Zernike matrix of
     the corrected modes j = 2..modal_modes is inverted, so the loop moves the mirror only as far
     as those modes need (least norm) and never winds up what it does not correct.
+    `noise` (2S, E), the interaction matrix's measurement noise, sets the floor below which no
+    mode is kept (noise_floor).
     """
     if config.control == "zonal" or modal_fit is None:
-        return truncated_pinv(interaction, config)
+        return truncated_pinv(interaction, config, noise_floor(noise))
     corrected = modal_fit[: config.modal_modes - 1]  # rows j = 2..modal_modes
     dm_to_zernike = corrected @ interaction
-    inverse = truncated_pinv(dm_to_zernike, config)
+    inverse = truncated_pinv(dm_to_zernike, config, noise_floor(None if noise is None else corrected @ noise))
     return ControlMatrix(
-        inverse.matrix @ corrected, inverse.singular_values, inverse.modes_kept, inverse.dropped, corrected
+        inverse.matrix @ corrected,
+        inverse.singular_values,
+        inverse.modes_kept,
+        inverse.dropped,
+        corrected,
+        inverse.noise_floor,
+        inverse.dropped_for_noise,
     )
+
+
+def noise_floor(noise: np.ndarray | None) -> float:
+    """NOISE_MARGIN x the noise a measured matrix has along any one mirror mode (its RMS column norm, as
+    the noise (rows, E) is independent between columns): a measured mode's singular value below this is
+    mostly noise (0 for None)."""
+    if noise is None:
+        return 0.0
+    return NOISE_MARGIN * float(np.linalg.norm(np.nan_to_num(noise)) / np.sqrt(noise.shape[1]))
 
 
 @dataclass
@@ -105,6 +139,7 @@ class LoopStats:
     rate_hz: float = float("nan")
     latency_s: float = float("nan")  # frame delivered -> command applied
     saturations: int = 0
+    saturated_run: int = 0  # consecutive steps, up to now, whose command was projected into the limits
     valid_subapertures: int = 0
     history: list[float] = field(default_factory=list)
 
@@ -122,6 +157,7 @@ class ClosedLoop:
     ) -> None:
         self.channels, self.camera, self.wfs, self.modal, self.config = channels, camera, wfs, modal, config
         self.interaction: np.ndarray | None = None
+        self.interaction_noise: np.ndarray | None = None  # (2S, E) half the difference of its two passes
         self.control: ControlMatrix | None = None
         self.set_reference(np.zeros(modal.n_modes))
         self.stats = LoopStats()
@@ -137,32 +173,40 @@ class ClosedLoop:
         return self.wfs.measure(self.camera.grab().pixels)
 
     def measure_interaction_matrix(self, progress=None) -> np.ndarray:
-        """Push-pull pokes of each electrode on top of the current command: (2S, E) px per volt."""
+        """Push-pull pokes of each electrode on top of the current command: (2S, E) px per volt.
+
+        Each electrode is poked push-pull twice in a row: the matrix is the mean of the two passes,
+        and half their difference (`interaction_noise`, the same noise statistics as the mean, but
+        no signal) tells which measured modes are real (control_matrix)."""
         c = self.config
         mirror = self.channels.mirror
         base = self.channels.get("calibration")
         n = mirror.n_electrodes
-        columns = []
+        passes: list[list[np.ndarray]] = [[], []]
         try:
             for e in range(n):
-                diff = 0.0
-                for sign in (1.0, -1.0):
-                    poke = base.copy()
-                    poke[e] += sign * c.poke_v
-                    self.channels.set("calibration", poke)
-                    diff = diff + sign * np.mean([self.measure().stacked()[0] for _ in range(c.poke_averages)], axis=0)
-                columns.append(diff / (2 * c.poke_v))
+                for columns in passes:
+                    diff = 0.0
+                    for sign in (1.0, -1.0):
+                        poke = base.copy()
+                        poke[e] += sign * c.poke_v
+                        self.channels.set("calibration", poke)
+                        frames = [self.measure().stacked()[0] for _ in range(c.poke_averages)]
+                        diff = diff + sign * np.mean(frames, axis=0)
+                    columns.append(diff / (2 * c.poke_v))
                 if progress is not None:
                     progress(e + 1, n)
         finally:
             self.channels.set("calibration", base)
-        self.interaction = np.stack(columns, axis=1)
+        first, second = (np.stack(columns, axis=1) for columns in passes)
+        self.interaction = (first + second) / 2
+        self.interaction_noise = (first - second) / 2
         self.update_control()
         return self.interaction
 
     def update_control(self) -> None:
         """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
-        self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix())
+        self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix(), self.interaction_noise)
         self._saturated_fit = None
 
     def modal_fit_matrix(self) -> np.ndarray:
@@ -218,6 +262,9 @@ class ClosedLoop:
             # saturated: step towards the best command within the limits, not to a clipped one
             wanted = now + self.config.gain * (self._best_within_limits(now, others, error) - now)
             self.stats.saturations += 1
+            self.stats.saturated_run += 1
+        else:
+            self.stats.saturated_run = 0
         allowed = limits.project(wanted, mirror.neighbours)  # a no-op but for rounding
         self.channels.set("loop", allowed - others)
         s = self.stats
@@ -256,6 +303,15 @@ class ClosedLoop:
         # rows of d: D (v - now) = -error; rows of dropped: their modes at those of the other channels
         target = (r @ now) - qd @ now + qd @ others - qt @ error
         return fit.solve(target, start)
+
+    def parked(self) -> bool:
+        """The mirror has sat at its safety limits for PARKED_STEPS steps with no gain in slope error: a
+        fault to report (the reference asks for more than the mirror makes), not a steady state."""
+        s = self.stats
+        if s.saturated_run < PARKED_STEPS or len(s.history) < PARKED_STEPS:
+            return False
+        window = s.history[-PARKED_STEPS:]
+        return window[-1] >= window[0] * (1 - SETTLE_FRACTION)
 
     def restart_clock(self) -> None:
         """Forget when the last command went out (the loop starts again: no rate from the pause)."""

@@ -60,6 +60,7 @@ class LoopRunner:
         self._stop = threading.Event()
         self._resume = False  # the loop ran when a job took the devices: it runs again after
         self._saturated = False
+        self._parked = False
         self._thread = threading.Thread(target=self._run, name="aoctl-loop", daemon=True)
 
     # --- the thread --------------------------------------------------------------------
@@ -130,7 +131,18 @@ class LoopRunner:
             )  # fmt: skip
 
     def _note_saturation(self, saturated: bool) -> None:
-        """An event when the loop starts hitting the safety limits and when it stops (not every step)."""
+        """An event when the loop starts hitting the safety limits and when it stops (not every step), and a
+        fault event once when it has sat there with no gain (ClosedLoop.parked)."""
+        parked = self.loop.parked()
+        if parked and not self._parked:
+            self.telemetry.event(
+                "fault",
+                f"mirror held at its safety limits for {self.loop.stats.saturated_run} steps with no gain in slope "
+                "error: the reference asks for more than the mirror makes (set a smaller one, or measure the "
+                "interaction matrix again)",
+                "warning",
+            )
+        self._parked = parked
         if saturated != self._saturated:
             self._saturated = saturated
             if saturated:

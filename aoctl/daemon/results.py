@@ -196,6 +196,11 @@ RESULTS: dict[str, Any] = {
 class InteractionResult(_Result):
     modes_kept: int
     singular_values: list[float]
+    noise_floor: float = Field(
+        description="no mode is kept below this singular value: the matrix's noise along one mode times "
+        "aoctl.control.loop.NOISE_MARGIN, px/V"
+    )
+    dropped_for_noise: int = Field(description="modes above svd_threshold dropped as within that noise")
 
 
 class DiversityResult(_Result):

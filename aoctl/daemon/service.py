@@ -77,6 +77,7 @@ class AOService:
             )
             return
         self.loop.interaction = m.interaction
+        self.loop.interaction_noise = m.noise
         self.loop.update_control()
         log.info("restored the interaction matrix of %s", time.ctime(m.time))
 

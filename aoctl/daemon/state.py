@@ -65,6 +65,7 @@ class Matrices(BaseModel):
 
     interaction: np.ndarray  # (2S, E) px / V
     control: np.ndarray  # (E, 2S) V / px
+    noise: np.ndarray | None = None  # (2S, E) px / V, the interaction matrix's noise (older files: None)
     modes_kept: int
     time: float
 
@@ -120,11 +121,14 @@ class StateStore:
                     control=z["control"].astype(float),
                     modes_kept=int(z["modes_kept"]),
                     time=float(z["time"]),
+                    noise=z["noise"].astype(float) if "noise" in z.files else None,
                 )
         except Exception as e:  # noqa: BLE001 - any decoding failure is an unreadable file
             raise InputError(f"{p}: unreadable matrices ({e}); move it away and measure again") from None
         if m.interaction.ndim != 2 or m.control.shape != m.interaction.shape[::-1]:
             raise InputError(f"{p}: matrix shapes {m.interaction.shape} and {m.control.shape} do not match")
+        if m.noise is not None and m.noise.shape != m.interaction.shape:
+            raise InputError(f"{p}: noise matrix {m.noise.shape} does not match the interaction matrix")
         if not np.all(np.isfinite(m.control)):
             raise InputError(f"{p}: the control matrix holds non-finite values; move it away and measure again")
         return m
@@ -150,12 +154,15 @@ class StateStore:
             self.state = self.state.model_copy(update={"calibrations": runs})
             self._save_state()
 
-    def set_matrices(self, interaction: np.ndarray, control: np.ndarray, modes_kept: int) -> None:
-        m = Matrices(interaction=interaction, control=control, modes_kept=modes_kept, time=time.time())
+    def set_matrices(
+        self, interaction: np.ndarray, control: np.ndarray, modes_kept: int, noise: np.ndarray | None = None
+    ) -> None:
+        m = Matrices(interaction=interaction, control=control, modes_kept=modes_kept, time=time.time(), noise=noise)
 
         def write(f) -> None:
             buf = io.BytesIO()
-            np.savez(buf, interaction=m.interaction, control=m.control, modes_kept=m.modes_kept, time=m.time)
+            extra = {} if m.noise is None else {"noise": m.noise}
+            np.savez(buf, interaction=m.interaction, control=m.control, modes_kept=m.modes_kept, time=m.time, **extra)
             f.write(buf.getvalue())
 
         with self._lock:

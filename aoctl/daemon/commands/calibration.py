@@ -37,8 +37,13 @@ class CalibrationCommands:
 
             p.loop.measure_interaction_matrix(progress=progress)
             c = p.loop.control
-            p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept)
-            return {"modes_kept": c.modes_kept, "singular_values": c.singular_values.tolist()}
+            p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept, p.loop.interaction_noise)
+            return {
+                "modes_kept": c.modes_kept,
+                "singular_values": c.singular_values.tolist(),
+                "noise_floor": c.noise_floor,
+                "dropped_for_noise": c.dropped_for_noise,
+            }
 
         return p.jobs.start("interaction.measure", work)
 
