@@ -101,6 +101,9 @@ def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
             c.request("reference.set", coefficients=[0.0] * 300)  # more than any daemon's
         with pytest.raises(DaemonError, match="bad_request"):
             c.request("reference.set", coefficients=[0, "x"])
+        with pytest.raises(DaemonError, match="out_of_range.*centroid window"):
+            c.request("reference.set", coefficients=[0] * 10 + [2.0])  # spots beyond the WFS's windows
+        assert json.loads(state_file.read_text())["reference"]["note"] == "test"  # nothing saved
         c.request("reference.reset")
         history = c.request("reference.history", limit=5)["history"]
     assert [h["source"] for h in history[:2]] == ["reset", "set"]

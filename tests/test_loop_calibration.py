@@ -150,13 +150,17 @@ def test_a_loop_parked_at_the_limits_is_reported_and_clears(rig):
     _, dev, loop = rig
     assert not loop.parked()
     far = np.zeros(loop.modal.n_modes)
-    far[10] = 8.0  # waves of spherical: far beyond the mirror's stroke
+    far[36] = 0.3  # Noll 37: within what the WFS measures, beyond what the mirror makes
+    assert loop.out_of_range(far) is None
     loop.set_reference(far)
     loop.converge(30)
     assert loop.stats.saturated_run >= 10 and loop.parked()
     loop.set_reference(np.zeros(loop.modal.n_modes))
     loop.converge(30)
     assert not loop.parked()
+    blind = np.zeros(loop.modal.n_modes)
+    blind[10] = 2.0  # 2 waves of spherical: spots beyond their windows, where the loop would run away
+    assert "centroid window" in loop.out_of_range(blind)
 
 
 def test_loop_converges_to_a_given_reference(rig):

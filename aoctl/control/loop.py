@@ -29,6 +29,9 @@ DM_FIT_MODES = 105  # Noll modes fitted to the slopes: a fit to 25 aliases the m
 DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may make room at this cost
 SETTLE_STEPS = 3  # converged, too, when the slope error changed by under SETTLE_FRACTION over this many steps
 SETTLE_FRACTION = 0.01
+# Per step, the share of the loop's volts in the dropped modes that bleeds back towards the other channels'
+# command: the saturated step may move them to make room, nothing else ever moves them back
+DROPPED_LEAK = 0.1
 PARKED_STEPS = 10  # saturated this many steps in a row with no gain: parked() reports a fault
 # Noll modes of the reference: more than the calibration corrects, so that a reference moved by what the
 # mirror makes (its finer shapes included) is one the loop can reach (seed 2: 25 modes stalled, 45 reached 0.992)
@@ -236,6 +239,20 @@ class ClosedLoop:
         self.reference = c
         self._reference_slopes = self.modal.slopes_per_wave @ c  # once per change, not per frame
 
+    def out_of_range(self, coefficients: np.ndarray) -> str | None:
+        """Why a reference (Noll, waves) is beyond what the WFS can measure, or None: a spot it asks for would
+        sit outside its centroid window (half window_px from the flat-wavefront position), where the loop
+        goes blind and runs away along whatever it no longer sees."""
+        c = np.zeros(self.modal.n_modes)
+        given = np.asarray(coefficients, float)[: self.modal.n_modes]
+        c[: len(given)] = given
+        inside = np.tile(np.hypot(*self.modal.sub.pupil_yx.T) <= 1.0, 2)  # lenslet centre in the beam
+        worst = float(np.abs(self.modal.slopes_per_wave[inside] @ c).max(initial=0.0))
+        half = self.wfs.geometry.window_px / 2
+        if worst <= half:
+            return None
+        return f"the reference moves a WFS spot by {worst:.1f} px, beyond the {half:g} px its centroid window allows"
+
     def reference_slopes(self) -> np.ndarray:
         """The slopes (2S,) px the reference implies: rows (all row slopes, then all column slopes)."""
         return self._reference_slopes
@@ -255,6 +272,8 @@ class ClosedLoop:
         mirror = self.channels.mirror
         held = self.channels.get("loop")
         others = self.channels.total() - held
+        dropped = self.control.dropped
+        held = held - DROPPED_LEAK * (dropped.T @ (dropped @ held))  # what a saturated step parked there bleeds back
         now = others + held * (1 - self.config.leak)
         wanted = now - self.config.gain * (self.control.matrix @ error)
         limits = mirror.command_limits  # the safety limits less a DAC step: allowed after rounding
@@ -322,14 +341,17 @@ class ClosedLoop:
         self.config = LoopConfig.model_validate({**self.config.model_dump(), **update})
 
     def converge(self, max_steps: int | None = None) -> bool:
-        """Step until the slope error is below converge_rms_px or has settled (True), or max_steps pass (False)."""
+        """Step until the slope error is below converge_rms_px or has settled within the limits (True), or the
+        loop is parked at them or max_steps pass (False)."""
         c = self.config
         errors: list[float] = []
         for _ in range(max_steps or c.max_steps):
             errors.append(self.step())
             if errors[-1] < c.converge_rms_px:
                 return True
-            if len(errors) > SETTLE_STEPS:
+            if self.parked():
+                return False
+            if len(errors) > SETTLE_STEPS and self.stats.saturated_run == 0:  # settled at the limits: parked?
                 window = errors[-SETTLE_STEPS - 1 :]
                 if max(window) - min(window) <= SETTLE_FRACTION * errors[-1]:
                     return True

@@ -63,6 +63,9 @@ class AOService:
                 f"{self.state.state_file}: the saved reference has {len(ref)} modes, the loop holds "
                 f"{self.loop.modal.n_modes} (aoctl.control.loop.REFERENCE_MODES)"
             )
+        beyond = self.loop.out_of_range(np.asarray(ref, float))
+        if beyond is not None:
+            raise InputError(f"{self.state.state_file}: {beyond}; move it away to start without it")
         self.loop.set_reference(np.asarray(ref, float))
         m = self.state.matrices
         if m is None:

@@ -30,6 +30,9 @@ class ReferenceCommands:
             raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) is using the reference")
         c = np.zeros(n)
         c[: len(coefficients)] = coefficients
+        beyond = p.loop.out_of_range(c)
+        if beyond is not None:
+            raise ProtocolError(msg.OUT_OF_RANGE, beyond)
         record = p.state.set_reference(c, source, note)  # saved before the loop follows it
         p.loop.set_reference(c)
         p.telemetry.event("reference", f"reference {source}", coefficients=record.coefficients)
