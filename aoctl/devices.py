@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
-from drivers.registry import make_camera, make_mirror
+from drivers.registry import DriverContext, make_camera, make_mirror, opened
 from drivers.safety import SafeMirror
 from drivers.truth import BenchTruth
 
@@ -70,26 +70,35 @@ def simulated_roles(config: Config) -> tuple[str, ...]:
 
 
 def open_devices(config: Config) -> Devices:
-    """Open every device of `config`; on any failure, whatever was opened is closed again."""
+    """Open every device of `config`; on any failure, whatever was opened is closed again.
+
+    The simulator's truth, or one a driver package offers through its DriverContext, goes to
+    Devices.truth (drivers.truth: None on hardware)."""
     sims = simulated_roles(config)
     if sims and len(sims) < len(ROLES):
         log.warning("simulated devices beside real ones (allow_simulated_with_real): %s", ", ".join(sims))
-    uses_sim = bool(sims)
     bench = None
-    if uses_sim:
+    if sims:
         from sim.bench import SimulatedBench
 
         bench = SimulatedBench(config.sim, config.mirror.layout, config.wfs)
+    context = DriverContext("mirror", config.mirror.layout)
     stack = ExitStack()
+
+    def enter(device, name: str):
+        opened(device, name)
+        stack.push(device)
+        return device
+
     try:
         if config.mirror.driver == "sim":
             from sim.devices import SimMirror
 
             driver = SimMirror(bench)
         else:
-            driver = make_mirror(config.mirror.driver, config.mirror.options, config.mirror.layout)
-        mirror = SafeMirror(driver, config.mirror.safety, command_log=config.mirror.command_log)
-        stack.enter_context(mirror)
+            driver = make_mirror(config.mirror.driver, config.mirror.options, config.mirror.layout, context)
+        mirror = enter(SafeMirror(driver, config.mirror.safety, command_log=config.mirror.command_log),
+                       config.mirror.driver)  # fmt: skip
 
         def camera(c: CameraConfig, role: str) -> Camera:
             if c.driver == "sim":
@@ -98,13 +107,14 @@ def open_devices(config: Config) -> Devices:
                 cls = SimShackHartmannCamera if role == "wfs" else SimFocalCamera
                 cam = cls(bench, c.settings)
             else:
-                cam = make_camera(c.driver, c.options)
+                cam = make_camera(c.driver, c.options, context.for_role(role))
                 cam.configure(**c.settings.model_dump())
-            return stack.enter_context(cam)
+            return enter(cam, c.driver)
 
         wfs = camera(config.wfs_camera, "wfs")
         focal = camera(config.focal_camera, "focal")
-        return Devices(mirror, MirrorChannels(mirror), wfs, focal, bench, bench, sims, stack)
+        truth = bench if bench is not None else context.truth
+        return Devices(mirror, MirrorChannels(mirror), wfs, focal, truth, bench, sims, stack)
     except BaseException:
         stack.close()
         raise

@@ -15,9 +15,17 @@ from calibration.dataset import PhaseDiversitySet
 from calibration.settings import ReconstructionConfig
 
 from .config import Config
-from .control.calibrate import Calibration, CalibrationResult, IterationResult, new_run_dir, write_config
+from .control.calibrate import (
+    Calibration,
+    CalibrationResult,
+    IterationResult,
+    model_shape,
+    new_run_dir,
+    write_config,
+)
 from .control.loop import REFERENCE_MODES, ClosedLoop
 from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
+from .control.wfs_pupil import find_pupil
 from .devices import Devices
 from .errors import InputError
 
@@ -27,10 +35,21 @@ log = logging.getLogger("aoctl.calibration")
 def build_loop(devices: Devices, config: Config) -> ClosedLoop:
     """The Shack-Hartmann processing and the loop on these devices (interaction matrix not measured)."""
     cam = devices.wfs_camera
-    sub = grid_subapertures(config.wfs, cam.sensor_shape)
+    shape = cam.frame_shape
+    if config.wfs.find_pupil:
+        pupil = find_pupil(cam.grab().pixels, config.wfs)
+        log.info("%s", pupil.summary())
+        sub = grid_subapertures(config.wfs, shape, pupil.centre_px, pupil.lenslet_px)
+    else:
+        sub = grid_subapertures(config.wfs, shape)
     wfs = ShackHartmann(sub, config.wfs, saturation=float(2**cam.bit_depth - 1))
     modal = ModalReconstructor(sub, config.wfs, REFERENCE_MODES)
     return ClosedLoop(devices.channels, cam, wfs, modal, config.loop)
+
+
+def focal_model_shape(devices: Devices, config: Config) -> tuple[int, int]:
+    """The focal frame shape the calibration's models see on these devices (control.calibrate.model_shape)."""
+    return model_shape(devices.focal_camera, config.calibration)
 
 
 def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[PhaseDiversitySet], np.ndarray]:
@@ -54,9 +73,10 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
 
 
 def calibration_config(config: Config) -> Config:
-    """`config` checked for a calibration: the simulated camera must have the calibration's pixel scale."""
+    """`config` checked for a calibration: without register_focal the simulated camera must have the
+    calibration's pixel scale (with it, the scale is measured)."""
     c = config.calibration
-    if config.focal_camera.driver == "sim" and config.sim.focal.pixel_scale != c.pixel_scale:
+    if not c.register_focal and config.focal_camera.driver == "sim" and config.sim.focal.pixel_scale != c.pixel_scale:
         raise InputError(
             f"calibration.pixel_scale {c.pixel_scale} differs from the simulated camera's "
             f"{config.sim.focal.pixel_scale} lambda F/D per pixel"

@@ -46,7 +46,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-COARSE = "[wfs]\npitch_um = 272.0\n[sim.wfs]\nphotons = 1.2e6\n"
+COARSE = "[wfs]\npitch_um = 272.0\n[sim.wfs]\nphotons = 1.2e6\nsamples_per_lenslet = 16\n"
 
 
 def start(folder: Path, rate_hz: float, coarse: bool = False) -> tuple[subprocess.Popen, Path]:

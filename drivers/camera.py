@@ -46,15 +46,31 @@ class CameraSettings(BaseModel):
 
 
 @dataclass(frozen=True)
+class RawFrame:
+    """What a driver's `_acquire` may return instead of bare pixels: the pixels and what the device itself
+    reports about them (None: not reported)."""
+
+    pixels: np.ndarray
+    exposure_s: float | None = None  # the exposure the device really used (rounded, clamped), s
+    device_timestamp: float | None = None  # the device's own time stamp, s on its own clock
+    device_frame_number: int | None = None  # the device's own frame counter (gaps: frames it dropped)
+    exposure_started: float | None = None  # time.monotonic() when the exposure began, where the driver knows
+
+
+@dataclass(frozen=True)
 class Frame:
     """One image: pixels [row, col] in ADU, with when and how it was taken."""
 
     pixels: np.ndarray
     timestamp: float  # s since the epoch, when the frame was delivered
     frame_number: int
-    exposure_s: float
+    exposure_s: float  # the device's reported exposure where it reports one, else the one set
     gain: float
     bit_depth: int
+    delivered_monotonic: float = 0.0  # time.monotonic() at delivery: its exposure ended no later than this
+    exposure_started: float = 0.0  # time.monotonic() of the exposure's start: the driver's, else delivery less it
+    device_timestamp: float | None = None
+    device_frame_number: int | None = None
 
     @property
     def saturation_level(self) -> int:
@@ -70,6 +86,7 @@ class Camera(Device):
     sensor_shape: tuple[int, int]  # (rows, cols)
     bit_depth: int
     hardware_roi: bool = False  # True: the device crops itself
+    pixel_um: float | None = None  # the sensor's pixel pitch, um, where the driver knows it
 
     def __init__(self, settings: CameraSettings | None = None) -> None:
         super().__init__()
@@ -79,6 +96,12 @@ class Camera(Device):
     @property
     def settings(self) -> CameraSettings:
         return self._settings
+
+    @property
+    def frame_shape(self) -> tuple[int, int]:
+        """(rows, cols) of the frames grab() returns: the ROI's where one is set, else the sensor's."""
+        roi = self._settings.roi
+        return (roi.height, roi.width) if roi is not None else tuple(self.sensor_shape)
 
     def configure(self, **changes: Any) -> CameraSettings:
         """Change exposure_s, gain, roi (a dict or Roi) or trigger; OutOfRange if not valid here."""
@@ -108,8 +131,9 @@ class Camera(Device):
         """Push settings to the device (exposure, gain, trigger, and ROI if hardware_roi)."""
 
     @abstractmethod
-    def _acquire(self, timeout_s: float) -> np.ndarray:
-        """The next raw frame; DeviceTimeout if none arrives within timeout_s."""
+    def _acquire(self, timeout_s: float) -> np.ndarray | RawFrame:
+        """The next raw frame (pixels, or a RawFrame with what the device reports); DeviceTimeout if none
+        arrives within timeout_s."""
 
     def trigger(self) -> None:
         """Software trigger: start one exposure (cameras in free run or hardware trigger ignore it)."""
@@ -118,14 +142,28 @@ class Camera(Device):
         self._check_open()
         if self._settings.trigger == "software":
             self.trigger()
-        pixels = self._acquire(timeout_s)
+        raw = self._acquire(timeout_s)
+        delivered = time.monotonic()
+        if not isinstance(raw, RawFrame):
+            raw = RawFrame(raw)
+        pixels = raw.pixels
         roi = self._settings.roi
         if roi is not None and not self.hardware_roi:
             pixels = pixels[roi.y : roi.y + roi.height, roi.x : roi.x + roi.width]
         self._frame_number += 1
         s = self._settings
+        exposure = s.exposure_s if raw.exposure_s is None else float(raw.exposure_s)
         return Frame(
-            np.ascontiguousarray(pixels), time.time(), self._frame_number, s.exposure_s, s.gain, self.bit_depth
+            np.ascontiguousarray(pixels),
+            time.time(),
+            self._frame_number,
+            exposure,
+            s.gain,
+            self.bit_depth,
+            delivered,
+            delivered - exposure if raw.exposure_started is None else float(raw.exposure_started),
+            raw.device_timestamp,
+            raw.device_frame_number,
         )
 
     def status(self) -> dict[str, Any]:

@@ -150,6 +150,8 @@ class MirrorDriver(Device):
     layout: ElectrodeLayout
     voltage_range: tuple[float, float]
     resolution_v: float = 0.0  # the largest step one DAC code makes on any channel (0: continuous)
+    settle_s: float = 0.0  # after a confirmed write, the surface has settled this much later (s); frames
+    # exposed before then are discarded where a frame must show the new shape (aoctl.control.settle)
     simulated: bool = False
 
     @property

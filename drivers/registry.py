@@ -3,27 +3,77 @@
 A driver package declares, in its pyproject.toml,
 
     [project.entry-points."aoctl.mirrors"]
-    acme-hv = "acme_aoctl:make_mirror"        # (options: dict, layout) -> MirrorDriver
+    acme-hv = "acme_aoctl:make_mirror"        # (options: dict, layout[, context=]) -> MirrorDriver
     [project.entry-points."aoctl.cameras"]
-    acme-cam = "acme_aoctl:make_camera"       # (options: dict) -> Camera
+    acme-cam = "acme_aoctl:make_camera"       # (options: dict[, context=]) -> Camera
 
-and `driver = "acme-hv"` in config.toml selects it.  The simulated bench ("sim") is not
-here: drivers never import the simulator; the device assembly above handles it.
+and `driver = "acme-hv"` in config.toml selects it.  A factory that takes a `context` keyword gets a
+DriverContext: the device's role, the mirror's layout, a dict shared by every factory of one opening
+(drivers of one package can share a bench through it) and `offer_truth` for a simulator's truth
+(drivers.truth).  The simulated bench ("sim") is not here: drivers never import the simulator; the
+device assembly above handles it.  docs/drivers.md is the guide.
 """
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 
 from pydantic import BaseModel, ValidationError
 
-from aoctl.errors import InputError, describe_validation_error
+from aoctl.errors import AoctlError, InputError, describe_validation_error
 
 from .camera import Camera
+from .errors import DeviceError
 from .mirror import ElectrodeLayout, MirrorDriver
+from .truth import BenchTruth
 
 MIRROR_GROUP, CAMERA_GROUP = "aoctl.mirrors", "aoctl.cameras"
+
+
+class DriverFailed(DeviceError):
+    """A driver's factory or open() raised something other than aoctl's own errors."""
+
+
+@dataclass
+class DriverContext:
+    """What a factory may know beyond its options: one per device, `shared` and the truth per opening."""
+
+    role: str  # "mirror", "wfs" or "focal"
+    layout: ElectrodeLayout
+    shared: dict = field(default_factory=dict)
+    _truth: list = field(default_factory=list)  # shared by the contexts of one opening
+
+    def offer_truth(self, truth: BenchTruth) -> None:
+        """A simulator's truth (true Strehl, fitting limit): calibration results report it."""
+        if not isinstance(truth, BenchTruth):
+            raise InputError(f"{self.role} driver offered a truth without true_strehl and fitting_limit_strehl")
+        self._truth[:] = [truth]
+
+    @property
+    def truth(self) -> BenchTruth | None:
+        return self._truth[0] if self._truth else None
+
+    def for_role(self, role: str) -> DriverContext:
+        return DriverContext(role, self.layout, self.shared, self._truth)
+
+
+def _call(factory: Callable, name: str, context: DriverContext | None, *args):
+    """factory(*args[, context=]); anything but aoctl's own errors becomes one DriverFailed line."""
+    try:
+        takes_context = "context" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        takes_context = False
+    try:
+        if takes_context and context is not None:
+            return factory(*args, context=context)
+        return factory(*args)
+    except AoctlError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a lab's driver: one clear line, not an internal error
+        raise DriverFailed(f"driver {name!r} failed to start: {type(e).__name__}: {e}") from e
 
 
 def _options(model: type[BaseModel], options: dict, where: str) -> BaseModel:
@@ -74,15 +124,27 @@ def _lookup(name: str, builtin: dict, group: str):
         raise InputError(f"driver {name!r} ({found[0].value}) failed to load: {e}") from None
 
 
-def make_mirror(name: str, options: dict, layout: ElectrodeLayout) -> MirrorDriver:
-    driver = _lookup(name, BUILTIN_MIRRORS, MIRROR_GROUP)(options, layout)
+def make_mirror(
+    name: str, options: dict, layout: ElectrodeLayout, context: DriverContext | None = None
+) -> MirrorDriver:
+    driver = _call(_lookup(name, BUILTIN_MIRRORS, MIRROR_GROUP), name, context, options, layout)
     if not isinstance(driver, MirrorDriver):
         raise InputError(f"driver {name!r} did not return a MirrorDriver")
     return driver
 
 
-def make_camera(name: str, options: dict) -> Camera:
-    camera = _lookup(name, BUILTIN_CAMERAS, CAMERA_GROUP)(options)
+def make_camera(name: str, options: dict, context: DriverContext | None = None) -> Camera:
+    camera = _call(_lookup(name, BUILTIN_CAMERAS, CAMERA_GROUP), name, context, options)
     if not isinstance(camera, Camera):
         raise InputError(f"driver {name!r} did not return a Camera")
     return camera
+
+
+def opened(device, name: str):
+    """`device` opened (its __enter__), a failure other than aoctl's own errors as one DriverFailed line."""
+    try:
+        return device.__enter__()
+    except AoctlError:
+        raise
+    except Exception as e:  # noqa: BLE001 - see _call
+        raise DriverFailed(f"driver {name!r} failed to open: {type(e).__name__}: {e}") from e

@@ -157,6 +157,7 @@ class SafeMirror:
         self.unknown: str | None = "not open"
         self._lock = threading.RLock()
         self.writes = 0
+        self.settled_at = 0.0  # time.monotonic() when the last write's surface has settled (driver.settle_s)
         self.last_error: DeviceError | None = None
         driver.install_limits(
             FirmwareLimits(
@@ -340,6 +341,7 @@ class SafeMirror:
         self.driver.write(v)  # whatever this raises (a device error, a signal), the state stays unknown
         self._current, self.unknown = v.copy(), None
         self.writes += 1
+        self.settled_at = time.monotonic() + float(self.driver.settle_s)
         t = time.time()
         self.history.append((t, v.copy()))
         log.debug("%s: applied %s (max |V| %.1f)", self.name, reason or "command", float(np.max(np.abs(v))))

@@ -19,6 +19,11 @@ class WfsGeometry(BaseModel):
     window_px: int = Field(16, ge=4, le=128, description="centroid window side around each reference spot")
     threshold: float = Field(0.15, ge=0, lt=1, description="fraction of the window maximum subtracted")
     min_flux_fraction: float = Field(0.2, ge=0, description="valid above this share of the median flux")
+    find_pupil: bool = Field(
+        True,
+        description="find the beam centre and the lenslet lattice on a WFS frame when the loop is built; false: "
+        "the beam centred on the sensor with a lenslet corner at its centre",
+    )
 
     @property
     def pitch_px(self) -> float:

@@ -117,9 +117,18 @@ class SimulatedBench:
     def _build_focal(self) -> None:
         f = self.settings.focal
         self.pupil = Pupil(PupilSpec(n_pixels=f.pupil_pixels))
-        x, y = self.pupil.x, self.pupil.y
+        # a camera turned or mirrored sees the image of the wavefront turned or mirrored the same way: the
+        # focal path's wavefront is sampled at M^-1 (x, y), M = rotation x flip in (x = col, y = row)
+        t = np.deg2rad(f.rotation_deg)
+        flip = np.diag([-1.0, 1.0]) if f.flip_x else np.eye(2)
+        m_inv = np.linalg.inv(np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]) @ flip)
+        x = m_inv[0, 0] * self.pupil.x + m_inv[0, 1] * self.pupil.y
+        y = m_inv[1, 0] * self.pupil.x + m_inv[1, 1] * self.pupil.y
+        dy, dx = f.axis_offset_px  # the optical axis off pixel (H // 2, W // 2): a tilt of the camera's own
+        self._axis_tilt = (dx * f.pixel_scale / 2) * self.pupil.x + (dy * f.pixel_scale / 2) * self.pupil.y
         self._focal_dm = self._wavefront_per_volt(x, y)  # (E, N, N)
-        self._focal_zernike = zernike_basis(self.n_modes, x, y)  # (Z, N, N)
+        self._focal_zernike = zernike_basis(self.n_modes, x, y)  # (Z, N, N), in the camera's frame
+        self._pupil_tilt = zernike_basis(3, self.pupil.x, self.pupil.y)  # piston, tip, tilt on the grid itself
         self.propagator = Propagator(f.pupil_pixels, (f.size, f.size), f.pixel_scale)
         self._amp = torch.as_tensor(self.pupil.amplitude, dtype=torch.float32)
         self._energy = float(np.sum(self.pupil.amplitude**2))
@@ -187,7 +196,7 @@ class SimulatedBench:
     def _without_tilt(self, w: np.ndarray) -> np.ndarray:
         """Wavefront map w (waves) on the focal pupil with piston and tip/tilt fitted out."""
         c = fit_zernike(w, self.pupil.mask, 3, self.pupil.x, self.pupil.y)
-        return w - np.tensordot(c, self._focal_zernike[:3], 1)
+        return w - np.tensordot(c, self._pupil_tilt, 1)
 
     def _strehl(self, w: np.ndarray) -> float:
         """Strehl of wavefront map w (waves) on the focal pupil, tip/tilt removed."""
@@ -206,7 +215,7 @@ class SimulatedBench:
     def focal_electrons(self, exposure_s: float) -> torch.Tensor:
         """Noiseless focal frame (photo-electrons) for this exposure, with jitter if configured."""
         f = self.settings.focal
-        w = torch.as_tensor(self.focus_wavefront(jitter=True), dtype=torch.float32)
+        w = torch.as_tensor(self.focus_wavefront(jitter=True) + self._axis_tilt, dtype=torch.float32)
         field = self.propagator(torch.polar(self._amp, 2 * math.pi * w))
         n = f.pupil_pixels
         photons = f.photons * exposure_s / 1e-3
@@ -222,9 +231,10 @@ class SimulatedBench:
         e_per_adu: float,
         bit_depth: int,
         poisson: bool,
+        bias_adu: float = 0.0,
     ) -> np.ndarray:
         """Camera: photon noise (Poisson, or its normal limit), background, read noise, ADC at `e_per_adu`
-        electrons per ADU, clipping."""
+        electrons per ADU with an offset of `bias_adu`, clipping."""
         e = electrons + background_e
         if poisson:
             e = torch.poisson(e, generator=self.noise_rng)
@@ -234,7 +244,7 @@ class SimulatedBench:
             sigma = e.add(read_noise_e**2).sqrt_()
             e.add_(torch.randn(e.shape, generator=self.noise_rng).mul_(sigma))
         full = 2**bit_depth - 1
-        adu = e.mul_(1.0 / e_per_adu).add_(0.5).clamp_(0, full)  # then truncation: round half up
+        adu = e.mul_(1.0 / e_per_adu).add_(0.5 + bias_adu).clamp_(0, full)  # then truncation: round half up
         if bit_depth <= 15:  # fits int16: reinterpret, no second pass
             return adu.to(torch.int16).numpy().view(np.uint16)
         return adu.to(torch.int32).numpy().astype(np.uint16)

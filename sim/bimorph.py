@@ -11,6 +11,7 @@ bilinear interpolation.  Units: mm for positions, micrometres for the surface.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -36,6 +37,14 @@ class BimorphSettings(BaseModel):
         0.02, gt=0, description="peak surface of a 1 V poke of a central segment, micrometres"
     )
     solid_um_per_v: float = Field(0.01, gt=0, description="peak surface of 1 V on the solid electrode")
+    plate: Literal["clamped", "free"] = Field(
+        "clamped",
+        description="clamped: the surface held at 0 on the rim; free: a free-edge plate on a three-point "
+        "mount (the free-space solution, piston and tip/tilt taken out)",
+    )
+    ring_gains: tuple[float, ...] = Field(
+        (), description="strength of each ring's segments relative to the first ring's (empty: all equal)"
+    )
     piezo: PiezoSettings = PiezoSettings()
 
 
@@ -91,6 +100,25 @@ def solve_poisson(rhs: np.ndarray, inside: np.ndarray, tol: float = 1e-9, max_it
     return x
 
 
+def solve_free(rhs: np.ndarray, inside: np.ndarray, step: float) -> np.ndarray:
+    """w with -laplacian(w) = rhs on the plane (no boundary: the free-space Green's function -log(r) / 2 pi,
+    by zero-padded FFT convolution), then piston and tip/tilt fitted out over `inside` (a three-point mount
+    takes them).  rhs (B, N, N) per unit area, `step` the grid spacing."""
+    b, n, _ = rhs.shape
+    m = 2 * n
+    k = np.arange(m)
+    k = np.minimum(k, m - k) * step
+    r = np.hypot(k[:, None], k[None, :])
+    green = -np.log(np.where(r > 0, r, step / 2)) / (2 * np.pi)  # the origin: the log's mean over a cell, roughly
+    g = np.fft.rfft2(green)
+    w = np.fft.irfft2(np.fft.rfft2(rhs * inside, s=(m, m)) * g, s=(m, m))[:, :n, :n] * step**2
+    y, x = np.nonzero(inside)
+    basis = np.stack([np.ones(len(x)), x, y], axis=1).astype(float)
+    coef, *_ = np.linalg.lstsq(basis, w[:, y, x].T, rcond=None)
+    w[:, y, x] -= (basis @ coef).T
+    return w * inside
+
+
 _solved: dict[str, np.ndarray] = {}  # influence functions by settings, solved once per process
 
 
@@ -118,13 +146,22 @@ class BimorphMirror:
         inside = (np.hypot(x, y) < radius * (1 - 1e-9)).astype(float)
         owner = layout.electrode_map(x, y)
         rhs = np.zeros((layout.n_electrodes, n, n))
+        gains = np.ones(layout.n_segmented)
+        if s.ring_gains:
+            if len(s.ring_gains) != len(layout.rings):
+                raise ValueError(f"ring_gains has {len(s.ring_gains)} values for {len(layout.rings)} rings")
+            gains = np.repeat(np.asarray(s.ring_gains, float), [r.count for r in layout.rings])
         for i in range(layout.n_segmented):
             rhs[i] = owner == i
         rhs[layout.n_segmented :] = 1.0
-        w = solve_poisson(rhs, inside)
+        if s.plate == "free":
+            w = solve_free(rhs, inside, self.axis_mm[1] - self.axis_mm[0])
+        else:
+            w = solve_poisson(rhs, inside)
         # scale: a 1 V poke of the first (central) segment peaks at segment_um_per_v
         ref = np.abs(w[0]).max() if layout.n_segmented else 1.0
         scale = np.full(layout.n_electrodes, s.segment_um_per_v / ref)
+        scale[: layout.n_segmented] *= gains
         for k in range(layout.n_segmented, layout.n_electrodes):
             scale[k] = s.solid_um_per_v / np.abs(w[k]).max()
         return w * scale[:, None, None] * inside  # (E, N, N) micrometres per volt

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from drivers.camera import Camera, CameraSettings
+from drivers.camera import Camera, CameraSettings, RawFrame
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.mirror import MirrorDriver
 
@@ -94,9 +94,13 @@ class _SimCamera(Camera):
         if b.faults.take_camera_timeout(self.role):
             b.advance(min(timeout_s, 0.05))
             raise DeviceTimeout(f"simulated {self.role} camera: no frame within {timeout_s} s (injected)")
+        started = time.monotonic()  # on the simulated clock no wall time passes before the exposure
         self._wait_for_frame(max(self._frame_period(), self._settings.exposure_s))
         electrons = self._electrons() * b.faults.saturate.get(self.role, 1.0)
-        return self._expose(electrons)
+        pixels = self._expose(electrons)
+        if b.settings.timing.realtime:
+            return pixels  # it slept its exposure: delivery less the exposure is right
+        return RawFrame(pixels, exposure_started=started)
 
     def status(self) -> dict[str, Any]:
         return {**super().status(), "simulated": True, "role": self.role}
@@ -121,7 +125,8 @@ class SimShackHartmannCamera(_SimCamera):
 
     def _expose(self, electrons) -> np.ndarray:
         w = self.bench.settings.wfs
-        return self.bench.expose(electrons, w.read_noise_e, 0.0, w.e_per_adu / self._settings.gain, w.bit_depth, False)
+        e_per_adu = w.e_per_adu / self._settings.gain
+        return self.bench.expose(electrons, w.read_noise_e, 0.0, e_per_adu, w.bit_depth, False, w.bias_adu)
 
 
 class SimFocalCamera(_SimCamera):
@@ -144,4 +149,4 @@ class SimFocalCamera(_SimCamera):
     def _expose(self, electrons) -> np.ndarray:
         f = self.bench.settings.focal
         e_per_adu = f.e_per_adu / self._settings.gain  # the camera's gain setting multiplies the ADU
-        return self.bench.expose(electrons, f.read_noise_e, f.background_e, e_per_adu, f.bit_depth, True)
+        return self.bench.expose(electrons, f.read_noise_e, f.background_e, e_per_adu, f.bit_depth, True, f.bias_adu)

@@ -32,6 +32,10 @@ class WfsSettings(_Section):
     read_noise_e: float = Field(3.0, ge=0, description="read noise, electrons RMS")
     e_per_adu: float = Field(1.0, gt=0, description="conversion gain at camera gain 1, electrons per ADU")
     bit_depth: int = Field(12, ge=8, le=16, description="ADC bits")
+    bias_adu: float = Field(0.0, ge=0, description="the camera's offset, ADU, on every pixel")
+    beam_offset_px: tuple[float, float] = Field(
+        (0.0, 0.0), description="(row, col) of the beam centre from the sensor centre, px: a decentred pupil"
+    )
 
 
 class FocalSettings(_Section):
@@ -46,6 +50,12 @@ class FocalSettings(_Section):
     e_per_adu: float = Field(100.0, gt=0, description="conversion gain at camera gain 1, electrons per ADU")
     bit_depth: int = Field(12, ge=8, le=16, description="ADC bits")
     jitter_lambda_d: float = Field(0.0, ge=0, description="RMS pointing jitter per frame, lambda/D")
+    bias_adu: float = Field(0.0, ge=0, description="the camera's offset, ADU, on every pixel")
+    flip_x: bool = Field(False, description="the camera mirrored left-right (columns reversed)")
+    rotation_deg: float = Field(0.0, ge=-180, le=180, description="the camera turned about the optical axis")
+    axis_offset_px: tuple[float, float] = Field(
+        (0.0, 0.0), description="(row, col) of the optical axis from pixel (H // 2, W // 2), px"
+    )
 
 
 class TimingSettings(_Section):

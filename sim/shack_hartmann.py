@@ -44,11 +44,19 @@ class ShackHartmannRenderer:
         # camera pixels under each lenslet
         px = o.pixel_um
         self.window = math.ceil(o.pitch_um / px) + 1
+        # m samples across a lenslet make the spot repeat every m lambda f / p: beyond the window, or the
+        # frame shows ghost spots no lenslet array makes
+        replica_px = m * o.wavelength_um * o.focal_mm * 1000.0 / o.pitch_um / px
+        if replica_px < self.window / 2:
+            raise ValueError(
+                f"[sim.wfs] samples_per_lenslet {m} repeats each spot every {replica_px:.1f} px, inside its "
+                f"{self.window} px lenslet: use at least {math.ceil(m * self.window / 2 / replica_px)}"
+            )
         half = s.sensor_px / 2
         spot_unit = o.wavelength_um * o.focal_mm * 1000.0 / o.pitch_um  # lambda f / p in um
         starts, offsets = [], []
         for axis in (0, 1):
-            centre_px = self.centres_um[:, axis] / px + half  # continuous pixel coordinate
+            centre_px = self.centres_um[:, axis] / px + half + s.beam_offset_px[axis]  # continuous pixel coordinate
             first = np.floor(centre_px - self.window / 2 + 0.5).astype(int)
             pix = first[:, None] + np.arange(self.window)[None, :]
             offsets.append((pix + 0.5 - centre_px[:, None]) * px / spot_unit)  # (L, w) in lambda f / p
@@ -77,7 +85,7 @@ class ShackHartmannRenderer:
 
     def spot_positions_um(self) -> np.ndarray:
         """Geometric spot centres (y, x) on the sensor, um from its top-left corner, for a flat wavefront."""
-        return self.centres_um + self.s.sensor_px * self.optics.pixel_um / 2
+        return self.centres_um + (self.s.sensor_px / 2 + np.asarray(self.s.beam_offset_px)) * self.optics.pixel_um
 
     def render(self, wavefront_waves: np.ndarray | torch.Tensor, exposure_scale: float = 1.0) -> torch.Tensor:
         """Photo-electrons (sensor_px, sensor_px) for the wavefront at the sample points (L, m, m)."""

@@ -21,6 +21,7 @@ FAST_BENCH = """
 pitch_um = 272.0
 [sim.wfs]
 photons = 1.2e6
+samples_per_lenslet = 16
 [sim.aberrations]
 drift_rms_waves = 0.0
 [loop]

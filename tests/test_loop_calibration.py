@@ -29,7 +29,8 @@ def config(seed=0, ncpa=0.15, **cal) -> Config:
         update={
             "sim": BenchSettings(
                 seed=seed,
-                wfs=WfsSettings(photons=1.2e6),  # 4x the light in 1/4 the spot area
+                # 4x the light in 1/4 the spot area; 16 samples across the lenslet put its ghosts off the sensor
+                wfs=WfsSettings(photons=1.2e6, samples_per_lenslet=16),
                 aberrations=AberrationSettings(ncpa_rms_waves=ncpa, drift_rms_waves=0.0),
             ),
             "wfs": WfsGeometry(pitch_um=PITCH),

@@ -43,7 +43,7 @@ def _settings(args: argparse.Namespace, config):
 def cmd_calibrate(args: argparse.Namespace, config) -> int:
     from aoctl.devices import open_devices
     from aoctl.lock import DeviceLock
-    from aoctl.session import build_loop, build_reconstructor, calibration_config, run_calibration
+    from aoctl.session import build_loop, build_reconstructor, calibration_config, focal_model_shape, run_calibration
 
     settings = _settings(args, config)
     if args.daemon:
@@ -56,7 +56,7 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
     t0 = time.perf_counter()
     with DeviceLock(config.process.device_lock_file), open_devices(config) as devices:
         loop = build_loop(devices, config)
-        reconstruct = build_reconstructor(config, devices.focal_camera.sensor_shape)
+        reconstruct = build_reconstructor(config, focal_model_shape(devices, config))
         say(
             f"devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, "
             f"focal {config.focal_camera.driver}; {loop.wfs.sub.count} subapertures"
@@ -86,9 +86,15 @@ def print_result(result, plots, as_json: bool, seconds: float) -> None:
     say(
         f"best reference from iteration {result.best_iteration}; Strehl {result.initial_strehl:.3f} -> "
         f"{max([result.initial_strehl] + [r.strehl for r in result.iterations]):.3f}"
-        + (f" (mirror fitting limit {result.fitting_limit_strehl:.3f})" if result.fitting_limit_strehl else "")
+        + (
+            f" (mirror fitting limit {result.fitting_limit_strehl:.3f})"
+            if result.truth_available
+            else " (true Strehl and fitting limit: not available, these drivers offer no truth)"
+        )
         + f"; {seconds:.0f} s"
     )
+    if result.registration is not None:
+        say(result.registration.summary())
     for line in result.warnings:
         say(f"warning: {line}")
     names = ", ".join(Path(p).name for p in plots)

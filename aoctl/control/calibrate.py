@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from aoctl.errors import InputError
 from aoctl.files import atomic_write
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.metrics import strehl_from_image, wavefront_rms
@@ -34,6 +35,8 @@ from drivers.truth import BenchTruth
 from .calibration_settings import CalibrationConfig
 from .loop import ClosedLoop
 from .planning import realisable
+from .registration import CanonicalFrames, FocalRegistration, RegistrationError, measure
+from .settle import grab_settled
 
 log = logging.getLogger("aoctl.calibration")
 BORDER_PX = 4  # the focal frame's background: the median of its outer 4 pixels (calibration.preprocess)
@@ -41,8 +44,9 @@ BORDER_PX = 4  # the focal frame's background: the median of its outer 4 pixels 
 TARGET_PEAK = 0.6  # auto-exposure: the brightest pixel at this share of full scale
 LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exposure: the halo counts
 CONVERGED_STREHL_CHANGE = 0.002  # stop_when_converged: a Strehl change below this between iterations
+MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
 
-__all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "IterationResult"]
+__all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "IterationResult", "RegistrationError"]
 
 
 class CalibrationAborted(Exception):
@@ -79,15 +83,24 @@ class CalibrationResult(BaseModel):
         "(holding the focal spot where it is when hold_pointing is set)",
     )
     fitting_limit_unlimited_strehl: float | None = Field(None, description="the same fit without the limits")
+    truth_available: bool = Field(
+        False,
+        description="whether the devices offered a truth (drivers.truth: a simulator): without it, true_strehl "
+        "and the fitting limits are absent because nothing can know them, not because they were lost",
+    )
+    registration: FocalRegistration | None = Field(
+        None, description="the focal camera against the mirror, as measured at the start (register_focal)"
+    )
     warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
 
 
 class Acquisition(BaseModel):
-    """One set of planes: averaged frames (K, H, W) in ADU and the individual ones."""
+    """One set of planes: averaged frames (K, H, W) in ADU and the individual ones, in the models' frame."""
 
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
-    frames: np.ndarray  # (K, M, H, W)
+    frames: np.ndarray  # (K, M, H, W) as the models see them (canonical, MODEL_SHAPE with register_focal)
+    camera_frames: np.ndarray | None = None  # (K, M, H', W') as the camera took them, where they differ
     backgrounds: np.ndarray  # (K,) ADU, per plane
     exposures_s: np.ndarray  # (K,) the focal exposure of each plane
     long_frames: np.ndarray | None = None  # (M, H, W) the in-focus plane at long_exposure_s
@@ -143,12 +156,16 @@ class Calibration:
         self.loop, self.camera, self.reconstruct, self.config = loop, focal_camera, reconstruct, config
         self.run_dir = Path(run_dir)
         self.truth = truth  # a simulator's truth (drivers.truth), None on hardware
-        self._strehl_model = PhaseDiversityModel(4, 128, focal_camera.sensor_shape, config.pixel_scale)
+        self.shape = model_shape(focal_camera, config)
+        self._strehl_model = PhaseDiversityModel(4, 128, self.shape, config.pixel_scale)
+        self.registration: FocalRegistration | None = None
+        self._canonical: CanonicalFrames | None = None
         self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
         self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
         self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
         self.should_abort: Callable[[], bool] = lambda: False  # checked before every plane and iteration
         self.warnings: list[str] = []
+        self.discarded_frames = 0  # focal frames exposed before the mirror settled, not used
 
     def diffraction_limited_image(self) -> np.ndarray:
         """The unaberrated focal image (H, W) of the Strehl model (arbitrary flux)."""
@@ -158,6 +175,8 @@ class Calibration:
     def acquire(self, reference: np.ndarray) -> Acquisition:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after."""
         c = self.config
+        if c.register_focal and self.registration is None:
+            self.register(reference)
         frames, exposures = [], []
         true_strehl = long_frames = long_exposure = None
         try:
@@ -171,7 +190,7 @@ class Calibration:
                 if c.auto_exposure:
                     self._expose(k)
                 exposures.append(self.camera.settings.exposure_s)
-                frames.append(np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]))
+                frames.append(np.stack([self._grab() for _ in range(c.frames_per_plane)]))
                 if k == self.focus:
                     long_frames, long_exposure = self._long_exposure()
                     if self.truth is not None:
@@ -180,11 +199,15 @@ class Calibration:
             self.loop.set_reference(reference)
         if c.realisable_update:
             self.loop.converge()  # the mirror back on the reference: the base of the next update
-        stack = np.stack(frames)
+        camera = np.stack(frames)
+        stack = camera if self._canonical is None else self._canonical(camera)
+        if self._canonical is not None and long_frames is not None:
+            long_frames = self._canonical(long_frames)
         backgrounds = np.array([background_level(plane, BORDER_PX) for plane in stack])
         self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
         return Acquisition(
             frames=stack,
+            camera_frames=None if self._canonical is None else camera,
             backgrounds=backgrounds,
             exposures_s=np.array(exposures),
             long_frames=long_frames,
@@ -192,15 +215,69 @@ class Calibration:
             true_strehl=true_strehl,
         )
 
+    def register(self, reference: np.ndarray) -> FocalRegistration:
+        """Measure the focal camera against the mirror (aoctl/control/registration.py) with the loop on
+        `reference` plus tip/tilt probes; the reference is restored after.  RegistrationError if poor."""
+        c = self.config
+        exposure_set = [not c.auto_exposure]
+
+        def image_at(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            self._check_abort()
+            r = reference.copy()
+            r[:3] += delta
+            self.loop.set_reference(r)
+            self.loop.converge()
+            tilt = self.loop.modal.coefficients(self.loop.measure())[1:3]  # what the mirror made, as the WFS sees
+            if not exposure_set[0]:  # one exposure for every probe: the base's
+                self._expose(self.focus)
+                exposure_set[0] = True
+            return np.mean([self._grab() for _ in range(c.frames_per_plane)], axis=0), tilt
+
+        try:
+            frame_shape = self.camera.frame_shape
+            reg = measure(image_at, frame_shape, time.time())
+        finally:
+            self.loop.set_reference(reference)
+        self.loop.converge()
+        self.registration = reg
+        self._canonical = CanonicalFrames(reg, self.shape, c.pixel_scale)
+        log.info("%s (%s)", reg.summary(), "pixel for pixel" if self._canonical.exact else "resampled")
+        cache = Path(c.run_root) / "registration.json"  # the last run's: this one is checked against it
+        previous = self._read_registration(cache)
+        changed = None if previous is None else previous.differs_from(reg)
+        if changed:
+            self._warn(f"the focal camera changed since the last calibration's registration: {changed}")
+        doc = reg.model_dump_json(indent=2).encode()
+        for path in (self.run_dir / "registration.json", cache):
+            atomic_write(path, lambda f: f.write(doc))
+        return reg
+
+    def _read_registration(self, path: Path) -> FocalRegistration | None:
+        if not path.exists():
+            return None
+        try:
+            return FocalRegistration.model_validate_json(path.read_bytes())
+        except (OSError, ValueError) as e:
+            self._warn(f"{path}: unreadable ({str(e).splitlines()[0]}); measured afresh, not compared")
+            return None
+
+    def _grab(self) -> np.ndarray:
+        """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle)."""
+        frame, discarded = grab_settled(self.camera, self.loop.channels.mirror)
+        self.discarded_frames += discarded
+        return frame.pixels
+
+    def _warn(self, line: str) -> None:
+        log.warning("%s", line)
+        self.warnings.append(line)
+
     def _note_parked(self, alpha: float) -> None:
         """A warning (once per run) when the loop sits at the mirror's limits with no gain (ClosedLoop.parked)."""
         if self.loop.parked() and not any(w.startswith("mirror held") for w in self.warnings):
-            line = (
+            self._warn(
                 f"mirror held at its safety limits with no gain in slope error (diversity {alpha:+g} waves): "
                 "the references ask for more stroke than the mirror has"
             )
-            log.warning("%s", line)
-            self.warnings.append(line)
 
     def _expose(self, plane: int, tries: int = 6) -> None:
         """Set the focal exposure so the brightest pixel of plane `plane` sits near TARGET_PEAK of full
@@ -211,7 +288,7 @@ class Calibration:
         for _ in range(tries):
             exposure = float(np.clip(exposure, c.min_exposure_s, c.max_exposure_s))
             self.camera.configure(exposure_s=exposure)
-            pixels = self.camera.grab().pixels
+            pixels = self._grab()
             peak = float(pixels.max()) - background_level(pixels, BORDER_PX)
             if pixels.max() >= full:
                 factor = 0.3  # saturated: the peak says nothing about how much
@@ -234,7 +311,7 @@ class Calibration:
             long_exposure = self.camera.settings.exposure_s
             if long_exposure < 2 * short:
                 return None, None
-            return np.stack([self.camera.grab().pixels for _ in range(c.frames_per_plane)]), long_exposure
+            return np.stack([self._grab() for _ in range(c.frames_per_plane)]), long_exposure
         finally:
             self.camera.configure(exposure_s=short)
 
@@ -286,6 +363,8 @@ class Calibration:
             run_dir=str(self.run_dir),
             fitting_limit_strehl=self._fitting_limit(within_limits=True),
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
+            truth_available=self.truth is not None,
+            registration=self.registration,
             warnings=self.warnings,
         )
         atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
@@ -390,12 +469,27 @@ class Calibration:
             lambda f: np.savez_compressed(
                 f,
                 frames=acq.frames,
+                **({} if acq.camera_frames is None else {"camera_frames": acq.camera_frames}),
                 diversity=diversity,
                 exposures_s=acq.exposures_s,
                 **({} if acq.long_frames is None else {"long_frames": acq.long_frames}),
                 long_exposure_s=np.nan if acq.long_exposure_s is None else acq.long_exposure_s,
             ),
         )
+
+
+def model_shape(camera, config: CalibrationConfig) -> tuple[int, int]:
+    """The focal frame the models see: MODEL_SHAPE with register_focal (frames are resampled into it), else
+    the camera's own frames, which must then be that shape."""
+    if config.register_focal:
+        return MODEL_SHAPE
+    shape = camera.frame_shape
+    if shape != MODEL_SHAPE:
+        raise InputError(
+            f"the focal camera delivers {shape[0]} x {shape[1]} frames; without calibration.register_focal the "
+            f"models need {MODEL_SHAPE[0]} x {MODEL_SHAPE[1]} (set an ROI, or register_focal = true)"
+        )
+    return shape
 
 
 def new_run_dir(root: str | Path) -> Path:

@@ -30,7 +30,18 @@ class CalibrationConfig(BaseModel):
         description="an update whose Strehl falls this far below the best is undone (None: keep every update)",
     )
     run_root: str = Field("runs/calibration", description="run directories are made under this")
-    pixel_scale: float = Field(0.25, gt=0, description="focal camera, lambda F/D per pixel")
+    pixel_scale: float = Field(
+        0.25,
+        gt=0,
+        description="the models' focal pixel, lambda F/D; with register_focal the camera's own is measured and "
+        "its frames resampled to this",
+    )
+    register_focal: bool = Field(
+        True,
+        description="measure the focal camera's flip, rotation, pixel scale and spot position through the loop "
+        "(tip/tilt probes) before the first iteration, and reconstruct on frames mapped into the mirror's frame; "
+        "false: the frames are taken as they are (aligned, at pixel_scale, 128 x 128)",
+    )
     method: Literal["hybrid", "lbfgs"] = Field("hybrid", description="the reconstruction of each iteration")
     realisable_update: bool = Field(
         True, description="move the reference only by what the mirror can make within its limits"

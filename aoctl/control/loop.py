@@ -21,6 +21,7 @@ from drivers.camera import Camera
 from drivers.channels import MirrorChannels
 
 from .constrained_fit import ConstrainedFit
+from .settle import grab_settled
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
 
 # Tuned once on the project's simulator (seeds 0-9 of bench/calibration_protocol.py, see
@@ -173,7 +174,7 @@ class ClosedLoop:
 
     # --- calibration of the loop itself ------------------------------------------------
     def measure(self) -> Measurement:
-        return self.wfs.measure(self.camera.grab().pixels)
+        return self.wfs.measure(grab_settled(self.camera, self.channels.mirror)[0].pixels)
 
     def measure_interaction_matrix(self, progress=None) -> np.ndarray:
         """Push-pull pokes of each electrode on top of the current command: (2S, E) px per volt.
@@ -186,6 +187,13 @@ class ClosedLoop:
         base = self.channels.get("calibration")
         n = mirror.n_electrodes
         passes: list[list[np.ndarray]] = [[], []]
+        always_valid = np.ones(2 * self.wfs.sub.count, bool)
+
+        def slopes() -> np.ndarray:
+            s, v = self.measure().stacked()
+            always_valid[:] &= v
+            return s
+
         try:
             for e in range(n):
                 for columns in passes:
@@ -194,14 +202,16 @@ class ClosedLoop:
                         poke = base.copy()
                         poke[e] += sign * c.poke_v
                         self.channels.set("calibration", poke)
-                        frames = [self.measure().stacked()[0] for _ in range(c.poke_averages)]
-                        diff = diff + sign * np.mean(frames, axis=0)
+                        diff = diff + sign * np.mean([slopes() for _ in range(c.poke_averages)], axis=0)
                     columns.append(diff / (2 * c.poke_v))
                 if progress is not None:
                     progress(e + 1, n)
         finally:
             self.channels.set("calibration", base)
         first, second = (np.stack(columns, axis=1) for columns in passes)
+        # a subaperture dark or saturated in any poke's frame (a dim edge lenslet near min_flux_fraction
+        # flickers) has zeros mixed into its rows: it is left out of the matrix, not half measured
+        first[~always_valid], second[~always_valid] = 0.0, 0.0
         self.interaction = (first + second) / 2
         self.interaction_noise = (first - second) / 2
         self.update_control()
@@ -273,17 +283,17 @@ class ClosedLoop:
         held = self.channels.get("loop")
         others = self.channels.total() - held
         dropped = self.control.dropped
-        held = held - DROPPED_LEAK * (dropped.T @ (dropped @ held))  # what a saturated step parked there bleeds back
+        limits = mirror.command_limits  # the safety limits less a DAC step: allowed after rounding
+        # what a saturated step parked in the dropped modes bleeds back (a saturated step may push it again)
+        held = held - DROPPED_LEAK * (dropped.T @ (dropped @ held))
         now = others + held * (1 - self.config.leak)
         wanted = now - self.config.gain * (self.control.matrix @ error)
-        limits = mirror.command_limits  # the safety limits less a DAC step: allowed after rounding
-        if limits.violations(wanted, mirror.neighbours) is not None:
-            # saturated: step towards the best command within the limits, not to a clipped one
+        if limits.violations(wanted, mirror.neighbours) is None:
+            self.stats.saturated_run = 0
+        else:  # saturated: step towards the best command within the limits, not to a clipped one
             wanted = now + self.config.gain * (self._best_within_limits(now, others, error) - now)
             self.stats.saturations += 1
             self.stats.saturated_run += 1
-        else:
-            self.stats.saturated_run = 0
         allowed = limits.project(wanted, mirror.neighbours)  # a no-op but for rounding
         self.channels.set("loop", allowed - others)
         s = self.stats
@@ -311,7 +321,7 @@ class ClosedLoop:
         """
         if self._saturated_fit is None:
             w = self.control.controlled
-            d = np.nan_to_num(self.interaction) if w is None else w @ np.nan_to_num(self.interaction)
+            d = self.kept_interaction() if w is None else w @ self.kept_interaction()
             dropped = DROPPED_MODE_WEIGHT * self.control.singular_values[0] * self.control.dropped
             q, r = np.linalg.qr(np.vstack([d, dropped]))
             qt = q[: d.shape[0]].T
@@ -322,6 +332,13 @@ class ClosedLoop:
         # rows of d: D (v - now) = -error; rows of dropped: their modes at those of the other channels
         target = (r @ now) - qd @ now + qd @ others - qt @ error
         return fit.solve(target, start)
+
+    def kept_interaction(self) -> np.ndarray:
+        """(2S, E) the interaction matrix with the dropped modes' columns taken out: what a dropped mode
+        seems to do is (mostly) noise, so no fit may use it to move the slopes; it only ever makes room."""
+        dropped = self.control.dropped
+        d = np.nan_to_num(self.interaction)
+        return d - (d @ dropped.T) @ dropped
 
     def parked(self) -> bool:
         """The mirror has sat at its safety limits for PARKED_STEPS steps with no gain in slope error: a

@@ -20,12 +20,12 @@ REALISABLE_FRACTION = 1.0
 def dm_to_zernike(loop: ClosedLoop) -> np.ndarray:
     """(M, E): Noll coefficients j = 1..M (waves) per volt of each electrode, M = DM_FIT_MODES (at
     least the reference's), from the loop's interaction matrix fitted with that many modes (so finer
-    shapes do not alias into the first ones)."""
+    shapes do not alias into the first ones), the modes the loop drops taken out (ClosedLoop.kept_interaction)."""
     if loop.interaction is None:
         raise RuntimeError("measure the interaction matrix first")
     fit = loop.modal_fit_matrix()  # slopes -> Noll 2..M
     d = np.zeros((fit.shape[0] + 1, loop.interaction.shape[1]))
-    d[1:] = fit @ np.nan_to_num(loop.interaction)
+    d[1:] = fit @ (np.nan_to_num(loop.interaction) if loop.control is None else loop.kept_interaction())
     return d
 
 

@@ -32,22 +32,31 @@ class Subapertures:
         return len(self.reference_px)
 
 
-def grid_subapertures(geometry: WfsGeometry, sensor_shape: tuple[int, int], centre_px=None) -> Subapertures:
-    """Subapertures of a square lenslet grid centred on the beam, from the geometry alone.
+def grid_subapertures(
+    geometry: WfsGeometry, sensor_shape: tuple[int, int], centre_px=None, lenslet_px=None
+) -> Subapertures:
+    """Subapertures of a square lenslet grid on the beam: every lenslet that the beam touches (dark ones
+    are flagged invalid when measured).
 
-    The beam centre defaults to the sensor centre and falls on a lenslet corner; every
-    lenslet that the beam touches is listed (dark ones are flagged invalid when measured).
+    The beam centre `centre_px` (row, col) defaults to the sensor centre; the lattice passes through
+    `lenslet_px` (a lenslet centre, e.g. wfs_pupil.find_pupil's), by default so that the beam centre falls on
+    a lenslet corner.
     """
     p = geometry.pitch_px
     centre = np.array(centre_px if centre_px is not None else (sensor_shape[0] / 2, sensor_shape[1] / 2), float)
     radius_px = geometry.beam_radius_px
-    n = int(np.ceil(2 * radius_px / p))
-    n += n % 2
-    k = (np.arange(n) - (n - 1) / 2) * p
-    ky, kx = np.meshgrid(k, k, indexing="ij")
-    near = np.hypot(np.maximum(np.abs(ky) - p / 2, 0), np.maximum(np.abs(kx) - p / 2, 0))
+    if lenslet_px is None:
+        origin = centre + p / 2  # a lenslet centre half a pitch from a corner at the beam centre
+    else:
+        origin = np.asarray(lenslet_px, float)
+    first = origin + np.round((centre - radius_px - p - origin) / p) * p  # lattice points from below the beam
+    n = int(np.ceil(2 * (radius_px + p) / p)) + 1
+    k = np.arange(n) * p
+    ly, lx = np.meshgrid(first[0] + k, first[1] + k, indexing="ij")
+    dy, dx = ly - centre[0], lx - centre[1]
+    near = np.hypot(np.maximum(np.abs(dy) - p / 2, 0), np.maximum(np.abs(dx) - p / 2, 0))
     keep = near < radius_px
-    ref = np.stack([ky[keep], kx[keep]], axis=1) + centre
+    ref = np.stack([ly[keep], lx[keep]], axis=1)
     return Subapertures(ref, (ref - centre) / radius_px)
 
 

@@ -11,7 +11,7 @@ from aoctl.config import Config
 from aoctl.control.calibrate import Calibration, new_run_dir
 from aoctl.errors import InputError
 from aoctl.files import atomic_write
-from aoctl.session import build_reconstructor, calibration_config, run_calibration
+from aoctl.session import build_reconstructor, calibration_config, focal_model_shape, run_calibration
 
 from .. import messages as msg
 from ..jobs import Job
@@ -70,7 +70,11 @@ class CalibrationCommands:
             atomic_write(
                 path,
                 lambda f: np.savez_compressed(
-                    f, images=averaged, frames=acq.frames, diversity=np.asarray(settings.diversity)
+                    f,
+                    images=averaged,
+                    frames=acq.frames,
+                    **({} if acq.camera_frames is None else {"camera_frames": acq.camera_frames}),
+                    diversity=np.asarray(settings.diversity),
                 ),
             )
             return {
@@ -138,5 +142,5 @@ class CalibrationCommands:
         c = config.calibration
         key = (c.modes, c.method, c.pixel_scale, tuple(c.diversity))
         if key not in self._reconstructors:
-            self._reconstructors[key] = build_reconstructor(config, self.p.devices.focal_camera.sensor_shape)
+            self._reconstructors[key] = build_reconstructor(config, focal_model_shape(self.p.devices, config))
         return self._reconstructors[key]
