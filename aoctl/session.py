@@ -102,5 +102,5 @@ def run_calibration(
     if should_abort is not None:
         cal.should_abort = should_abort
     result = cal.run(progress=progress)
-    plots = write_report(run_dir, result, cal.diffraction_limited_image(), cal.focus_images)
+    plots = write_report(run_dir, result, cal.diffraction_limited_image(), cal.focus_images, cal.focus_labels)
     return result, plots

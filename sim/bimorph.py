@@ -102,8 +102,9 @@ def solve_poisson(rhs: np.ndarray, inside: np.ndarray, tol: float = 1e-9, max_it
 
 def solve_free(rhs: np.ndarray, inside: np.ndarray, step: float) -> np.ndarray:
     """w with -laplacian(w) = rhs on the plane (no boundary: the free-space Green's function -log(r) / 2 pi,
-    by zero-padded FFT convolution), then piston and tip/tilt fitted out over `inside` (a three-point mount
-    takes them).  rhs (B, N, N) per unit area, `step` the grid spacing."""
+    by zero-padded FFT convolution), held on a three-point mount: the plane through three points near
+    the rim (at 0.95 of the radius, 120 deg apart) taken out.  rhs (B, N, N) per unit area, `step` the
+    grid spacing."""
     b, n, _ = rhs.shape
     m = 2 * n
     k = np.arange(m)
@@ -112,10 +113,14 @@ def solve_free(rhs: np.ndarray, inside: np.ndarray, step: float) -> np.ndarray:
     green = -np.log(np.where(r > 0, r, step / 2)) / (2 * np.pi)  # the origin: the log's mean over a cell, roughly
     g = np.fft.rfft2(green)
     w = np.fft.irfft2(np.fft.rfft2(rhs * inside, s=(m, m)) * g, s=(m, m))[:, :n, :n] * step**2
-    y, x = np.nonzero(inside)
-    basis = np.stack([np.ones(len(x)), x, y], axis=1).astype(float)
-    coef, *_ = np.linalg.lstsq(basis, w[:, y, x].T, rcond=None)
-    w[:, y, x] -= (basis @ coef).T
+    c = (n - 1) / 2
+    angles = np.deg2rad([90.0, 210.0, 330.0])
+    py = np.round(c + 0.95 * c * np.sin(angles)).astype(int)
+    px = np.round(c + 0.95 * c * np.cos(angles)).astype(int)
+    basis = np.stack([np.ones(3), px - c, py - c], axis=1).astype(float)
+    coef = np.linalg.solve(basis, w[:, py, px].T)  # (3, B): the plane through the mount points
+    yy, xx = np.mgrid[0:n, 0:n] - c
+    w -= coef[0][:, None, None] + coef[1][:, None, None] * xx + coef[2][:, None, None] * yy
     return w * inside
 
 

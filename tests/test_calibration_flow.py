@@ -36,14 +36,14 @@ class StubLoop:
 
 
 class StubCamera:
-    sensor_shape = (32, 32)
+    sensor_shape = frame_shape = (128, 128)
     bit_depth = 12
 
 
 class ScriptedCalibration(Calibration):
     """Acquisitions carry the Strehl ratio of the reference they were taken at."""
 
-    def acquire(self, reference: np.ndarray) -> Acquisition:
+    def acquire(self, reference: np.ndarray, label: str | None = None) -> Acquisition:
         self.acquired.append(reference.copy())
         k = len(self.config.diversity)
         acq = Acquisition(
@@ -67,7 +67,7 @@ def calibration(tmp_path, estimates, **settings) -> tuple[ScriptedCalibration, S
         calls.append(1)
         return estimates(len(calls) - 1, loop.reference.copy())
 
-    config = CalibrationConfig(realisable_update=False, auto_exposure=False, **settings)
+    config = CalibrationConfig(realisable_update=False, auto_exposure=False, register_focal=False, **settings)
     cal = ScriptedCalibration(loop, StubCamera(), reconstruct, config, tmp_path / "run")
     cal.acquired = []
     return cal, loop

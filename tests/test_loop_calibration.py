@@ -370,6 +370,10 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
     assert it[1].reference == it[0].reference  # back to the best one
     assert it[1].true_strehl > it[0].true_strehl - 0.02  # and measured there again
     assert (tmp_path / "run" / "frames" / "iteration_02_rejected_retry.npz").exists()
+    assert cal.focus_labels == [
+        "start", "iteration 1", "iteration 2, rejected", "iteration 2, best again", "iteration 3"
+    ]  # fmt: skip
+    assert len(cal.focus_images) == len(cal.focus_labels)  # the report's panels, each named for what it is
 
 
 def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):

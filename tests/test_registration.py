@@ -99,7 +99,7 @@ def test_probes_that_do_not_move_the_spot_or_move_it_skewed_are_refused():
     still = Camera(aberration=ABERRATION)
     with pytest.raises(RegistrationError, match="did not move"):
         measure(lambda delta: (still.render(np.zeros(3)), delta[1:3]), SHAPE, 0.0)
-    with pytest.raises(RegistrationError, match="WFS saw no tip/tilt"):
+    with pytest.raises(RegistrationError, match="WFS saw at most"):
         measure(lambda delta: (still.render(delta), np.zeros(2)), SHAPE, 0.0)
 
     def skewed(delta):

@@ -162,6 +162,7 @@ class Calibration:
         self._canonical: CanonicalFrames | None = None
         self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
         self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
+        self.focus_labels: list[str] = []  # and what each was (the start, an iteration, a rejected one)
         self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
         self.should_abort: Callable[[], bool] = lambda: False  # checked before every plane and iteration
         self.warnings: list[str] = []
@@ -172,7 +173,7 @@ class Calibration:
         return self._strehl_model.intensity(np.zeros((1, 4)), [0.0])[0, 0].double().numpy()
 
     # --- steps -------------------------------------------------------------------------
-    def acquire(self, reference: np.ndarray) -> Acquisition:
+    def acquire(self, reference: np.ndarray, label: str | None = None) -> Acquisition:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after."""
         c = self.config
         if c.register_focal and self.registration is None:
@@ -205,6 +206,7 @@ class Calibration:
             long_frames = self._canonical(long_frames)
         backgrounds = np.array([background_level(plane, BORDER_PX) for plane in stack])
         self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
+        self.focus_labels.append(label or f"acquisition {len(self.focus_images)}")
         return Acquisition(
             frames=stack,
             camera_frames=None if self._canonical is None else camera,
@@ -244,7 +246,7 @@ class Calibration:
         log.info("%s (%s)", reg.summary(), "pixel for pixel" if self._canonical.exact else "resampled")
         cache = Path(c.run_root) / "registration.json"  # the last run's: this one is checked against it
         previous = self._read_registration(cache)
-        changed = None if previous is None else previous.differs_from(reg)
+        changed = None if previous is None else reg.differs_from(previous)
         if changed:
             self._warn(f"the focal camera changed since the last calibration's registration: {changed}")
         doc = reg.model_dump_json(indent=2).encode()
@@ -374,7 +376,7 @@ class Calibration:
         self, initial: np.ndarray, progress: Callable[[IterationResult], None] | None
     ) -> tuple[_Measured, _RunState, list[IterationResult]]:
         c = self.config
-        acq = self.acquire(initial)
+        acq = self.acquire(initial, "start")
         self._save_frames(0, acq)
         first = _Measured(self.strehl(acq), acq.true_strehl)
         state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl, 0, initial.copy()))
@@ -396,13 +398,15 @@ class Calibration:
         """Move the reference against the estimate, measure, keep or undo (`accepts`), estimate again."""
         t0 = time.perf_counter()
         reference = self.next_reference(k, state, initial)
-        acq = self.acquire(reference)
+        acq = self.acquire(reference, f"iteration {k}")
         self._save_frames(k, acq)
         strehl = self.strehl(acq)
         rejected = not state.best.accepts(strehl, self.config.reject_worse)
         if rejected:  # a failed estimate made it worse: back to the best reference, measured afresh
             reference = state.best.reference.copy()
-            acq = self.acquire(reference)
+            if self.focus_labels:  # the panel of the acquisition just made
+                self.focus_labels[-1] = f"iteration {k}, rejected"
+            acq = self.acquire(reference, f"iteration {k}, best again")
             self._save_frames(k, acq, "rejected_retry")
             strehl = self.strehl(acq)
         state.damping = 0.5 * state.damping if rejected else 1.0

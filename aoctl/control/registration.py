@@ -134,7 +134,12 @@ def measure(
             tilts.append(np.asarray(tilt, float) - tilt0)
     moves, tilts = np.array(moves), np.array(tilts)  # (4, 2) each
     if np.linalg.matrix_rank(tilts, tol=0.1 * PROBE_WAVES) < 2:
-        raise RegistrationError("focal registration: the WFS saw no tip/tilt from the probes: is the loop closed?")
+        made = float(np.abs(tilts).max(initial=0.0))
+        raise RegistrationError(
+            f"focal registration: the WFS saw at most {made:.3f} waves of the {PROBE_WAVES} waves tip/tilt probes: "
+            "is the loop closed, and can this mirror make tip/tilt? (without: register_focal = false, and an "
+            "aligned focal camera at calibration.pixel_scale)"
+        )
     a, *_ = np.linalg.lstsq(tilts, moves, rcond=None)  # moves = tilts @ a: a.T is px per wave
     span = np.linalg.norm(moves, axis=1).max()
     if span < 1e-6:

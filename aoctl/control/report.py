@@ -11,7 +11,11 @@ from .wfs import modes_to_map
 
 
 def write_report(
-    run_dir: Path, result: CalibrationResult, dl_image: np.ndarray, images: list[np.ndarray]
+    run_dir: Path,
+    result: CalibrationResult,
+    dl_image: np.ndarray,
+    images: list[np.ndarray],
+    labels: list[str] | None = None,
 ) -> list[Path]:
     """Strehl and residual per iteration; focal images beside the diffraction-limited one (0-0.05); the reference."""
     import matplotlib
@@ -40,7 +44,7 @@ def write_report(
 
     n = len(images) + 1
     fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.6))
-    titles = ["diffraction limit"] + [f"iteration {k}" for k in its]
+    titles = ["diffraction limit"] + (labels or [f"acquisition {k + 1}" for k in range(len(images))])
     for a, img, title in zip(axes, [dl_image, *images], titles, strict=False):
         h, w = img.shape
         crop = (img / img.sum())[h // 2 - h // 8 : h // 2 + h // 8, w // 2 - w // 8 : w // 2 + w // 8]

@@ -1,0 +1,139 @@
+"""The calibration on benches it was not tuned on: other plates, cameras mirrored, turned, rescaled or
+cropped, a decentred WFS beam, biased and noisier cameras (sim/ variants), each on its own held-out
+seed (100 + its index: no setting was chosen on these seeds).
+
+Per draw: the true Strehl per iteration against the mirror's fitting limit (within the safety limits,
+the spot held), the registration found, the largest voltage, whether the loop was parked at the limits,
+and the run's warnings.  Results append to bench/results/bench_variants.jsonl; a draw already there is
+skipped (the run resumes).
+
+    python bench/bench_variants.py [--iterations 5] [--only NAME ...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from aoctl.config import Config  # noqa: E402
+from aoctl.devices import open_devices  # noqa: E402
+from aoctl.process import ProcessSettings, applied  # noqa: E402
+from aoctl.session import build_loop, build_reconstructor, focal_model_shape, run_calibration  # noqa: E402
+
+OUT = ROOT / "bench" / "results" / "bench_variants.jsonl"
+
+# name -> (config.toml sections as a dict, what it tests)
+VARIANTS: dict[str, tuple[dict, str]] = {
+    "default": ({}, "the project's own bench"),
+    "free-plate": ({"sim": {"mirror": {"plate": "free"}}}, "a free-edge plate on a three-point mount"),
+    "ring-gains": ({"sim": {"mirror": {"ring_gains": [1.0, 0.8, 1.2, 0.9]}}}, "segment rings 20 % apart in strength"),
+    "focal-mirrored": ({"sim": {"focal": {"flip_x": True}}}, "the focal camera mirrored left-right"),
+    "focal-turned-30": ({"sim": {"focal": {"rotation_deg": 30.0}}}, "the focal camera turned 30 deg"),
+    "focal-scale-0.3": (
+        {"sim": {"focal": {"pixel_scale": 0.3, "axis_offset_px": [3.3, -5.6], "bias_adu": 50.0}}},
+        "0.3 lambda F/D per pixel (0.25 configured), the axis off-pixel, 50 ADU bias",
+    ),
+    "focal-roi": (
+        {
+            "sim": {"focal": {"size": 256}},
+            "focal_camera": {"settings": {"roi": {"x": 40, "y": 56, "width": 160, "height": 160}}},
+        },
+        "a 256 x 256 sensor read through a 160 x 160 ROI",
+    ),  # fmt: skip
+    "wfs-decentred": (
+        {"sim": {"wfs": {"beam_offset_px": [13.3, -20.7], "bias_adu": 30.0}}},
+        "the WFS beam 24 px off the sensor centre, 30 ADU bias",
+    ),
+    "wfs-dim": ({"sim": {"wfs": {"photons": 5e6, "read_noise_e": 6.0}}}, "a WFS 4x darker with 6 e- read noise"),
+    "free-mirrored-turned": (
+        {"sim": {"mirror": {"plate": "free"}, "focal": {"flip_x": True, "rotation_deg": 90.0}}},
+        "free-edge plate, focal camera mirrored and turned 90 deg",
+    ),
+    "focal-mirrored-unregistered": (
+        {"sim": {"focal": {"flip_x": True}}, "calibration": {"register_focal": False}},
+        "the mirrored camera without registration: what the issue saw (not counted in the target)",
+    ),
+}
+
+
+def merge(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = merge(out.get(k, {}), v) if isinstance(v, dict) else v
+    return out
+
+
+def run(name: str, index: int, iterations: int) -> dict:
+    sections, what = VARIANTS[name]
+    root = tempfile.mkdtemp(prefix=f"aoctl-variant-{name}-")
+    doc = merge({"sim": {"seed": 100 + index}, "calibration": {"iterations": iterations, "run_root": root}}, sections)
+    config = Config.model_validate(doc)
+    t0 = time.perf_counter()
+    with open_devices(config) as devices:
+        loop = build_loop(devices, config)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        reconstruct = build_reconstructor(config, focal_model_shape(devices, config))
+        peak_v: list[float] = []
+
+        def note_volts(item) -> None:
+            peak_v.append(float(np.abs(devices.channels.total()).max()))
+
+        result, _ = run_calibration(devices, loop, config, reconstruct, progress=note_volts)
+        limit = result.fitting_limit_strehl
+        true = [r.true_strehl for r in result.iterations]
+        reg = result.registration
+        return {
+            "variant": name,
+            "what": what,
+            "seed": 100 + index,
+            "initial_true_strehl": result.initial_true_strehl,
+            "true_strehl": true,
+            "estimated_strehl": [r.strehl for r in result.iterations],
+            "rejected": [r.rejected for r in result.iterations],
+            "fitting_limit_strehl": limit,
+            "gap_at_4": None if len(true) < 4 else limit - true[3],
+            "within_0.02_by_4": len(true) >= 4 and max(true[:4]) >= limit - 0.02 and true[3] >= limit - 0.02,
+            "modes_kept": loop.control.modes_kept,
+            "dropped_for_noise": loop.control.dropped_for_noise,
+            "max_volts": max(peak_v) if peak_v else None,
+            "parked": loop.parked(),
+            "registration": None if reg is None else reg.summary(),
+            "warnings": result.warnings,
+            "seconds": time.perf_counter() - t0,
+        }  # fmt: skip
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--iterations", type=int, default=5)
+    ap.add_argument("--only", nargs="*", help="variants to run (default: all)")
+    args = ap.parse_args()
+    done = set()
+    if OUT.exists():
+        done = {json.loads(line)["variant"] for line in OUT.read_text().splitlines() if line.strip()}
+    with applied(ProcessSettings()):
+        for index, name in enumerate(VARIANTS):
+            if (args.only and name not in args.only) or name in done:
+                continue
+            try:
+                row = run(name, index, args.iterations)
+            except Exception as e:  # noqa: BLE001 - a variant that fails is a result too
+                row = {"variant": name, "seed": 100 + index, "error": f"{type(e).__name__}: {e}"}
+            print(json.dumps({k: row.get(k) for k in ("variant", "true_strehl", "fitting_limit_strehl", "error")}),
+                  flush=True)  # fmt: skip
+            with OUT.open("a") as f:
+                f.write(json.dumps(row) + "\n")
+
+
+if __name__ == "__main__":
+    main()
