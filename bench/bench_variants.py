@@ -8,6 +8,7 @@ and the run's warnings.  Results append to bench/results/bench_variants.jsonl; a
 skipped (the run resumes).
 
     python bench/bench_variants.py [--iterations 5] [--only NAME ...]
+    python bench/bench_variants.py --table      # the markdown table of BENCHMARKS.md from the results
 """
 
 from __future__ import annotations
@@ -54,6 +55,10 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         "the WFS beam 24 px off the sensor centre, 30 ADU bias",
     ),
     "wfs-dim": ({"sim": {"wfs": {"photons": 5e6, "read_noise_e": 6.0}}}, "a WFS 4x darker with 6 e- read noise"),
+    "wfs-dim-4-averages": (
+        {"sim": {"wfs": {"photons": 5e6, "read_noise_e": 6.0}}, "loop": {"poke_averages": 4}},
+        "the dim WFS with 4 frames per poke of the interaction matrix",
+    ),
     "free-mirrored-turned": (
         {"sim": {"mirror": {"plate": "free"}, "focal": {"flip_x": True, "rotation_deg": 90.0}}},
         "free-edge plate, focal camera mirrored and turned 90 deg",
@@ -113,11 +118,36 @@ def run(name: str, index: int, iterations: int) -> dict:
         }  # fmt: skip
 
 
+def table() -> str:
+    """BENCHMARKS.md's table: per variant, the true Strehl at the start and at iterations 1-4 against the limit."""
+    lines = [
+        "| variant | seed | true Strehl: start -> it. 1, 2, 3, 4 | fitting limit | gap at 4 | modes kept (noise) "
+        "| max V | registration |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for line in OUT.read_text().splitlines():
+        r = json.loads(line)
+        if r.get("error"):
+            lines.append(f"| {r['variant']} | {r['seed']} | error: {r['error']} | | | | | |")
+            continue
+        t = ", ".join(f"{x:.3f}" for x in r["true_strehl"][:4])
+        lines.append(
+            f"| {r['variant']} | {r['seed']} | {r['initial_true_strehl']:.3f} -> {t} | {r['fitting_limit_strehl']:.3f} "
+            f"| {r['gap_at_4']:.3f} | {r['modes_kept']} ({r['dropped_for_noise']}) | {r['max_volts']:.0f} "
+            f"| {r['registration'] or 'off'} |"
+        )
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--only", nargs="*", help="variants to run (default: all)")
+    ap.add_argument("--table", action="store_true", help="print the results as BENCHMARKS.md's table")
     args = ap.parse_args()
+    if args.table:
+        print(table())
+        return
     done = set()
     if OUT.exists():
         done = {json.loads(line)["variant"] for line in OUT.read_text().splitlines() if line.strip()}
