@@ -137,6 +137,7 @@ def test_no_mode_within_the_matrix_noise_is_integrated(rig):
         c = loop.control
         kept = np.linalg.svd(np.nan_to_num(loop.interaction), full_matrices=False)[2][: c.modes_kept]
         assert c.noise_floor > 0 and c.dropped_for_noise >= 1 and np.linalg.norm(kept @ null) < 0.3
+        assert "poke_averages" in loop.noise_note()  # the user is told how to bring such modes in
         assert null_volts_over_convergences() < 40.0
         loop.interaction_noise = None  # no floor: the null is kept and integrated
         loop.update_control()

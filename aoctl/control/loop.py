@@ -9,6 +9,7 @@ them (the loop saturates rather than stops) and counted.
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass, field
 from typing import Literal
@@ -23,6 +24,8 @@ from drivers.channels import MirrorChannels
 from .constrained_fit import ConstrainedFit
 from .settle import grab_settled
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
+
+log = logging.getLogger("aoctl.loop")
 
 # Tuned once on the project's simulator (seeds 0-9 of bench/calibration_protocol.py, see
 # docs/decisions.md); constants, not settings, since nothing about a lab changes them.
@@ -221,6 +224,19 @@ class ClosedLoop:
         """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
         self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix(), self.interaction_noise)
         self._saturated_fit = None
+        if self.noise_note():
+            log.warning("%s", self.noise_note())
+
+    def noise_note(self) -> str | None:
+        """A line for the user when real-looking modes were dropped as within the matrix's noise, or None."""
+        c = self.control
+        if c is None or not c.dropped_for_noise:
+            return None
+        return (
+            f"{c.dropped_for_noise} mirror modes are within the interaction matrix's noise and not controlled: "
+            f"more frames per poke ([loop] poke_averages, now {self.config.poke_averages}; 4x the frames halve "
+            "the noise) or a larger poke_v bring them in (a dim WFS lost 0.05 of Strehl this way: BENCHMARKS.md)"
+        )
 
     def modal_fit_matrix(self) -> np.ndarray:
         """(M, 2S): stacked slopes -> Noll j = 2..DM_FIT_MODES over the subapertures valid in the interaction
