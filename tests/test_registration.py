@@ -118,3 +118,13 @@ def test_a_changed_camera_is_noticed_against_the_last_registration():
     assert "mirrored" in b.differs_from(a) and "turned" in b.differs_from(a)
     assert FocalRegistration.model_validate_json(b.model_dump_json()) == b
     assert PROBE_WAVES * 4 / 0.25 < SHAPE[0] / 4  # the probes stay well inside the frame
+
+
+def test_a_clipped_core_stays_marked_saturated_through_the_resampling():
+    turned = Camera(turn_deg=30.0, aberration=ABERRATION)
+    canonical = CanonicalFrames(measure(turned.image, SHAPE, 0.0), SHAPE, 0.25)
+    raw = np.minimum(turned.render(np.zeros(3)) * 4, 4095.0)  # the core clipped at full scale
+    out = canonical(raw, saturation=4095.0)
+    assert (raw >= 4095).sum() > 4 and (out >= 4095).sum() >= (raw >= 4095).sum()
+    unmarked = canonical(raw)  # without the level, interpolation leaves clipped pixels below it
+    assert (unmarked >= 4095).sum() < (out >= 4095).sum()

@@ -201,9 +201,10 @@ class Calibration:
         if c.realisable_update:
             self.loop.converge()  # the mirror back on the reference: the base of the next update
         camera = np.stack(frames)
-        stack = camera if self._canonical is None else self._canonical(camera)
+        full = float(2**self.camera.bit_depth - 1)
+        stack = camera if self._canonical is None else self._canonical(camera, full)
         if self._canonical is not None and long_frames is not None:
-            long_frames = self._canonical(long_frames)
+            long_frames = self._canonical(long_frames, full)
         backgrounds = np.array([background_level(plane, BORDER_PX) for plane in stack])
         self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
         self.focus_labels.append(label or f"acquisition {len(self.focus_images)}")

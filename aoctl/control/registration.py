@@ -27,7 +27,7 @@ PROBE_WAVES = 0.5  # Noll 2/3 amplitude of the probes: a 2 lambda/D move, well i
 MAX_ASYMMETRY = 0.1
 MAX_SHEAR = 0.1
 # Within these of a signed permutation at the nominal scale, frames are mapped pixel for pixel (exact)
-SNAP_SCALE = 0.02
+SNAP_SCALE = 0.02  # and the shear below this
 SNAP_DEG = 1.0
 SPOT_RADIUS_PX = 24  # the spot's light is summed this far from its peak: 6 lambda/D at 0.25 lambda F/D per px
 BORDER_PX = 4  # the background: the median of the frame's outer ring (calibration.preprocess)
@@ -171,14 +171,15 @@ class CanonicalFrames:
     def __init__(self, registration: FocalRegistration, shape: tuple[int, int], pixel_scale: float) -> None:
         self.registration, self.shape, self.pixel_scale = registration, (int(shape[0]), int(shape[1])), pixel_scale
         t = registration.transform * pixel_scale  # camera px per canonical px, (x, y)
-        snapped = np.round(t)
+        turn = registration.rotation_deg
+        quarter = round(turn / 90.0)
         self.exact = bool(
-            np.all(np.abs(t - snapped) < SNAP_SCALE + math.radians(SNAP_DEG))
-            and abs(abs(np.linalg.det(snapped)) - 1) < 1e-9
-            and np.count_nonzero(snapped) == 2
+            abs(turn - 90.0 * quarter) < SNAP_DEG
+            and abs(registration.pixel_scale / pixel_scale - 1) < SNAP_SCALE
+            and registration.shear < SNAP_SCALE
         )
         if self.exact:  # a signed permutation at the nominal scale: whole pixels, no interpolation
-            t = snapped
+            t = np.round(t / np.sqrt(abs(np.linalg.det(t))))
         h, w = self.shape
         centre = np.array(registration.centre_px[::-1])  # (x, y) camera px of the canonical axis
         if self.exact:
@@ -186,17 +187,23 @@ class CanonicalFrames:
         # camera (x, y) = centre + t @ ((x, y) - (w // 2, h // 2)) for canonical pixel (x, y)
         self._map = np.concatenate([t, (centre - t @ np.array([w // 2, h // 2]))[:, None]], axis=1)
 
-    def __call__(self, frames: np.ndarray) -> np.ndarray:
+    def __call__(self, frames: np.ndarray, saturation: float | None = None) -> np.ndarray:
         """(..., H_cam, W_cam) camera frames -> (..., H, W) float32 canonical frames; pixels the camera does
-        not cover take the frame's background level."""
+        not cover take the frame's background level.  Where interpolating, a canonical pixel that draws on a
+        camera pixel at `saturation` is set to `saturation`, so that it is still seen as saturated."""
         f = np.asarray(frames)
         flat = f.reshape(-1, *f.shape[-2:]).astype(np.float32)
         interp = cv2.INTER_NEAREST if self.exact else cv2.INTER_CUBIC
         flags = interp | cv2.WARP_INVERSE_MAP
         out = np.empty((len(flat), *self.shape), np.float32)
+        dsize = self.shape[::-1]
         for k, frame in enumerate(flat):
             fill = background_level(frame, BORDER_PX)
             out[k] = cv2.warpAffine(
-                frame, self._map, self.shape[::-1], flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=fill
+                frame, self._map, dsize, flags=flags, borderMode=cv2.BORDER_CONSTANT, borderValue=fill
             )
+            if saturation is not None and not self.exact and frame.max() >= saturation:
+                clipped = cv2.dilate((frame >= saturation).astype(np.uint8), np.ones((5, 5), np.uint8))
+                near = cv2.warpAffine(clipped, self._map, dsize, flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+                out[k][near > 0] = saturation
         return out.reshape(*f.shape[:-2], *self.shape)
