@@ -155,7 +155,8 @@ def test_a_loop_parked_at_the_limits_is_reported_and_clears(rig):
     far[36] = 0.3  # Noll 37: within what the WFS measures, beyond what the mirror makes
     assert loop.out_of_range(far) is None
     loop.set_reference(far)
-    loop.converge(30)
+    for _ in range(30):  # the loop running on, as the daemon runs it
+        loop.step()
     assert loop.stats.saturated_run >= 10 and loop.parked()
     loop.set_reference(np.zeros(loop.modal.n_modes))
     loop.converge(30)
