@@ -114,6 +114,7 @@ def test_an_roi_camera_is_registered_and_a_wrong_shape_is_refused_without_regist
             model_shape(dev.focal_camera, cfg.calibration.model_copy(update={"register_focal": False}))
 
 
+@pytest.mark.slow
 def test_a_mirrored_and_turned_focal_camera_is_registered_through_the_loop(tmp_path):
     cfg = config()
     focal = cfg.sim.focal.model_copy(update={"flip_x": True, "rotation_deg": 90.0})
