@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from importlib.metadata import entry_points
 
@@ -60,20 +61,27 @@ class DriverContext:
         return DriverContext(role, self.layout, self.shared, self._truth)
 
 
+@contextmanager
+def _one_line(name: str, what: str):
+    """Inside, anything a driver raises but aoctl's own errors becomes one DriverFailed line."""
+    try:
+        yield
+    except AoctlError:
+        raise
+    except Exception as e:  # noqa: BLE001 - a lab's driver: one clear line, not an internal error
+        raise DriverFailed(f"driver {name!r} failed to {what}: {type(e).__name__}: {e}") from e
+
+
 def _call(factory: Callable, name: str, context: DriverContext | None, *args):
-    """factory(*args[, context=]); anything but aoctl's own errors becomes one DriverFailed line."""
+    """factory(*args[, context=]), failures as one DriverFailed line."""
     try:
         takes_context = "context" in inspect.signature(factory).parameters
     except (TypeError, ValueError):
         takes_context = False
-    try:
+    with _one_line(name, "start"):
         if takes_context and context is not None:
             return factory(*args, context=context)
         return factory(*args)
-    except AoctlError:
-        raise
-    except Exception as e:  # noqa: BLE001 - a lab's driver: one clear line, not an internal error
-        raise DriverFailed(f"driver {name!r} failed to start: {type(e).__name__}: {e}") from e
 
 
 def _options(model: type[BaseModel], options: dict, where: str) -> BaseModel:
@@ -142,9 +150,5 @@ def make_camera(name: str, options: dict, context: DriverContext | None = None) 
 
 def opened(device, name: str):
     """`device` opened (its __enter__), a failure other than aoctl's own errors as one DriverFailed line."""
-    try:
+    with _one_line(name, "open"):
         return device.__enter__()
-    except AoctlError:
-        raise
-    except Exception as e:  # noqa: BLE001 - see _call
-        raise DriverFailed(f"driver {name!r} failed to open: {type(e).__name__}: {e}") from e

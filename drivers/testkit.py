@@ -4,19 +4,20 @@ A lab's driver package runs these against its own driver (docs/drivers.md), as a
 against every driver it ships (tests/test_device_contracts.py):
 
     import pytest
-    from drivers.testkit import CAMERA_CHECKS, MIRROR_CHECKS
+    from drivers.testkit import CAMERA_CHECKS, MIRROR_CHECKS, run
 
     @pytest.mark.parametrize("check", MIRROR_CHECKS)
     def test_acme_mirror(check):
-        check(lambda: acme_aoctl.make_mirror({"port": EMULATOR_PORT}, LAYOUT))
+        run(check, lambda: acme_aoctl.make_mirror({"port": EMULATOR_PORT}, LAYOUT))
 
     @pytest.mark.parametrize("check", CAMERA_CHECKS)
     def test_acme_camera(check):
-        check(lambda: acme_aoctl.make_camera({"serial": "test"}))
+        run(check, lambda: acme_aoctl.make_camera({"serial": "test"}))
 
 Each check takes a factory returning a fresh, unopened device and fails with an AssertionError
-that says what the driver did.  The mirror checks write voltages within +-60 V (and 150 V behind the
-safety layer): run them on an emulator or a mirror that tolerates that.
+that says what the driver did; `run` closes every device the check made, whatever happened.
+The mirror checks write voltages within +-60 V (and 150 V behind the safety layer): run them on
+an emulator or a mirror that tolerates that.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from .base import Device
 from .camera import Camera
 from .errors import DeviceError, NotOpen, OutOfRange
 from .mirror import MirrorDriver
@@ -33,6 +35,21 @@ from .safety import SafeMirror, SafetyLimits
 MirrorFactory = Callable[[], MirrorDriver]
 CameraFactory = Callable[[], Camera]
 LIMITS = SafetyLimits(min_v=-200, max_v=200, max_neighbour_delta_v=150, max_step_v=40, step_interval_s=0)
+
+
+def run(check: Callable[[Callable[[], Device]], None], make: Callable[[], Device]) -> None:
+    """check(factory) with every device the factory made closed afterwards, whatever the check did."""
+    made: list[Device] = []
+
+    def tracked() -> Device:
+        made.append(make())
+        return made[-1]
+
+    try:
+        check(tracked)
+    finally:
+        for device in made:
+            device.close()
 
 
 def _allowed(n: int, seed: int) -> np.ndarray:

@@ -128,7 +128,7 @@ class SimulatedBench:
         self._axis_tilt = (dx * f.pixel_scale / 2) * self.pupil.x + (dy * f.pixel_scale / 2) * self.pupil.y
         self._focal_dm = self._wavefront_per_volt(x, y)  # (E, N, N)
         self._focal_zernike = zernike_basis(self.n_modes, x, y)  # (Z, N, N), in the camera's frame
-        self._pupil_tilt = zernike_basis(3, self.pupil.x, self.pupil.y)  # piston, tip, tilt on the grid itself
+        self._pupil_tilt = self.pupil.basis(3)  # piston, tip, tilt on the grid itself
         self.propagator = Propagator(f.pupil_pixels, (f.size, f.size), f.pixel_scale)
         self._amp = torch.as_tensor(self.pupil.amplitude, dtype=torch.float32)
         self._energy = float(np.sum(self.pupil.amplitude**2))

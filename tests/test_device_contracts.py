@@ -64,18 +64,8 @@ MIRRORS: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
 @pytest.mark.parametrize("check", testkit.MIRROR_CHECKS, ids=lambda c: c.__name__)
 @pytest.mark.parametrize("name", sorted(MIRRORS))
 def test_every_mirror_keeps_the_contract(name, check):
-    opened: list[MirrorDriver] = []
-
-    def make() -> MirrorDriver:
-        opened.append(factory())
-        return opened[-1]
-
     with MIRRORS[name]() as factory:
-        try:
-            check(make)
-        finally:
-            for driver in opened:
-                driver.close()
+        testkit.run(check, factory)
 
 
 # --- the cameras --------------------------------------------------------------------------
@@ -105,14 +95,17 @@ CAMERAS: dict[str, Callable] = {
 @pytest.mark.parametrize("check", testkit.CAMERA_CHECKS, ids=lambda c: c.__name__)
 @pytest.mark.parametrize("name", sorted(CAMERAS))
 def test_every_camera_keeps_the_contract(name, check, tmp_path):
-    opened: list[Camera] = []
+    testkit.run(check, lambda: CAMERAS[name](tmp_path))
 
-    def make() -> Camera:
-        opened.append(CAMERAS[name](tmp_path))
-        return opened[-1]
 
-    try:
-        check(make)
-    finally:
-        for cam in opened:
-            cam.close()
+def test_the_kit_closes_what_a_failing_check_opened():
+    made = []
+
+    def failing(make) -> None:
+        made.append(make())
+        made[-1].open()
+        raise AssertionError("the driver did something wrong")
+
+    with pytest.raises(AssertionError, match="wrong"):
+        testkit.run(failing, lambda: SimMirror(SimulatedBench(layout=LAYOUT)))
+    assert len(made) == 1 and not made[0].is_open

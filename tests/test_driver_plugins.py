@@ -102,18 +102,8 @@ def test_factories_without_a_context_still_load_and_a_bad_truth_is_refused(acme)
 @pytest.mark.parametrize("check", testkit.MIRROR_CHECKS + testkit.CAMERA_CHECKS, ids=lambda c: c.__name__)
 def test_the_kit_runs_on_a_plugged_in_driver(acme, check):
     context = DriverContext("focal", ElectrodeLayout())
-    made = []
-
-    def make():
-        if check in testkit.MIRROR_CHECKS:
-            made.append(make_mirror("acme-hv", {}, context.layout, context))
-        else:
-            made.append(make_camera("acme-cam", {}, context))
-        return made[-1]
-
-    try:
-        check(make)
-    finally:
-        for device in made:
-            device.close()
+    if check in testkit.MIRROR_CHECKS:
+        testkit.run(check, lambda: make_mirror("acme-hv", {}, context.layout, context))
+    else:
+        testkit.run(check, lambda: make_camera("acme-cam", {}, context))
     assert isinstance(context.truth.true_strehl(), float) and np.isfinite(context.truth.true_strehl())

@@ -67,8 +67,9 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         c = loop.control
         noisy = f", {c.dropped_for_noise} more dropped as within the matrix's noise" if c.dropped_for_noise else ""
         say(f"loop closed: {c.modes_kept} modes kept{noisy}, slope error {loop.stats.residual_rms_px:.3f} px")
-        if loop.noise_note():
-            say(f"warning: {loop.noise_note()}")
+        note = loop.noise_note()
+        if note:
+            say(f"warning: {note}")
         say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
         result, plots = run_calibration(devices, loop, config, reconstruct, progress=show_iteration)
     print_result(result, plots, args.json, time.perf_counter() - t0)

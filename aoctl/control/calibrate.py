@@ -166,7 +166,6 @@ class Calibration:
         self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
         self.should_abort: Callable[[], bool] = lambda: False  # checked before every plane and iteration
         self.warnings: list[str] = []
-        self.discarded_frames = 0  # focal frames exposed before the mirror settled, not used
 
     def diffraction_limited_image(self) -> np.ndarray:
         """The unaberrated focal image (H, W) of the Strehl model (arbitrary flux)."""
@@ -266,9 +265,7 @@ class Calibration:
 
     def _grab(self) -> np.ndarray:
         """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle)."""
-        frame, discarded = grab_settled(self.camera, self.loop.channels.mirror)
-        self.discarded_frames += discarded
-        return frame.pixels
+        return grab_settled(self.camera, self.loop.channels.mirror)[0].pixels
 
     def _warn(self, line: str) -> None:
         log.warning("%s", line)

@@ -87,8 +87,9 @@ def truncated_pinv(matrix: np.ndarray, config: LoopConfig, noise_floor: float = 
     and `noise_floor` (a mode the measurement cannot tell from its noise is never integrated: its
     volts would wind up on the noise, however small its optical effect)."""
     u, s, vt = np.linalg.svd(matrix, full_matrices=False)
-    by_threshold = int(np.sum(s >= config.svd_threshold * s[0]))
-    keep = config.modes_kept or int(np.sum((s >= config.svd_threshold * s[0]) & (s > noise_floor)))
+    above = s >= config.svd_threshold * s[0]
+    by_threshold = int(np.sum(above))
+    keep = config.modes_kept or int(np.sum(above & (s > noise_floor)))
     keep = min(keep, len(s))
     inv = np.zeros_like(s)
     inv[:keep] = 1.0 / s[:keep]
@@ -224,8 +225,9 @@ class ClosedLoop:
         """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
         self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix(), self.interaction_noise)
         self._saturated_fit = None
-        if self.noise_note():
-            log.warning("%s", self.noise_note())
+        note = self.noise_note()
+        if note:
+            log.warning("%s", note)
 
     def noise_note(self) -> str | None:
         """A line for the user when real-looking modes were dropped as within the matrix's noise, or None."""

@@ -38,8 +38,9 @@ class CalibrationCommands:
             p.loop.measure_interaction_matrix(progress=progress)
             c = p.loop.control
             p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept, p.loop.interaction_noise)
-            if p.loop.noise_note():
-                p.telemetry.event("loop", p.loop.noise_note(), "warning")
+            note = p.loop.noise_note()
+            if note:
+                p.telemetry.event("loop", note, "warning")
             return {
                 "modes_kept": c.modes_kept,
                 "singular_values": c.singular_values.tolist(),
