@@ -1,14 +1,17 @@
 """[process]: process-wide settings applied by the entry points and put back after."""
 
+import os
 import signal
 import sys
+import threading
+import time
 
 import pytest
 import torch
 
 from aoctl.config import load_config
 from aoctl.errors import InputError
-from aoctl.process import ProcessSettings, applied
+from aoctl.process import ProcessSettings, adopt_in_thread, applied
 
 
 def test_applied_sets_and_restores_threads_switch_interval_and_signal_handlers():
@@ -22,6 +25,24 @@ def test_applied_sets_and_restores_threads_switch_interval_and_signal_handlers()
             assert signal.getsignal(signal.SIGTERM) is not term
     assert torch.get_num_threads() == threads and sys.getswitchinterval() == pytest.approx(interval)
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == (term, intr)
+
+
+def _blas_threads() -> list[int]:
+    from threadpoolctl import threadpool_info
+
+    return [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
+
+
+def test_applied_limits_numpys_blas_threads_and_restores_them():
+    import numpy  # noqa: F401 - loads the BLAS library threadpoolctl finds
+
+    before = _blas_threads()
+    assert before, "numpy's BLAS not found"
+    with applied(ProcessSettings(blas_threads=1), safe_mirror_on_signals=False):
+        assert _blas_threads() == [1] * len(before)
+    assert _blas_threads() == before
+    with applied(ProcessSettings(blas_threads=None), safe_mirror_on_signals=False):
+        assert _blas_threads() == before
 
 
 def test_torch_threads_none_leaves_them_alone():
@@ -71,3 +92,25 @@ def test_every_setting_says_what_it_is():
 
     walk(Config, "")
     assert missing == []
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two cores to tell one thread from two")
+def test_a_thread_that_adopts_the_settings_computes_on_one_core():
+    """torch.set_num_threads in the main thread does not reach MKL in a thread started later (OpenMP counts
+    are per thread): measured as CPU time twice the wall time on two cores before adopt_in_thread."""
+    x = torch.randn(1500, 1500, dtype=torch.float64)
+    ratios = {}
+
+    def work(adopt: bool) -> None:
+        if adopt:
+            adopt_in_thread()
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(6):
+            x @ x
+        ratios[adopt] = (time.process_time() - cpu) / (time.perf_counter() - wall)
+
+    with applied(ProcessSettings(torch_threads=1), safe_mirror_on_signals=False):
+        t = threading.Thread(target=work, args=(True,))
+        t.start()
+        t.join()
+    assert ratios[True] < 1.3  # one core busy, not two

@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 from aoctl.control.calibrate import CalibrationAborted
 from aoctl.errors import InputError
+from aoctl.process import adopt_in_thread
 from drivers.errors import DeviceError, OutOfRange
 
 from . import messages as msg
@@ -59,6 +60,7 @@ class JobRunner:
             job.cancel_requested.set()
 
     def _run(self, job: Job, work: Callable[[Job], dict]) -> None:
+        adopt_in_thread()
         with self.runner.hardware:
             self.runner.suspend()
             self._finish(job, work)

@@ -18,6 +18,7 @@ import numpy as np
 
 from aoctl.control.loop import ClosedLoop
 from aoctl.devices import Devices
+from aoctl.process import adopt_in_thread
 from drivers.errors import DeviceError, DeviceTimeout, OutOfRange
 
 from . import messages as msg
@@ -83,6 +84,7 @@ class LoopRunner:
         return self._thread.is_alive() and time.monotonic() - self.heartbeat < stale_s
 
     def _run(self) -> None:
+        adopt_in_thread()
         next_publish = 0.0
         timeouts = 0
         while not self._stop.is_set():
