@@ -6,6 +6,7 @@ One code path for `aoctl calibrate` in-process and for the daemon's calibrate jo
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -28,6 +29,7 @@ from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 from .control.wfs_pupil import find_pupil
 from .devices import Devices
 from .errors import InputError
+from .progress import StepCallback
 
 log = logging.getLogger("aoctl.calibration")
 
@@ -61,12 +63,19 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
     c = config.calibration
     settings = ReconstructionConfig.of(config.reconstruction, modes=c.modes, method=c.method)
     run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
+    said: set[str] = set()  # each kind of warning once; a calibration would repeat it every iteration
 
     def reconstruct(data: PhaseDiversitySet) -> np.ndarray:
         inputs, notes = prepared_input(data, objective_kind(settings, data))
         result = run(inputs, 0)[0]
         for line in [*notes[0], *warnings(result, data.diversity)]:
-            log.warning("focal reconstruction: %s", line)
+            where, _, what = line.partition(":")  # "plane k (diversity a)": the rest with its numbers dropped
+            kind = where + re.sub(r"\d[\d.e+-]*", "#", what)
+            if kind in said:
+                log.debug("focal reconstruction: %s", line)
+            else:
+                said.add(kind)
+                log.warning("focal reconstruction: %s (said once; the same again is logged at debug level)", line)
         return result.coefficients
 
     return reconstruct
@@ -91,8 +100,10 @@ def run_calibration(
     reconstruct: Callable[[PhaseDiversitySet], np.ndarray],
     progress: Callable[[IterationResult], None] | None = None,
     should_abort: Callable[[], bool] | None = None,
+    step_progress: StepCallback | None = None,
 ) -> tuple[CalibrationResult, list[Path]]:
-    """A calibration run in a new run directory (config, frames, numbers, report plots) on a closed loop."""
+    """A calibration run in a new run directory (config, frames, numbers, report) on a closed loop; `progress`
+    gets each iteration's result, `step_progress` the steps within one (diversity planes, reconstruction)."""
     from .control.report import write_report
 
     settings = calibration_config(config).calibration
@@ -101,6 +112,12 @@ def run_calibration(
     cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, truth=devices.truth)
     if should_abort is not None:
         cal.should_abort = should_abort
+    if step_progress is not None:
+        cal.step_progress = step_progress
     result = cal.run(progress=progress)
-    plots = write_report(run_dir, result, cal.diffraction_limited_image(), cal.focus_images, cal.focus_labels)
+    if step_progress is not None:
+        step_progress("writing the report", 0, 1)
+    plots = write_report(run_dir)
+    if step_progress is not None:
+        step_progress("writing the report", 1, 1)
     return result, plots

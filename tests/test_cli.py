@@ -54,7 +54,22 @@ def test_readable_table(dataset, capsys):
     code, out, _ = run(
         ["reconstruct", str(dataset), "--modes", "10", *MODEL, "--starts", "2", "--init", "random"], capsys
     )
-    assert code == 0 and "residual" in out and len(out.strip().splitlines()) == 4
+    lines = out.strip().splitlines()
+    assert code == 0 and "method lbfgs" in lines[0] and "residual" in lines[1]
+    assert len([ln for ln in lines[2:4] if ln.split()[0] in ("0", "1")]) == 2  # one row per sample
+    rows = {int(ln.split()[0]): ln for ln in lines[5:]}  # the coefficient table: j, name, one column per sample
+    assert sorted(rows) == list(range(2, 11)) and "defocus" in rows[4] and "vertical coma" in rows[7]
+    assert len(rows[4].split()) == 1 + 1 + 2  # j, "defocus", sample 0, sample 1
+
+
+def test_reconstruct_writes_the_wavefront_map_and_refuses_a_bad_path(dataset, tmp_path, capsys):
+    png = tmp_path / "map.png"
+    code, _, err = run(["reconstruct", str(dataset), "--modes", "10", *MODEL, "--map", str(png)], capsys)
+    assert code == 0 and png.stat().st_size > 5000 and str(png) in err
+    code, _, err = run(["reconstruct", str(dataset), "--modes", "10", *MODEL, "--map", str(tmp_path / "m.jpg")], capsys)
+    assert code == 2 and "ending in .png" in err
+    code, _, err = run(["reconstruct", str(dataset), "--modes", "10", "--threads", "0"], capsys)
+    assert code == 2 and "--threads" in err
 
 
 def test_image_files_png16_and_tiff(tmp_path, capsys):

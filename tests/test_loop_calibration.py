@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from aoctl.config import Config
-from aoctl.control.calibrate import Calibration, CalibrationConfig
+from aoctl.control.calibrate import Calibration, CalibrationConfig, write_config
 from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop, LoopConfig
 from aoctl.control.planning import realisable
+from aoctl.control.report import read_run
 from aoctl.devices import open_devices
 from aoctl.errors import InputError
 from aoctl.lock import DeviceLock
@@ -372,10 +373,13 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
     assert it[1].reference == it[0].reference  # back to the best one
     assert it[1].true_strehl > it[0].true_strehl - 0.02  # and measured there again
     assert (tmp_path / "run" / "frames" / "iteration_02_rejected_retry.npz").exists()
-    assert cal.focus_labels == [
+    assert it[1].rejected_strehl < max(it[0].strehl, result.initial_strehl) - settings.reject_worse
+    write_config(tmp_path / "run", cfg)
+    record = read_run(tmp_path / "run")  # the report's panels, each named for what it is
+    assert [p.label for p in record.panels] == [
         "start", "iteration 1", "iteration 2, rejected", "iteration 2, best again", "iteration 3"
     ]  # fmt: skip
-    assert len(cal.focus_images) == len(cal.focus_labels)  # the report's panels, each named for what it is
+    assert [p.strehl for p in record.panels][2:4] == [it[1].rejected_strehl, it[1].strehl]
 
 
 def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):

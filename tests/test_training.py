@@ -178,3 +178,32 @@ def test_torchrun_two_ranks_on_cpu(tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     card = (run / "model.json").read_text()
     assert '"steps": 3' in card and "2 ranks" in card
+
+
+@pytest.mark.slow
+def test_ctrl_c_saves_the_step_it_stopped_at_and_resumes_to_the_same_weights(tmp_path):
+    straight, stopped = tmp_path / "straight", tmp_path / "stopped"
+    ref = _train(straight, "--steps", "14")
+    victim = subprocess.Popen(  # no --quiet: the buffer fill's progress is shown (plain lines: not a terminal)
+        [sys.executable, "-m", "aoctl", "train", str(stopped), *[a for a in TINY if a != "--quiet"], "--steps", "14",
+         "--checkpoint-every", "100"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    log = stopped / "log.jsonl"
+    deadline = time.monotonic() + 90
+    while time.monotonic() < deadline and not (log.exists() and '"step": 4' in log.read_text()):
+        time.sleep(0.02)
+    victim.send_signal(signal.SIGINT)  # as Ctrl-C does (the producers ignore it: the trainer stops them)
+    _, err = victim.communicate(timeout=60)
+    assert victim.returncode == 130, err
+    assert "Traceback" not in err and "checkpoint saved" in err
+    assert "filling the training buffer" in err
+    step = int(err.split("interrupted at step ")[1].split(";")[0])
+    assert step >= 4 and torch.load(stopped / "checkpoint.pt", weights_only=True)["step"] == step
+    assert ref.wait(120) == 0, ref.stderr.read()
+    resumed = subprocess.run(
+        [sys.executable, "-m", "aoctl", "train", str(stopped)], capture_output=True, text=True, timeout=120
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    a, b = _weights(straight), _weights(stopped)
+    assert all(torch.equal(a[k], b[k]) for k in a)

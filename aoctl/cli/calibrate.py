@@ -35,6 +35,27 @@ def add_parser(sub) -> None:
     p.add_argument("--command-endpoint", help="with --daemon: the daemon's command socket (default from [daemon])")
 
 
+def add_report_parser(sub) -> None:
+    p = sub.add_parser(
+        "report",
+        help="write a calibration run's report again (report.html and the PNG plots) from its directory",
+        description="Reads RUN_DIR/result.json, config.json and frames/ and writes report.html (self-contained) "
+        "and the PNG plots beside them, as the run did at its end.",
+    )
+    add_config_flag(p)
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a calibration run directory (under run_root)")
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    from aoctl.control.report import write_report
+
+    say(f"reading {args.run_dir}")
+    paths = write_report(args.run_dir)
+    for path in paths:
+        print(path)
+    return 0
+
+
 def _settings(args: argparse.Namespace, config):
     keys = ("iterations", "modes", "gain", "method", "stop_when_converged", "run_root")
     return with_flags(config.calibration, args, keys)
@@ -43,6 +64,7 @@ def _settings(args: argparse.Namespace, config):
 def cmd_calibrate(args: argparse.Namespace, config) -> int:
     from aoctl.devices import open_devices
     from aoctl.lock import DeviceLock
+    from aoctl.progress import StepProgress
     from aoctl.session import build_loop, build_reconstructor, calibration_config, focal_model_shape, run_calibration
 
     settings = _settings(args, config)
@@ -54,15 +76,17 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         return calibrate_via_daemon(args, with_endpoints(config, args), settings)
     config = calibration_config(config.model_copy(update={"calibration": settings}))
     t0 = time.perf_counter()
-    with DeviceLock(config.process.device_lock_file), open_devices(config) as devices:
+    say(
+        f"opening the devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, "
+        f"focal {config.focal_camera.driver}"
+    )
+    with StepProgress() as steps, DeviceLock(config.process.device_lock_file), open_devices(config) as devices:
         loop = build_loop(devices, config)
         reconstruct = build_reconstructor(config, focal_model_shape(devices, config))
-        say(
-            f"devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, "
-            f"focal {config.focal_camera.driver}; {loop.wfs.sub.count} subapertures"
-        )
-        say(f"measuring the interaction matrix ({devices.mirror.n_electrodes} electrodes, push-pull)")
-        loop.measure_interaction_matrix()
+        say(f"devices open ({time.perf_counter() - t0:.1f} s); {loop.wfs.sub.count} subapertures")
+        n = devices.mirror.n_electrodes
+        loop.measure_interaction_matrix(progress=steps.counter(f"interaction matrix: {n} electrodes, push-pull twice"))
+        say("closing the loop")
         loop.converge()
         c = loop.control
         noisy = f", {c.dropped_for_noise} more dropped as within the matrix's noise" if c.dropped_for_noise else ""
@@ -70,35 +94,57 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         note = loop.noise_note()
         if note:
             say(f"warning: {note}")
-        say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
-        result, plots = run_calibration(devices, loop, config, reconstruct, progress=show_iteration)
+        result, plots = run_calibration(
+            devices, loop, config, reconstruct, progress=show_iteration, step_progress=steps
+        )
     print_result(result, plots, args.json, time.perf_counter() - t0)
     return 0
 
 
+ITERATION_HEADER = f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual (waves)':>16} {'s':>6}"
+
+
 def show_iteration(item) -> None:
     """One live progress line: iteration, estimated and true Strehl, residual (waves), seconds."""
+    if item.iteration == 1:
+        say(ITERATION_HEADER)
     true = f"{item.true_strehl:7.3f}" if item.true_strehl is not None else "      -"
-    say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:9.4f} {item.seconds:6.1f}")
+    say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:16.4f} {item.seconds:6.1f}")
+
+
+def headline(result) -> str:
+    """Start -> final Strehl: the final one measured afresh on the reference left on the loop, not the best
+    of the noisy estimates that chose it; the truth and fitting limit where the drivers offer them."""
+    final = result.final_strehl
+    if final is None:  # a run without the final measurement: what its best iteration measured
+        final = (
+            result.initial_strehl if result.best_iteration == 0 else result.iterations[result.best_iteration - 1].strehl
+        )
+    where = f"estimated on the reference left on the loop, iteration {result.best_iteration}'s"
+    if not result.truth_available:
+        return (
+            f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; no true Strehl: these drivers offer no truth)"
+        )
+    true = (
+        ""
+        if result.final_true_strehl is None
+        else f"true {result.initial_true_strehl:.3f} -> {result.final_true_strehl:.3f}, "
+    )
+    return (
+        f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; {true}"
+        f"mirror fitting limit {result.fitting_limit_strehl:.3f})"
+    )
 
 
 def print_result(result, plots, as_json: bool, seconds: float) -> None:
-    """The final summary (stderr) and, with --json, the result document (stdout)."""
-    if as_json:
-        print(json.dumps(result.model_dump(exclude_none=True)))
-    say(
-        f"best reference from iteration {result.best_iteration}; Strehl {result.initial_strehl:.3f} -> "
-        f"{max([result.initial_strehl] + [r.strehl for r in result.iterations]):.3f}"
-        + (
-            f" (mirror fitting limit {result.fitting_limit_strehl:.3f})"
-            if result.truth_available
-            else " (true Strehl and fitting limit: not available, these drivers offer no truth)"
-        )
-        + f"; {seconds:.0f} s"
-    )
-    if result.registration is not None:
-        say(result.registration.summary())
+    """The result on stdout (with --json the result document alone); what it noticed on stderr."""
     for line in result.warnings:
         say(f"warning: {line}")
+    if as_json:
+        print(json.dumps(result.model_dump(exclude_none=True)))
+        return
+    print(f"{headline(result)}; {seconds:.0f} s")
+    if result.registration is not None:
+        print(result.registration.summary())
     names = ", ".join(Path(p).name for p in plots)
-    say(f"report: {result.run_dir} ({names}, result.json, iterations.jsonl, frames/)")
+    print(f"report: {result.run_dir}/report.html ({names}, result.json, iterations.jsonl, frames/)")

@@ -178,7 +178,6 @@ def calibrate_via_daemon(args: argparse.Namespace, config, settings) -> int:
     with client(config) as c:
         job = c.request("calibrate", **arguments)
         say(f"calibration job {job['job']} on the daemon at {c.endpoint}")
-        say(f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual':>9} {'s':>6}")
         info = c.wait_job(job["job"], on_progress=lambda e: show_iteration(IterationResult.model_validate(e)))
     if info["state"] != "done":
         err = info.get("error") or {}

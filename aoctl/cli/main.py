@@ -58,6 +58,9 @@ def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: b
     p.add_argument("--pupil-pixels", type=int, help="model pupil sampling (default: by mode count)")
     p.add_argument("--fourier", dest="method_fourier", choices=["mft", "fft"], help="propagation path")
     p.add_argument("--dtype", choices=["float32", "float64"])
+    p.add_argument(
+        "--threads", type=int, help="torch threads for this command (default [process] torch_threads: 1, measured)"
+    )
     p.add_argument("--device", help="cpu, cuda or cuda:N")
     p.add_argument("--max-iter", type=int, help="L-BFGS iterations per start")
     p.add_argument("--seed", type=int, help="seed of random starts")
@@ -116,8 +119,10 @@ def build_parser() -> argparse.ArgumentParser:
     rec.add_argument("--gain", type=float, help="camera gain, electrons per ADU (default: noise from the frames)")
     rec.add_argument("--read-noise", type=float, help="camera read noise, electrons RMS (with --gain)")
     rec.add_argument("--json", action="store_true", help="print one JSON document on stdout")
+    rec.add_argument("--map", metavar="PNG", help="write the samples' wavefront maps (the first 12) to this PNG")
     train.add_parser(sub)
     calibrate.add_parser(sub)
+    calibrate.add_report_parser(sub)
     daemon.add_parsers(sub)
     return parser
 
@@ -161,25 +166,32 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
         if args.diversity is None or args.pixel_scale is None:
             raise InputError("image files need --diversity (one value per file) and --pixel-scale")
         data = from_image_files(args.inputs, args.diversity, args.pixel_scale, args.kind or "intensity")
-    report = reconstruct_set(
-        data,
-        settings,
-        progress=None if args.json else lambda i, n: say(f"sample {i}/{n} done"),
-        saturation=args.saturation,
-        camera=camera,
-    )
+    from aoctl.progress import StepProgress
+
+    from .reconstruction_output import check_map_path, coefficient_table, match_lines, summary_table, write_maps
+
+    if args.map is not None:
+        check_map_path(args.map)
+    with StepProgress() as steps:
+        report = reconstruct_set(
+            data,
+            settings,
+            progress=steps.counter(f"reconstructing ({settings.method})"),
+            saturation=args.saturation,
+            camera=camera,
+        )
     for i, r in enumerate(report.results):
         for line in r.warnings:
             say(f"warning: sample {i}: {line}")
+    if args.map is not None:
+        say(f"wavefront map: {write_maps(report, args.map)}")
     if args.json:
         print(report.model_dump_json(exclude_none=True))
         return 0
-    print(f"{'sample':>6} {'rms/waves':>10} {'residual':>10} {'efficiency':>10} {'objective':>10} {'s':>7}")
-    for i, r in enumerate(report.results):
-        res = f"{r.residual_rms:10.2e}" if r.residual_rms is not None else f"{'-':>10}"
-        eff = f"{r.efficiency:10.4f}" if r.efficiency is not None else f"{'-':>10}"
-        print(f"{i:>6} {r.rms:10.4f} {res} {eff} {r.objective:10.5f} {r.seconds:7.2f}")
-    print("coefficients (Noll, waves, index 0 = j=1): use --json for the full vectors")
+    print(summary_table(report))
+    for line in match_lines(report):
+        print(line)
+    print(coefficient_table(report))
     return 0
 
 
@@ -312,6 +324,8 @@ def _run(args: argparse.Namespace, config, parser: argparse.ArgumentParser) -> i
         return train.cmd_train(args)
     if args.command == "calibrate":
         return calibrate.cmd_calibrate(args, config)
+    if args.command == "report":
+        return calibrate.cmd_report(args)
     if args.command == "serve":
         return daemon.cmd_serve(args, config)
     parser.error(f"unknown command {args.command}")  # pragma: no cover
@@ -336,6 +350,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         process = config.process
         if args.command == "train":  # the trainer sets its own threads ([training] threads)
             process = process.model_copy(update={"torch_threads": None})
+        elif getattr(args, "threads", None) is not None:
+            if not 1 <= args.threads <= 256:
+                raise InputError(f"--threads must lie in 1..256, got {args.threads}")
+            process = process.model_copy(update={"torch_threads": args.threads})
         with applied(process):
             return _run(args, config, parser)
     except AoctlError as e:

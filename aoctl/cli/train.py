@@ -75,7 +75,7 @@ def _settings(args: argparse.Namespace):
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from calibration.training.trainer import Trainer
+    from calibration.training.trainer import Trainer, TrainingInterrupted
 
     run_dir = Path(args.run_dir)
     if run_dir.exists() and not run_dir.is_dir():
@@ -92,7 +92,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         return 0
     if resumed and trainer.dist.main:
         print(f"resuming {run_dir} at step {resumed}/{trainer.settings.steps}", file=sys.stderr)
-    figures = trainer.run()
+    try:
+        figures = trainer.run()
+    except TrainingInterrupted as e:
+        if trainer.dist.main:
+            print(f"aoctl: {e}; `aoctl train {run_dir}` resumes at step {e.step}", file=sys.stderr)
+        return 130
     if trainer.dist.main:
         summary = ", ".join(f"{k} {v:.4g}" for k, v in figures.items())
         print(f"trained {trainer.step} steps ({trainer.samples_seen} samples); {summary}", file=sys.stderr)

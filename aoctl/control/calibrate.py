@@ -28,6 +28,7 @@ from aoctl.errors import InputError
 from aoctl.files import atomic_write
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.metrics import strehl_from_image, wavefront_rms
+from aoctl.progress import StepCallback, silent
 from calibration.dataset import PhaseDiversitySet
 from calibration.preprocess import background_level
 from drivers.truth import BenchTruth
@@ -35,7 +36,7 @@ from drivers.truth import BenchTruth
 from .calibration_settings import CalibrationConfig
 from .loop import ClosedLoop
 from .planning import realisable
-from .registration import CanonicalFrames, FocalRegistration, RegistrationError, measure
+from .registration import PROBES, CanonicalFrames, FocalRegistration, RegistrationError, measure
 from .settle import grab_settled
 
 log = logging.getLogger("aoctl.calibration")
@@ -66,6 +67,7 @@ class IterationResult(BaseModel):
     rejected: bool = Field(
         False, description="the update lowered the Strehl: the best reference was restored and measured again"
     )
+    rejected_strehl: float | None = Field(None, description="where rejected: the Strehl the undone update gave")
 
 
 class CalibrationResult(BaseModel):
@@ -76,6 +78,12 @@ class CalibrationResult(BaseModel):
     iterations: list[IterationResult]
     reference: list[float]
     best_iteration: int
+    final_strehl: float | None = Field(
+        None,
+        description="the reference left on the loop (best_iteration's) measured once more after the last "
+        "iteration: a fresh measurement, not the best of the noisy estimates that chose it",
+    )
+    final_true_strehl: float | None = Field(None, description="simulated bench only: the true Strehl then")
     run_dir: str
     fitting_limit_strehl: float | None = Field(
         None,
@@ -161,18 +169,14 @@ class Calibration:
         self.registration: FocalRegistration | None = None
         self._canonical: CanonicalFrames | None = None
         self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
-        self.focus_images: list[np.ndarray] = []  # per acquisition: in-focus frames averaged, background off
-        self.focus_labels: list[str] = []  # and what each was (the start, an iteration, a rejected one)
         self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
         self.should_abort: Callable[[], bool] = lambda: False  # checked before every plane and iteration
+        self.step_progress: StepCallback = silent  # (what, done, total) of the steps within an iteration
+        self._phase = "start"  # what the acquisition under way is for, as progress names it
         self.warnings: list[str] = []
 
-    def diffraction_limited_image(self) -> np.ndarray:
-        """The unaberrated focal image (H, W) of the Strehl model (arbitrary flux)."""
-        return self._strehl_model.intensity(np.zeros((1, 4)), [0.0])[0, 0].double().numpy()
-
     # --- steps -------------------------------------------------------------------------
-    def acquire(self, reference: np.ndarray, label: str | None = None) -> Acquisition:
+    def acquire(self, reference: np.ndarray) -> Acquisition:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after."""
         c = self.config
         if c.register_focal and self.registration is None:
@@ -182,6 +186,7 @@ class Calibration:
         try:
             for k, alpha in enumerate(c.diversity):
                 self._check_abort()
+                self.step_progress(f"{self._phase}: diversity planes", k, len(c.diversity))
                 r = reference.copy()
                 r[3] += alpha
                 self.loop.set_reference(r)
@@ -197,6 +202,7 @@ class Calibration:
                         true_strehl = self.truth.true_strehl()
         finally:
             self.loop.set_reference(reference)
+        self.step_progress(f"{self._phase}: diversity planes", len(c.diversity), len(c.diversity))
         if c.realisable_update:
             self.loop.converge()  # the mirror back on the reference: the base of the next update
         camera = np.stack(frames)
@@ -205,8 +211,6 @@ class Calibration:
         if self._canonical is not None and long_frames is not None:
             long_frames = self._canonical(long_frames, full)
         backgrounds = np.array([background_level(plane, BORDER_PX) for plane in stack])
-        self.focus_images.append(stack[self.focus].astype(float).mean(axis=0) - backgrounds[self.focus])
-        self.focus_labels.append(label or f"acquisition {len(self.focus_images)}")
         return Acquisition(
             frames=stack,
             camera_frames=None if self._canonical is None else camera,
@@ -222,9 +226,12 @@ class Calibration:
         `reference` plus tip/tilt probes; the reference is restored after.  RegistrationError if poor."""
         c = self.config
         exposure_set = [not c.auto_exposure]
+        probes = [0]
 
         def image_at(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             self._check_abort()
+            self.step_progress("registering the focal camera: tip/tilt probes", probes[0], PROBES)
+            probes[0] += 1
             r = reference.copy()
             r[:3] += delta
             self.loop.set_reference(r)
@@ -238,6 +245,7 @@ class Calibration:
         try:
             frame_shape = self.camera.frame_shape
             reg = measure(image_at, frame_shape, time.time())
+            self.step_progress("registering the focal camera: tip/tilt probes", PROBES, PROBES)
         finally:
             self.loop.set_reference(reference)
         self.loop.converge()
@@ -349,17 +357,21 @@ class Calibration:
         initial = self.loop.reference.copy()
         try:
             first, state, results = self._iterate(initial, progress)
+            self._phase = f"final measurement (iteration {state.best.iteration}'s reference)"
+            final = self.acquire(state.best.reference)  # leaves the loop converged on it
+            self._save_frames("final", final)
+            final_strehl = self.strehl(final)
         except BaseException as error:
             self._restore(initial, error)
             raise
-        self.loop.set_reference(state.best.reference)
-        self.loop.converge()
         result = CalibrationResult(
             initial_strehl=first.strehl,
             initial_true_strehl=first.true_strehl,
             iterations=results,
             reference=state.best.reference.tolist(),
             best_iteration=state.best.iteration,
+            final_strehl=final_strehl,
+            final_true_strehl=final.true_strehl,
             run_dir=str(self.run_dir),
             fitting_limit_strehl=self._fitting_limit(within_limits=True),
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
@@ -374,8 +386,9 @@ class Calibration:
         self, initial: np.ndarray, progress: Callable[[IterationResult], None] | None
     ) -> tuple[_Measured, _RunState, list[IterationResult]]:
         c = self.config
-        acq = self.acquire(initial, "start")
-        self._save_frames(0, acq)
+        self._phase = "start"
+        acq = self.acquire(initial)
+        self._save_frames("iteration_00", acq)
         first = _Measured(self.strehl(acq), acq.true_strehl)
         state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl, 0, initial.copy()))
         results: list[IterationResult] = []
@@ -396,16 +409,17 @@ class Calibration:
         """Move the reference against the estimate, measure, keep or undo (`accepts`), estimate again."""
         t0 = time.perf_counter()
         reference = self.next_reference(k, state, initial)
-        acq = self.acquire(reference, f"iteration {k}")
-        self._save_frames(k, acq)
+        self._phase = f"iteration {k}"
+        acq = self.acquire(reference)
+        self._save_frames(f"iteration_{k:02d}", acq)
         strehl = self.strehl(acq)
         rejected = not state.best.accepts(strehl, self.config.reject_worse)
+        rejected_strehl = strehl if rejected else None
         if rejected:  # a failed estimate made it worse: back to the best reference, measured afresh
             reference = state.best.reference.copy()
-            if self.focus_labels:  # the panel of the acquisition just made
-                self.focus_labels[-1] = f"iteration {k}, rejected"
-            acq = self.acquire(reference, f"iteration {k}, best again")
-            self._save_frames(k, acq, "rejected_retry")
+            self._phase = f"iteration {k}: rejected, the best reference again"
+            acq = self.acquire(reference)
+            self._save_frames(f"iteration_{k:02d}_rejected_retry", acq)
             strehl = self.strehl(acq)
         state.damping = 0.5 * state.damping if rejected else 1.0
         self.loop.set_reference(reference)
@@ -421,6 +435,7 @@ class Calibration:
             seconds=time.perf_counter() - t0,
             true_strehl=acq.true_strehl,
             rejected=rejected,
+            rejected_strehl=rejected_strehl,
         )
 
     def next_reference(self, k: int, state: _RunState, initial: np.ndarray) -> np.ndarray:
@@ -463,8 +478,8 @@ class Calibration:
         if self.should_abort():
             raise CalibrationAborted("calibration aborted")
 
-    def _save_frames(self, k: int, acq: Acquisition, suffix: str = "") -> None:
-        path = self.run_dir / "frames" / f"iteration_{k:02d}{'_' + suffix if suffix else ''}.npz"
+    def _save_frames(self, name: str, acq: Acquisition) -> None:
+        path = self.run_dir / "frames" / f"{name}.npz"
         diversity = np.asarray(self.config.diversity)
         atomic_write(
             path,

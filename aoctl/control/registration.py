@@ -21,6 +21,7 @@ from aoctl.errors import AoctlError
 from calibration.preprocess import background_level
 
 PROBE_WAVES = 0.5  # Noll 2/3 amplitude of the probes: a 2 lambda/D move, well inside any focal frame
+PROBES = 5  # images measure() takes: the base, then +- PROBE_WAVES of Noll 2 and of Noll 3
 # A registration is refused beyond these: the + and - probes not symmetric about the base (the image did
 # not move rigidly: saturation, clipping, a spot lost), or the map not a rotation (a shear: the camera does
 # not see the beam the WFS sees)

@@ -30,6 +30,7 @@ __all__ = [
     "fringe_to_noll",
     "normalisation",
     "radial_order",
+    "noll_name",
     "zernike",
     "zernike_derivatives",
     "zernike_basis",
@@ -105,6 +106,32 @@ def nm_to_fringe(n: int, m: int) -> int:
     n, m = _check_nm(n, m)
     q = (n + abs(m)) // 2
     return (1 + q) ** 2 - 2 * abs(m) + (1 if m < 0 else 0) - 1
+
+
+_NAMES = {
+    (0, 0): "piston",
+    (1, 1): "tilt x",
+    (1, -1): "tilt y",
+    (2, 0): "defocus",
+    (2, -2): "oblique astigmatism",
+    (2, 2): "vertical astigmatism",
+    (3, -1): "vertical coma",
+    (3, 1): "horizontal coma",
+    (3, -3): "vertical trefoil",
+    (3, 3): "oblique trefoil",
+    (4, 0): "primary spherical",
+    (4, 2): "vertical secondary astigmatism",
+    (4, -2): "oblique secondary astigmatism",
+    (4, 4): "vertical quadrafoil",
+    (4, -4): "oblique quadrafoil",
+    (6, 0): "secondary spherical",
+}
+
+
+def noll_name(j: int) -> str:
+    """The aberration's common name for Noll j (1-based), or "n=.., m=.." where it has none in common use."""
+    n, m = noll_to_nm(j)
+    return _NAMES.get((n, m), f"n={n}, m={m}")
 
 
 def radial_order(j: int) -> int:

@@ -11,6 +11,7 @@ the same lock, so no batch ever holds a half-written sample.
 from __future__ import annotations
 
 import os
+import signal
 import time
 from collections.abc import Callable
 from typing import Protocol
@@ -106,12 +107,23 @@ class CircularBuffer:
             self._cond.notify_all()
         return True
 
-    def wait_for(self, chunks: int, check: Callable[[], None], poll_s: float = 0.5) -> None:
-        """Block until `chunks` chunks are in; `check` runs between polls and raises on a dead generator."""
+    def wait_for(
+        self,
+        chunks: int,
+        check: Callable[[], None],
+        poll_s: float = 0.5,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> None:
+        """Block until `chunks` chunks are in; `check` runs between polls and raises on a dead generator;
+        `progress(chunks in, chunks)` is told at each poll and at the end."""
         while True:
             with self._cond:
-                if self._cond.wait_for(lambda: self._next.value >= chunks, poll_s):
-                    return
+                done = self._cond.wait_for(lambda: self._next.value >= chunks, poll_s)
+                have = self._next.value
+            if progress is not None:
+                progress(min(have, chunks), chunks)
+            if done:
+                return
             check()
 
     def sample(self, indices: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -121,6 +133,7 @@ class CircularBuffer:
 
 
 def _produce(buffer: CircularBuffer, make: ChunkMaker, first: int, stride: int, threads: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group: the trainer stops us
     torch.set_num_threads(threads)  # a generator process: its own entry point
     keep_freed_memory()
     k = first

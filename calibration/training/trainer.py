@@ -15,7 +15,9 @@ from __future__ import annotations
 import json
 import os
 import platform
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -26,6 +28,7 @@ from torch.nn.parallel import DistributedDataParallel
 
 from aoctl.errors import InputError
 from aoctl.files import atomic_write
+from aoctl.progress import StepProgress
 
 from ..augment import augment
 from ..network import ModelCard, save_model
@@ -36,6 +39,37 @@ from .progress import Progress
 from .settings import TrainingSettings, load_settings, to_toml
 
 LOG_EVERY = 25  # steps between training-loss log lines
+
+
+class TrainingInterrupted(Exception):
+    """Ctrl-C (SIGINT) stopped training at a step boundary; the checkpoint of that step is saved."""
+
+    def __init__(self, step: int, saved: bool) -> None:
+        super().__init__(f"interrupted at step {step}" + ("; checkpoint saved" if saved else "; nothing new to save"))
+        self.step, self.saved = step, saved
+
+
+class _StopRequest:
+    """While active (main thread only), SIGINT asks the loop to stop at the next step boundary instead of
+    raising wherever it lands; a second SIGINT raises KeyboardInterrupt at once."""
+
+    def __init__(self) -> None:
+        self.asked = False
+        self._previous = None
+
+    def _handle(self, signum, frame) -> None:
+        if self.asked:
+            raise KeyboardInterrupt
+        self.asked = True
+
+    def __enter__(self) -> _StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._previous is not None:
+            signal.signal(signal.SIGINT, self._previous)
 
 
 def _step_generator(seed: int, step: int) -> torch.Generator:
@@ -238,20 +272,41 @@ class Trainer:
         image_shape = (2, s.network.size, s.network.size)
         buffer = CircularBuffer(s.buffer.capacity, s.buffer.chunk, image_shape, s.data.modes)
         maker = SyntheticChunks(s.data, s.network.size, s.buffer.chunk, s.seed)
-        progress = Progress(end, self.step, enabled=self.show_progress)
-        t_last = time.perf_counter()
-        with Generators(buffer, maker, s.buffer.producers, s.buffer.threads_per_producer) as generators:
+        fill = StepProgress() if self.show_progress and self.dist.main else None
+        t_last = time.perf_counter()  # wall_seconds counts the buffer fill too: it is part of the cost
+        with (
+            _StopRequest() as stop,
+            Generators(buffer, maker, s.buffer.producers, s.buffer.threads_per_producer) as generators,
+        ):
             first = chunks_before(self.step, s) - s.buffer.chunks
+
+            def check() -> None:
+                generators.check()
+                if stop.asked:
+                    raise TrainingInterrupted(self.step, saved=False)
+
+            def filled(have: int, need: int) -> None:
+                if fill is not None:
+                    fill(
+                        f"filling the training buffer ({s.buffer.capacity} samples, in chunks)",
+                        have - first,
+                        need - first,
+                    )
+
             generators.start(first)
             buffer.allow(chunks_before(self.step, s))
-            progress.note(f"filling the buffer ({s.buffer.capacity} samples)")
-            buffer.wait_for(chunks_before(self.step, s), generators.check)
+            buffer.wait_for(chunks_before(self.step, s), check, progress=filled)
+            progress = Progress(end, self.step, enabled=self.show_progress)  # from here: the training's own rate
             self.net.train()
             losses: list[float] = []
             while self.step < end:
+                if stop.asked:
+                    self.save_checkpoint()
+                    progress.close()
+                    raise TrainingInterrupted(self.step, saved=True)
                 need = chunks_before(self.step, s)
                 buffer.allow(need)
-                buffer.wait_for(need, generators.check)
+                buffer.wait_for(need, check)
                 images, coefficients = self._batch(buffer, self.step)
                 buffer.allow(chunks_before(self.step + 1, s))  # generators work during the step
                 pred = self.model(self._prepare(images))

@@ -1,0 +1,120 @@
+"""A calibration run read back from its directory: the result, the settings it ran with, the focus panels."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from pydantic import ValidationError
+
+from aoctl.errors import InputError, describe_validation_error
+from aoctl.optics.imaging import PhaseDiversityModel
+from calibration.preprocess import background_level
+
+from ..calibrate import BORDER_PX, CalibrationResult
+from ..calibration_settings import CalibrationConfig
+
+
+@dataclass
+class FocusPanel:
+    """One in-focus acquisition: its frames averaged, background off, normalised to unit flux."""
+
+    label: str
+    image: np.ndarray  # (H, W), sums to 1
+    strehl: float | None  # as the run estimated it (None where the run did not record it)
+
+
+@dataclass
+class RunRecord:
+    run_dir: Path
+    result: CalibrationResult
+    settings: CalibrationConfig
+    panels: list[FocusPanel]
+    diffraction_limited: np.ndarray  # (H, W) at the models' pixel scale, sums to 1
+    missing: list[str] = field(default_factory=list)  # frame files the run should have written and did not
+
+    @property
+    def pixel_scale(self) -> float:
+        """lambda F/D per pixel of the panels."""
+        return self.settings.pixel_scale
+
+    def final_strehl(self) -> tuple[float, float | None]:
+        """The Strehl on the reference the run left on the loop, estimated and true: its final measurement
+        (runs before that was made: what its best iteration measured)."""
+        r = self.result
+        if r.final_strehl is not None:
+            return r.final_strehl, r.final_true_strehl
+        if r.best_iteration == 0:
+            return r.initial_strehl, r.initial_true_strehl
+        best = next(i for i in r.iterations if i.iteration == r.best_iteration)
+        return best.strehl, best.true_strehl
+
+
+def _json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InputError(f"{path}: not found (is this a calibration run directory?)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InputError(f"{path}: not readable as JSON ({e})") from None
+
+
+def _settings(run_dir: Path) -> CalibrationConfig:
+    raw = _json(run_dir / "config.json").get("calibration", {})
+    try:
+        return CalibrationConfig.model_validate(raw)
+    except ValidationError as e:
+        raise InputError(f"{run_dir / 'config.json'}: calibration.{describe_validation_error(e)}") from None
+
+
+def _focus_image(path: Path) -> np.ndarray:
+    """The in-focus plane of one frames/*.npz, averaged, background off, unit flux."""
+    try:
+        with np.load(path) as f:
+            frames, diversity = f["frames"], f["diversity"]
+    except (OSError, KeyError, ValueError) as e:
+        raise InputError(f"{path}: not a frames file of a calibration run ({e})") from None
+    plane = frames[int(np.argmin(np.abs(diversity)))].astype(float)
+    image = plane.mean(axis=0) - background_level(plane, BORDER_PX)
+    total = image.sum()
+    if not np.isfinite(total) or total <= 0:
+        raise InputError(f"{path}: the in-focus frames hold no light above the background")
+    return image / total
+
+
+def read_run(run_dir: str | Path) -> RunRecord:
+    """The run in `run_dir`; a file missing or not what a run writes is a one-line InputError."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise InputError(f"{run_dir}: not a directory")
+    raw = _json(run_dir / "result.json")
+    try:
+        result = CalibrationResult.model_validate(raw)
+    except ValidationError as e:
+        raise InputError(f"{run_dir / 'result.json'}: {describe_validation_error(e)}") from None
+    settings = _settings(run_dir)
+    frames, panels, missing = run_dir / "frames", [], []
+
+    def panel(name: str, label: str, strehl: float | None) -> None:
+        path = frames / f"{name}.npz"
+        if path.exists():
+            panels.append(FocusPanel(label, _focus_image(path), strehl))
+        else:
+            missing.append(path.name)
+
+    panel("iteration_00", "start", result.initial_strehl)
+    for item in result.iterations:
+        k = item.iteration
+        if item.rejected:
+            panel(f"iteration_{k:02d}", f"iteration {k}, rejected", item.rejected_strehl)
+            panel(f"iteration_{k:02d}_rejected_retry", f"iteration {k}, best again", item.strehl)
+        else:
+            panel(f"iteration_{k:02d}", f"iteration {k}", item.strehl)
+    if result.final_strehl is not None:
+        panel("final", f"final: iteration {result.best_iteration}'s reference", result.final_strehl)
+    shape = panels[0].image.shape if panels else (128, 128)
+    dl = PhaseDiversityModel(4, 128, shape, settings.pixel_scale).intensity(np.zeros((1, 4)), [0.0])[0, 0]
+    dl = dl.double().numpy()
+    return RunRecord(run_dir, result, settings, panels, dl / dl.sum(), missing)

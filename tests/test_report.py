@@ -1,0 +1,158 @@
+"""The calibration report: read back from a run directory's files, plotted with axes and scales, one HTML page."""
+
+import json
+import re
+
+import numpy as np
+import pytest
+import torch
+
+from aoctl.cli.main import main
+from aoctl.config import Config
+from aoctl.control.calibrate import CalibrationResult, IterationResult, write_config
+from aoctl.control.report import plots, read_run, write_report
+from aoctl.errors import InputError
+from aoctl.optics.imaging import PhaseDiversityModel
+
+DIVERSITY = (-0.5, 0.0, 0.5)
+
+
+def _frames(model, coefficients: np.ndarray, rng) -> np.ndarray:
+    """(3, 2, 128, 128) camera-like frames: the planes' intensities in ADU, a bias and read noise."""
+    c = torch.as_tensor(coefficients[None, :4], dtype=torch.float64)
+    planes = model.intensity(c, list(DIVERSITY))[0].numpy()
+    planes = 3000 * planes / planes[1].max() + 100.0
+    return np.stack([planes + rng.normal(0, 2, planes.shape) for _ in range(2)], axis=1).astype(np.float32)
+
+
+def _run_dir(tmp_path, rejected: bool = True, with_final: bool = True):
+    """A run directory as a calibration writes it: config.json, result.json, frames/ (3 iterations)."""
+    rng = np.random.default_rng(0)
+    model = PhaseDiversityModel(4, 128, (128, 128), 0.25)
+    run = tmp_path / "run"
+    (run / "frames").mkdir(parents=True)
+    write_config(run, Config())
+    start = np.zeros(45)
+    start[3] = 0.15
+
+    def save(name: str, defocus: float) -> None:
+        c = np.zeros(4)
+        c[3] = defocus
+        np.savez(run / "frames" / f"{name}.npz", frames=_frames(model, c, rng), diversity=np.array(DIVERSITY))
+
+    save("iteration_00", 0.15)
+    items = []
+    for k, (strehl, defocus) in enumerate([(0.95, 0.03), (0.90, 0.05), (0.99, 0.01)], start=1):
+        bad = rejected and k == 2
+        ref = (start * (1 - 0.3 * k)).tolist()
+        save(f"iteration_{k:02d}", defocus)
+        if bad:
+            save(f"iteration_{k:02d}_rejected_retry", 0.03)
+        coeffs = np.zeros(25)
+        coeffs[[3, 6]] = [defocus, -0.5 * defocus]
+        items.append(IterationResult(
+            iteration=k, strehl=0.95 if bad else strehl, residual_rms=defocus, coefficients=coeffs.tolist(),
+            reference=ref, seconds=4.0, true_strehl=strehl - 0.003, rejected=bad,
+            rejected_strehl=strehl if bad else None,
+        ))  # fmt: skip
+    if with_final:
+        save("final", 0.012)
+    result = CalibrationResult(
+        initial_strehl=0.5, initial_true_strehl=0.48, iterations=items, reference=items[2].reference,
+        best_iteration=3, final_strehl=0.985 if with_final else None, final_true_strehl=0.984 if with_final else None,
+        run_dir=str(run), fitting_limit_strehl=0.992, fitting_limit_unlimited_strehl=0.994, truth_available=True,
+    )  # fmt: skip
+    (run / "result.json").write_text(result.model_dump_json())
+    return run
+
+
+def test_the_record_names_every_panel_and_its_strehl(tmp_path):
+    record = read_run(_run_dir(tmp_path))
+    assert [(p.label, p.strehl) for p in record.panels] == [
+        ("start", 0.5), ("iteration 1", 0.95), ("iteration 2, rejected", 0.90), ("iteration 2, best again", 0.95),
+        ("iteration 3", 0.99), ("final: iteration 3's reference", 0.985),
+    ]  # fmt: skip
+    for p in record.panels:  # background (bias) off, unit flux, the spot on the optical axis
+        assert p.image.sum() == pytest.approx(1.0)
+        assert np.unravel_index(np.argmax(p.image), p.image.shape) in [(64, 64), (63, 64), (64, 63), (63, 63)]
+        assert abs(np.median(p.image[:8])) < 1e-5
+    assert record.final_strehl() == (0.985, 0.984)
+    assert record.missing == []
+
+
+def test_the_strehl_plot_zooms_on_the_iterations_and_marks_best_and_rejected(tmp_path):
+    fig = plots.strehl_figure(read_run(_run_dir(tmp_path)))
+    full, zoom, residual = fig.axes
+    assert full.get_ylim() == (0, 1.05)
+    low, high = zoom.get_ylim()
+    assert 0.85 < low < 0.90 and 0.992 < high < 1.01  # the rejected 0.90 and the fitting limit 0.992 inside
+    labels = {line.get_label() for line in zoom.get_lines()}
+    assert {"best: its reference left on the loop", "rejected update (undone)", "mirror fitting limit"} <= labels
+    assert [t.get_text() for t in zoom.get_xticklabels()][-1] == "final"
+    assert residual.get_yscale() == "log" and "waves" in residual.get_ylabel()
+
+
+def test_focal_panels_share_one_scale_and_maps_are_centred_on_zero(tmp_path):
+    record = read_run(_run_dir(tmp_path))
+    fig = plots.focal_figure(record)
+    images = [im for a in fig.axes for im in a.get_images()]
+    assert len(images) == 1 + len(record.panels)
+    assert {im.get_clim() for im in images} == {(0, float(record.diffraction_limited.max()))}
+    assert all("λF/D" in a.get_xlabel() for a in fig.axes if a.get_images())
+    assert any("fraction of the frame" in a.get_ylabel() for a in fig.axes)  # the colourbar
+    for fig in (plots.reference_figure(record), plots.estimates_figure(record)):
+        for im in (im for a in fig.axes for im in a.get_images()):
+            low, high = im.get_clim()
+            assert low == -high and high > 0
+        titles = " ".join(a.get_title() for a in fig.axes)
+        assert "RMS" in titles and "PV" in titles
+
+
+def test_write_report_makes_one_self_contained_page(tmp_path):
+    run = _run_dir(tmp_path)
+    paths = write_report(run)
+    assert {p.name for p in paths} == {
+        "strehl_residual.png", "focal_images.png", "reference.png", "estimates.png", "report.html"
+    }  # fmt: skip
+    html = (run / "report.html").read_text()
+    assert len(re.findall(r'src="data:image/png;base64,[A-Za-z0-9+/=]{100,}"', html)) == 4
+    assert "http" not in html.replace("arxiv", "")  # nothing fetched from elsewhere
+    assert "vertical coma" in html and "primary spherical" in html  # the coefficient table, named
+    assert "0.985 estimated, 0.984 true" in html  # the final measurement, not the best estimate
+    assert "update rejected (it gave 0.9000)" in html
+
+
+def test_a_run_without_the_final_measurement_or_a_frames_file_still_reports(tmp_path):
+    run = _run_dir(tmp_path, rejected=False, with_final=False)
+    (run / "frames" / "iteration_02.npz").unlink()
+    record = read_run(run)
+    assert record.missing == ["iteration_02.npz"]
+    assert record.final_strehl() == (0.99, 0.987)  # what the best iteration measured
+    write_report(run)
+    assert "iteration_02.npz" in (run / "report.html").read_text()
+
+
+@pytest.mark.parametrize(
+    "spoil, says",
+    [
+        (lambda run: (run / "result.json").unlink(), "result.json: not found"),
+        (lambda run: (run / "result.json").write_text("{"), "not readable as JSON"),
+        (lambda run: (run / "result.json").write_text(json.dumps({"initial_strehl": "x"})), "result.json"),
+        (lambda run: (run / "frames" / "iteration_01.npz").write_bytes(b"junk"), "not a frames file"),
+    ],
+)
+def test_aoctl_report_refuses_what_a_run_does_not_write_in_one_line(tmp_path, capsys, spoil, says):
+    run = _run_dir(tmp_path)
+    spoil(run)
+    with pytest.raises(InputError, match=says):
+        read_run(run)
+    assert main(["report", str(run)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert says in err[-1] and "Traceback" not in "".join(err)
+
+
+def test_aoctl_report_regenerates_the_page(tmp_path, capsys):
+    run = _run_dir(tmp_path)
+    assert main(["report", str(run)]) == 0
+    out = capsys.readouterr().out.split()
+    assert str(run / "report.html") in out and (run / "report.html").stat().st_size > 10_000
