@@ -290,12 +290,13 @@ def test_ci_runs_the_readme_test_command_and_then_the_slow_tests():
 
     root = Path(__file__).parents[1]
     readme = (root / "README.md").read_text()
-    ci = [
-        ln for ln in (root / ".ci" / "run").read_text().splitlines() if ln and not ln.startswith(("#", "set ", "cd "))
-    ]
-    command = ci[0].strip()
+    lines = [ln.strip() for ln in (root / ".ci" / "run").read_text().splitlines()]
+    at = next(i for i, ln in enumerate(lines) if ln.startswith("python3 -m venv"))
+    command = lines[at]
     assert f"    {command}\n" in readme and command.endswith('python -m pytest -m "not slow"')
-    assert [ln.strip() for ln in ci[1:]] == ["lint-imports", "python -m pytest -m slow"]
+    assert [ln for ln in lines[at + 1 :] if ln] == ["lint-imports", "python -m pytest -m slow -rP"]
+    setup = "\n".join(lines[:at])  # before it: the OS packages of the browser test, and its switches
+    assert "apt-get install" in setup and "AOCTL_REQUIRE_BROWSER=1" in setup
 
 
 @pytest.mark.parametrize(

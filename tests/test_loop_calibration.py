@@ -377,8 +377,10 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
     write_config(tmp_path / "run", cfg)
     record = read_run(tmp_path / "run")  # the report's panels, each named for what it is
     assert [p.label for p in record.panels] == [
-        "start", "iteration 1", "iteration 2, rejected", "iteration 2, best again", "iteration 3"
+        "start", "iteration 1", "iteration 2, rejected", "iteration 2, best again", "iteration 3",
+        f"final: iteration {result.best_iteration}'s reference",
     ]  # fmt: skip
+    assert record.panels[-1].strehl == result.final_strehl
     assert [p.strehl for p in record.panels][2:4] == [it[1].rejected_strehl, it[1].strehl]
 
 

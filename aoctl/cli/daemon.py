@@ -96,7 +96,19 @@ def cmd_serve(args: argparse.Namespace, config) -> int:
     from aoctl.daemon.serve import serve, setup_logging
 
     setup_logging(getattr(logging, args.log_level.upper()))
-    return serve(with_endpoints(config, args))
+    config = with_endpoints(config, args)
+    web = None
+    if config.daemon.web.enabled:  # before the daemon opens the devices: a bad host or a busy port is exit 2
+        from aoctl.bridge.web import WebView
+
+        web = WebView(config.daemon, config.calibration.run_root, config.calibration.pixel_scale,
+                      config.mirror.layout, config.mirror.safety)  # fmt: skip
+        web.start()
+    try:
+        return serve(config)
+    finally:
+        if web is not None:
+            web.close()
 
 
 def _print(doc) -> None:

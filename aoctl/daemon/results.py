@@ -131,6 +131,8 @@ class SlopesResult(_Result):
     valid: list[bool]
     reference_row_px: list[float]
     reference_col_px: list[float]
+    spot_row_px: list[float] = Field(description="where each subaperture's spot sits at zero slope, sensor px")
+    spot_col_px: list[float]
 
 
 class WavefrontResult(_Result):

@@ -20,6 +20,22 @@ class CurveSettings(BaseModel):
     authorized_clients: str | None = Field(None, description="folder of client NAME.key public-key files")
 
 
+class WebSettings(BaseModel):
+    """The live web view (`aoctl serve` with the `web` extra): an HTTP page fed by the daemon's own protocol."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    enabled: bool = Field(False, description="serve the web view beside the daemon (pip install 'aoctl[web]')")
+    host: str = Field("127.0.0.1", description="address the page is served on")
+    port: int = Field(8080, ge=0, le=65535, description="its port (0: any free one, logged)")
+    refresh_hz: float = Field(2.0, gt=0, le=20, description="how often the page's data is read from the daemon")
+    behind_proxy: bool = Field(
+        False,
+        description="allow a host beyond loopback: only behind a reverse proxy that authenticates (the page "
+        "can cancel jobs and has no login of its own)",
+    )
+
+
 class DaemonConfig(BaseModel):
     """`aoctl serve` and the clients that talk to it."""
 
@@ -41,6 +57,7 @@ class DaemonConfig(BaseModel):
         False, description="allow binding beyond loopback without CURVE (only on an isolated network)"
     )
     curve: CurveSettings = CurveSettings()
+    web: WebSettings = WebSettings()
     client_secret_key: str | None = Field(None, description="clients: this client's NAME.key_secret (CURVE)")
     server_public_key: str | None = Field(None, description="clients: the daemon's NAME.key (CURVE)")
 

@@ -69,7 +69,7 @@ def _settings(run_dir: Path) -> CalibrationConfig:
         raise InputError(f"{run_dir / 'config.json'}: calibration.{describe_validation_error(e)}") from None
 
 
-def _focus_image(path: Path) -> np.ndarray:
+def focus_image(path: Path) -> np.ndarray:
     """The in-focus plane of one frames/*.npz, averaged, background off, unit flux."""
     try:
         with np.load(path) as f:
@@ -100,7 +100,7 @@ def read_run(run_dir: str | Path) -> RunRecord:
     def panel(name: str, label: str, strehl: float | None) -> None:
         path = frames / f"{name}.npz"
         if path.exists():
-            panels.append(FocusPanel(label, _focus_image(path), strehl))
+            panels.append(FocusPanel(label, focus_image(path), strehl))
         else:
             missing.append(path.name)
 

@@ -29,12 +29,15 @@ class WfsCommands:
         m = self._measurement()
         r = self.p.loop.reference_slopes()
         n = len(r) // 2
+        at = self.p.loop.wfs.sub.reference_px
         return {
             "slopes_row_px": m.slopes_px[:, 0].tolist(),
             "slopes_col_px": m.slopes_px[:, 1].tolist(),
             "valid": m.valid.tolist(),
             "reference_row_px": r[:n].tolist(),
             "reference_col_px": r[n:].tolist(),
+            "spot_row_px": at[:, 0].tolist(),
+            "spot_col_px": at[:, 1].tolist(),
         }
 
     def wavefront(self) -> dict:

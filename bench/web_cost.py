@@ -1,0 +1,111 @@
+"""Benchmark: what the live web view costs the loop — loop rate with the view off, and on with a page open.
+
+`aoctl serve` on the default simulated bench (paper geometry), loop closed. "on" serves the web view
+([daemon.web], refresh 2 Hz) and reads its event stream as a browser would, for the whole window.
+The loop rate is the steps counted over the window. Repeats alternate off and on.
+
+    python bench/web_cost.py [--window 20] [--repeats 3]
+Results are appended to bench/results/web_cost.jsonl.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "bench"))
+
+from daemon_latency import free_port, start, stop  # noqa: E402
+
+from aoctl.config import load_config  # noqa: E402
+from aoctl.daemon.client import DaemonClient  # noqa: E402
+
+
+def read_stream(url: str, until: float, counts: list[int]) -> None:
+    with urllib.request.urlopen(url + "api/stream", timeout=10) as r:
+        for line in r:
+            if line.startswith(b"data: "):
+                counts[0] += 1
+            if time.monotonic() > until:
+                return
+
+
+def one(window_s: float, web: bool) -> dict:
+    with tempfile.TemporaryDirectory() as folder:
+        folder = Path(folder)
+        port = free_port()
+        p, cfg = start(folder, 10.0)
+        if web:  # the same daemon config with the view: restart it with [daemon.web]
+            stop(p)
+            text = cfg.read_text().replace("[daemon]\n", "[daemon]\n", 1)
+            cfg.write_text(text + f"[daemon.web]\nenabled = true\nport = {port}\n")
+            p, cfg = start_with(folder, cfg)
+        config = load_config(cfg)
+        counts = [0]
+        reader = None
+        try:
+            if web:
+                until = time.monotonic() + window_s + 2
+                reader = threading.Thread(target=read_stream, args=(f"http://127.0.0.1:{port}/", until, counts))
+                reader.start()
+                time.sleep(2.0)
+            with DaemonClient(config.daemon) as c:
+                s0, t0 = c.request("status")["loop"]["steps"], time.monotonic()
+                time.sleep(window_s)
+                s1, t1 = c.request("status")["loop"]["steps"], time.monotonic()
+        finally:
+            if reader is not None:
+                reader.join(30)
+            stop(p)
+        return {"web": web, "loop_rate_hz": (s1 - s0) / (t1 - t0), "snapshots_read": counts[0]}
+
+
+def start_with(folder: Path, cfg: Path):
+    """Start the daemon on an existing config (start() writes its own), loop closed."""
+    import subprocess
+
+    log = (folder / "serve-web.log").open("ab")
+    p = subprocess.Popen([sys.executable, "-m", "aoctl", "serve", "--config", str(cfg)], stdout=log, stderr=log)
+    config = load_config(cfg)
+    deadline = time.monotonic() + 300
+    while True:
+        try:
+            with DaemonClient(config.daemon, timeout_s=0.5) as c:
+                c.request("status")
+                break
+        except Exception:  # noqa: BLE001 - not up yet
+            if p.poll() is not None or time.monotonic() > deadline:
+                raise RuntimeError((folder / "serve-web.log").read_text()[-2000:]) from None
+    with DaemonClient(config.daemon, timeout_s=600) as c:
+        c.wait_job(c.request("interaction.measure")["job"])
+        c.request("loop.start")
+    time.sleep(2.0)
+    return p, cfg
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--window", type=float, default=20.0)
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "web_cost.jsonl")
+    args = ap.parse_args()
+    for k in range(args.repeats):
+        for web in (False, True):
+            r = one(args.window, web) | {"repeat": k, "window_s": args.window, "machine": platform.machine(),
+                                         "time": time.time()}  # fmt: skip
+            print(json.dumps(r), flush=True)
+            with args.out.open("a") as f:
+                f.write(json.dumps(r) + "\n")
+
+
+if __name__ == "__main__":
+    main()
