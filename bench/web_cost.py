@@ -1,7 +1,7 @@
 """Benchmark: what the live web view costs the loop — loop rate with the view off, and on with a page open.
 
 `aoctl serve` on the default simulated bench (paper geometry), loop closed. "on" serves the web view
-([daemon.web], refresh 2 Hz) and reads its event stream as a browser would, for the whole window.
+([daemon.web], its default refresh) and reads its event stream as a browser would, for the whole window.
 The loop rate is the steps counted over the window. Repeats alternate off and on.
 
     python bench/web_cost.py [--window 20] [--repeats 3]

@@ -13,8 +13,7 @@ from pathlib import Path
 import pytest
 
 from aoctl.bridge.web import check_host
-from aoctl.bridge.web.app import _json
-from aoctl.bridge.web.feed import latest_focal, wavefront_map
+from aoctl.bridge.web.feed import latest_focal, to_json, wavefront_map
 from aoctl.bridge.web.layout import electrode_geometry
 from aoctl.config import load_config
 from aoctl.errors import InputError
@@ -49,7 +48,7 @@ def test_maps_and_snapshots_carry_no_nan_the_browser_cannot_parse():
     m = wavefront_map([0, 0, 0, 0.1, 0, 0.05])
     flat = [v for row in m["map"] for v in row]
     assert None in flat and m["rms"] == pytest.approx(math.hypot(0.1, 0.05))
-    assert json.loads(_json({"a": float("nan"), "b": [float("inf"), 1.0]})) == {"a": None, "b": [None, 1.0]}
+    assert json.loads(to_json({"a": float("nan"), "b": [float("inf"), 1.0]})) == {"a": None, "b": [None, 1.0]}
 
 
 def test_the_focal_spot_is_the_newest_frames_file_of_the_newest_run(tmp_path):

@@ -82,7 +82,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise InputError(f"{run_dir}: not a directory")
     if args.export and not (run_dir / "checkpoint.pt").exists():  # before the trainer makes the folder
         raise InputError(f"{run_dir}: no checkpoint to export")
-    trainer = Trainer(run_dir, _settings(args), progress=not args.quiet)
+    settings = _settings(args)
+    if not args.quiet:
+        print(f"preparing {run_dir}: the network and its validation set", file=sys.stderr, flush=True)
+    trainer = Trainer(run_dir, settings, progress=not args.quiet)
     resumed = trainer.step
     if args.export:
         if not resumed:

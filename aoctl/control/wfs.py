@@ -12,6 +12,8 @@ waves over the beam, whose radius is 1 in pupil coordinates.
 
 from __future__ import annotations
 
+from functools import cache
+
 from dataclasses import dataclass
 
 import numpy as np
@@ -154,8 +156,24 @@ class ModalReconstructor:
 
 def modes_to_map(coefficients: np.ndarray, n_pixels: int = 64) -> np.ndarray:
     """A wavefront map (n, n) in waves from Noll coefficients, NaN outside the pupil (for reports)."""
+    c = np.asarray(coefficients, float)
+    w = np.tensordot(c, _map_basis(len(c), n_pixels), 1)
+    w[~_map_pupil(n_pixels)] = np.nan
+    return w
+
+
+@cache
+def _map_basis(n_modes: int, n_pixels: int) -> np.ndarray:
+    """Noll 1..n_modes on an n x n grid over the unit square (row along +y), computed once per size."""
     c = (2 * np.arange(n_pixels) + 1 - n_pixels) / n_pixels
     y, x = np.meshgrid(c, c, indexing="ij")
-    w = np.tensordot(np.asarray(coefficients, float), zernike_basis(len(coefficients), x, y), 1)
-    w[np.hypot(x, y) > 1] = np.nan
-    return w
+    basis = zernike_basis(n_modes, x, y)
+    basis.flags.writeable = False
+    return basis
+
+
+@cache
+def _map_pupil(n_pixels: int) -> np.ndarray:
+    c = (2 * np.arange(n_pixels) + 1 - n_pixels) / n_pixels
+    y, x = np.meshgrid(c, c, indexing="ij")
+    return np.hypot(x, y) <= 1

@@ -28,7 +28,9 @@ class WebSettings(BaseModel):
     enabled: bool = Field(False, description="serve the web view beside the daemon (pip install 'aoctl[web]')")
     host: str = Field("127.0.0.1", description="address the page is served on")
     port: int = Field(8080, ge=0, le=65535, description="its port (0: any free one, logged)")
-    refresh_hz: float = Field(2.0, gt=0, le=20, description="how often the page's data is read from the daemon")
+    refresh_hz: float = Field(
+        1.0, gt=0, le=20, description="how often the page's data is read from the daemon (each read costs the loop)"
+    )
     behind_proxy: bool = Field(
         False,
         description="allow a host beyond loopback: only behind a reverse proxy that authenticates (the page "

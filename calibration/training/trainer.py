@@ -138,10 +138,6 @@ class Trainer:
         self.dist = _Distributed(settings.device)
         if settings.batch_size % self.dist.world:
             raise InputError(f"batch_size {settings.batch_size} is not divisible by {self.dist.world} ranks")
-        if self.dist.main:
-            self.run_dir.mkdir(parents=True, exist_ok=True)
-            if not saved.exists():
-                atomic_write(saved, lambda f: f.write(to_toml(settings).encode()))
         self.show_progress = progress and self.dist.main
         if settings.threads:
             torch.set_num_threads(settings.threads)
@@ -156,6 +152,10 @@ class Trainer:
         if not self.checkpoint_path.exists() and settings.init_weights:
             self._load_initial_weights(Path(settings.init_weights))
         self._load_checkpoint()
+        if self.dist.main:  # only now: a command that failed above leaves no run directory behind
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            if not saved.exists():
+                atomic_write(saved, lambda f: f.write(to_toml(settings).encode()))
         self.model = DistributedDataParallel(self.net, broadcast_buffers=False) if self.dist.world > 1 else self.net
         size = settings.network.size
         self.targets = TargetMaps(settings.data.modes, size)

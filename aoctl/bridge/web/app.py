@@ -4,8 +4,6 @@ package (nothing is fetched from elsewhere), the snapshot as server-sent events,
 from __future__ import annotations
 
 import asyncio
-import json
-import math
 from importlib import resources
 
 from starlette.applications import Starlette
@@ -22,21 +20,6 @@ from .feed import Feed
 STATIC = resources.files("aoctl.bridge.web") / "static"
 
 
-def _json(doc: dict) -> str:
-    """JSON with NaN and infinities as null (the browser's JSON.parse refuses them)."""
-
-    def clean(x):
-        if isinstance(x, float) and not math.isfinite(x):
-            return None
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, list):
-            return [clean(v) for v in x]
-        return x
-
-    return json.dumps(clean(doc), separators=(",", ":"))
-
-
 def make_app(feed: Feed, daemon: DaemonConfig) -> Starlette:
     async def page(request: Request) -> Response:
         return FileResponse(str(STATIC / "index.html"), media_type="text/html")
@@ -49,16 +32,16 @@ def make_app(feed: Feed, daemon: DaemonConfig) -> Starlette:
         return FileResponse(str(path), media_type="text/javascript", headers={"Cache-Control": "max-age=86400"})
 
     async def snapshot(request: Request) -> Response:
-        return Response(_json(feed.snapshot()), media_type="application/json")
+        return Response(feed.latest()[1], media_type="application/json")
 
     async def stream(request: Request) -> Response:
         async def events():
             last = -1
             while not await request.is_disconnected():
-                snap = feed.snapshot()
-                if snap.get("seq") != last:
-                    last = snap.get("seq")
-                    yield f"data: {_json(snap)}\n\n"
+                seq, text = feed.latest()
+                if seq != last:
+                    last = seq
+                    yield f"data: {text}\n\n"
                 else:
                     yield ": keep-alive\n\n"
                 await asyncio.sleep(feed.period / 2)

@@ -4,7 +4,9 @@ listening to its telemetry (the same protocol any facility client uses)."""
 from __future__ import annotations
 
 import copy
+import json
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -24,9 +26,29 @@ FOCAL_CROP_PX = 24  # +- this many focal pixels about the spot's centre
 FOCAL_DECADES = 4  # the focal image's log scale spans this many decades below its peak
 
 
+def to_json(doc: dict) -> str:
+    """JSON without NaN or infinities (the browser's JSON.parse refuses them): those become null."""
+    try:
+        return json.dumps(doc, separators=(",", ":"), allow_nan=False)
+    except ValueError:  # the slow path, only when a non-finite number is there
+
+        def clean(x):
+            if isinstance(x, float) and not math.isfinite(x):
+                return None
+            if isinstance(x, dict):
+                return {k: clean(v) for k, v in x.items()}
+            if isinstance(x, list):
+                return [clean(v) for v in x]
+            return x
+
+        return json.dumps(clean(doc), separators=(",", ":"))
+
+
 def _finite(a: np.ndarray) -> list:
     """Nested lists with NaN as None (JSON null): a map's outside of the pupil."""
-    return [[None if not np.isfinite(v) else round(float(v), 5) for v in row] for row in a]
+    rounded = np.round(np.asarray(a, float), 5).astype(object)
+    rounded[~np.isfinite(np.asarray(a, float))] = None
+    return rounded.tolist()
 
 
 def wavefront_map(coefficients: list[float]) -> dict:
@@ -94,6 +116,7 @@ class Feed:
         self.static = {"layout": layout, "limits": limits}
         self._lock = threading.Lock()
         self._snapshot: dict = {"connected": False, "seq": 0}
+        self._encoded = (0, to_json(self._snapshot))  # (seq, JSON): encoded once per refresh, not per reader
         self._residual: deque = deque(maxlen=HISTORY)
         self._events: deque = deque(maxlen=EVENTS)
         self._strehl: dict = {"job": None, "iteration": [], "estimated": [], "true": []}
@@ -111,9 +134,9 @@ class Feed:
     def close(self) -> None:
         self._stop.set()
 
-    def snapshot(self) -> dict:
-        with self._lock:
-            return copy.deepcopy(self._snapshot)
+    def latest(self) -> tuple[int, str]:
+        """(seq, the snapshot as JSON): what every page reads, made once per refresh."""
+        return self._encoded
 
     # --- telemetry ---------------------------------------------------------------------
     def _listen(self) -> None:
@@ -159,6 +182,7 @@ class Feed:
                     fresh["events"] = list(self._events)
                     fresh["strehl_history"] = copy.deepcopy(self._strehl)
                     self._snapshot = fresh
+                self._encoded = (fresh["seq"], to_json(fresh))
                 self._stop.wait(max(0.0, self.period - (time.monotonic() - t0)))
 
     def _read(self, client: DaemonClient) -> dict:
