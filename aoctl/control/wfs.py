@@ -12,9 +12,8 @@ waves over the beam, whose radius is 1 in pupil coordinates.
 
 from __future__ import annotations
 
-from functools import cache
-
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
