@@ -142,7 +142,8 @@ class Feed:
     def _listen(self) -> None:
         while not self._stop.is_set():
             try:
-                for topic, m in subscribe(self.daemon, ["loop", "event", "calibration", "job"], timeout_s=1.0):
+                topics = ["loop", "event", "calibration", "job", "heartbeat"]  # the heartbeat: 1 Hz, even idle
+                for topic, m in subscribe(self.daemon, topics, timeout_s=5.0):
                     self._take(topic, m)
                     if self._stop.is_set():
                         return
