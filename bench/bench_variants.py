@@ -118,14 +118,14 @@ def run(name: str, index: int, iterations: int) -> dict:
         }  # fmt: skip
 
 
-def table() -> str:
+def table(out: Path = OUT) -> str:
     """BENCHMARKS.md's table: per variant, the true Strehl at the start and at iterations 1-4 against the limit."""
     lines = [
         "| variant | seed | true Strehl: start -> it. 1, 2, 3, 4 | fitting limit | gap at 4 | modes kept (noise) "
         "| max V | registration |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for line in OUT.read_text().splitlines():
+    for line in out.read_text().splitlines():
         r = json.loads(line)
         if r.get("error"):
             lines.append(f"| {r['variant']} | {r['seed']} | error: {r['error']} | | | | | |")
@@ -144,13 +144,14 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--only", nargs="*", help="variants to run (default: all)")
     ap.add_argument("--table", action="store_true", help="print the results as BENCHMARKS.md's table")
+    ap.add_argument("--out", type=Path, default=OUT, help="results file (a variant already in it is skipped)")
     args = ap.parse_args()
     if args.table:
-        print(table())
+        print(table(args.out))
         return
     done = set()
-    if OUT.exists():
-        done = {json.loads(line)["variant"] for line in OUT.read_text().splitlines() if line.strip()}
+    if args.out.exists():
+        done = {json.loads(line)["variant"] for line in args.out.read_text().splitlines() if line.strip()}
     with applied(ProcessSettings()):
         for index, name in enumerate(VARIANTS):
             if (args.only and name not in args.only) or name in done:
@@ -161,7 +162,7 @@ def main() -> None:
                 row = {"variant": name, "seed": 100 + index, "error": f"{type(e).__name__}: {e}"}
             print(json.dumps({k: row.get(k) for k in ("variant", "true_strehl", "fitting_limit_strehl", "error")}),
                   flush=True)  # fmt: skip
-            with OUT.open("a") as f:
+            with args.out.open("a") as f:
                 f.write(json.dumps(row) + "\n")
 
 

@@ -2,6 +2,7 @@
 
 import json
 import re
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -108,10 +109,11 @@ def test_focal_panels_share_one_scale_and_maps_are_centred_on_zero(tmp_path):
         assert "RMS" in titles and "PV" in titles
 
 
-def test_write_report_makes_one_self_contained_page(tmp_path):
+def test_aoctl_report_makes_one_self_contained_page(tmp_path, capsys):
     run = _run_dir(tmp_path)
-    paths = write_report(run)
-    assert {p.name for p in paths} == {
+    assert main(["report", str(run)]) == 0
+    paths = capsys.readouterr().out.split()
+    assert {Path(p).name for p in paths} == {
         "strehl_residual.png", "focal_images.png", "reference.png", "estimates.png", "report.html"
     }  # fmt: skip
     html = (run / "report.html").read_text()
@@ -149,10 +151,3 @@ def test_aoctl_report_refuses_what_a_run_does_not_write_in_one_line(tmp_path, ca
     assert main(["report", str(run)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert says in err[-1] and "Traceback" not in "".join(err)
-
-
-def test_aoctl_report_regenerates_the_page(tmp_path, capsys):
-    run = _run_dir(tmp_path)
-    assert main(["report", str(run)]) == 0
-    out = capsys.readouterr().out.split()
-    assert str(run / "report.html") in out and (run / "report.html").stat().st_size > 10_000

@@ -153,7 +153,6 @@ def test_train_refuses_bad_settings(tmp_path, capsys):
     assert "validation_seed must differ" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 def test_a_failed_train_command_leaves_no_run_directory(tmp_path, capsys):
     run = tmp_path / "new"
     assert main(["train", str(run), *TINY, "--init-weights", str(tmp_path / "missing.pt")]) == 2
@@ -162,6 +161,7 @@ def test_a_failed_train_command_leaves_no_run_directory(tmp_path, capsys):
     assert not run.exists() and not (tmp_path / "other").exists()
 
 
+@pytest.mark.slow
 def test_changed_settings_on_resume_are_refused(tmp_path, capsys):
     run = tmp_path / "run"
     assert main(["train", str(run), *TINY, "--steps", "2"]) == 0
