@@ -49,7 +49,8 @@ def free_port() -> int:
 COARSE = "[wfs]\npitch_um = 272.0\n[sim.wfs]\nphotons = 1.2e6\nsamples_per_lenslet = 16\n"
 
 
-def start(folder: Path, rate_hz: float, coarse: bool = False) -> tuple[subprocess.Popen, Path]:
+def start(folder: Path, rate_hz: float, coarse: bool = False, extra: str = "") -> tuple[subprocess.Popen, Path]:
+    """`aoctl serve` on the default bench (or the coarse one), loop closed; `extra` is appended to its config."""
     cfg = folder / f"config-{rate_hz:g}.toml"
     cfg.write_text(
         (COARSE if coarse else "")
@@ -57,7 +58,7 @@ def start(folder: Path, rate_hz: float, coarse: bool = False) -> tuple[subproces
         f'[daemon]\ncommand_endpoint = "tcp://127.0.0.1:{free_port()}"\n'
         f'telemetry_endpoint = "tcp://127.0.0.1:{free_port()}"\nstate_dir = "{folder}/state-{rate_hz:g}"\n'
         f'frame_endpoint = "tcp://127.0.0.1:{free_port()}"\n'
-        f"telemetry_rate_hz = {rate_hz}\n"
+        f"telemetry_rate_hz = {rate_hz}\n" + extra
     )
     log = (folder / "serve.log").open("ab")
     p = subprocess.Popen([sys.executable, "-m", "aoctl", "serve", "--config", str(cfg)], stdout=log, stderr=log)

@@ -41,14 +41,8 @@ def read_stream(url: str, until: float, counts: list[int]) -> None:
 
 def one(window_s: float, web: bool) -> dict:
     with tempfile.TemporaryDirectory() as folder:
-        folder = Path(folder)
         port = free_port()
-        p, cfg = start(folder, 10.0)
-        if web:  # the same daemon config with the view: restart it with [daemon.web]
-            stop(p)
-            text = cfg.read_text().replace("[daemon]\n", "[daemon]\n", 1)
-            cfg.write_text(text + f"[daemon.web]\nenabled = true\nport = {port}\n")
-            p, cfg = start_with(folder, cfg)
+        p, cfg = start(Path(folder), 10.0, extra=f"[daemon.web]\nenabled = true\nport = {port}\n" if web else "")
         config = load_config(cfg)
         counts = [0]
         reader = None
@@ -67,29 +61,6 @@ def one(window_s: float, web: bool) -> dict:
                 reader.join(30)
             stop(p)
         return {"web": web, "loop_rate_hz": (s1 - s0) / (t1 - t0), "snapshots_read": counts[0]}
-
-
-def start_with(folder: Path, cfg: Path):
-    """Start the daemon on an existing config (start() writes its own), loop closed."""
-    import subprocess
-
-    log = (folder / "serve-web.log").open("ab")
-    p = subprocess.Popen([sys.executable, "-m", "aoctl", "serve", "--config", str(cfg)], stdout=log, stderr=log)
-    config = load_config(cfg)
-    deadline = time.monotonic() + 300
-    while True:
-        try:
-            with DaemonClient(config.daemon, timeout_s=0.5) as c:
-                c.request("status")
-                break
-        except Exception:  # noqa: BLE001 - not up yet
-            if p.poll() is not None or time.monotonic() > deadline:
-                raise RuntimeError((folder / "serve-web.log").read_text()[-2000:]) from None
-    with DaemonClient(config.daemon, timeout_s=600) as c:
-        c.wait_job(c.request("interaction.measure")["job"])
-        c.request("loop.start")
-    time.sleep(2.0)
-    return p, cfg
 
 
 def main() -> None:

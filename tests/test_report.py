@@ -77,7 +77,7 @@ def test_the_record_names_every_panel_and_its_strehl(tmp_path):
         assert p.image.sum() == pytest.approx(1.0)
         assert np.unravel_index(np.argmax(p.image), p.image.shape) in [(64, 64), (63, 64), (64, 63), (63, 63)]
         assert abs(np.median(p.image[:8])) < 1e-5
-    assert record.final_strehl() == (0.985, 0.984)
+    assert record.result.left_on_loop() == (0.985, 0.984)
     assert record.missing == []
 
 
@@ -129,7 +129,7 @@ def test_a_run_without_the_final_measurement_or_a_frames_file_still_reports(tmp_
     (run / "frames" / "iteration_02.npz").unlink()
     record = read_run(run)
     assert record.missing == ["iteration_02.npz"]
-    assert record.final_strehl() == (0.99, 0.987)  # what the best iteration measured
+    assert record.result.left_on_loop() == (0.99, 0.987)  # what the best iteration measured
     write_report(run)
     assert "iteration_02.npz" in (run / "report.html").read_text()
 

@@ -115,21 +115,13 @@ def show_iteration(item) -> None:
 def headline(result) -> str:
     """Start -> final Strehl: the final one measured afresh on the reference left on the loop, not the best
     of the noisy estimates that chose it; the truth and fitting limit where the drivers offer them."""
-    final = result.final_strehl
-    if final is None:  # a run without the final measurement: what its best iteration measured
-        final = (
-            result.initial_strehl if result.best_iteration == 0 else result.iterations[result.best_iteration - 1].strehl
-        )
+    final, final_true = result.left_on_loop()
     where = f"estimated on the reference left on the loop, iteration {result.best_iteration}'s"
     if not result.truth_available:
         return (
             f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; no true Strehl: these drivers offer no truth)"
         )
-    true = (
-        ""
-        if result.final_true_strehl is None
-        else f"true {result.initial_true_strehl:.3f} -> {result.final_true_strehl:.3f}, "
-    )
+    true = "" if final_true is None else f"true {result.initial_true_strehl:.3f} -> {final_true:.3f}, "
     return (
         f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; {true}"
         f"mirror fitting limit {result.fitting_limit_strehl:.3f})"

@@ -170,8 +170,7 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
 
     from .reconstruction_output import check_map_path, coefficient_table, match_lines, summary_table, write_maps
 
-    if args.map is not None:
-        check_map_path(args.map)
+    map_path = None if args.map is None else check_map_path(args.map)
     with StepProgress() as steps:
         report = reconstruct_set(
             data,
@@ -183,8 +182,8 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
     for i, r in enumerate(report.results):
         for line in r.warnings:
             say(f"warning: sample {i}: {line}")
-    if args.map is not None:
-        say(f"wavefront map: {write_maps(report, args.map)}")
+    if map_path is not None:
+        say(f"wavefront map: {write_maps(report, map_path)}")
     if args.json:
         print(report.model_dump_json(exclude_none=True))
         return 0

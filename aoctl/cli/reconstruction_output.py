@@ -61,11 +61,11 @@ def check_map_path(path: str) -> Path:
     return out
 
 
-def write_maps(report, path: str) -> Path:
-    """The first MAX_MAPS samples' wavefront maps in one PNG (one colour scale centred on 0)."""
+def write_maps(report, out: Path) -> Path:
+    """The first MAX_MAPS samples' wavefront maps in one PNG at `out` (checked: check_map_path), one colour
+    scale centred on 0."""
     from aoctl.control.report.plots import maps_figure
 
-    out = check_map_path(path)
     shown = report.results[:MAX_MAPS]
     fig = maps_figure(
         [r.coefficients for r in shown],

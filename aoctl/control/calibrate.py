@@ -101,6 +101,20 @@ class CalibrationResult(BaseModel):
     )
     warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
 
+    def best_measured(self) -> tuple[float, float | None]:
+        """The Strehl, estimated and true, that best_iteration measured (what chose it)."""
+        if self.best_iteration == 0:
+            return self.initial_strehl, self.initial_true_strehl
+        best = next(i for i in self.iterations if i.iteration == self.best_iteration)
+        return best.strehl, best.true_strehl
+
+    def left_on_loop(self) -> tuple[float, float | None]:
+        """The Strehl, estimated and true, of the reference the run left on the loop: its final measurement
+        (a run made before there was one: what its best iteration measured)."""
+        if self.final_strehl is not None:
+            return self.final_strehl, self.final_true_strehl
+        return self.best_measured()
+
 
 class Acquisition(BaseModel):
     """One set of planes: averaged frames (K, H, W) in ADU and the individual ones, in the models' frame."""

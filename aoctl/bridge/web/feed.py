@@ -115,8 +115,7 @@ class Feed:
         self.run_root, self.pixel_scale = Path(run_root), pixel_scale
         self.static = {"layout": layout, "limits": limits}
         self._lock = threading.Lock()
-        self._snapshot: dict = {"connected": False, "seq": 0}
-        self._encoded = (0, to_json(self._snapshot))  # (seq, JSON): encoded once per refresh, not per reader
+        self._encoded = (0, to_json({"connected": False, "seq": 0}))  # (seq, JSON): made once per refresh
         self._residual: deque = deque(maxlen=HISTORY)
         self._events: deque = deque(maxlen=EVENTS)
         self._strehl: dict = {"job": None, "iteration": [], "estimated": [], "true": []}
@@ -168,7 +167,8 @@ class Feed:
 
     # --- polling -----------------------------------------------------------------------
     def _poll(self) -> None:
-        with DaemonClient(self.daemon, timeout_s=2.0) as client:
+        client = DaemonClient(self.daemon, timeout_s=2.0)
+        try:
             while not self._stop.is_set():
                 t0 = time.monotonic()
                 try:
@@ -177,14 +177,15 @@ class Feed:
                     fresh = {"connected": False, "error": str(e)}
                     client.close()
                     client = DaemonClient(self.daemon, timeout_s=2.0)  # a REQ socket that timed out is stuck
+                fresh["seq"] = self._encoded[0] + 1
                 with self._lock:
-                    fresh["seq"] = self._snapshot.get("seq", 0) + 1
                     fresh["residual"] = [list(r) for r in self._residual]
                     fresh["events"] = list(self._events)
                     fresh["strehl_history"] = copy.deepcopy(self._strehl)
-                    self._snapshot = fresh
                 self._encoded = (fresh["seq"], to_json(fresh))
                 self._stop.wait(max(0.0, self.period - (time.monotonic() - t0)))
+        finally:
+            client.close()
 
     def _read(self, client: DaemonClient) -> dict:
         status = client.request("status")

@@ -46,7 +46,7 @@ def _coefficient_rows(record: RunRecord) -> list[dict]:
 def render_html(record: RunRecord, figures: dict[str, bytes]) -> str:
     """The report page: summary, figures (inlined PNG), the iteration and coefficient tables."""
     r = record.result
-    final, final_true = record.final_strehl()
+    final, final_true = r.left_on_loop()
     return _env.get_template("report.html.j2").render(
         run=record.run_dir.name,
         r=r,

@@ -29,13 +29,6 @@ def _grid(n: int, size: float) -> tuple[Figure, list]:
     return fig, axes[:n]
 
 
-def _best_strehl(record: RunRecord) -> float:
-    r = record.result
-    if r.best_iteration == 0:
-        return r.initial_strehl
-    return next(i.strehl for i in r.iterations if i.iteration == r.best_iteration)
-
-
 def _mark_iterations(a, record: RunRecord) -> None:
     """Estimated and true Strehl per iteration, the fitting limit, the best and the rejected iterations, and
     the final measurement (at x = last iteration + 1)."""
@@ -48,7 +41,7 @@ def _mark_iterations(a, record: RunRecord) -> None:
         a.plot(its, true, "s--", ms=4, label="true (simulator)")
     if r.fitting_limit_strehl is not None:
         a.axhline(r.fitting_limit_strehl, color="grey", ls=":", label="mirror fitting limit")
-    a.plot([r.best_iteration], [_best_strehl(record)], "*", ms=14, color="gold", mec="k", zorder=5,
+    a.plot([r.best_iteration], [r.best_measured()[0]], "*", ms=14, color="gold", mec="k", zorder=5,
            label="best: its reference left on the loop")  # fmt: skip
     rejected = [(i.iteration, i.rejected_strehl) for i in r.iterations if i.rejected and i.rejected_strehl is not None]
     if rejected:

@@ -40,17 +40,6 @@ class RunRecord:
         """lambda F/D per pixel of the panels."""
         return self.settings.pixel_scale
 
-    def final_strehl(self) -> tuple[float, float | None]:
-        """The Strehl on the reference the run left on the loop, estimated and true: its final measurement
-        (runs before that was made: what its best iteration measured)."""
-        r = self.result
-        if r.final_strehl is not None:
-            return r.final_strehl, r.final_true_strehl
-        if r.best_iteration == 0:
-            return r.initial_strehl, r.initial_true_strehl
-        best = next(i for i in r.iterations if i.iteration == r.best_iteration)
-        return best.strehl, best.true_strehl
-
 
 def _json(path: Path) -> dict:
     try:
