@@ -9,6 +9,7 @@ scatter with a 50-point moving average as PNG (figure 5).
 
     python bench/table1.py --modes 25 --count 200 --methods net zero random hybrid
     python bench/table1.py --modes 25 --count 100 --variant noisy
+    python bench/table1.py --modes 50 100 --count 100 --seed 2026 --methods misell hybrid
     python bench/table1.py --summary
 """
 
@@ -28,8 +29,14 @@ HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
 RESULTS = HERE / "results"
 DEFAULT_OUT = RESULTS / "table1.jsonl"
-METHODS = ("net", "zero", "random", "hybrid")
-NAMES = {"net": "Net", "zero": "L-BFGS (zero init)", "random": "L-BFGS (10 x random)", "hybrid": "Hybrid"}
+METHODS = ("net", "zero", "random", "misell", "hybrid")
+NAMES = {
+    "net": "Net",
+    "zero": "L-BFGS (zero init)",
+    "random": "L-BFGS (10 x random)",
+    "misell": "L-BFGS + Misell, no network",
+    "hybrid": "Hybrid",
+}
 PAPER = {  # Table 1: mean residual RMS (waves), seconds per sample
     25: {"net": (6.05e-2, 0.05), "zero": (2.45e-1, 3.08), "random": (7.82e-2, 38.43), "hybrid": (1.33e-2, 1.17)},
     50: {"net": (6.68e-2, 0.05), "zero": (3.59e-1, 3.68), "random": (3.10e-1, 65.25), "hybrid": (9.56e-3, 1.36)},
@@ -65,6 +72,9 @@ def _reconstructor(method: str, modes: int, data):
     if method in ("zero", "random"):
         init, starts = ("zero", 1) if method == "zero" else ("random", 10)
         return lambda a, lo: lbfgs.reconstruct_batch(a, data.diversity, init, starts, seed=10_000 + lo)
+    if method == "misell":
+        staged = HybridReconstructor(None, lbfgs, data.pixel_scale, HybridOptions(seed=10_000))
+        return lambda a, lo: staged.reconstruct_batch(a, data.diversity, seed_offset=lo)
     network = TrainedNetwork(resolve_model_path(None, modes))
     if method == "net":
         net = NetworkReconstructor(network, modes, data.pixel_scale)

@@ -4,19 +4,24 @@ The network takes its two planes (-0.5 and 0 waves of Z_4) from whatever planes 
 given, as normalised amplitudes (what it was trained on); L-BFGS then matches every given
 plane, on the recorded frames themselves where there are any (`RecordedFrames.preview`
 holds the network's view of them).  Where the refined start still matches the data
-poorly (`quality.matches`), a few more starts scattered around the network's guess, plus
-zero, run as one batch and the best objective wins: a start outside the basin costs a
-retry, not a wrong answer.
+poorly (`quality.matches`), the reconstruction escalates, each stage only for the samples
+still matched poorly and the best objective so far kept:
+1. "misell": a multi-plane Gerchberg-Saxton retrieval seeded with the network's guess
+   (`misell`), refined by L-BFGS;
+2. "fallback": a few starts scattered around the network's guess, plus zero, as one batch.
+A start outside the basin costs a retry, not a wrong answer.  Without a network
+(`--method misell`) the first start is zero and the same stages follow.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from .lbfgs import FIRST_FREE, LbfgsReconstructor, Reconstruction, RecordedFrames
+from .misell import MisellOptions, MisellStart
 from .network import TrainedNetwork
 from .protocol import radial_orders
 from .quality import matches
@@ -27,9 +32,23 @@ class HybridOptions:
     """Fallback of the hybrid method (see module docstring)."""
 
     accept_ncc: float = 0.995
+    misell_iterations: int = 100  # 0: no Misell stage
+    misell_starts: int = 4  # seeds of the retrieval: the guess, then the guess plus scatter
+    misell_spread_waves: float = 0.5  # RMS per mode of that scatter, times 1/n_j
     fallback_starts: int = 6
     fallback_spread_waves: float = 0.2  # RMS per mode of the scatter, times 1/n_j as the protocol
+    screen_iterations: int = 0  # > 0: several starts run this many iterations, only the best goes on
     seed: int = 0
+
+    def stages(self, network: bool) -> list[str]:
+        """The stages a sample may pass, in order (named in the JSON report)."""
+        out = ["network"] if network else []
+        out.append("lbfgs")
+        if self.misell_iterations > 0:
+            out.append("misell")
+        if self.fallback_starts > 0:
+            out.append("fallback")
+        return out
 
 
 def network_view(data: np.ndarray | RecordedFrames) -> np.ndarray:
@@ -55,11 +74,11 @@ class NetworkReconstructor:
 
 
 class HybridReconstructor:
-    """Network start, L-BFGS refinement on all planes, fallback starts where the match is poor."""
+    """First guess (network, or zero without one), L-BFGS, then the escalation stages where the match is poor."""
 
     def __init__(
         self,
-        network: TrainedNetwork,
+        network: TrainedNetwork | None,
         lbfgs: LbfgsReconstructor,
         pixel_scale: float,
         options: HybridOptions | None = None,
@@ -67,6 +86,17 @@ class HybridReconstructor:
         self.network, self.lbfgs, self.pixel_scale = network, lbfgs, pixel_scale
         self.options = options or HybridOptions()
         self.n_modes = lbfgs.n_modes
+        self.stages = self.options.stages(network is not None)
+        self.misell = None
+        if self.options.misell_iterations > 0:
+            model = lbfgs.model
+            self.misell = MisellStart(
+                self.n_modes,
+                model.shape,
+                pixel_scale,
+                MisellOptions(iterations=self.options.misell_iterations),
+                model.device,
+            )
 
     def fallback_starts(self, guess: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(fallback_starts, n_modes): zero, then the guess plus scatter of RMS spread / n_j per mode."""
@@ -77,6 +107,42 @@ class HybridReconstructor:
         starts[:, :FIRST_FREE] = 0.0
         return starts
 
+    def _screened(self, data, diversity, starts: np.ndarray) -> list[Reconstruction]:
+        """The best of several starts (S, P, M) per sample: all run a few iterations, the best to convergence.
+
+        A start that is no better than the others after `screen_iterations` rarely ends better:
+        early abandonment keeps most of the cost of a multi-start off the poor starts.
+        """
+        n = self.options.screen_iterations
+        if starts.shape[1] == 1 or n <= 0:
+            return self.lbfgs.reconstruct_starts(data, diversity, starts)
+        short = replace(self.lbfgs.settings, max_iter=n, max_eval=None)
+        screened = self.lbfgs.reconstruct_starts(data, diversity, starts, short)
+        leaders = np.stack([r.coefficients for r in screened])[:, None]
+        finished = self.lbfgs.reconstruct_starts(data, diversity, leaders)
+        for s, f in zip(screened, finished, strict=True):
+            f.evaluations += s.evaluations
+            f.start = s.start
+            f.all_objectives = [o if k != s.start else f.objective for k, o in enumerate(s.all_objectives)]
+        return finished
+
+    def _poor(self, results: list[Reconstruction], n_planes: int) -> list[int]:
+        return [i for i, r in enumerate(results) if not matches(r, n_planes, self.options.accept_ncc)]
+
+    @staticmethod
+    def _keep_best(results: list[Reconstruction], which: list[int], retried: list[Reconstruction]) -> None:
+        """Sample which[n] keeps the lower objective of results[which[n]] and retried[n]; efforts add up."""
+        for i, r in zip(which, retried, strict=True):
+            first = results[i]
+            if r.objective < first.objective:
+                r.start = len(first.all_objectives) + r.start
+                r.all_objectives = [*first.all_objectives, *r.all_objectives]
+                r.evaluations += first.evaluations
+                results[i] = r
+            else:
+                first.evaluations += r.evaluations
+                first.all_objectives += r.all_objectives
+
     def reconstruct_batch(
         self, data: np.ndarray | RecordedFrames, diversity, seed_offset: int = 0
     ) -> list[Reconstruction]:
@@ -84,25 +150,30 @@ class HybridReconstructor:
         a = data if isinstance(data, RecordedFrames) else np.asarray(data)
         view = network_view(a)
         n_planes = view.shape[1]
-        guess = self.network.coefficients(view, diversity, self.n_modes, self.pixel_scale)
+        if self.network is not None:
+            guess = self.network.coefficients(view, diversity, self.n_modes, self.pixel_scale)
+        else:
+            guess = np.zeros((len(view), self.n_modes))
         results = self.lbfgs.reconstruct_starts(a, diversity, guess[:, None])
         o = self.options
-        poor = [i for i, r in enumerate(results) if not matches(r, n_planes, o.accept_ncc)]
+        poor = self._poor(results, n_planes)
+        if poor and self.misell is not None:
+            p = o.misell_starts
+            seeds = np.repeat(guess[poor][:, None], p, axis=1)
+            if p > 1:
+                scale = o.misell_spread_waves / np.maximum(radial_orders(self.n_modes), 1)
+                for n, i in enumerate(poor):
+                    rng = np.random.default_rng([o.seed, seed_offset + i, 1])
+                    seeds[n, 1:] += rng.standard_normal((p - 1, self.n_modes)) * scale
+                seeds[:, :, :FIRST_FREE] = 0.0
+            retrieved = self.misell(np.repeat(view[poor], p, axis=0), diversity, start=seeds.reshape(-1, self.n_modes))
+            self._keep_best(results, poor, self._screened(a[poor], diversity, retrieved.reshape(len(poor), p, -1)))
+            poor = self._poor(results, n_planes)
         if poor and o.fallback_starts > 0:
             starts = np.stack(
                 [self.fallback_starts(guess[i], np.random.default_rng([o.seed, seed_offset + i])) for i in poor]
             )
-            retried = self.lbfgs.reconstruct_starts(a[poor], diversity, starts)
-            for i, r in zip(poor, retried, strict=True):
-                first = results[i]
-                if r.objective < first.objective:
-                    r.start = 1 + r.start
-                    r.all_objectives = [first.objective, *r.all_objectives]
-                    r.evaluations += first.evaluations
-                    results[i] = r
-                else:
-                    first.evaluations += r.evaluations
-                    first.all_objectives += r.all_objectives
+            self._keep_best(results, poor, self._screened(a[poor], diversity, starts))
         seconds = (time.perf_counter() - t0) / len(a)
         for r in results:
             r.seconds = seconds

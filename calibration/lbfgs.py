@@ -187,11 +187,16 @@ class LbfgsReconstructor:
         return self.reconstruct_starts(data, diversity, starts)
 
     def reconstruct_starts(
-        self, data: np.ndarray | RecordedFrames, diversity: np.ndarray, starts: np.ndarray
+        self,
+        data: np.ndarray | RecordedFrames,
+        diversity: np.ndarray,
+        starts: np.ndarray,
+        settings: LbfgsOptions | None = None,
     ) -> list[Reconstruction]:
         """Best of the given starts (S, P, n_modes) for each sample of (S, K, H, W), as one batch.
 
         `data` is field amplitudes (NCC objective) or `RecordedFrames` (frame objective).
+        `settings` overrides the reconstructor's stopping rules for this call.
         `seconds` is the batch's wall time divided by S.
         """
         t0 = time.perf_counter()
@@ -211,7 +216,9 @@ class LbfgsReconstructor:
         # Frames: the starts' tip/tilt place the spot (0: on the axis).  Measured on 60 samples
         # moved by up to 7 px: starting on the axis beat placing the start by centroid or by
         # cross-correlation.
-        solutions = minimise_batch(self._evaluator(objective, sample_of, first), flat[:, first:], self.settings)
+        solutions = minimise_batch(
+            self._evaluator(objective, sample_of, first), flat[:, first:], settings or self.settings
+        )
         seconds = (time.perf_counter() - t0) / n_samples
         results = []
         for i in range(n_samples):

@@ -67,7 +67,7 @@ def resolve_model_path(name_or_path: str | Path | None, modes: int) -> Path:
             shipped = sorted(q.stem for q in MODELS_DIR.glob("*.pt"))
             raise NetworkMismatchError(
                 f"no shipped network for {modes} modes (shipped: {', '.join(shipped) or 'none'}); "
-                "train one with `aoctl train` and pass --model"
+                "train one with `aoctl train` and pass --model, or use --method misell (no network)"
             )
         return p
     p = Path(name_or_path)

@@ -63,6 +63,7 @@ class ReconstructionReport(BaseModel):
     convention: Literal["noll"] = "noll"
     units: Literal["waves"] = "waves"
     method: str
+    stages: list[str] = []  # what the method may run, in order: network, lbfgs, misell, fallback
     objective: ObjectiveKind
     modes: int
     results: list[SampleResult]
@@ -91,6 +92,19 @@ def _result(r, truth: np.ndarray | None, notes: list[str], diversity) -> SampleR
         eff = float(efficiency(r.coefficients, truth))
         item.efficiency = eff if np.isfinite(eff) else None
     return item
+
+
+def method_stages(settings: ReconstructionConfig) -> list[str]:
+    """The stages `settings.method` may run, in order (the JSON report's `stages`)."""
+    if settings.method == "nn":
+        return ["network"]
+    if settings.method == "lbfgs":
+        return ["lbfgs"]
+    return hybrid_options(settings).stages(network=settings.method == "hybrid")
+
+
+def hybrid_options(settings: ReconstructionConfig) -> HybridOptions:
+    return HybridOptions(fallback_starts=settings.fallback_starts, seed=settings.seed)
 
 
 def make_reconstructor(
@@ -122,13 +136,15 @@ def make_reconstructor(
         return lambda amplitudes, first: lbfgs.reconstruct_batch(
             amplitudes, diversity, settings.init, settings.starts, settings.seed + first
         )
+    if settings.method == "misell":
+        staged = HybridReconstructor(None, lbfgs, pixel_scale, hybrid_options(settings))
+        return lambda amplitudes, first: staged.reconstruct_batch(amplitudes, diversity, seed_offset=first)
     network = TrainedNetwork(resolve_model_path(settings.model, settings.modes), device=device)
     network.check(settings.modes, pixel_scale, shape, diversity)
     if settings.method == "nn":
         net = NetworkReconstructor(network, settings.modes, pixel_scale)
         return lambda amplitudes, first: net.reconstruct_batch(amplitudes, diversity)
-    options = HybridOptions(fallback_starts=settings.fallback_starts, seed=settings.seed)
-    hybrid = HybridReconstructor(network, lbfgs, pixel_scale, options)
+    hybrid = HybridReconstructor(network, lbfgs, pixel_scale, hybrid_options(settings))
     return lambda amplitudes, first: hybrid.reconstruct_batch(amplitudes, diversity, seed_offset=first)
 
 
@@ -171,4 +187,6 @@ def reconstruct_set(
             results.append(_result(r, truth, notes[i], data.diversity))
         if progress is not None:
             progress(hi, data.n_samples)
-    return ReconstructionReport(method=settings.method, objective=kind, modes=settings.modes, results=results)
+    return ReconstructionReport(
+        method=settings.method, stages=method_stages(settings), objective=kind, modes=settings.modes, results=results
+    )

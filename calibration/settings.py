@@ -22,8 +22,10 @@ class ReconstructionSettings(_Settings):
     """config.toml [reconstruction]: the reconstruction of `aoctl reconstruct` and of each calibration step."""
 
     modes: int = Field(25, ge=4, le=1000, description="Noll modes j = 1..modes reconstructed (piston, tilt: 0)")
-    method: Literal["lbfgs", "nn", "hybrid"] = Field(
-        "lbfgs", description="lbfgs; nn: the network alone; hybrid: the network's start, then L-BFGS"
+    method: Literal["lbfgs", "nn", "hybrid", "misell"] = Field(
+        "lbfgs",
+        description="lbfgs; nn: the network alone; hybrid: the network's start, then L-BFGS, then Misell "
+        "and scattered starts where the fit is poor; misell: the same stages from zero, no network",
     )
     objective: Literal["auto", "frames", "ncc"] = Field(
         "auto",

@@ -215,3 +215,17 @@ def test_ctrl_c_saves_the_step_it_stopped_at_and_resumes_to_the_same_weights(tmp
     assert resumed.returncode == 0, resumed.stderr
     a, b = _weights(straight), _weights(stopped)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_the_cosine_schedule_runs_from_the_first_step_size_to_the_last():
+    from calibration.training.settings import validate_settings
+    from calibration.training.trainer import learning_rate
+
+    s = validate_settings({"steps": 101, "learning_rate": 1e-3, "schedule": "cosine", "final_learning_rate": 1e-5})
+    rates = [learning_rate(s, k) for k in range(101)]
+    assert rates[0] == pytest.approx(1e-3) and rates[-1] == pytest.approx(1e-5)
+    assert rates[50] == pytest.approx(0.5 * (1e-3 + 1e-5))
+    assert all(a >= b for a, b in zip(rates, rates[1:], strict=False))
+    assert learning_rate(validate_settings({"learning_rate": 2e-4}), 500) == 2e-4  # constant by default
+    with pytest.raises(Exception, match="final_learning_rate"):
+        validate_settings({"schedule": "cosine", "learning_rate": 1e-4, "final_learning_rate": 1e-3})

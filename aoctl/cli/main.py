@@ -32,7 +32,7 @@ CLIENT_VERBS = ("status", "loop", "watch", "send", "history", "bridge")  # they 
 
 def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: bool = False) -> None:
     p.add_argument("--modes", type=int, required=with_modes_required, help="Noll modes j = 1..N")
-    p.add_argument("--method", choices=["lbfgs", "nn", "hybrid"], help="reconstruction method")
+    p.add_argument("--method", choices=["lbfgs", "nn", "hybrid", "misell"], help="reconstruction method")
     p.add_argument(
         "--objective",
         choices=["auto", "frames", "ncc"],

@@ -13,7 +13,9 @@ MAX_MAPS = 12  # samples drawn by --map
 
 def summary_table(report) -> str:
     lines = [
-        f"method {report.method}, objective {report.objective}, {report.modes} Noll modes, "
+        f"method {report.method}"
+        + (f" ({' -> '.join(report.stages)})" if len(report.stages) > 1 else "")
+        + f", objective {report.objective}, {report.modes} Noll modes, "
         f"{len(report.results)} sample(s); waves RMS",
         f"{'sample':>6} {'rms (waves)':>11} {'residual':>10} {'efficiency':>10} {'objective':>10} {'s':>7}",
     ]

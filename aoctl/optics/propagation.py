@@ -98,6 +98,19 @@ class Propagator:
     def _mft(self, u: torch.Tensor) -> torch.Tensor:
         return self._ly @ u @ self._lxt
 
+    def adjoint(self, focal_field: torch.Tensor) -> torch.Tensor:
+        """The MFT's adjoint: complex focal field (..., H, W) -> pupil field (..., N, N).
+
+        Not an inverse: the focal grid sees only its field of view, so what comes back is
+        the pupil field low-passed to that view (and scaled).  Used by iterative phase
+        retrieval, which keeps only its phase.
+        """
+        if self.method != "mft":
+            raise ValueError("the adjoint propagation exists for method='mft' only")
+        if focal_field.shape[-2:] != self.shape:
+            raise ValueError(f"focal field is {tuple(focal_field.shape[-2:])}, propagator has {self.shape}")
+        return self._ly.conj().transpose(0, 1) @ focal_field.to(self.cdtype) @ self._lxt.conj().transpose(0, 1)
+
     def __call__(self, pupil_field: torch.Tensor) -> torch.Tensor:
         if pupil_field.shape[-2:] != (self.n_pupil, self.n_pupil):
             raise ValueError(

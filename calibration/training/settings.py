@@ -58,7 +58,11 @@ class TrainingSettings(BaseModel):
     buffer: BufferSettings = BufferSettings()
     steps: int = Field(20000, ge=1)
     batch_size: int = Field(32, ge=1)
-    learning_rate: float = Field(5e-4, gt=0)
+    learning_rate: float = Field(5e-4, gt=0, description="Adam's step size (the first, for a schedule)")
+    schedule: Literal["constant", "cosine"] = Field(
+        "constant", description="cosine: from learning_rate down to final_learning_rate at `steps`"
+    )
+    final_learning_rate: float = Field(0.0, ge=0, description="the cosine schedule's last step size")
     augment: bool = True
     seed: int = Field(0, ge=0)
     validation_seed: int = Field(1_000_003, ge=0, description="separate from seed, so validation is never trained on")
@@ -78,6 +82,8 @@ class TrainingSettings(BaseModel):
     def _check(self) -> TrainingSettings:
         if self.validation_seed == self.seed:
             raise ValueError("validation_seed must differ from seed")
+        if self.schedule == "cosine" and self.final_learning_rate > self.learning_rate:
+            raise ValueError("final_learning_rate must not exceed learning_rate")
         if self.data.diversity != NETWORK_DIVERSITY:
             raise ValueError(f"the network takes the planes {NETWORK_DIVERSITY}; got {self.data.diversity}")
         return self

@@ -13,6 +13,7 @@ its share of each batch with DistributedDataParallel; rank 0 writes the files.
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import signal
@@ -75,6 +76,15 @@ class _StopRequest:
 def _step_generator(seed: int, step: int) -> torch.Generator:
     state = np.random.SeedSequence([seed, step]).generate_state(2, np.uint32)
     return torch.Generator().manual_seed(int(state[0]) << 32 | int(state[1]))
+
+
+def learning_rate(settings: TrainingSettings, step: int) -> float:
+    """Adam's step size at optimiser step `step` (0-based): constant, or cosine to the final one."""
+    if settings.schedule == "constant":
+        return settings.learning_rate
+    t = min(step / max(settings.steps - 1, 1), 1.0)
+    lo, hi = settings.final_learning_rate, settings.learning_rate
+    return lo + 0.5 * (hi - lo) * (1.0 + math.cos(math.pi * t))
 
 
 def chunks_before(step: int, settings: TrainingSettings) -> int:
@@ -313,6 +323,8 @@ class Trainer:
                 loss = torch.nn.functional.mse_loss(pred, self.targets(coefficients.to(self.dist.device)))
                 self.optimiser.zero_grad(set_to_none=True)
                 loss.backward()
+                for group in self.optimiser.param_groups:
+                    group["lr"] = learning_rate(s, self.step)
                 self.optimiser.step()
                 self.step += 1
                 self.samples_seen += s.batch_size

@@ -1,0 +1,101 @@
+"""The Misell (multi-plane Gerchberg-Saxton) start and the escalation stages of the hybrid method."""
+
+import numpy as np
+import pytest
+import torch
+
+from aoctl.optics.metrics import residual_rms, wavefront_rms
+from aoctl.optics.propagation import Propagator
+from aoctl.optics.pupil import Pupil, PupilSpec
+from calibration.hybrid import HybridOptions, HybridReconstructor
+from calibration.lbfgs import LbfgsReconstructor
+from calibration.misell import MisellStart, PhaseDifferenceFit
+from calibration.protocol import sample_coefficients
+
+from .conftest import make_amplitudes
+
+DIV = (-0.5, 0.0, 0.5)
+
+
+def _scaled(n_modes: int, count: int, rms: float, seed: int) -> np.ndarray:
+    a = sample_coefficients(n_modes, count, np.random.default_rng(seed), scale=1.0)
+    return a * rms / np.sqrt((a[:, 3:] ** 2).sum(axis=1, keepdims=True))
+
+
+def test_the_adjoint_propagation_is_the_adjoint_of_the_mft():
+    prop = Propagator(32, (48, 40), 0.3, "mft", torch.float64)
+    g = torch.Generator().manual_seed(0)
+    u = torch.complex(
+        torch.randn(32, 32, generator=g, dtype=torch.float64), torch.randn(32, 32, generator=g, dtype=torch.float64)
+    )
+    e = torch.complex(
+        torch.randn(48, 40, generator=g, dtype=torch.float64), torch.randn(48, 40, generator=g, dtype=torch.float64)
+    )
+    lhs = torch.vdot(prop(u).flatten(), e.flatten())
+    rhs = torch.vdot(u.flatten(), prop.adjoint(e).flatten())
+    assert torch.allclose(lhs, rhs, rtol=1e-10)
+
+
+def test_a_wrapped_phase_of_several_waves_gives_back_its_coefficients():
+    pupil = Pupil(PupilSpec(n_pixels=128))
+    truth = _scaled(28, 3, 1.0, seed=5)  # PV of several waves: the phase wraps many times
+    w = np.tensordot(truth, pupil.basis(28), axes=(-1, 0))
+    assert min(np.ptp(wi[pupil.mask]) for wi in w) > 3.0
+    field = torch.as_tensor(pupil.amplitude * np.exp(2j * np.pi * w))
+    fitted = PhaseDifferenceFit(pupil, 28)(field)
+    np.testing.assert_allclose(fitted, truth, atol=1e-8)
+
+
+def test_misell_starts_far_closer_to_a_strong_aberration_than_zero():
+    truth = _scaled(25, 2, 0.5, seed=21)
+    amps = make_amplitudes(truth, pupil_pixels=256)
+    start = MisellStart(25, (128, 128), 0.25)(amps, DIV)
+    assert np.all(start[:, :3] == 0.0)
+    residual = np.array([residual_rms(s, t) for s, t in zip(start, truth, strict=True)])
+    assert np.all(residual < 0.5 * wavefront_rms(truth)), residual
+
+
+def test_misell_refuses_planes_and_diversity_that_do_not_match():
+    m = MisellStart(10, (32, 32), 0.25)
+    with pytest.raises(ValueError, match="diversity"):
+        m(np.ones((1, 3, 32, 32)), (-0.5, 0.5))
+    with pytest.raises(ValueError, match="S, K, H, W"):
+        m(np.ones((3, 32, 32)), DIV)
+
+
+def test_stages_are_named_in_the_order_they_run():
+    assert HybridOptions().stages(network=True) == ["network", "lbfgs", "misell", "fallback"]
+    assert HybridOptions(misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs"]
+
+
+@pytest.mark.slow
+def test_without_a_network_the_stages_recover_what_zero_init_misses():
+    """Strong 25-mode aberrations where L-BFGS from zero ends in a wrong minimum for some."""
+    truth = _scaled(25, 6, 0.55, seed=3)
+    amps = make_amplitudes(truth)
+    lbfgs = LbfgsReconstructor(25)
+    zero = [residual_rms(r.coefficients, t) for r, t in zip(lbfgs.reconstruct_batch(amps, DIV), truth, strict=True)]
+    staged = HybridReconstructor(None, lbfgs, 0.25).reconstruct_batch(amps, DIV)
+    found = [residual_rms(r.coefficients, t) for r, t in zip(staged, truth, strict=True)]
+    assert max(zero) > 0.1  # the set is hard for gradient descent alone
+    assert sum(f < 1e-2 for f in found) > sum(z < 1e-2 for z in zero)
+    assert all(f <= z + 1e-3 for f, z in zip(found, zero, strict=True))  # a stage never makes a sample worse
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("modes", [50, 100])
+def test_a_03_wave_aberration_is_recovered_from_noiseless_intensities_at_high_mode_counts(modes):
+    """`aoctl reconstruct`'s path on intensity frames: the shipped network where there is one, else misell."""
+    from calibration.dataset import PhaseDiversitySet
+    from calibration.network import MODELS_DIR
+    from calibration.reconstruct import reconstruct_set
+    from calibration.settings import ReconstructionConfig
+
+    truth = _scaled(modes, 2, 0.3, seed=modes)
+    images = make_amplitudes(truth, pupil_pixels=512) ** 2
+    data = PhaseDiversitySet(images=images, diversity=np.array(DIV), pixel_scale=0.25, coefficients=truth)
+    method = "hybrid" if (MODELS_DIR / f"unet{modes}.pt").exists() else "misell"
+    report = reconstruct_set(data, ReconstructionConfig(modes=modes, method=method))
+    assert report.stages[-2:] == ["misell", "fallback"]
+    for r in report.results:
+        assert r.residual_rms < 1e-2, (method, r.residual_rms)
