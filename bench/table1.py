@@ -166,15 +166,16 @@ def summary(args: argparse.Namespace) -> None:
     rows = [json.loads(ln) for ln in Path(args.out).read_text().splitlines() if ln.strip()]
     rng = np.random.default_rng(0)
     groups: dict[tuple, list[dict]] = {}
-    for r in rows:
-        groups.setdefault((r["variant"], r["modes"], r["method"]), []).append(r)
+    for r in rows:  # one file may hold several seeds: each is its own table row
+        groups.setdefault((r["variant"], r["modes"], r["method"], r["seed"]), []).append(r)
     print(
-        "| data | modes | method | n | mean residual (95% CI) | median residual (95% CI) | s/sample mean "
+        "| data | seed | modes | method | n | mean residual (95% CI) | median residual (95% CI) | s/sample mean "
         "(median) | eff > 0.99 | eff < 0.9 at input < 0.6 waves | median eff | paper mean, s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     order = {m: i for i, m in enumerate(METHODS)}
-    for (variant, modes, method), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], kv[0][1], order[kv[0][2]])):
+    key = lambda kv: (kv[0][0], kv[0][3], kv[0][1], order[kv[0][2]])  # noqa: E731
+    for (variant, modes, method, seed), rs in sorted(groups.items(), key=key):
         res = np.array([r["residual_rms"] for r in rs])
         eff = np.array([r["efficiency"] for r in rs])
         sec = np.array([r["seconds"] for r in rs])
@@ -188,13 +189,14 @@ def summary(args: argparse.Namespace) -> None:
         paper = PAPER.get(modes, {}).get(method)
         ref = f"{paper[0]:.2e}, {paper[1]:.2f}" if paper and variant == "clean" else ""
         print(
-            f"| {variant} | {modes} | {NAMES[method]} | {len(rs)} | {res.mean():.2e} ({mlo:.1e}-{mhi:.1e}) "
+            f"| {variant} | {seed} | {modes} | {NAMES[method]} | {len(rs)} | {res.mean():.2e} ({mlo:.1e}-{mhi:.1e}) "
             f"| {np.median(res):.2e} ({dlo:.1e}-{dhi:.1e}) | {sec.mean():.3f} ({np.median(sec):.3f}) "
             f"| {frac:.2f} +- {half:.2f} | {bad:.3f} ({len(low)}) | {np.median(eff):.4f} | {ref} |"
         )
-    for variant, modes in sorted({(v, m) for v, m, _ in groups}):
-        path = RESULTS / f"fig5_{variant}_m{modes}.png"
-        _figure(groups, variant, modes, path)
+    prefix = "" if Path(args.out).resolve() == DEFAULT_OUT else f"{Path(args.out).stem}_"
+    for variant, modes, seed in sorted({(v, m, sd) for v, m, _, sd in groups}):
+        path = RESULTS / f"fig5_{prefix}{variant}_m{modes}_s{seed}.png"
+        _figure({k[:3]: v for k, v in groups.items() if k[3] == seed}, variant, modes, path)
         print(f"figure: {path.relative_to(HERE.parent)}", file=sys.stderr)
 
 

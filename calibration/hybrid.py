@@ -37,6 +37,7 @@ class HybridOptions:
     misell_spread_waves: float = 0.5  # RMS per mode of that scatter, times 1/n_j
     fallback_starts: int = 6
     fallback_spread_waves: float = 0.2  # RMS per mode of the scatter, times 1/n_j as the protocol
+    misell_first: bool = True  # the Misell stage before the scattered starts (False: after them)
     screen_iterations: int = 0  # > 0: several starts run this many iterations, only the best goes on
     seed: int = 0
 
@@ -44,11 +45,12 @@ class HybridOptions:
         """The stages a sample may pass, in order (named in the JSON report)."""
         out = ["network"] if network else []
         out.append("lbfgs")
+        later = []
         if self.misell_iterations > 0:
-            out.append("misell")
+            later.append("misell")
         if self.fallback_starts > 0:
-            out.append("fallback")
-        return out
+            later.append("fallback")
+        return out + (later if self.misell_first else later[::-1])
 
 
 def network_view(data: np.ndarray | RecordedFrames) -> np.ndarray:
@@ -126,6 +128,27 @@ class HybridReconstructor:
             f.all_objectives = [o if k != s.start else f.objective for k, o in enumerate(s.all_objectives)]
         return finished
 
+    def _misell_stage(self, a, view, diversity, guess, poor: list[int], seed_offset: int) -> list[Reconstruction]:
+        """L-BFGS from Misell's retrieval seeded with the guess and with scattered copies of it."""
+        o = self.options
+        p = o.misell_starts
+        seeds = np.repeat(guess[poor][:, None], p, axis=1)
+        if p > 1:
+            scale = o.misell_spread_waves / np.maximum(radial_orders(self.n_modes), 1)
+            for n, i in enumerate(poor):
+                rng = np.random.default_rng([o.seed, seed_offset + i, 1])
+                seeds[n, 1:] += rng.standard_normal((p - 1, self.n_modes)) * scale
+            seeds[:, :, :FIRST_FREE] = 0.0
+        retrieved = self.misell(np.repeat(view[poor], p, axis=0), diversity, start=seeds.reshape(-1, self.n_modes))
+        return self._screened(a[poor], diversity, retrieved.reshape(len(poor), p, -1))
+
+    def _fallback_stage(self, a, view, diversity, guess, poor: list[int], seed_offset: int) -> list[Reconstruction]:
+        """L-BFGS from zero and from starts scattered around the guess."""
+        o = self.options
+        rngs = [np.random.default_rng([o.seed, seed_offset + i]) for i in poor]
+        starts = np.stack([self.fallback_starts(guess[i], rng) for i, rng in zip(poor, rngs, strict=True)])
+        return self._screened(a[poor], diversity, starts)
+
     def _poor(self, results: list[Reconstruction], n_planes: int) -> list[int]:
         return [i for i, r in enumerate(results) if not matches(r, n_planes, self.options.accept_ncc)]
 
@@ -155,25 +178,12 @@ class HybridReconstructor:
         else:
             guess = np.zeros((len(view), self.n_modes))
         results = self.lbfgs.reconstruct_starts(a, diversity, guess[:, None])
-        o = self.options
-        poor = self._poor(results, n_planes)
-        if poor and self.misell is not None:
-            p = o.misell_starts
-            seeds = np.repeat(guess[poor][:, None], p, axis=1)
-            if p > 1:
-                scale = o.misell_spread_waves / np.maximum(radial_orders(self.n_modes), 1)
-                for n, i in enumerate(poor):
-                    rng = np.random.default_rng([o.seed, seed_offset + i, 1])
-                    seeds[n, 1:] += rng.standard_normal((p - 1, self.n_modes)) * scale
-                seeds[:, :, :FIRST_FREE] = 0.0
-            retrieved = self.misell(np.repeat(view[poor], p, axis=0), diversity, start=seeds.reshape(-1, self.n_modes))
-            self._keep_best(results, poor, self._screened(a[poor], diversity, retrieved.reshape(len(poor), p, -1)))
+        for stage in self.stages[self.stages.index("lbfgs") + 1 :]:
             poor = self._poor(results, n_planes)
-        if poor and o.fallback_starts > 0:
-            starts = np.stack(
-                [self.fallback_starts(guess[i], np.random.default_rng([o.seed, seed_offset + i])) for i in poor]
-            )
-            self._keep_best(results, poor, self._screened(a[poor], diversity, starts))
+            if not poor:
+                break
+            run = self._misell_stage if stage == "misell" else self._fallback_stage
+            self._keep_best(results, poor, run(a, view, diversity, guess, poor, seed_offset))
         seconds = (time.perf_counter() - t0) / len(a)
         for r in results:
             r.seconds = seconds

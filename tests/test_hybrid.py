@@ -136,3 +136,23 @@ def test_hybrid_on_camera_frames_matches_its_amplitude_accuracy(shipped, fixed_s
     res = np.array([residual_rms(r.coefficients, t) for r, t in zip(rs, truth, strict=True)])
     assert np.median(res) < 2e-3 and np.mean(res) < 1e-2, res
     assert all(r.fit is not None and r.shift_px is not None for r in rs)
+
+
+@pytest.mark.slow
+def test_the_shipped_50_mode_network_beats_zero_init_lbfgs_at_its_mode_count():
+    """8 protocol samples of 50 modes (seed 5050, made at 384 px): the network's guess alone
+    has a lower mean residual than L-BFGS from zero (which ends in wrong minima on the strong
+    ones), and it loads with a card that serves 50 modes only."""
+    network = TrainedNetwork(resolve_model_path(None, 50))
+    assert network.card.modes == 50 and network.card.samples_seen > 100_000
+    with pytest.raises(NetworkMismatchError, match="trained for 50 modes"):
+        network.check(25, 0.25, (128, 128), DIV)
+    truth = sample_coefficients(50, 8, np.random.default_rng(5050))
+    amps = make_amplitudes(truth, diversity=DIV)
+    net = NetworkReconstructor(network, 50, 0.25).reconstruct_batch(amps, DIV)
+    zero = LbfgsReconstructor(50).reconstruct_batch(amps, DIV, "zero")
+
+    def mean_residual(rs):
+        return np.mean([residual_rms(r.coefficients, t) for r, t in zip(rs, truth, strict=True)])
+
+    assert mean_residual(net) < mean_residual(zero)
