@@ -29,7 +29,7 @@ from .quality import matches
 
 @dataclass(frozen=True)
 class HybridOptions:
-    """Fallback of the hybrid method (see module docstring)."""
+    """The escalation stages of the hybrid method (see module docstring)."""
 
     accept_ncc: float = 0.995
     misell_iterations: int = 100  # 0: no Misell stage
@@ -100,13 +100,18 @@ class HybridReconstructor:
                 model.device,
             )
 
+    def _scattered(self, guess: np.ndarray, count: int, spread_waves: float, rng: np.random.Generator) -> np.ndarray:
+        """(count, n_modes): the guess plus scatter of RMS spread / n_j per mode; piston and tilt 0."""
+        scale = spread_waves / np.maximum(radial_orders(self.n_modes), 1)
+        starts = guess[None] + rng.standard_normal((count, self.n_modes)) * scale
+        starts[:, :FIRST_FREE] = 0.0
+        return starts
+
     def fallback_starts(self, guess: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """(fallback_starts, n_modes): zero, then the guess plus scatter of RMS spread / n_j per mode."""
         o = self.options
-        scale = o.fallback_spread_waves / np.maximum(radial_orders(self.n_modes), 1)
-        starts = guess[None] + rng.standard_normal((o.fallback_starts, self.n_modes)) * scale
+        starts = self._scattered(guess, o.fallback_starts, o.fallback_spread_waves, rng)
         starts[0] = 0.0
-        starts[:, :FIRST_FREE] = 0.0
         return starts
 
     def _screened(self, data, diversity, starts: np.ndarray) -> list[Reconstruction]:
@@ -133,12 +138,10 @@ class HybridReconstructor:
         o = self.options
         p = o.misell_starts
         seeds = np.repeat(guess[poor][:, None], p, axis=1)
-        if p > 1:
-            scale = o.misell_spread_waves / np.maximum(radial_orders(self.n_modes), 1)
-            for n, i in enumerate(poor):
+        for n, i in enumerate(poor):
+            if p > 1:
                 rng = np.random.default_rng([o.seed, seed_offset + i, 1])
-                seeds[n, 1:] += rng.standard_normal((p - 1, self.n_modes)) * scale
-            seeds[:, :, :FIRST_FREE] = 0.0
+                seeds[n, 1:] = self._scattered(guess[i], p - 1, o.misell_spread_waves, rng)
         retrieved = self.misell(np.repeat(view[poor], p, axis=0), diversity, start=seeds.reshape(-1, self.n_modes))
         return self._screened(a[poor], diversity, retrieved.reshape(len(poor), p, -1))
 
