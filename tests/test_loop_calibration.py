@@ -137,9 +137,12 @@ def test_no_mode_within_the_matrix_noise_is_integrated(rig):
         loop.update_control()
         c = loop.control
         kept = np.linalg.svd(np.nan_to_num(loop.interaction), full_matrices=False)[2][: c.modes_kept]
-        assert c.noise_floor > 0 and c.dropped_for_noise >= 1 and np.linalg.norm(kept @ null) < 0.3
-        assert "poke_averages" in loop.noise_note()  # the user is told how to bring such modes in
+        assert c.noise_floor > 0 and c.modes_kept < loop.interaction.shape[1] and np.linalg.norm(kept @ null) < 0.3
+        assert loop.noise_note() is None  # a pattern with no optical effect is no mode lost to noise
         assert null_volts_over_convergences() < 40.0
+        loop.interaction_noise = 10 * noise  # a WFS this much noisier loses real modes, and says so
+        loop.update_control()
+        assert loop.control.dropped_for_noise >= 1 and "poke_averages" in loop.noise_note()
         loop.interaction_noise = None  # no floor: the null is kept and integrated
         loop.update_control()
         assert loop.control.modes_kept == loop.interaction.shape[1]
@@ -396,10 +399,12 @@ def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     moderate[10] = 0.5  # half a wave of spherical: within reach, and the loop gets there unsaturated
     out = realisable(loop, moderate, 25)
     assert abs(out[10] - 0.5) < 0.05
-    saturations = loop.stats.saturations
+    before = seen_at_wfs(dev.bench, 25)
     loop.set_reference(out)
     loop.converge(40)
-    assert loop.stats.saturations == saturations and loop.stats.residual_rms_px < 0.3
+    made = seen_at_wfs(dev.bench, 25) - before
+    assert dev.mirror.limits.violations(dev.channels.total(), dev.mirror.neighbours) is None
+    assert loop.stats.residual_rms_px < 0.3 and abs(made[10] - out[10]) < 0.05 * out[10]
     huge = np.zeros(25)
     huge[10] = 10.0  # far beyond the limits: cut to what the mirror can make
     assert realisable(loop, huge, 25)[10] < 5.0

@@ -44,6 +44,16 @@ REFERENCE_MODES = 45
 # plate's null pattern sits at 1.0 of it, its weakest real modes at 1.6-1.9 (the default bench, the
 # tests' coarse lenslets), so 1.25 drops only what the WFS cannot tell from noise (docs/decisions.md)
 NOISE_MARGIN = 1.25
+# The modal pass of the interaction matrix (ClosedLoop._modal_pass): the weak mirror modes, which need the most
+# volts per slope, poked push-pull again as modes, harder than one electrode at a time can.  Zonally a free
+# plate's tilt-like modes measured at 1.0-1.3x their noise (dropped); the tests' coarse bench: a strong mode
+# reads 2 % low with its spots at the zonal pokes' farthest, within 0.2 % at half that (docs/decisions.md)
+MODAL_POKE_SPOT_SHARE = 0.5  # no spot moved farther than this share of the farthest a zonal poke moved one
+MODAL_POKE_FACTOR = 5.0  # no electrode moved farther than this many times poke_v
+MODAL_POKE_GAIN = 2.0  # a mode is poked again only if its amplitude is this many times poke_v (noise / 2)
+# Modes dropped as within the noise are reported (noise_note) above this share of the largest singular value:
+# a real mode lost to a noisy WFS; below it sit the plate's null patterns, measured at 0.005 with modal pokes
+NOTABLE_MODE_SHARE = 0.05
 
 
 class LoopConfig(BaseModel):
@@ -55,8 +65,14 @@ class LoopConfig(BaseModel):
     leak: float = Field(0.0, ge=0, lt=1, description="integrator leak per step")
     poke_v: float = Field(20.0, gt=0, description="push-pull amplitude of the interaction matrix, volts")
     poke_averages: int = Field(1, ge=1, le=100, description="WFS frames averaged per poke")
+    modal_pokes: bool = Field(
+        True,
+        description="after the zonal pokes, poke the weak mirror modes of their SVD again, as modes, harder than one "
+        "electrode at a time can (ClosedLoop._modal_pass): modes the zonal pokes leave within their noise "
+        "are measured and kept",
+    )
     modes_kept: int | None = Field(None, ge=1, description="truncated SVD: modes kept (None: by threshold)")
-    svd_threshold: float = Field(0.05, ge=0, lt=1, description="drop singular values below this share of the largest")
+    svd_threshold: float = Field(0.01, ge=0, lt=1, description="drop singular values below this share of the largest")
     control: Literal["zonal", "modal"] = Field(
         "zonal",
         description="zonal: truncated SVD of the interaction matrix on all slopes; modal: Noll modes 2..modal_modes "
@@ -78,23 +94,31 @@ class ControlMatrix:
     modes_kept: int
     dropped: np.ndarray  # (E - modes_kept, E) the mirror modes (volts, orthonormal) the SVD drops
     controlled: np.ndarray | None = None  # modal control: slopes -> the modes it drives (None: all slopes)
-    noise_floor: float = 0.0  # px/V: NOISE_MARGIN x the matrix's measurement noise along one mode (0: unknown)
-    dropped_for_noise: int = 0  # modes above svd_threshold dropped because they are within that noise
+    noise_floor: float = 0.0  # px/V: NOISE_MARGIN x the RMS over modes of the matrix's noise along each (0: unknown)
+    dropped_for_noise: int = 0  # modes above NOTABLE_MODE_SHARE (and svd_threshold) dropped as within that noise
 
 
-def truncated_pinv(matrix: np.ndarray, config: LoopConfig, noise_floor: float = 0.0) -> ControlMatrix:
+def truncated_pinv(matrix: np.ndarray, config: LoopConfig, noise: np.ndarray | None = None) -> ControlMatrix:
     """Pseudo-inverse keeping modes_kept singular values, or those above both svd_threshold x the largest
-    and `noise_floor` (a mode the measurement cannot tell from its noise is never integrated: its
-    volts would wind up on the noise, however small its optical effect)."""
+    and NOISE_MARGIN x the measurement noise along that mode (`noise`, same shape as `matrix`: |noise v|
+    for the mode's volts v).  A mode the measurement cannot tell from its noise is never integrated: its
+    volts would wind up on the noise, however small its optical effect."""
     u, s, vt = np.linalg.svd(matrix, full_matrices=False)
+    along = np.zeros_like(s) if noise is None else np.linalg.norm(np.nan_to_num(noise) @ vt.T, axis=0)
     above = s >= config.svd_threshold * s[0]
-    by_threshold = int(np.sum(above))
-    keep = config.modes_kept or int(np.sum(above & (s > noise_floor)))
+    measured = s > NOISE_MARGIN * along
+    keep = config.modes_kept or int(np.argmin(np.append(above & measured, False)))  # the leading run of both
     keep = min(keep, len(s))
+    notable = int(np.sum(above & (s >= NOTABLE_MODE_SHARE * s[0])))
     inv = np.zeros_like(s)
     inv[:keep] = 1.0 / s[:keep]
     return ControlMatrix(
-        (vt.T * inv) @ u.T, s, keep, vt[keep:], noise_floor=noise_floor, dropped_for_noise=max(by_threshold - keep, 0)
+        (vt.T * inv) @ u.T,
+        s,
+        keep,
+        vt[keep:],
+        noise_floor=NOISE_MARGIN * float(np.sqrt(np.mean(along**2))),
+        dropped_for_noise=max(notable - keep, 0),
     )
 
 
@@ -112,13 +136,13 @@ def control_matrix(
     the corrected modes j = 2..modal_modes is inverted, so the loop moves the mirror only as far
     as those modes need (least norm) and never winds up what it does not correct.
     `noise` (2S, E), the interaction matrix's measurement noise, sets the floor below which no
-    mode is kept (noise_floor).
+    mode is kept (truncated_pinv).
     """
     if config.control == "zonal" or modal_fit is None:
-        return truncated_pinv(interaction, config, noise_floor(noise))
+        return truncated_pinv(interaction, config, noise)
     corrected = modal_fit[: config.modal_modes - 1]  # rows j = 2..modal_modes
     dm_to_zernike = corrected @ interaction
-    inverse = truncated_pinv(dm_to_zernike, config, noise_floor(None if noise is None else corrected @ noise))
+    inverse = truncated_pinv(dm_to_zernike, config, None if noise is None else corrected @ np.nan_to_num(noise))
     return ControlMatrix(
         inverse.matrix @ corrected,
         inverse.singular_values,
@@ -128,15 +152,6 @@ def control_matrix(
         inverse.noise_floor,
         inverse.dropped_for_noise,
     )
-
-
-def noise_floor(noise: np.ndarray | None) -> float:
-    """NOISE_MARGIN x the noise a measured matrix has along any one mirror mode (its RMS column norm, as
-    the noise (rows, E) is independent between columns): a measured mode's singular value below this is
-    mostly noise (0 for None)."""
-    if noise is None:
-        return 0.0
-    return NOISE_MARGIN * float(np.linalg.norm(np.nan_to_num(noise)) / np.sqrt(noise.shape[1]))
 
 
 @dataclass
@@ -185,34 +200,24 @@ class ClosedLoop:
 
         Each electrode is poked push-pull twice in a row: the matrix is the mean of the two passes,
         and half their difference (`interaction_noise`, the same noise statistics as the mean, but
-        no signal) tells which measured modes are real (control_matrix)."""
+        no signal) tells which measured modes are real (control_matrix).  With `modal_pokes` the
+        mirror modes of that matrix are then poked the same way (_modal_pass), and the matrix and its
+        noise are what they measured.  `progress(done, total)` after each electrode or mode."""
         c = self.config
-        mirror = self.channels.mirror
-        base = self.channels.get("calibration")
-        n = mirror.n_electrodes
-        passes: list[list[np.ndarray]] = [[], []]
+        n = self.channels.mirror.n_electrodes
+        total = 2 * n if c.modal_pokes else n
         always_valid = np.ones(2 * self.wfs.sub.count, bool)
-
-        def slopes() -> np.ndarray:
-            s, v = self.measure().stacked()
-            always_valid[:] &= v
-            return s
-
-        try:
-            for e in range(n):
-                for columns in passes:
-                    diff = 0.0
-                    for sign in (1.0, -1.0):
-                        poke = base.copy()
-                        poke[e] += sign * c.poke_v
-                        self.channels.set("calibration", poke)
-                        diff = diff + sign * np.mean([slopes() for _ in range(c.poke_averages)], axis=0)
-                    columns.append(diff / (2 * c.poke_v))
-                if progress is not None:
-                    progress(e + 1, n)
-        finally:
-            self.channels.set("calibration", base)
+        passes: list[list[np.ndarray]] = [[], []]
+        for e in range(n):
+            poke = np.zeros(n)
+            poke[e] = c.poke_v
+            for columns, column in zip(passes, self._push_pull(poke, always_valid), strict=True):
+                columns.append(column / c.poke_v)
+            if progress is not None:
+                progress(e + 1, total)
         first, second = (np.stack(columns, axis=1) for columns in passes)
+        if c.modal_pokes:
+            first, second = self._modal_pass(first, second, always_valid, progress)
         # a subaperture dark or saturated in any poke's frame (a dim edge lenslet near min_flux_fraction
         # flickers) has zeros mixed into its rows: it is left out of the matrix, not half measured
         first[~always_valid], second[~always_valid] = 0.0, 0.0
@@ -220,6 +225,64 @@ class ClosedLoop:
         self.interaction_noise = (first - second) / 2
         self.update_control()
         return self.interaction
+
+    def _push_pull(self, poke_volts: np.ndarray, always_valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Two push-pull measurements of `poke_volts` (E,) on top of the calibration channel: the slopes
+        (2S,) per unit of the poke from each; subapertures invalid in any frame are cleared in always_valid."""
+        c = self.config
+        base = self.channels.get("calibration")
+
+        def slopes() -> np.ndarray:
+            s, v = self.measure().stacked()
+            always_valid[:] &= v
+            return s
+
+        out = []
+        try:
+            for _ in range(2):
+                diff = 0.0
+                for sign in (1.0, -1.0):
+                    self.channels.set("calibration", base + sign * poke_volts)
+                    diff = diff + sign * np.mean([slopes() for _ in range(c.poke_averages)], axis=0)
+                out.append(diff / 2)
+        finally:
+            self.channels.set("calibration", base)
+        return out[0], out[1]
+
+    def _modal_pass(
+        self, first: np.ndarray, second: np.ndarray, always_valid: np.ndarray, progress=None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The two passes (2S, E) with their weak mirror modes measured again: each mode of their mean's SVD
+        (volts v_i, unit norm) is poked at the largest amplitude that moves no spot farther than
+        MODAL_POKE_SPOT_SHARE of the farthest a zonal poke moved one, no electrode farther than
+        MODAL_POKE_FACTOR x poke_v, and keeps within the safety limits; where that amplitude is at least
+        MODAL_POKE_GAIN x poke_v (the noise along v_i that many times lower than the zonal pokes'), the
+        passes' response along v_i is replaced by the modal one."""
+        c = self.config
+        zonal = np.nan_to_num((first + second) / 2)
+        first, second = np.nan_to_num(first), np.nan_to_num(second)
+        n = zonal.shape[1]
+        vt = np.linalg.svd(zonal, full_matrices=False)[2]
+        reach_px = MODAL_POKE_SPOT_SHARE * float(np.abs(zonal).max()) * c.poke_v
+        now = self.channels.total()
+        for i, v in enumerate(vt):
+            amplitude = min(
+                reach_px / max(float(np.abs(zonal @ v).max()), 1e-12), MODAL_POKE_FACTOR * c.poke_v / np.abs(v).max()
+            )
+            while amplitude >= MODAL_POKE_GAIN * c.poke_v and self._beyond_limits(now, amplitude * v):
+                amplitude *= 0.8  # near the limits: a smaller poke, never one beyond them
+            if amplitude >= MODAL_POKE_GAIN * c.poke_v and not self._beyond_limits(now, amplitude * v):
+                one, two = self._push_pull(amplitude * v, always_valid)
+                # v_i orthonormal: replacing the response along v_i leaves every other mode's as it was
+                first += np.outer(one / amplitude - first @ v, v)
+                second += np.outer(two / amplitude - second @ v, v)
+            if progress is not None:
+                progress(n + i + 1, 2 * n)
+        return first, second
+
+    def _beyond_limits(self, now: np.ndarray, poke: np.ndarray) -> bool:
+        mirror = self.channels.mirror
+        return any(mirror.command_limits.violations(now + sign * poke, mirror.neighbours) for sign in (1, -1))
 
     def update_control(self) -> None:
         """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
@@ -365,7 +428,10 @@ class ClosedLoop:
         if s.saturated_run < PARKED_STEPS or len(s.history) < PARKED_STEPS:
             return False
         window = s.history[-PARKED_STEPS:]
-        return window[-1] >= window[0] * (1 - SETTLE_FRACTION)
+        half = PARKED_STEPS // 2
+        # the best of each half: on the tests' bench a saturated loop's error jumps by 20-25 % from frame to
+        # frame, so one frame against another says nothing about a trend
+        return min(window[half:]) >= min(window[:half]) * (1 - SETTLE_FRACTION)
 
     def restart_clock(self) -> None:
         """Forget when the last command went out (the loop starts again: no rate from the pause)."""
