@@ -1,13 +1,14 @@
 """The calibration on benches it was not tuned on: other plates, cameras mirrored, turned, rescaled or
 cropped, a decentred WFS beam, biased and noisier cameras (sim/ variants), each on its own held-out
-seed (100 + its index: no setting was chosen on these seeds).
+seed (seed_base + its index).  Seeds 100-110 chose no setting up to the modal interaction-matrix pass,
+whose diagnosis looked at 100, 101 and 108; seeds 200-211 (`--seed-base 200`) chose nothing.
 
 Per draw: the true Strehl per iteration against the mirror's fitting limit (within the safety limits,
 the spot held), the registration found, the largest voltage, whether the loop was parked at the limits,
 and the run's warnings.  Results append to bench/results/bench_variants.jsonl; a draw already there is
 skipped (the run resumes).
 
-    python bench/bench_variants.py [--iterations 5] [--only NAME ...]
+    python bench/bench_variants.py [--iterations 5] [--only NAME ...] [--seed-base 200] [--out FILE]
     python bench/bench_variants.py --table      # the markdown table of BENCHMARKS.md from the results
 """
 
@@ -77,10 +78,11 @@ def merge(base: dict, extra: dict) -> dict:
     return out
 
 
-def run(name: str, index: int, iterations: int) -> dict:
+def run(name: str, index: int, iterations: int, seed_base: int = 100) -> dict:
     sections, what = VARIANTS[name]
     root = tempfile.mkdtemp(prefix=f"aoctl-variant-{name}-")
-    doc = merge({"sim": {"seed": 100 + index}, "calibration": {"iterations": iterations, "run_root": root}}, sections)
+    base = {"sim": {"seed": seed_base + index}, "calibration": {"iterations": iterations, "run_root": root}}
+    doc = merge(base, sections)
     config = Config.model_validate(doc)
     t0 = time.perf_counter()
     with open_devices(config) as devices:
@@ -100,7 +102,7 @@ def run(name: str, index: int, iterations: int) -> dict:
         return {
             "variant": name,
             "what": what,
-            "seed": 100 + index,
+            "seed": seed_base + index,
             "initial_true_strehl": result.initial_true_strehl,
             "true_strehl": true,
             "estimated_strehl": [r.strehl for r in result.iterations],
@@ -145,6 +147,7 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", help="variants to run (default: all)")
     ap.add_argument("--table", action="store_true", help="print the results as BENCHMARKS.md's table")
     ap.add_argument("--out", type=Path, default=OUT, help="results file (a variant already in it is skipped)")
+    ap.add_argument("--seed-base", type=int, default=100, help="variant i runs on seed seed_base + i (default 100)")
     args = ap.parse_args()
     if args.table:
         print(table(args.out))
@@ -157,9 +160,9 @@ def main() -> None:
             if (args.only and name not in args.only) or name in done:
                 continue
             try:
-                row = run(name, index, args.iterations)
+                row = run(name, index, args.iterations, args.seed_base)
             except Exception as e:  # noqa: BLE001 - a variant that fails is a result too
-                row = {"variant": name, "seed": 100 + index, "error": f"{type(e).__name__}: {e}"}
+                row = {"variant": name, "seed": args.seed_base + index, "error": f"{type(e).__name__}: {e}"}
             print(json.dumps({k: row.get(k) for k in ("variant", "true_strehl", "fitting_limit_strehl", "error")}),
                   flush=True)  # fmt: skip
             with args.out.open("a") as f:

@@ -75,14 +75,12 @@ def rig(devices_and_loop):
     loop.converge(40)
 
 
-def test_interaction_matrix_matches_the_true_gradients(rig):
-    cfg, dev, loop = rig
-    bench = dev.bench
+def true_interaction(cfg, bench, loop) -> tuple[np.ndarray, np.ndarray]:
+    """The simulator's interaction matrix (2S, E) px per volt: each subaperture's mean gradient of the
+    DM wavefront over its lenslet; and which rows are fully lit lenslets."""
     w = bench.wfs_geometry
-    sub = loop.wfs.sub
-    # true slope (px per volt) of each subaperture: mean gradient of the DM wavefront over the lenslet
     radius_um = w.beam_mm * 500
-    y0, x0 = sub.pupil_yx.T
+    y0, x0 = loop.wfs.sub.pupil_yx.T
     half = w.pitch_um / 2 / radius_um
     per_volt = bench._wavefront_per_volt
     lines = (np.arange(8) + 0.5) / 8 * 2 - 1  # 8 cuts across the lenslet: its mean gradient
@@ -90,8 +88,13 @@ def test_interaction_matrix_matches_the_true_gradients(rig):
     gy = np.mean([per_volt(x0 + t * half, y0 + half) - per_volt(x0 + t * half, y0 - half) for t in lines], 0)
     gx, gy = gx / (2 * half), gy / (2 * half)
     px_per_wave = 1.0 / cfg.wfs.waves_per_px_slope
-    true = np.concatenate([gy.T, gx.T]) * px_per_wave  # (2S, E)
-    full = np.tile(np.hypot(np.abs(x0) + half, np.abs(y0) + half) < 1.0, 2)  # fully lit lenslets
+    full = np.tile(np.hypot(np.abs(x0) + half, np.abs(y0) + half) < 1.0, 2)
+    return np.concatenate([gy.T, gx.T]) * px_per_wave, full
+
+
+def test_interaction_matrix_matches_the_true_gradients(rig):
+    cfg, dev, loop = rig
+    true, full = true_interaction(cfg, dev.bench, loop)
     measured = loop.interaction[full]
     true = true[full]
     # per electrode: gain within 5 % and shape (correlation) above 0.95 where the electrode
@@ -102,6 +105,34 @@ def test_interaction_matrix_matches_the_true_gradients(rig):
     strong = np.linalg.norm(true, axis=0) >= np.median(np.linalg.norm(true, axis=0))
     assert np.all(np.abs(gain[strong] - 1) < 0.05) and np.all(corr[strong] > 0.95)
     assert abs(np.median(gain) - 1) < 0.02 and np.all(corr > 0.7)
+
+
+def test_the_modal_pokes_measure_the_weak_mirror_modes(rig):
+    """The loop's weakest controlled modes (the most volts per slope) measured by the modal pass with less
+    noise than single-electrode pokes give them (on this coarse bench they are not weak enough for much
+    less), consistent with them within the zonal noise, strong and weak modes alike.  Both measured at the same mirror
+    state (the spots' response depends on it: 25 % for this bench's strongest mode from 0 V to converged)."""
+    cfg, dev, loop = rig
+    settings, saved = loop.config, (loop.interaction.copy(), loop.interaction_noise.copy())
+
+    def measured(modal_pokes: bool) -> tuple[np.ndarray, np.ndarray, int]:
+        loop.config = settings.model_copy(update={"modal_pokes": modal_pokes})
+        matrix = loop.measure_interaction_matrix().copy()
+        return matrix, loop.interaction_noise.copy(), loop.control.modes_kept
+
+    try:
+        modal, noise, kept = measured(True)
+        zonal, zonal_noise, _ = measured(False)
+    finally:
+        loop.config = settings
+        loop.interaction, loop.interaction_noise = saved
+        loop.update_control()
+    vt = np.linalg.svd(modal, full_matrices=False)[2]
+    weak, strong = vt[kept - 4 : kept], vt[:6]
+    along = lambda m, v: np.linalg.norm(m @ v.T, axis=0)  # noqa: E731 - per mode
+    assert np.all(along(noise, weak) < 0.7 * along(zonal_noise, weak))
+    assert np.all(along(modal - zonal, weak) < 3 * along(zonal_noise, weak))  # the same modes, less noise
+    assert np.all(along(modal - zonal, strong) < 3 * along(zonal_noise, strong))
 
 
 def plate_null(bench) -> np.ndarray:
@@ -161,7 +192,7 @@ def test_a_loop_parked_at_the_limits_is_reported_and_clears(rig):
     loop.set_reference(far)
     for _ in range(30):  # the loop running on, as the daemon runs it
         loop.step()
-    assert loop.stats.saturated_run >= 10 and loop.parked()
+    assert loop.stats.saturated_run >= 10 and loop.parked(), loop.stats.history[-12:]
     loop.set_reference(np.zeros(loop.modal.n_modes))
     loop.converge(30)
     assert not loop.parked()

@@ -44,13 +44,12 @@ REFERENCE_MODES = 45
 # plate's null pattern sits at 1.0 of it, its weakest real modes at 1.6-1.9 (the default bench, the
 # tests' coarse lenslets), so 1.25 drops only what the WFS cannot tell from noise (docs/decisions.md)
 NOISE_MARGIN = 1.25
-# The modal pass of the interaction matrix (ClosedLoop._modal_pass): the weak mirror modes, which need the most
-# volts per slope, poked push-pull again as modes, harder than one electrode at a time can.  Zonally a free
-# plate's tilt-like modes measured at 1.0-1.3x their noise (dropped); the tests' coarse bench: a strong mode
-# reads 2 % low with its spots at the zonal pokes' farthest, within 0.2 % at half that (docs/decisions.md)
-MODAL_POKE_SPOT_SHARE = 0.5  # no spot moved farther than this share of the farthest a zonal poke moved one
+# The modal pass of the interaction matrix (ClosedLoop._modal_pass): every mirror mode poked push-pull again as a
+# mode, the weak ones (the most volts per slope) far harder than one electrode at a time can.  Zonally a free
+# plate's tilt-like modes measured at 1.0-1.3x their noise (dropped), a 4x dimmer WFS lost 12 modes
+# (docs/decisions.md, "The interaction matrix's weak modes")
+MODAL_POKE_SPOT_SHARE = 1.0  # no spot moved farther than this share of the farthest a zonal poke moved one
 MODAL_POKE_FACTOR = 5.0  # no electrode moved farther than this many times poke_v
-MODAL_POKE_GAIN = 2.0  # a mode is poked again only if its amplitude is this many times poke_v (noise / 2)
 # Modes dropped as within the noise are reported (noise_note) above this share of the largest singular value:
 # a real mode lost to a noisy WFS; below it sit the plate's null patterns, measured at 0.005 with modal pokes
 NOTABLE_MODE_SHARE = 0.05
@@ -67,9 +66,9 @@ class LoopConfig(BaseModel):
     poke_averages: int = Field(1, ge=1, le=100, description="WFS frames averaged per poke")
     modal_pokes: bool = Field(
         True,
-        description="after the zonal pokes, poke the weak mirror modes of their SVD again, as modes, harder than one "
-        "electrode at a time can (ClosedLoop._modal_pass): modes the zonal pokes leave within their noise "
-        "are measured and kept",
+        description="after the zonal pokes, poke each mirror mode of their SVD again, as a mode, the weak ones far "
+        "harder than one electrode at a time can (ClosedLoop._modal_pass): modes the zonal pokes leave within "
+        "their noise are measured and kept",
     )
     modes_kept: int | None = Field(None, ge=1, description="truncated SVD: modes kept (None: by threshold)")
     svd_threshold: float = Field(0.01, ge=0, lt=1, description="drop singular values below this share of the largest")
@@ -252,12 +251,12 @@ class ClosedLoop:
     def _modal_pass(
         self, first: np.ndarray, second: np.ndarray, always_valid: np.ndarray, progress=None
     ) -> tuple[np.ndarray, np.ndarray]:
-        """The two passes (2S, E) with their weak mirror modes measured again: each mode of their mean's SVD
+        """The two passes (2S, E) with every mirror mode measured again as a mode: each mode of their mean's SVD
         (volts v_i, unit norm) is poked at the largest amplitude that moves no spot farther than
         MODAL_POKE_SPOT_SHARE of the farthest a zonal poke moved one, no electrode farther than
-        MODAL_POKE_FACTOR x poke_v, and keeps within the safety limits; where that amplitude is at least
-        MODAL_POKE_GAIN x poke_v (the noise along v_i that many times lower than the zonal pokes'), the
-        passes' response along v_i is replaced by the modal one."""
+        MODAL_POKE_FACTOR x poke_v, and keeps within the safety limits.  Along v_i the two measurements
+        (zonal and modal, pass by pass) are then averaged with weights by their noise along v_i: a weak mode
+        is what its hard modal poke measured, a strong one the mean of two alike."""
         c = self.config
         zonal = np.nan_to_num((first + second) / 2)
         first, second = np.nan_to_num(first), np.nan_to_num(second)
@@ -269,13 +268,17 @@ class ClosedLoop:
             amplitude = min(
                 reach_px / max(float(np.abs(zonal @ v).max()), 1e-12), MODAL_POKE_FACTOR * c.poke_v / np.abs(v).max()
             )
-            while amplitude >= MODAL_POKE_GAIN * c.poke_v and self._beyond_limits(now, amplitude * v):
+            while amplitude >= c.poke_v / 2 and self._beyond_limits(now, amplitude * v):
                 amplitude *= 0.8  # near the limits: a smaller poke, never one beyond them
-            if amplitude >= MODAL_POKE_GAIN * c.poke_v and not self._beyond_limits(now, amplitude * v):
-                one, two = self._push_pull(amplitude * v, always_valid)
+            if amplitude >= c.poke_v / 2 and not self._beyond_limits(now, amplitude * v):
+                one, two = (r / amplitude for r in self._push_pull(amplitude * v, always_valid))
+                zonal_one, zonal_two = first @ v, second @ v
+                zonal_var = float(np.sum(((zonal_one - zonal_two) / 2) ** 2))
+                modal_var = float(np.sum(((one - two) / 2) ** 2))
+                w = zonal_var / max(zonal_var + modal_var, 1e-300)  # the modal measurement's weight
                 # v_i orthonormal: replacing the response along v_i leaves every other mode's as it was
-                first += np.outer(one / amplitude - first @ v, v)
-                second += np.outer(two / amplitude - second @ v, v)
+                first += np.outer(w * (one - zonal_one), v)
+                second += np.outer(w * (two - zonal_two), v)
             if progress is not None:
                 progress(n + i + 1, 2 * n)
         return first, second
