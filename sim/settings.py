@@ -56,6 +56,13 @@ class FocalSettings(_Section):
     axis_offset_px: tuple[float, float] = Field(
         (0.0, 0.0), description="(row, col) of the optical axis from pixel (H // 2, W // 2), px"
     )
+    mirror_scale: float = Field(
+        1.0,
+        gt=0.5,
+        le=1.0,
+        description="the focal path sees the mirror through a stop this share of the WFS beam across: its shapes "
+        "(the diversity among them) look magnified; the aberrations stay as they are",
+    )
 
 
 class TimingSettings(_Section):

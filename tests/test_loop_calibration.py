@@ -19,7 +19,7 @@ from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
 from drivers.safety import SafetyLimits
 from drivers.wfs_geometry import WfsGeometry
-from sim.settings import AberrationSettings, BenchSettings, WfsSettings
+from sim.settings import AberrationSettings, BenchSettings, FocalSettings, WfsSettings
 
 PITCH = 272.0  # um: 18 lenslets across instead of 37
 
@@ -190,7 +190,7 @@ def test_a_loop_parked_at_the_limits_is_reported_and_clears(rig):
     far[36] = 0.3  # Noll 37: within what the WFS measures, beyond what the mirror makes
     assert loop.out_of_range(far) is None
     loop.set_reference(far)
-    for _ in range(30):  # the loop running on, as the daemon runs it
+    for _ in range(60):  # the loop running on, as the daemon runs it (at 30 steps it may still be gaining)
         loop.step()
     assert loop.stats.saturated_run >= 10 and loop.parked(), loop.stats.history[-12:]
     loop.set_reference(np.zeros(loop.modal.n_modes))
@@ -473,3 +473,23 @@ def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
     best = max(r.true_strehl for r in result.iterations)
     assert result.initial_true_strehl < 0.5 and best > 0.9
     assert best > result.fitting_limit_strehl - 0.05
+    check = result.diversity_check  # the DM makes the diversity as asked (within 0.1 % on the default bench)
+    assert check is not None and check.within_tolerance and not any("diversity" in w for w in result.warnings)
+
+
+@pytest.mark.slow
+def test_a_focal_path_that_sees_the_mirror_scaled_is_told(tmp_path):
+    """Through a stop 0.9 of the WFS beam the focal camera sees the mirror's tilt at 0.9 and its defocus at
+    0.81 of what the WFS sees.  The registration's pixel scale takes up the tilt's, so against the registered
+    frames the diversity is 0.9 of the configured one: measured from the planes, and said."""
+    base = config(seed=3, iterations=1)
+    cfg = base.model_copy(update={"sim": base.sim.model_copy(update={"focal": FocalSettings(mirror_scale=0.9)})})
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
+                          tmp_path / "run", truth=dev.truth)  # fmt: skip
+        result = cal.run()
+    assert 0.87 < result.diversity_check.scale < 0.94
+    assert any("diversity at the focal camera" in w for w in result.warnings)

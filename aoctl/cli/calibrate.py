@@ -85,7 +85,9 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         reconstruct = build_reconstructor(config, focal_model_shape(devices, config))
         say(f"devices open ({time.perf_counter() - t0:.1f} s); {loop.wfs.sub.count} subapertures")
         n = devices.mirror.n_electrodes
-        loop.measure_interaction_matrix(progress=steps.counter(f"interaction matrix: {n} electrodes, push-pull twice"))
+        modes = f", then {n} mirror modes" if config.loop.modal_pokes else ""
+        label = f"interaction matrix: {n} electrodes{modes}, push-pull twice"
+        loop.measure_interaction_matrix(progress=steps.counter(label))
         say("closing the loop")
         loop.converge()
         c = loop.control

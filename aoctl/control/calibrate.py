@@ -34,6 +34,7 @@ from calibration.preprocess import background_level
 from drivers.truth import BenchTruth
 
 from .calibration_settings import CalibrationConfig
+from .diversity_check import DiversityCheck, measure_diversity
 from .loop import ClosedLoop
 from .planning import realisable
 from .registration import PROBES, CanonicalFrames, FocalRegistration, RegistrationError, measure
@@ -98,6 +99,9 @@ class CalibrationResult(BaseModel):
     )
     registration: FocalRegistration | None = Field(
         None, description="the focal camera against the mirror, as measured at the start (register_focal)"
+    )
+    diversity_check: DiversityCheck | None = Field(
+        None, description="the diversity the focal camera saw at the start, measured from its planes"
     )
     warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
 
@@ -181,6 +185,7 @@ class Calibration:
         self.shape = model_shape(focal_camera, config)
         self._strehl_model = PhaseDiversityModel(4, 128, self.shape, config.pixel_scale)
         self.registration: FocalRegistration | None = None
+        self.diversity_check: DiversityCheck | None = None
         self._canonical: CanonicalFrames | None = None
         self.focus = int(np.argmin(np.abs(np.asarray(config.diversity))))  # the in-focus plane
         self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
@@ -350,6 +355,27 @@ class Calibration:
         scaled = (long.mean(axis=0) - background_level(long, BORDER_PX)) / ratio
         return np.where(saturated, short, scaled)
 
+    def check_diversity(self, acq: Acquisition, estimate: np.ndarray) -> DiversityCheck | None:
+        """Measure the diversity the focal camera saw on `acq` (aoctl/control/diversity_check.py); a warning
+        when it is off the configured one.  The result keeps it."""
+        c = self.config
+        model = PhaseDiversityModel(c.modes, 128, self.shape, c.pixel_scale)
+        images = acq.averaged - acq.backgrounds[:, None, None]
+        try:
+            check = measure_diversity(images, np.asarray(c.diversity), estimate, model)
+        except ValueError as e:
+            self._warn(f"the diversity could not be measured: {e}")
+            return None
+        self.diversity_check = check
+        if check is not None:
+            log.info("%s", check.summary())
+            if not check.within_tolerance:
+                self._warn(
+                    f"{check.summary()}: the focal path sees the mirror's defocus scaled (a stop, a magnification); "
+                    "the reconstruction assumes the configured diversity"
+                )
+        return check
+
     def strehl(self, acq: Acquisition) -> float:
         return strehl_from_image(self.focus_image(acq), self._strehl_model)
 
@@ -391,6 +417,7 @@ class Calibration:
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
             truth_available=self.truth is not None,
             registration=self.registration,
+            diversity_check=self.diversity_check,
             warnings=self.warnings,
         )
         atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
@@ -405,6 +432,7 @@ class Calibration:
         self._save_frames("iteration_00", acq)
         first = _Measured(self.strehl(acq), acq.true_strehl)
         state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl, 0, initial.copy()))
+        self.check_diversity(acq, state.estimate)
         results: list[IterationResult] = []
         for k in range(1, c.iterations + 1):
             self._check_abort()

@@ -31,9 +31,11 @@ class CalibrationCommands:
         p = self.p
 
         def work(job: Job) -> dict:
+            what = "each electrode, then each mirror mode" if p.loop.config.modal_pokes else "each electrode"
+
             def progress(done: int, total: int) -> None:
                 job.check_cancel()
-                job.report(done / total, f"electrode {done}/{total}")
+                job.report(done / total, f"push-pull {done}/{total} ({what})")
 
             p.loop.measure_interaction_matrix(progress=progress)
             c = p.loop.control
