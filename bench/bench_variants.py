@@ -68,6 +68,10 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         {"sim": {"focal": {"flip_x": True}}, "calibration": {"register_focal": False}},
         "the mirrored camera without registration: what the issue saw (not counted in the target)",
     ),
+    "focal-stop-0.9": (
+        {"sim": {"focal": {"mirror_scale": 0.9}}},
+        "the focal path sees the mirror through a stop 0.9 of the beam: its diversity 0.9 of the configured",
+    ),
 }
 
 
@@ -115,6 +119,7 @@ def run(name: str, index: int, iterations: int, seed_base: int = 100) -> dict:
             "max_volts": max(peak_v) if peak_v else None,
             "parked": loop.parked(),
             "registration": None if reg is None else reg.summary(),
+            "diversity_scale": None if result.diversity_check is None else result.diversity_check.scale,
             "warnings": result.warnings,
             "seconds": time.perf_counter() - t0,
         }  # fmt: skip

@@ -140,5 +140,7 @@ def print_result(result, plots, as_json: bool, seconds: float) -> None:
     print(f"{headline(result)}; {seconds:.0f} s")
     if result.registration is not None:
         print(result.registration.summary())
+    if result.diversity_check is not None:
+        print(result.diversity_check.summary())
     names = ", ".join(Path(p).name for p in plots)
     print(f"report: {result.run_dir}/report.html ({names}, result.json, iterations.jsonl, frames/)")

@@ -199,10 +199,12 @@ class InteractionResult(_Result):
     modes_kept: int
     singular_values: list[float]
     noise_floor: float = Field(
-        description="no mode is kept below this singular value: the matrix's noise along one mode times "
-        "aoctl.control.loop.NOISE_MARGIN, px/V"
+        description="the matrix's noise along a mode, RMS over the modes, times aoctl.control.loop.NOISE_MARGIN, "
+        "px/V: a mode is kept only above its own noise times that margin"
     )
-    dropped_for_noise: int = Field(description="modes above svd_threshold dropped as within that noise")
+    dropped_for_noise: int = Field(
+        description="real-looking modes (above NOTABLE_MODE_SHARE of the largest) dropped as within that noise"
+    )
 
 
 class DiversityResult(_Result):
