@@ -70,7 +70,7 @@ VARIANTS: dict[str, tuple[dict, str]] = {
     ),
     "focal-stop-0.9": (
         {"sim": {"focal": {"mirror_scale": 0.9}}},
-        "the focal path sees the mirror through a stop 0.9 of the beam: its diversity 0.9 of the configured",
+        "the focal path images the mirror at 0.9 of the WFS's scale: diversity and tilt probes 0.9 (not counted)",
     ),
 }
 

@@ -60,8 +60,9 @@ class FocalSettings(_Section):
         1.0,
         gt=0.5,
         le=1.0,
-        description="the focal path sees the mirror through a stop this share of the WFS beam across: its shapes "
-        "(the diversity among them) look magnified; the aberrations stay as they are",
+        description="the focal path images the mirror at this share of the WFS's scale (its pupil spans this share "
+        "of the beam): the mirror's shapes, its tilt and the diversity among them, look magnified there; the "
+        "aberrations stay as they are",
     )
 
 

@@ -371,8 +371,9 @@ class Calibration:
             log.info("%s", check.summary())
             if not check.within_tolerance:
                 self._warn(
-                    f"{check.summary()}: the focal path sees the mirror's defocus scaled (a stop, a magnification); "
-                    "the reconstruction assumes the configured diversity"
+                    f"{check.summary()}: the focal camera's pupil is not the WFS's view of the mirror (a relay "
+                    "magnification or a stop); the registered pixel scale is off by about as much, and the "
+                    "reconstruction assumes the configured diversity: check the focal path's relay optics"
                 )
         return check
 
