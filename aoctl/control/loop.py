@@ -425,16 +425,19 @@ class ClosedLoop:
         return d - (d @ dropped.T) @ dropped
 
     def parked(self) -> bool:
-        """The mirror has sat at its safety limits for PARKED_STEPS steps with no gain in slope error: a
-        fault to report (the reference asks for more than the mirror makes), not a steady state."""
+        """The mirror has sat at its safety limits for PARKED_STEPS steps with no gain in slope error (no error
+        in them 1 % below the best of this saturated run before them): a fault to report (the reference asks
+        for more than the mirror makes), not a steady state."""
         s = self.stats
         if s.saturated_run < PARKED_STEPS or len(s.history) < PARKED_STEPS:
             return False
         window = s.history[-PARKED_STEPS:]
-        half = PARKED_STEPS // 2
-        # the best of each half: on the tests' bench a saturated loop's error jumps by 20-25 % from frame to
-        # frame, so one frame against another says nothing about a trend
-        return min(window[half:]) >= min(window[:half]) * (1 - SETTLE_FRACTION)
+        before = s.history[-min(s.saturated_run, len(s.history)) : -PARKED_STEPS]  # this saturated run's, earlier
+        if not before:
+            before, window = window[: PARKED_STEPS // 2], window[PARKED_STEPS // 2 :]
+        # no new best: on the tests' bench a saturated loop's error hops between levels 8-25 % apart from frame
+        # to frame, so one frame against another, or one half-window against the other, says nothing of a trend
+        return min(window) >= min(before) * (1 - SETTLE_FRACTION)
 
     def restart_clock(self) -> None:
         """Forget when the last command went out (the loop starts again: no rate from the pause)."""
