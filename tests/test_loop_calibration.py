@@ -459,17 +459,21 @@ def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
     assert np.sqrt(np.sum((made[3:25] - out[3:25]) ** 2)) < 0.12 * np.sqrt(np.sum(out[3:25] ** 2))  # clipped: 0.15
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 2])
-def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
-    cfg = config(seed=seed, ncpa=0.25)
+def calibrated_afresh(cfg: Config, run_dir):
+    """A calibration run on a bench of its own: interaction matrix, loop closed, then `cfg`'s iterations."""
     with open_devices(cfg) as dev:
         loop = build_loop(dev, cfg)
         loop.measure_interaction_matrix()
         loop.converge()
         cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                          tmp_path / "run", truth=dev.truth)  # fmt: skip
-        result = cal.run()
+                          run_dir, truth=dev.truth)  # fmt: skip
+        return cal.run()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", [1, 2])
+def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
+    result = calibrated_afresh(config(seed=seed, ncpa=0.25), tmp_path / "run")
     best = max(r.true_strehl for r in result.iterations)
     assert result.initial_true_strehl < 0.5 and best > 0.9
     assert best > result.fitting_limit_strehl - 0.05
@@ -484,12 +488,6 @@ def test_a_focal_path_that_sees_the_mirror_scaled_is_told(tmp_path):
     frames the diversity is 0.9 of the configured one: measured from the planes, and said."""
     base = config(seed=3, iterations=1)
     cfg = base.model_copy(update={"sim": base.sim.model_copy(update={"focal": FocalSettings(mirror_scale=0.9)})})
-    with open_devices(cfg) as dev:
-        loop = build_loop(dev, cfg)
-        loop.measure_interaction_matrix()
-        loop.converge()
-        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                          tmp_path / "run", truth=dev.truth)  # fmt: skip
-        result = cal.run()
+    result = calibrated_afresh(cfg, tmp_path / "run")
     assert 0.87 < result.diversity_check.scale < 0.94
     assert any("diversity at the focal camera" in w for w in result.warnings)

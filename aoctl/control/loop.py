@@ -270,7 +270,7 @@ class ClosedLoop:
             )
             while amplitude >= c.poke_v / 2 and self._beyond_limits(now, amplitude * v):
                 amplitude *= 0.8  # near the limits: a smaller poke, never one beyond them
-            if amplitude >= c.poke_v / 2 and not self._beyond_limits(now, amplitude * v):
+            if amplitude >= c.poke_v / 2:  # the loop above left it within the limits
                 one, two = (r / amplitude for r in self._push_pull(amplitude * v, always_valid))
                 zonal_one, zonal_two = first @ v, second @ v
                 zonal_var = float(np.sum(((zonal_one - zonal_two) / 2) ** 2))
