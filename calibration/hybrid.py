@@ -9,7 +9,9 @@ still matched poorly and the best objective so far kept:
 1. "misell": a multi-plane Gerchberg-Saxton retrieval seeded with the network's guess
    (`misell`), refined by L-BFGS;
 2. "fallback": a few starts scattered around the network's guess, plus zero, as one batch.
-A start outside the basin costs a retry, not a wrong answer.  Without a network
+A start outside the basin costs a retry, not a wrong answer.  The stages' L-BFGS runs on
+a coarser model pupil (`search_pupil_pixels`), which decides the basin at a fraction of the
+cost, and only each sample's best start is refined on the full one.  Without a network
 (`--method misell`) the first start is zero and the same stages follow.
 """
 
@@ -39,6 +41,7 @@ class HybridOptions:
     fallback_spread_waves: float = 0.2  # RMS per mode of the scatter, times 1/n_j as the protocol
     misell_first: bool = True  # the Misell stage before the scattered starts (False: after them)
     screen_iterations: int = 0  # > 0: several starts run this many iterations, only the best goes on
+    search_pupil_pixels: int | None = 128  # model sampling of the escalation stages' L-BFGS (None: the full one)
     seed: int = 0
 
     def stages(self, network: bool) -> list[str]:
@@ -89,6 +92,8 @@ class HybridReconstructor:
         self.options = options or HybridOptions()
         self.n_modes = lbfgs.n_modes
         self.stages = self.options.stages(network is not None)
+        coarse = self.options.search_pupil_pixels
+        self.search = lbfgs.resampled(coarse) if coarse and coarse < lbfgs.pupil_pixels else lbfgs
         self.misell = None
         if self.options.misell_iterations > 0:
             model = lbfgs.model
@@ -114,24 +119,33 @@ class HybridReconstructor:
         starts[0] = 0.0
         return starts
 
-    def _screened(self, data, diversity, starts: np.ndarray) -> list[Reconstruction]:
-        """The best of several starts (S, P, M) per sample: all run a few iterations, the best to convergence.
-
-        A start that is no better than the others after `screen_iterations` rarely ends better:
-        early abandonment keeps most of the cost of a multi-start off the poor starts.
-        """
-        n = self.options.screen_iterations
-        if starts.shape[1] == 1 or n <= 0:
-            return self.lbfgs.reconstruct_starts(data, diversity, starts)
-        short = replace(self.lbfgs.settings, max_iter=n, max_eval=None)
-        screened = self.lbfgs.reconstruct_starts(data, diversity, starts, short)
-        leaders = np.stack([r.coefficients for r in screened])[:, None]
-        finished = self.lbfgs.reconstruct_starts(data, diversity, leaders)
-        for s, f in zip(screened, finished, strict=True):
+    @staticmethod
+    def _finished(data, diversity, leads: list[Reconstruction], lbfgs: LbfgsReconstructor) -> list[Reconstruction]:
+        """Each sample's leading start run on by `lbfgs` to its end; efforts add up."""
+        finished = lbfgs.reconstruct_starts(data, diversity, np.stack([r.coefficients for r in leads])[:, None])
+        for s, f in zip(leads, finished, strict=True):
             f.evaluations += s.evaluations
             f.start = s.start
             f.all_objectives = [o if k != s.start else f.objective for k, o in enumerate(s.all_objectives)]
         return finished
+
+    def _screened(self, data, diversity, starts: np.ndarray) -> list[Reconstruction]:
+        """The best of several starts (S, P, M) per sample, ended on the full model sampling.
+
+        The starts run on the search model (`search_pupil_pixels`), where a sample's
+        basin is decided at a fraction of the cost, and the best of them is then refined
+        on the full one, whose objective is what the stages compare.  With
+        `screen_iterations`, every start runs only that many iterations and the best goes
+        on: a start that is no better than the others by then rarely ends better.
+        """
+        n = self.options.screen_iterations
+        search = self.search
+        if starts.shape[1] > 1 and n > 0:
+            short = replace(search.settings, max_iter=n, max_eval=None)
+            leads = self._finished(data, diversity, search.reconstruct_starts(data, diversity, starts, short), search)
+        else:
+            leads = search.reconstruct_starts(data, diversity, starts)
+        return leads if search is self.lbfgs else self._finished(data, diversity, leads, self.lbfgs)
 
     def _misell_stage(self, a, view, diversity, guess, poor: list[int], seed_offset: int) -> list[Reconstruction]:
         """L-BFGS from Misell's retrieval seeded with the guess and with scattered copies of it."""
@@ -180,7 +194,7 @@ class HybridReconstructor:
             guess = self.network.coefficients(view, diversity, self.n_modes, self.pixel_scale)
         else:
             guess = np.zeros((len(view), self.n_modes))
-        results = self.lbfgs.reconstruct_starts(a, diversity, guess[:, None])
+        results = self._screened(a, diversity, guess[:, None])
         for stage in self.stages[self.stages.index("lbfgs") + 1 :]:
             poor = self._poor(results, n_planes)
             if not poor:

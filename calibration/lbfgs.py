@@ -107,8 +107,21 @@ class LbfgsReconstructor:
         self.shared_shift = shared_shift
         self.settings = settings or LbfgsOptions()
         self.chunk = int(chunk)
-        pupil = PupilSpec(n_pixels=pupil_pixels or default_pupil_pixels(n_modes))
+        self.pupil_pixels = pupil_pixels or default_pupil_pixels(n_modes)
+        pupil = PupilSpec(n_pixels=self.pupil_pixels)
         self.model = PhaseDiversityModel(n_modes, pupil, shape, pixel_scale, method, dtype, device)
+        self._made = dict(shape=shape, pixel_scale=pixel_scale, method=method, dtype=dtype, device=device)
+
+    def resampled(self, pupil_pixels: int) -> LbfgsReconstructor:
+        """The same reconstructor on a model pupil of `pupil_pixels` samples across."""
+        return LbfgsReconstructor(
+            self.n_modes,
+            pupil_pixels=pupil_pixels,
+            shared_shift=self.shared_shift,
+            settings=self.settings,
+            chunk=self.chunk,
+            **self._made,
+        )
 
     def objective(self, data: np.ndarray | RecordedFrames, diversity: np.ndarray) -> NCCObjective | FrameObjective:
         """The frame objective for recorded frames, the paper's NCC for field amplitudes."""

@@ -68,6 +68,24 @@ def test_stages_are_named_in_the_order_they_run():
     assert HybridOptions(misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs"]
 
 
+def test_the_stages_search_on_a_coarse_model_and_end_on_the_full_one():
+    """At 30 modes (256-px model) the stages' starts run on 128 px; what they return is
+    the full model's optimum, so its objective is the full model's at its coefficients."""
+    truth = _scaled(30, 2, 0.4, seed=7)
+    amps = make_amplitudes(truth)
+    lbfgs = LbfgsReconstructor(30)
+    options = HybridOptions(accept_ncc=1.1, misell_iterations=10, misell_starts=1, fallback_starts=1)  # every stage runs
+    hybrid = HybridReconstructor(None, lbfgs, 0.25, options)
+    assert (lbfgs.pupil_pixels, hybrid.search.pupil_pixels) == (256, 128)
+    results = hybrid.reconstruct_batch(amps, DIV)
+    full = lbfgs.objective(amps, DIV)(torch.as_tensor(np.stack([r.coefficients for r in results]), dtype=torch.float32))
+    for r, f in zip(results, full.tolist(), strict=True):
+        assert len(r.all_objectives) == 3  # the first L-BFGS, Misell's start, the fallback start
+        assert r.objective == pytest.approx(f, abs=1e-5)
+    same = HybridReconstructor(None, lbfgs, 0.25, HybridOptions(search_pupil_pixels=None))
+    assert same.search is lbfgs
+
+
 @pytest.mark.slow
 def test_without_a_network_the_stages_recover_what_zero_init_misses():
     """Strong 25-mode aberrations where L-BFGS from zero ends in a wrong minimum for some."""
