@@ -9,7 +9,7 @@ Test sets follow the paper protocol (seed 2026, never used to choose a setting),
   up to +-7 pixels in x and y (the paper's augmentation range), sub-pixel, by tip/tilt;
 - `hcipy_clean`, `hcipy_b12_p1e6`: the same made by HCIPy (bench/hcipy_render.py), an
   optics package we did not write; its camera pixels integrate over their area.
-Rows: L-BFGS from zero and the hybrid (25 modes), with the frame objective (`frames`,
+Rows: L-BFGS from zero and the hybrid (at the mode counts with a shipped network), with the frame objective (`frames`,
 the default for intensities) and the paper's NCC of preprocessed amplitudes (`ncc`).
 `--crb` measures the error at 0.1 waves RMS against the Cramer-Rao bound, 1e4-1e7 photons.
 Every sample is appended to a JSON-lines file as it finishes (resumable); `--summary`
@@ -130,6 +130,7 @@ def run(args: argparse.Namespace) -> None:
 
     from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
     from calibration.dataset import load_npz
+    from calibration.network import MODELS_DIR
     from calibration.quality import warnings
     from calibration.reconstruct import prepared_input
 
@@ -144,7 +145,7 @@ def run(args: argparse.Namespace) -> None:
             for objective in args.objectives:
                 inputs = None
                 for method in args.methods:
-                    if method == "hybrid" and modes != 25:
+                    if method == "hybrid" and not (MODELS_DIR / f"unet{modes}.pt").exists():
                         continue
                     todo = [i for i in range(count) if (variant, modes, method, objective, i) not in done]
                     if not todo:

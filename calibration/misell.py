@@ -35,13 +35,28 @@ class MisellOptions:
 
     iterations: int = 100
     pupil_pixels: int = 64  # 64 samples across resolve the protocol's modes up to radial order 13
+    fit_rounds: int = 8  # rounds of the phase-difference fit (PhaseDifferenceFit)
 
 
 class PhaseDifferenceFit:
-    """Noll coefficients (waves) of a wrapped pupil phase, from neighbouring pixels' phase differences."""
+    """Noll coefficients (waves) of a wrapped pupil phase, from neighbouring pixels' phase differences.
 
-    def __init__(self, pupil: Pupil, n_modes: int) -> None:
+    Near the rim a strong high-order aberration changes by more than half a wave between
+    neighbours, where a difference wraps.  So the fit is repeated `rounds` times on the
+    field with the last fit's phase taken off, whose differences are smaller.  Of 16
+    protocol 50-mode aberrations fitted from their exact field, 13 are off (by up to 0.45
+    waves) after one round at 64 samples across and 6 after eight; at 128 samples, 8 and 1.
+    Where the phase changes by half a wave per sample, the light leaves the sampling's
+    field of view (N/2 lambda/D for N samples), far outside the camera's: the data do not
+    fix the phase there either.
+    """
+
+    def __init__(self, pupil: Pupil, n_modes: int, rounds: int = 1) -> None:
+        if rounds < 1:
+            raise ValueError(f"the fit needs at least one round, got {rounds}")
         basis = pupil.basis(n_modes)  # (M, N, N)
+        self.rounds = rounds
+        self._basis = torch.as_tensor(basis, dtype=torch.float64)
         m = pupil.mask
         self._pairs_x = m[:, 1:] & m[:, :-1]
         self._pairs_y = m[1:, :] & m[:-1, :]
@@ -51,14 +66,21 @@ class PhaseDifferenceFit:
         self._solve = np.linalg.pinv(design)  # (M - 1, pairs)
         self.n_modes = n_modes
 
-    def __call__(self, field: torch.Tensor) -> np.ndarray:
-        """(S, N, N) complex pupil fields -> (S, n_modes) coefficients, piston 0."""
-        u = field.to(torch.complex128)
+    def _once(self, u: torch.Tensor) -> np.ndarray:
         dx = torch.angle(u[:, :, 1:] * u[:, :, :-1].conj()).cpu().numpy()[:, self._pairs_x]
         dy = torch.angle(u[:, 1:, :] * u[:, :-1, :].conj()).cpu().numpy()[:, self._pairs_y]
         waves = np.concatenate([dx, dy], axis=1) / (2 * math.pi)
         c = np.zeros((u.shape[0], self.n_modes))
         c[:, 1:] = waves @ self._solve.T
+        return c
+
+    def __call__(self, field: torch.Tensor) -> np.ndarray:
+        """(S, N, N) complex pupil fields -> (S, n_modes) coefficients, piston 0."""
+        u = field.to(torch.complex128).cpu()
+        c = self._once(u)
+        for _ in range(self.rounds - 1):
+            phase = torch.tensordot(torch.as_tensor(c), self._basis, dims=1)
+            c += self._once(u * torch.polar(torch.ones_like(phase), -2 * math.pi * phase))
         return c
 
 
@@ -81,7 +103,7 @@ class MisellStart:
         self.propagator = Propagator(n, shape, pixel_scale, "mft", torch.float32, self.device)
         self._amplitude = torch.as_tensor(self.pupil.amplitude, dtype=torch.float32, device=self.device)
         self._basis = torch.as_tensor(self.pupil.basis(max(n_modes, DEFOCUS + 1)), dtype=torch.float32)
-        self._fit = PhaseDifferenceFit(self.pupil, n_modes)
+        self._fit = PhaseDifferenceFit(self.pupil, n_modes, self.options.fit_rounds)
 
     def _pupil_field(self, coefficients: np.ndarray) -> torch.Tensor:
         c = torch.as_tensor(np.asarray(coefficients, float)[:, : self.n_modes], dtype=torch.float32)

@@ -139,18 +139,19 @@ def test_hybrid_on_camera_frames_matches_its_amplitude_accuracy(shipped, fixed_s
 
 
 @pytest.mark.slow
-def test_the_shipped_50_mode_network_beats_zero_init_lbfgs_at_its_mode_count():
-    """8 protocol samples of 50 modes (seed 5050, made at 384 px): the network's guess alone
-    has a lower mean residual than L-BFGS from zero (which ends in wrong minima on the strong
-    ones), and it loads with a card that serves 50 modes only."""
-    network = TrainedNetwork(resolve_model_path(None, 50))
-    assert network.card.modes == 50 and network.card.samples_seen > 100_000
-    with pytest.raises(NetworkMismatchError, match="trained for 50 modes"):
+@pytest.mark.parametrize("modes", [50, 100])
+def test_the_shipped_high_mode_networks_beat_zero_init_lbfgs_at_their_mode_count(modes):
+    """8 protocol samples (seed 101 x modes, made at 384 px): the network's guess alone has a
+    lower mean residual than L-BFGS from zero (which ends in wrong minima on the strong
+    ones), and it loads with a card that serves its own mode count only."""
+    network = TrainedNetwork(resolve_model_path(None, modes))
+    assert network.card.modes == modes and network.card.samples_seen > 100_000
+    with pytest.raises(NetworkMismatchError, match=f"trained for {modes} modes"):
         network.check(25, 0.25, (128, 128), DIV)
-    truth = sample_coefficients(50, 8, np.random.default_rng(5050))
+    truth = sample_coefficients(modes, 8, np.random.default_rng(101 * modes))
     amps = make_amplitudes(truth, diversity=DIV)
-    net = NetworkReconstructor(network, 50, 0.25).reconstruct_batch(amps, DIV)
-    zero = LbfgsReconstructor(50).reconstruct_batch(amps, DIV, "zero")
+    net = NetworkReconstructor(network, modes, 0.25).reconstruct_batch(amps, DIV)
+    zero = LbfgsReconstructor(modes).reconstruct_batch(amps, DIV, "zero")
 
     def mean_residual(rs):
         return np.mean([residual_rms(r.coefficients, t) for r, t in zip(rs, truth, strict=True)])

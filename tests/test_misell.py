@@ -46,6 +46,21 @@ def test_a_wrapped_phase_of_several_waves_gives_back_its_coefficients():
     np.testing.assert_allclose(fitted, truth, atol=1e-8)
 
 
+def test_differences_that_wrap_at_the_rim_are_fitted_in_rounds():
+    """50-mode protocol aberrations on 128 samples: steep high orders change by more than
+    half a wave between neighbours near the rim, so one fit is off for half of them; rounds
+    on the field with the last fit taken off give nearly all of them back exactly."""
+    pupil = Pupil(PupilSpec(n_pixels=128))
+    truth = sample_coefficients(50, 16, np.random.default_rng(2027))
+    field = torch.as_tensor(pupil.amplitude * np.exp(2j * np.pi * np.tensordot(truth, pupil.basis(50), axes=(-1, 0))))
+    once = residual_rms(PhaseDifferenceFit(pupil, 50)(field), truth)
+    rounds = residual_rms(PhaseDifferenceFit(pupil, 50, rounds=8)(field), truth)
+    assert (once > 1e-3).sum() >= 6, once
+    assert (rounds > 1e-3).sum() <= 1 and np.median(rounds) < 1e-9, rounds
+    with pytest.raises(ValueError, match="at least one round"):
+        PhaseDifferenceFit(pupil, 50, rounds=0)
+
+
 def test_misell_starts_far_closer_to_a_strong_aberration_than_zero():
     truth = _scaled(25, 2, 0.5, seed=21)
     amps = make_amplitudes(truth, pupil_pixels=256)
@@ -74,7 +89,8 @@ def test_the_stages_search_on_a_coarse_model_and_end_on_the_full_one():
     truth = _scaled(30, 2, 0.4, seed=7)
     amps = make_amplitudes(truth)
     lbfgs = LbfgsReconstructor(30)
-    options = HybridOptions(accept_ncc=1.1, misell_iterations=10, misell_starts=1, fallback_starts=1)  # every stage runs
+    # accept_ncc above 1: every stage runs
+    options = HybridOptions(accept_ncc=1.1, misell_iterations=10, misell_starts=1, fallback_starts=1)
     hybrid = HybridReconstructor(None, lbfgs, 0.25, options)
     assert (lbfgs.pupil_pixels, hybrid.search.pupil_pixels) == (256, 128)
     results = hybrid.reconstruct_batch(amps, DIV)
