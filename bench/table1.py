@@ -5,11 +5,14 @@ cached in bench/data/.  The noisy variant is the same set seen by an 8-bit camer
 and read noise, a background) and moved by up to +-3 pixels.  Every sample is appended to a
 JSON-lines file as it finishes, so an interrupted run resumes; `--summary` prints the table
 (means and medians with 95 % bootstrap intervals) and writes the efficiency-vs-input-RMS
-scatter with a 50-point moving average as PNG (figure 5).
+scatter with a 50-point moving average as PNG (figure 5).  `--objective frames` fits the
+same sets as intensities with the frame objective (|E|^2: a noiseless camera), the
+default for intensity data (docs/frames.md); its rows read "clean-frames".
 
     python bench/table1.py --modes 25 --count 200 --methods net zero random hybrid
     python bench/table1.py --modes 25 --count 100 --variant noisy
     python bench/table1.py --modes 50 100 --count 100 --seed 2026 --methods misell hybrid
+    python bench/table1.py --modes 50 --count 100 --seed 2026 --objective frames --methods zero hybrid
     python bench/table1.py --summary
 """
 
@@ -87,7 +90,24 @@ def _done(out: Path) -> set[tuple]:
     if not out.exists():
         return set()
     rows = (json.loads(ln) for ln in out.read_text().splitlines() if ln.strip())
-    return {(r["variant"], r["modes"], r["method"], r["seed"], r["sample"]) for r in rows}
+    return {(r["variant"], r.get("objective", "ncc"), r["modes"], r["method"], r["seed"], r["sample"]) for r in rows}
+
+
+def _inputs(data, objective: str):
+    """What the objective takes: the NCC normalised amplitudes, the frame objective recorded frames.
+
+    For the frame objective the set is seen as intensities (|E|^2, or the noisy camera's
+    frames): a noiseless camera for the clean variant.
+    """
+    from calibration.dataset import PhaseDiversitySet
+    from calibration.reconstruct import prepared_input
+
+    amps = data.amplitudes()
+    if objective == "ncc":
+        return amps
+    images = amps.astype(np.float64) ** 2 if data.kind == "amplitude" else data.images
+    seen = PhaseDiversitySet(images=images, diversity=data.diversity, pixel_scale=data.pixel_scale, kind="intensity")
+    return prepared_input(seen, "frames")[0]
 
 
 def run(args: argparse.Namespace) -> None:
@@ -102,22 +122,24 @@ def run(args: argparse.Namespace) -> None:
     done = _done(out)
     for modes in args.modes:
         data = load_npz(test_set(modes, args.count, args.seed, args.variant))
-        amps = data.amplitudes()
+        inputs = _inputs(data, args.objective)
         for method in args.methods:
-            todo = [i for i in range(args.count) if (args.variant, modes, method, args.seed, i) not in done]
+            key = (args.variant, args.objective, modes, method, args.seed)
+            todo = [i for i in range(args.count) if (*key, i) not in done]
             if not todo:
                 continue
             rec = _reconstructor(method, modes, data)
-            print(f"{args.variant} {modes} modes, {method}: {len(todo)} samples", file=sys.stderr)
+            print(f"{args.variant} {modes} modes, {method}/{args.objective}: {len(todo)} samples", file=sys.stderr)
             t0 = time.time()
             with out.open("a") as f:
                 for lo in range(0, len(todo), args.batch):
                     idx = todo[lo : lo + args.batch]
-                    results = rec(amps[idx], idx[0])
+                    results = rec(inputs[idx], idx[0])
                     for i, r in zip(idx, results, strict=True):
                         truth = data.coefficients[i]
                         row = {
                             "variant": args.variant,
+                            "objective": args.objective,
                             "modes": modes,
                             "method": method,
                             "seed": args.seed,
@@ -167,7 +189,9 @@ def summary(args: argparse.Namespace) -> None:
     rng = np.random.default_rng(0)
     groups: dict[tuple, list[dict]] = {}
     for r in rows:  # one file may hold several seeds: each is its own table row
-        groups.setdefault((r["variant"], r["modes"], r["method"], r["seed"]), []).append(r)
+        objective = r.get("objective", "ncc")  # rows before the frame objective are all NCC
+        data = r["variant"] if objective == "ncc" else f"{r['variant']}-{objective}"
+        groups.setdefault((data, r["modes"], r["method"], r["seed"]), []).append(r)
     print(
         "| data | seed | modes | method | n | mean residual (95% CI) | median residual (95% CI) | s/sample mean "
         "(median) | eff > 0.99 | eff < 0.9 at input < 0.6 waves | median eff | paper mean, s |"
@@ -187,7 +211,7 @@ def summary(args: argparse.Namespace) -> None:
         low = eff[rms < 0.6]
         bad = np.mean(low < 0.9) if len(low) else float("nan")
         paper = PAPER.get(modes, {}).get(method)
-        ref = f"{paper[0]:.2e}, {paper[1]:.2f}" if paper and variant == "clean" else ""
+        ref = f"{paper[0]:.2e}, {paper[1]:.2f}" if paper and variant.startswith("clean") else ""
         print(
             f"| {variant} | {seed} | {modes} | {NAMES[method]} | {len(rs)} | {res.mean():.2e} ({mlo:.1e}-{mhi:.1e}) "
             f"| {np.median(res):.2e} ({dlo:.1e}-{dhi:.1e}) | {sec.mean():.3f} ({np.median(sec):.3f}) "
@@ -206,6 +230,9 @@ def main() -> None:
     p.add_argument("--count", type=int, default=200)
     p.add_argument("--seed", type=int, default=2027)
     p.add_argument("--variant", choices=["clean", "noisy"], default="clean")
+    p.add_argument(
+        "--objective", choices=["ncc", "frames"], default="ncc", help="ncc: the paper's; frames: as intensities"
+    )
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--batch", type=int, default=8, help="samples per batch")
     p.add_argument("--threads", type=int, default=2)

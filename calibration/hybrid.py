@@ -34,6 +34,9 @@ class HybridOptions:
     """The escalation stages of the hybrid method (see module docstring)."""
 
     accept_ncc: float = 0.995
+    # frames: escalate where a plane leaves more than this share of its signal unexplained
+    # (quality.excess); stricter than the 0.2 that makes a warning, since a retry costs only time
+    escalate_excess: float = 0.02
     misell_iterations: int = 100  # 0: no Misell stage
     misell_starts: int = 4  # seeds of the retrieval: the guess, then the guess plus scatter
     misell_spread_waves: float = 0.5  # RMS per mode of that scatter, times 1/n_j
@@ -167,7 +170,8 @@ class HybridReconstructor:
         return self._screened(a[poor], diversity, starts)
 
     def _poor(self, results: list[Reconstruction], n_planes: int) -> list[int]:
-        return [i for i, r in enumerate(results) if not matches(r, n_planes, self.options.accept_ncc)]
+        o = self.options
+        return [i for i, r in enumerate(results) if not matches(r, n_planes, o.accept_ncc, o.escalate_excess)]
 
     @staticmethod
     def _keep_best(results: list[Reconstruction], which: list[int], retried: list[Reconstruction]) -> None:

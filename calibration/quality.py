@@ -69,16 +69,16 @@ def excess(plane: dict) -> float:
     return (1.0 - 1.0 / c) / signal if signal > 0 else 0.0
 
 
-def plane_matches(plane: dict) -> bool:
-    return excess(plane) <= EXCESS_WRONG
+def plane_matches(plane: dict, excess_line: float = EXCESS_WRONG) -> bool:
+    return excess(plane) <= excess_line
 
 
-def matches(result: Reconstruction, n_planes: int, accept_ncc: float) -> bool:
-    """Whether the fit explains its data: every plane (frames), or the mean NCC (amplitudes)."""
+def matches(result: Reconstruction, n_planes: int, accept_ncc: float, excess_line: float = EXCESS_WRONG) -> bool:
+    """Whether the fit explains its data: every plane within `excess_line` (frames), or the mean NCC (amplitudes)."""
     planes = plane_quality(result)
     if planes is None:
         return -result.objective / n_planes >= accept_ncc
-    return all(plane_matches(p) for p in planes)
+    return all(plane_matches(p, excess_line) for p in planes)
 
 
 def warnings(result: Reconstruction, diversity) -> list[str]:
