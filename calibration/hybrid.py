@@ -9,9 +9,10 @@ still matched poorly and the best objective so far kept:
 1. "misell": a multi-plane Gerchberg-Saxton retrieval seeded with the network's guess
    (`misell`), refined by L-BFGS;
 2. "fallback": a few starts scattered around the network's guess, plus zero, as one batch.
-A start outside the basin costs a retry, not a wrong answer.  The stages' L-BFGS runs on
-a coarser model pupil (`search_pupil_pixels`), which decides the basin at a fraction of the
-cost, and only each sample's best start is refined on the full one.  Without a network
+A start outside the basin costs a retry, not a wrong answer; so frame fits escalate at a
+stricter line (`escalate_excess`) than the one that warns.  Every L-BFGS start, the first
+included, runs on a coarser model pupil (`search_pupil_pixels`), which decides the basin at
+a fraction of the cost, and only each sample's best is refined on the full one.  Without a network
 (`--method misell`) the first start is zero and the same stages follow.
 """
 
@@ -44,7 +45,7 @@ class HybridOptions:
     fallback_spread_waves: float = 0.2  # RMS per mode of the scatter, times 1/n_j as the protocol
     misell_first: bool = True  # the Misell stage before the scattered starts (False: after them)
     screen_iterations: int = 0  # > 0: several starts run this many iterations, only the best goes on
-    search_pupil_pixels: int | None = 128  # model sampling of the escalation stages' L-BFGS (None: the full one)
+    search_pupil_pixels: int | None = 128  # model sampling every L-BFGS start runs on (None: the full one)
     seed: int = 0
 
     def stages(self, network: bool) -> list[str]:
