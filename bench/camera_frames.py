@@ -130,7 +130,7 @@ def run(args: argparse.Namespace) -> None:
 
     from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
     from calibration.dataset import load_npz
-    from calibration.network import MODELS_DIR
+    from calibration.network import shipped_model
     from calibration.quality import warnings
     from calibration.reconstruct import prepared_input
 
@@ -145,7 +145,7 @@ def run(args: argparse.Namespace) -> None:
             for objective in args.objectives:
                 inputs = None
                 for method in args.methods:
-                    if method == "hybrid" and not (MODELS_DIR / f"unet{modes}.pt").exists():
+                    if method == "hybrid" and shipped_model(modes) is None:
                         continue
                     todo = [i for i in range(count) if (variant, modes, method, objective, i) not in done]
                     if not todo:

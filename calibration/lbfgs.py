@@ -110,17 +110,21 @@ class LbfgsReconstructor:
         self.pupil_pixels = pupil_pixels or default_pupil_pixels(n_modes)
         pupil = PupilSpec(n_pixels=self.pupil_pixels)
         self.model = PhaseDiversityModel(n_modes, pupil, shape, pixel_scale, method, dtype, device)
-        self._made = dict(shape=shape, pixel_scale=pixel_scale, method=method, dtype=dtype, device=device)
 
     def resampled(self, pupil_pixels: int) -> LbfgsReconstructor:
         """The same reconstructor on a model pupil of `pupil_pixels` samples across."""
+        m = self.model
         return LbfgsReconstructor(
             self.n_modes,
+            shape=m.shape,
+            pixel_scale=m.pixel_scale,
             pupil_pixels=pupil_pixels,
+            method=m.propagator.method,
             shared_shift=self.shared_shift,
+            dtype=m.dtype,
+            device=m.device,
             settings=self.settings,
             chunk=self.chunk,
-            **self._made,
         )
 
     def objective(self, data: np.ndarray | RecordedFrames, diversity: np.ndarray) -> NCCObjective | FrameObjective:

@@ -59,11 +59,17 @@ def save_model(model: UNet, card: ModelCard, path: str | Path) -> Path:
     return pt
 
 
+def shipped_model(modes: int) -> Path | None:
+    """The shipped model for `modes` (calibration/models/unet<modes>.pt), or None."""
+    p = MODELS_DIR / f"unet{modes}.pt"
+    return p if p.exists() else None
+
+
 def resolve_model_path(name_or_path: str | Path | None, modes: int) -> Path:
     """A path as given, a shipped model's name ('unet25'), or the shipped default for `modes`."""
     if name_or_path is None:
-        p = MODELS_DIR / f"unet{modes}.pt"
-        if not p.exists():
+        p = shipped_model(modes)
+        if p is None:
             shipped = sorted(q.stem for q in MODELS_DIR.glob("*.pt"))
             raise NetworkMismatchError(
                 f"no shipped network for {modes} modes (shipped: {', '.join(shipped) or 'none'}); "

@@ -121,14 +121,14 @@ def test_without_a_network_the_stages_recover_what_zero_init_misses():
 def test_a_03_wave_aberration_is_recovered_from_noiseless_intensities_at_high_mode_counts(modes):
     """`aoctl reconstruct`'s path on intensity frames: the shipped network where there is one, else misell."""
     from calibration.dataset import PhaseDiversitySet
-    from calibration.network import MODELS_DIR
+    from calibration.network import shipped_model
     from calibration.reconstruct import reconstruct_set
     from calibration.settings import ReconstructionConfig
 
     truth = _scaled(modes, 2, 0.3, seed=modes)
     images = make_amplitudes(truth, pupil_pixels=512) ** 2
     data = PhaseDiversitySet(images=images, diversity=np.array(DIV), pixel_scale=0.25, coefficients=truth)
-    method = "hybrid" if (MODELS_DIR / f"unet{modes}.pt").exists() else "misell"
+    method = "hybrid" if shipped_model(modes) else "misell"
     report = reconstruct_set(data, ReconstructionConfig(modes=modes, method=method))
     assert report.stages[-2:] == ["misell", "fallback"]
     for r in report.results:
