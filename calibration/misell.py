@@ -36,6 +36,13 @@ class MisellOptions:
     iterations: int = 100
     pupil_pixels: int = 64  # 64 samples across resolve the protocol's modes up to radial order 13
     fit_rounds: int = 8  # rounds of the phase-difference fit (PhaseDifferenceFit)
+    # share of the model's field outside the camera frame kept at each plane's projection
+    # (0: the frame's light alone goes back); see MisellStart
+    outside_kept: float = 0.6
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.outside_kept <= 1.0:
+            raise ValueError(f"outside_kept is a share of the field, 0 to 1, got {self.outside_kept}")
 
 
 class PhaseDifferenceFit:
@@ -85,7 +92,17 @@ class PhaseDifferenceFit:
 
 
 class MisellStart:
-    """Coefficients (S, n_modes) in waves from normalised amplitudes (S, K, H, W) on K defocus planes."""
+    """Coefficients (S, n_modes) in waves from normalised amplitudes (S, K, H, W) on K defocus planes.
+
+    A strong aberration sends part of its light outside the camera frame (13-40 % for the
+    protocol's 100-mode inputs that fail).  The focal field is computed on the whole band the
+    pupil sampling holds (`pupil_pixels` / pixel_scale pixels across, the frame in its
+    centre); the projection puts the measured amplitude inside the frame, scaled to the
+    model's light there, and keeps `outside_kept` of the model's field outside, where nothing
+    was measured.  With the outside dropped (0) the truth is no fixed point: started at the
+    truth of 16 protocol 100-mode inputs, 128 samples across (where the fit of the exact
+    field is at most 0.17 waves off), 20 iterations ended 0.01-0.45 waves from it.
+    """
 
     def __init__(
         self,
@@ -100,7 +117,14 @@ class MisellStart:
         n = self.options.pupil_pixels
         self.pupil = Pupil(PupilSpec(n_pixels=n))
         self.device = torch.device(device)
-        self.propagator = Propagator(n, shape, pixel_scale, "mft", torch.float32, self.device)
+        h, w = (int(v) for v in shape)
+        band = int(round(n / pixel_scale)) if self.options.outside_kept > 0 else 0
+        grid = (max(h, band), max(w, band))
+        self._frame = (
+            slice(grid[0] // 2 - h // 2, grid[0] // 2 - h // 2 + h),
+            slice(grid[1] // 2 - w // 2, grid[1] // 2 - w // 2 + w),
+        )
+        self.propagator = Propagator(n, grid, pixel_scale, "mft", torch.float32, self.device)
         self._amplitude = torch.as_tensor(self.pupil.amplitude, dtype=torch.float32, device=self.device)
         self._basis = torch.as_tensor(self.pupil.basis(max(n_modes, DEFOCUS + 1)), dtype=torch.float32)
         self._fit = PhaseDifferenceFit(self.pupil, n_modes, self.options.fit_rounds)
@@ -124,10 +148,18 @@ class MisellStart:
         defocus = self._basis[DEFOCUS].to(self.device)
         factors = [torch.polar(torch.ones_like(defocus), 2 * math.pi * float(al) * defocus) for al in alphas]
         tiny = torch.finfo(torch.float32).tiny
+        kept, rows, cols = self.options.outside_kept, *self._frame
         for _ in range(self.options.iterations):
             for k, d in enumerate(factors):
                 e = self.propagator(u * d)
-                e = a[:, k] * e / e.abs().clamp_min(tiny)
+                inside = e[:, rows, cols]
+                magnitude = inside.abs()
+                ak = a[:, k]
+                scale = (magnitude * ak).sum((-2, -1), keepdim=True) / (ak * ak).sum((-2, -1), keepdim=True).clamp_min(
+                    tiny
+                )
+                e = e * kept
+                e[:, rows, cols] = scale * ak * inside / magnitude.clamp_min(tiny)
                 back = self.propagator.adjoint(e) * d.conj()
                 u = self._amplitude * back / back.abs().clamp_min(tiny)
         c = self._fit(u)

@@ -9,7 +9,7 @@ from aoctl.optics.propagation import Propagator
 from aoctl.optics.pupil import Pupil, PupilSpec
 from calibration.hybrid import HybridOptions, HybridReconstructor
 from calibration.lbfgs import LbfgsReconstructor
-from calibration.misell import MisellStart, PhaseDifferenceFit
+from calibration.misell import MisellOptions, MisellStart, PhaseDifferenceFit
 from calibration.protocol import sample_coefficients
 
 from .conftest import make_amplitudes
@@ -68,6 +68,25 @@ def test_misell_starts_far_closer_to_a_strong_aberration_than_zero():
     assert np.all(start[:, :3] == 0.0)
     residual = np.array([residual_rms(s, t) for s, t in zip(start, truth, strict=True)])
     assert np.all(residual < 0.5 * wavefront_rms(truth)), residual
+
+
+def test_keeping_the_light_outside_the_frame_keeps_misell_near_the_truth():
+    """A 0.6-wave aberration seen on a 16 lambda/D frame puts 14-20 % of its light outside it.
+    Started at the truth, the projection that drops that light walks away from it; the one
+    that keeps part of the model's field outside stays several times closer."""
+    truth = _scaled(25, 2, 0.6, seed=31)
+    frames = make_amplitudes(truth, pupil_pixels=256)[..., 32:96, 32:96]
+
+    def drift(kept: float) -> np.ndarray:
+        options = MisellOptions(iterations=10, outside_kept=kept)
+        c = MisellStart(25, (64, 64), 0.25, options)(frames, DIV, start=truth)
+        return np.array([residual_rms(ci, t) for ci, t in zip(c, truth, strict=True)])
+
+    dropped, kept = drift(0.0), drift(0.6)
+    assert np.all(dropped > 0.2), dropped
+    assert np.all(kept < 0.5 * dropped), (kept, dropped)
+    with pytest.raises(ValueError, match="share"):
+        MisellOptions(outside_kept=1.5)
 
 
 def test_misell_refuses_planes_and_diversity_that_do_not_match():
