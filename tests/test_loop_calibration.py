@@ -107,6 +107,7 @@ def test_interaction_matrix_matches_the_true_gradients(rig):
     assert abs(np.median(gain) - 1) < 0.02 and np.all(corr > 0.7)
 
 
+@pytest.mark.slow  # ~5-9 s: the README's test command stays under 3 minutes
 def test_the_modal_pokes_measure_the_weak_mirror_modes(rig):
     """The loop's weakest controlled modes (the most volts per slope) measured by the modal pass with less
     noise than single-electrode pokes give them (on this coarse bench they are not weak enough for much
@@ -144,6 +145,7 @@ def plate_null(bench) -> np.ndarray:
     return vt[-1]
 
 
+@pytest.mark.slow  # ~5-9 s: the README's test command stays under 3 minutes
 def test_no_mode_within_the_matrix_noise_is_integrated(rig):
     """Even with no relative threshold at all, the interaction matrix's own noise (two passes) drops the
     plate's null pattern, and repeated convergences on changing references do not wind it up; without
