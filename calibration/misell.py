@@ -120,10 +120,8 @@ class MisellStart:
         h, w = (int(v) for v in shape)
         band = int(round(n / pixel_scale)) if self.options.outside_kept > 0 else 0
         grid = (max(h, band), max(w, band))
-        self._frame = (
-            slice(grid[0] // 2 - h // 2, grid[0] // 2 - h // 2 + h),
-            slice(grid[1] // 2 - w // 2, grid[1] // 2 - w // 2 + w),
-        )
+        # the frame's axis pixel (size // 2) on the grid's axis pixel, as focal_coordinates puts them
+        self._frame = tuple(slice(g // 2 - f // 2, g // 2 - f // 2 + f) for g, f in zip(grid, (h, w), strict=True))
         self.propagator = Propagator(n, grid, pixel_scale, "mft", torch.float32, self.device)
         self._amplitude = torch.as_tensor(self.pupil.amplitude, dtype=torch.float32, device=self.device)
         self._basis = torch.as_tensor(self.pupil.basis(max(n_modes, DEFOCUS + 1)), dtype=torch.float32)

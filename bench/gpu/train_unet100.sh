@@ -9,8 +9,8 @@
 # schedule ends where the run does; a run that still overruns is stopped at a step boundary
 # by SIGINT (the trainer saves that step) and exported as it is. $OUT gets the model as
 # float16 (under the 16 MiB a file may bring back), its card, the settings and the training
-# log. Back here: python bench/gpu/import_model.py DIR (the files' folder) writes the
-# float32 model.pt and card where `--model` can load them.
+# log (bench/gpu/transfer.py pack). Back here: python bench/gpu/transfer.py unpack DIR DEST.pt
+# (DIR: the files' folder) writes the float32 model and card that `--model` loads.
 set -uo pipefail
 OUT=${OUT:-runs/gpu_out}
 RUN=${RUN:-/tmp/unet100_w16}
@@ -30,15 +30,4 @@ echo "steps: $steps" | tee -a "$log"
 timeout -s INT -k 60 $((BUDGET + 60)) "$PY" -m aoctl train "$RUN" --settings "$SETTINGS" --steps "$steps" --quiet 2>&1 | tee -a "$log"
 echo "train exit: ${PIPESTATUS[0]}" | tee -a "$log"
 "$PY" -m aoctl train "$RUN" --export 2>&1 | tee -a "$log" || exit 1
-"$PY" - "$RUN" "$OUT" <<'PYEOF' 2>&1 | tee -a "$log"
-import shutil, sys
-from pathlib import Path
-import torch
-run, out = Path(sys.argv[1]), Path(sys.argv[2])
-state = torch.load(run / "model.pt", map_location="cpu", weights_only=True)
-torch.save({k: v.half() if v.is_floating_point() else v for k, v in state.items()}, out / "model_fp16.pt")
-for name in ("model.json", "settings.toml", "log.jsonl"):
-    if (run / name).exists():
-        shutil.copy(run / name, out / name)
-print("wrote", sorted(p.name for p in out.iterdir()))
-PYEOF
+"$PY" bench/gpu/transfer.py pack "$RUN" "$OUT" 2>&1 | tee -a "$log"
