@@ -31,19 +31,20 @@ class StepProgress:
         self.every_s = every_s
         self._label: str | None = None
         self._bar: tqdm | None = None
-        self._t0 = self._last = 0.0
+        self._t0 = 0.0
+        self._last: float | None = None  # when the last line was printed; None: none yet for this label
 
     def __call__(self, label: str, done: int, total: int) -> None:
         if label != self._label:
             self.close()
-            self._label, self._t0, self._last = label, time.perf_counter(), 0.0
+            self._label, self._t0, self._last = label, time.perf_counter(), None
             if self.tty:
                 self._bar = tqdm(total=total, desc=label, file=self.stream, leave=False, dynamic_ncols=True)
         now = time.perf_counter()
         if self._bar is not None:
             self._bar.total = total
             self._bar.update(done - self._bar.n)
-        elif done >= total or now - self._last >= self.every_s:
+        elif done >= total or self._last is None or now - self._last >= self.every_s:
             self._last = now
             tail = f" ({now - self._t0:.1f} s)" if done >= total else ""
             print(f"{label}: {done}/{total}{tail}", file=self.stream, flush=True)

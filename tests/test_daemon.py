@@ -143,10 +143,9 @@ def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
         started = Listener(daemon.config, ["calibration"], timeout_s=30.0, until=lambda m: m["state"] == "started")
         job = c.request("calibrate", iterations=3)
         assert started.join(60) and started.messages[-1]["job"] == job["job"]  # the job holds the devices
-        t0 = time.perf_counter()
         status = c.request("status")
-        waited = time.perf_counter() - t0
         assert status["job"]["job"] == job["job"]
+        assert status["job"]["state"] == "running"  # answered while the job works, not behind it
         with pytest.raises(DaemonError, match="busy"):
             c.request("mirror.flat")
         with pytest.raises(DaemonError, match="busy"):
@@ -154,7 +153,6 @@ def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
         c.request("job.cancel", job=job["job"])
         info = c.wait_job(job["job"])
     assert info["state"] == "cancelled"
-    assert waited < 1.0  # not blocked behind the job's seconds of work
     assert np.allclose(daemon.service.loop.reference, before)
 
 

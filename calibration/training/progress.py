@@ -20,7 +20,7 @@ class Progress:
         self.tty = self.enabled and self.stream.isatty()
         self.every_s = every_s
         self.t0 = time.perf_counter()
-        self._last_print = 0.0
+        self._last_print: float | None = None  # None: nothing printed yet (the first update prints)
         self._done = start
         self._extra: dict[str, float] = {}
 
@@ -41,7 +41,7 @@ class Progress:
         if not self.enabled:
             return
         now = time.perf_counter()
-        if not self.tty and now - self._last_print < self.every_s and done < self.total:
+        if not self.tty and self._last_print is not None and now - self._last_print < self.every_s and done < self.total:
             return
         self._last_print = now
         rate = self.rate()
