@@ -14,6 +14,11 @@ the frames' weighted variance the model leaves unexplained).  With w from the ca
 noise (photons + read noise) this is the Gaussian likelihood of the frames, up to
 constants.  By the envelope theorem the gradient is taken at the solved flux and
 background: df/dI = 2 w flux r / V per pixel, with r = model - frame.
+
+Pointing: with `plane_tilt` (S, K, 2) each plane gets its own tip and tilt (waves of Z_2,
+Z_3) on top of a's, the place the beam was at when that plane was exposed; the gradient
+then has a part for them too.  The aberration's own tip/tilt is then no longer observable
+apart from the planes' and is held at 0 by the caller.
 """
 
 from __future__ import annotations
@@ -131,10 +136,12 @@ class FrameObjective:
         residual = intensity * flux[..., None, None] + background[..., None, None] - data
         return flux, background, residual, w, idx
 
-    def fit(self, coefficients: torch.Tensor, rows: Sequence[int] | None = None) -> PlaneFit:
+    def fit(
+        self, coefficients: torch.Tensor, rows: Sequence[int] | None = None, plane_tilt: torch.Tensor | None = None
+    ) -> PlaneFit:
         """The closed-form flux and background and the quality of the match, per plane."""
         with torch.no_grad():
-            amp = self.model.amplitude(coefficients, self.factor)
+            amp = self.model.amplitude_vjp(coefficients, self.factor, plane_tilt)[0]
             intensity = amp * amp * self._model_scale
             rows = self._rows(rows, intensity.shape[0])
             flux, background, residual, w, idx = self._solve(intensity, rows)
@@ -152,15 +159,20 @@ class FrameObjective:
             self._pixels[idx],
         )
 
-    def __call__(self, coefficients: torch.Tensor, rows: Sequence[int] | None = None) -> torch.Tensor:
+    def __call__(
+        self, coefficients: torch.Tensor, rows: Sequence[int] | None = None, plane_tilt: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """f per row, (S,): 0 at a perfect match, 1 for a model that explains nothing."""
-        return self.value_and_grad(coefficients, rows)[0]
+        return self.value_and_grad(coefficients, rows, plane_tilt)[0]
 
     def value_and_grad(
-        self, coefficients: torch.Tensor, rows: Sequence[int] | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """f (S,) and df/da (S, n_modes), computed directly (no autograd graph)."""
-        amp, vjp = self.model.amplitude_vjp(coefficients, self.factor)
+        self, coefficients: torch.Tensor, rows: Sequence[int] | None = None, plane_tilt: torch.Tensor | None = None
+    ):
+        """f (S,) and df/da (S, n_modes), computed directly (no autograd graph).
+
+        With `plane_tilt` (S, K, 2): f, df/da and df/dt (S, K, 2).
+        """
+        amp, vjp = self.model.amplitude_vjp(coefficients, self.factor, plane_tilt)
         with torch.no_grad():
             intensity = amp * amp * self._model_scale
             rows = self._rows(rows, intensity.shape[0])
@@ -170,4 +182,5 @@ class FrameObjective:
             f = (weighted * residual).sum(dim=(-3, -2, -1)) / norm
             # dI/dA = 2 c A: df/dA = 4 c w flux r A / V
             grad_amp = weighted.mul_((4.0 * self._model_scale * flux / norm[:, None])[..., None, None]).mul_(amp)
-        return f, vjp(grad_amp)
+        grads = vjp(grad_amp)
+        return (f, grads) if plane_tilt is None else (f, *grads)

@@ -1,8 +1,10 @@
 """Phase-diversity imaging model: Noll coefficients -> focal images on K diversity planes.
 
-Plane k has the pupil field A exp(2 pi i (W + alpha_k Z_4)), with W and alpha_k in waves,
-propagated to the focal grid.  `amplitude` = |E| (what the network and the objective
-take), `intensity` = |E|^2 (what a camera records).
+Plane k has the pupil field A exp(2 pi i (W + alpha_k Z_4 + t_k . (Z_2, Z_3))), with W,
+alpha_k and t_k in waves, propagated to the focal grid.  t_k is the plane's own pointing
+(`plane_tilt`, optional, (S, K, 2)): the beam moves between the exposures of one
+diversity set, so each plane lands at its own place on the camera.  `amplitude` = |E|
+(what the network and the objective take), `intensity` = |E|^2 (what a camera records).
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ DEFOCUS_INDEX = 4  # Noll j of the diversity mode
 def _fast_forward(w: torch.Tensor, factor: torch.Tensor, mft: SymmetricMft):
     """|MFT(exp(2 pi i W) * factor)|: (H, S*K, W), and what the backward needs.
 
-    W: (N, S, 1, N) waves; factor: planar (N, 2, 1, K, N); both in the MFT's fold order.
+    W: (N, S, 1, N) waves, or (N, S, K, N) with each plane's own pointing; factor: planar
+    (N, 2, 1, K, N); both in the MFT's fold order.
     """
     phase = (2 * math.pi) * w
     c, s = torch.cos(phase), torch.sin(phase)
@@ -36,8 +39,8 @@ def _fast_forward(w: torch.Tensor, factor: torch.Tensor, mft: SymmetricMft):
     return amp, (u, e, amp, (n_s, n_k))
 
 
-def _fast_backward(grad_amp: torch.Tensor, saved, mft: SymmetricMft) -> torch.Tensor:
-    """dL/dW (N, S, 1, N) from dL/dA (H, S*K, W).
+def _fast_backward(grad_amp: torch.Tensor, saved, mft: SymmetricMft, per_plane: bool = False) -> torch.Tensor:
+    """dL/dW (N, S, 1, N) from dL/dA (H, S*K, W); with `per_plane`, each plane's (N, S, K, N).
 
     G_E = dA E / |E|, G_u = MFT^T G_E, dL/dW = 2 pi sum_k Im(G_u conj(u)).
     """
@@ -47,7 +50,8 @@ def _fast_backward(grad_amp: torch.Tensor, saved, mft: SymmetricMft) -> torch.Te
     g_w = g_u[:, 1] * u[:, 0]
     g_w -= g_u[:, 0] * u[:, 1]  # Im(G_u conj(u)), (N, B, N)
     n = g_w.shape[0]
-    return (2 * math.pi) * g_w.view(n, *sk, n).sum(dim=2, keepdim=True)
+    g_w = g_w.view(n, *sk, n)
+    return (2 * math.pi) * (g_w if per_plane else g_w.sum(dim=2, keepdim=True))
 
 
 class _FastAmplitude(torch.autograd.Function):
@@ -91,6 +95,7 @@ class PhaseDiversityModel:
         basis = pupil.basis(max(self.n_modes, DEFOCUS_INDEX)).reshape(-1, n * n)
         self._basis = torch.as_tensor(basis[: self.n_modes], dtype=dtype, device=self.device)
         self._defocus = torch.as_tensor(basis[DEFOCUS_INDEX - 1], dtype=dtype, device=self.device)
+        self._tilt = torch.as_tensor(basis[1:3], dtype=dtype, device=self.device)  # Z_2 (x), Z_3 (y): (2, N*N)
         self._amplitude = torch.as_tensor(pupil.amplitude.reshape(-1), dtype=dtype, device=self.device)
         self._fast = None
         if method == "mft" and n % 2 == 0:
@@ -99,6 +104,8 @@ class PhaseDiversityModel:
             folded = self._basis.view(-1, n, n)[:, order][:, :, order]
             self._fold_order = order
             self._basis_folded = folded.reshape(self.n_modes, n * n)  # (M, N*N)
+            tilt = self._tilt.view(2, n, n)[:, order][:, :, order]
+            self._tilt_folded = tilt.reshape(2, n * n)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -116,20 +123,27 @@ class PhaseDiversityModel:
         phase = 2 * math.pi * alpha[:, None] * self._defocus[None, :]
         return torch.polar(self._amplitude.expand_as(phase), phase)
 
-    def focal_field(self, coefficients: torch.Tensor, diversity: torch.Tensor) -> torch.Tensor:
+    def focal_field(
+        self, coefficients: torch.Tensor, diversity: torch.Tensor, plane_tilt: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Complex focal fields (S, K, H, W) for coefficients (S, n_modes) in waves.
 
-        `diversity` is either alpha (K,) in waves or a precomputed `diversity_factor`.
+        `diversity` is either alpha (K,) in waves or a precomputed `diversity_factor`;
+        `plane_tilt` (S, K, 2) waves of (Z_2, Z_3) added on each plane (its own pointing).
         """
         a = self._coefficients(coefficients)
         factor = self._factor(diversity)
-        w = a @ self._basis  # (S, N*N) waves
-        u = torch.polar(torch.ones_like(w), 2 * math.pi * w)[:, None, :] * factor[None]
+        w = (a @ self._basis)[:, None, :]  # (S, 1, N*N) waves
+        if plane_tilt is not None:
+            w = w + self._plane_tilt(plane_tilt, a.shape[0], factor.shape[0]) @ self._tilt  # (S, K, N*N)
+        u = torch.polar(torch.ones_like(w), 2 * math.pi * w) * factor[None]
         n = self.pupil.n_pixels
         return self.propagator(u.view(u.shape[:2] + (n, n)))
 
-    def intensity(self, coefficients: torch.Tensor, diversity: torch.Tensor) -> torch.Tensor:
-        e = self.focal_field(coefficients, diversity)
+    def intensity(
+        self, coefficients: torch.Tensor, diversity: torch.Tensor, plane_tilt: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        e = self.focal_field(coefficients, diversity, plane_tilt)
         return e.real**2 + e.imag**2
 
     def amplitude(self, coefficients: torch.Tensor, diversity: torch.Tensor) -> torch.Tensor:
@@ -143,41 +157,62 @@ class PhaseDiversityModel:
         w, factor, shape = self._fast_inputs(coefficients, diversity)
         return _FastAmplitude.apply(w, factor, self._fast).view(shape).permute(1, 2, 0, 3)
 
-    def amplitude_vjp(self, coefficients: torch.Tensor, diversity: torch.Tensor):
+    def amplitude_vjp(
+        self, coefficients: torch.Tensor, diversity: torch.Tensor, plane_tilt: torch.Tensor | None = None
+    ):
         """|E| (S, K, H, W) without autograd, and a function g -> g^T d|E|/da, (S, n_modes).
 
-        The L-BFGS objective uses this to get its gradient without building a graph.
+        With `plane_tilt` (S, K, 2) the function returns (g^T d|E|/da, g^T d|E|/dt), the
+        second (S, K, 2).  The L-BFGS objective uses this to get its gradient without
+        building a graph.
         """
         a = self._coefficients(coefficients).detach()
+        tilt = None if plane_tilt is None else torch.as_tensor(plane_tilt, dtype=self.dtype, device=self.device)
         if self._fast is None:
             a = a.clone().requires_grad_(True)
+            inputs = (a,) if tilt is None else (a, tilt.detach().clone().requires_grad_(True))
             with torch.enable_grad():
-                amp = self.focal_field(a, diversity).abs()
+                amp = self.focal_field(a, diversity, None if tilt is None else inputs[1]).abs()
 
-            def vjp(grad: torch.Tensor) -> torch.Tensor:
-                return torch.autograd.grad(amp, a, grad)[0]
+            def vjp(grad: torch.Tensor):
+                grads = torch.autograd.grad(amp, inputs, grad, retain_graph=True)
+                return grads[0] if tilt is None else grads
 
             return amp.detach(), vjp
         with torch.no_grad():
-            w, factor, shape = self._fast_inputs(a, diversity)
+            w, factor, shape = self._fast_inputs(a, diversity, tilt)
             amp, saved = _fast_forward(w, factor, self._fast)
         n = self.pupil.n_pixels
         h, s, k, wd = shape
 
-        def vjp(grad: torch.Tensor) -> torch.Tensor:
+        def vjp(grad: torch.Tensor):
             with torch.no_grad():
                 g_amp = grad.permute(2, 0, 1, 3).reshape(h, s * k, wd)
-                g_w = _fast_backward(g_amp, saved, self._fast)  # (N, S, 1, N)
-                return g_w.view(n, s, n).permute(1, 0, 2).reshape(s, n * n) @ self._basis_folded.T
+                if tilt is None:
+                    g_w = _fast_backward(g_amp, saved, self._fast)  # (N, S, 1, N)
+                    return g_w.view(n, s, n).permute(1, 0, 2).reshape(s, n * n) @ self._basis_folded.T
+                g_w = _fast_backward(g_amp, saved, self._fast, per_plane=True)  # (N, S, K, N)
+                g_w = g_w.permute(1, 2, 0, 3).reshape(s, k, n * n)
+                return g_w.sum(dim=1) @ self._basis_folded.T, g_w @ self._tilt_folded.T
 
         return amp.view(shape).permute(1, 2, 0, 3), vjp
 
-    def _fast_inputs(self, coefficients: torch.Tensor, diversity: torch.Tensor):
+    def _plane_tilt(self, plane_tilt: torch.Tensor, n_samples: int, n_planes: int) -> torch.Tensor:
+        t = torch.as_tensor(plane_tilt, dtype=self.dtype, device=self.device)
+        if t.shape != (n_samples, n_planes, 2):
+            raise ValueError(f"expected plane_tilt ({n_samples}, {n_planes}, 2), got {tuple(t.shape)}")
+        return t
+
+    def _fast_inputs(self, coefficients: torch.Tensor, diversity: torch.Tensor, plane_tilt=None):
         a = self._coefficients(coefficients)
         factor = self._factor(diversity)
         n = self.pupil.n_pixels
         s, k = a.shape[0], factor.shape[0]
-        w = (a @ self._basis_folded).view(s, n, n).permute(1, 0, 2).unsqueeze(2)  # (N, S, 1, N)
+        w = (a @ self._basis_folded).view(s, 1, n, n)
+        if plane_tilt is not None:
+            t = self._plane_tilt(plane_tilt, s, k)
+            w = w + (t @ self._tilt_folded).view(s, k, n, n)
+        w = w.permute(2, 0, 1, 3)  # (N, S, 1 or K, N)
         h, wd = self.shape
         return w, self.planar_factor(factor), (h, s, k, wd)
 
