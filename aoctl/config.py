@@ -78,7 +78,7 @@ MOVED = {
         for key, flag in {
             "init": "--init",
             "starts": "--starts",
-            "shared_shift": "--per-plane-shift",
+            "shared_shift": "--shared-shift",
             "pupil_pixels": "--pupil-pixels",
             "method_fourier": "--fourier",
             "dtype": "--dtype",

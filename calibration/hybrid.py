@@ -125,8 +125,11 @@ class HybridReconstructor:
 
     @staticmethod
     def _finished(data, diversity, leads: list[Reconstruction], lbfgs: LbfgsReconstructor) -> list[Reconstruction]:
-        """Each sample's leading start run on by `lbfgs` to its end; efforts add up."""
-        finished = lbfgs.reconstruct_starts(data, diversity, np.stack([r.coefficients for r in leads])[:, None])
+        """Each sample's leading start run on by `lbfgs` to its end, from its pointing too; efforts add up."""
+        pointing = None if leads[0].pointing is None else np.stack([r.pointing for r in leads])
+        finished = lbfgs.reconstruct_starts(
+            data, diversity, np.stack([r.coefficients for r in leads])[:, None], pointing=pointing
+        )
         for s, f in zip(leads, finished, strict=True):
             f.evaluations += s.evaluations
             f.start = s.start

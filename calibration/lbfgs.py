@@ -5,9 +5,11 @@ All samples and starts run as one batch of independent L-BFGS problems
 
 Field amplitudes go to the paper's NCC objective, which is blind to the spot's position:
 only Noll modes j >= 4 are optimised there.  Recorded frames (`RecordedFrames`) go to the
-frame objective, which also fits tip and tilt (the spot's sub-pixel position on the
-camera); those are nuisance parameters, returned as `shift_px`.  Either way piston and
-tip/tilt are reported as 0 in the coefficients.
+frame objective, which also fits where each plane's spot lies on the camera, to a fraction
+of a pixel: by default each plane its own tip and tilt (`pointing`, the beam moves between
+the exposures of a set), with `shared_shift` one pair for all planes.  Those are nuisance
+parameters, returned per plane as `shift_px`.  Either way piston and tip/tilt are reported
+as 0 in the coefficients.
 """
 
 from __future__ import annotations
@@ -55,6 +57,62 @@ class RecordedFrames:
         return RecordedFrames(self.images[index], self.weights[index], preview)
 
 
+class _Layout:
+    """The free parameters of one L-BFGS problem: coefficients from index `first`, then each
+    of `n_planes` planes' tip and tilt (waves of Z_2, Z_3; none where the pointing is shared)."""
+
+    def __init__(self, n_modes: int, first: int, n_planes: int) -> None:
+        self.n_modes, self.first, self.n_planes = n_modes, first, n_planes
+
+    def pack(self, coefficients: np.ndarray, tilts: np.ndarray | None) -> np.ndarray:
+        """(P, n_modes) coefficients and (P, K, 2) tilts -> (P, F) free parameters."""
+        free = coefficients[:, self.first :]
+        if not self.n_planes:
+            if tilts is not None and self.first <= TIP:  # shared: the planes' mean pointing starts a's
+                free = free.copy()
+                free[:, TIP - self.first : TILT + 1 - self.first] += tilts.mean(axis=1)
+            return free
+        return np.concatenate([free, tilts.reshape(len(free), -1)], axis=1)
+
+    def unpack(self, free: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(P, F) -> coefficients (P, n_modes) and tilts (P, K, 2) or None."""
+        a = free.new_zeros(free.shape[0], self.n_modes)
+        n = self.n_modes - self.first
+        a[:, self.first :] = free[:, :n]
+        return a, (free[:, n:].reshape(-1, self.n_planes, 2) if self.n_planes else None)
+
+    def unpack_numpy(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        a, tilt = self.unpack(torch.as_tensor(np.asarray(x, float)[None]))
+        return a[0].numpy(), None if tilt is None else tilt[0].numpy()
+
+    def pack_gradient(self, grad_a: torch.Tensor, grad_t: torch.Tensor | None) -> torch.Tensor:
+        g = grad_a[:, self.first :]
+        return g if grad_t is None else torch.cat([g, grad_t.reshape(len(g), -1)], dim=1)
+
+
+def pointing_start(frames: RecordedFrames, pixel_scale: float) -> np.ndarray:
+    """(S, K, 2) starting tip and tilt (waves of Z_2, Z_3) of each plane from the frames' centroids.
+
+    Defocus does not move a spot's centroid and the aberration is the planes' common part,
+    so the differences between the planes' centroids are the differences of their pointing;
+    their mean is put on the axis (a zero start, as docs/frames.md measured for the
+    common position).  Each centroid is taken above the plane's 2nd-percentile level, on
+    its trusted pixels only.
+    """
+    images, weights = np.asarray(frames.images, float), np.asarray(frames.weights, float)
+    h, w = images.shape[-2:]
+    usable = weights > 0
+    level = np.array(
+        [[np.percentile(f[u], 2.0) for f, u in zip(s, su, strict=True)] for s, su in zip(images, usable, strict=True)]
+    )
+    signal = np.where(usable, np.clip(images - level[..., None, None], 0.0, None), 0.0)
+    total = np.maximum(signal.sum(axis=(-2, -1)), np.finfo(float).tiny)
+    rows = (signal.sum(axis=-1) @ np.arange(h)) / total
+    cols = (signal.sum(axis=-2) @ np.arange(w)) / total
+    centre = np.stack([cols, rows], axis=-1)  # (S, K, 2): x, y
+    return (centre - centre.mean(axis=1, keepdims=True)) * tilt_per_pixel(pixel_scale)
+
+
 class ReconstructionError(AoctlError):
     """The optimisation itself failed (never returned as a value)."""
 
@@ -81,7 +139,10 @@ class Reconstruction:
     evaluations: int
     start: int = 0
     all_objectives: list[float] = field(default_factory=list)
-    shift_px: tuple[float, float] | None = None  # frames: the spot's fitted (rows, cols) offset from the axis
+    # frames: each plane's fitted tip and tilt, (K, 2) waves of (Z_2, Z_3), and the spot's
+    # position it gives, (K, 2) pixels (rows, cols) from pixel (H // 2, W // 2)
+    pointing: np.ndarray | None = None
+    shift_px: np.ndarray | None = None
     fit: dict | None = None  # frames: per plane flux, background, r2, inside (lists of K floats)
 
 
@@ -95,7 +156,7 @@ class LbfgsReconstructor:
         pixel_scale: float = 0.25,
         pupil_pixels: int | None = None,
         method: Literal["mft", "fft"] = "mft",
-        shared_shift: bool = True,
+        shared_shift: bool = False,
         dtype: torch.dtype = torch.float32,
         device: str | torch.device = "cpu",
         settings: LbfgsOptions | None = None,
@@ -133,20 +194,24 @@ class LbfgsReconstructor:
             return FrameObjective(self.model, data.images, data.weights, diversity)
         return NCCObjective(self.model, torch.as_tensor(np.asarray(data)), diversity, self.shared_shift)
 
-    def _evaluator(self, objective: NCCObjective | FrameObjective, sample_of: np.ndarray, first: int):
-        """The batched objective over free coefficients (index >= first) for minimise_batch."""
+    def _evaluator(self, objective: NCCObjective | FrameObjective, sample_of: np.ndarray, layout: _Layout):
+        """The batched objective over the free parameters (`layout`) for minimise_batch."""
         m = self.model
 
         def evaluate(problems: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             f = np.empty(len(problems))
-            g = np.empty((len(problems), self.n_modes - first))
+            g = np.empty((len(problems), free.shape[1]))
             for lo in range(0, len(problems), self.chunk):
                 hi = min(lo + self.chunk, len(problems))
-                a = torch.zeros(hi - lo, self.n_modes, dtype=m.dtype, device=m.device)
-                a[:, first:] = torch.as_tensor(free[lo:hi], dtype=m.dtype, device=m.device)
-                value, grad = objective.value_and_grad(a, rows=sample_of[problems[lo:hi]].tolist())
+                a, tilt = layout.unpack(torch.as_tensor(free[lo:hi], dtype=m.dtype, device=m.device))
+                rows = sample_of[problems[lo:hi]].tolist()
+                if tilt is None:
+                    value, grad_a = objective.value_and_grad(a, rows=rows)
+                    grad_t = None
+                else:
+                    value, grad_a, grad_t = objective.value_and_grad(a, rows=rows, plane_tilt=tilt)
                 f[lo:hi] = value.double().cpu().numpy()
-                g[lo:hi] = grad[:, first:].double().cpu().numpy()
+                g[lo:hi] = layout.pack_gradient(grad_a, grad_t).double().cpu().numpy()
             return f, g
 
         return evaluate
@@ -203,18 +268,29 @@ class LbfgsReconstructor:
         )
         return self.reconstruct_starts(data, diversity, starts)
 
+    def layout(self, frames: bool, n_planes: int) -> _Layout:
+        """Which parameters L-BFGS moves: modes from j = 4, and each plane's tip and tilt unless the
+        planes share their pointing (then frames fit one pair in the coefficients, NCC none: it
+        matches the planes at one whole-pixel shift)."""
+        if not self.shared_shift:
+            return _Layout(self.n_modes, FIRST_FREE, n_planes)
+        return _Layout(self.n_modes, FIRST_FREE_FRAMES if frames else FIRST_FREE, 0)
+
     def reconstruct_starts(
         self,
         data: np.ndarray | RecordedFrames,
         diversity: np.ndarray,
         starts: np.ndarray,
         settings: LbfgsOptions | None = None,
+        pointing: np.ndarray | None = None,
     ) -> list[Reconstruction]:
         """Best of the given starts (S, P, n_modes) for each sample of (S, K, H, W), as one batch.
 
         `data` is field amplitudes (NCC objective) or `RecordedFrames` (frame objective).
-        `settings` overrides the reconstructor's stopping rules for this call.
-        `seconds` is the batch's wall time divided by S.
+        `settings` overrides the reconstructor's stopping rules for this call.  `pointing`
+        (S, K, 2) or (S, P, K, 2), frames only: each plane's starting tip and tilt in waves
+        of (Z_2, Z_3); by default `pointing_start` (each plane's centroid against the
+        others', their mean on the axis).  `seconds` is the batch's wall time divided by S.
         """
         t0 = time.perf_counter()
         frames = isinstance(data, RecordedFrames)
@@ -225,16 +301,26 @@ class LbfgsReconstructor:
             raise ValueError(
                 f"need data (S, K, H, W) and starts (S, P, {self.n_modes}); got {shape} and {starts.shape}"
             )
-        n_starts = starts.shape[1]
+        n_starts, n_planes = starts.shape[1], shape[1]
         objective = self.objective(data, diversity)
         sample_of = np.repeat(np.arange(n_samples), n_starts)
-        flat = starts.reshape(-1, self.n_modes)
-        first = FIRST_FREE_FRAMES if frames else FIRST_FREE
-        # Frames: the starts' tip/tilt place the spot (0: on the axis).  Measured on 60 samples
-        # moved by up to 7 px: starting on the axis beat placing the start by centroid or by
-        # cross-correlation.
+        layout = self.layout(frames, n_planes)
+        tilts = None
+        if frames or layout.n_planes:
+            if pointing is None and frames:
+                pointing = pointing_start(data, self.model.pixel_scale)
+            elif pointing is None:  # NCC: its data were centred plane by plane (preprocess.centre_on_mass)
+                pointing = np.zeros((n_samples, n_planes, 2))
+            tilts = np.asarray(pointing, float)
+            if tilts.ndim == 3:
+                tilts = np.repeat(tilts[:, None], n_starts, axis=1)
+            if tilts.shape != (n_samples, n_starts, n_planes, 2):
+                raise ValueError(f"pointing must be (S, K, 2) or (S, P, K, 2), got {np.shape(pointing)}")
+            tilts = tilts.reshape(-1, n_planes, 2)
         solutions = minimise_batch(
-            self._evaluator(objective, sample_of, first), flat[:, first:], settings or self.settings
+            self._evaluator(objective, sample_of, layout),
+            layout.pack(starts.reshape(-1, self.n_modes), tilts),
+            settings or self.settings,
         )
         seconds = (time.perf_counter() - t0) / n_samples
         results = []
@@ -243,8 +329,7 @@ class LbfgsReconstructor:
             if not all(np.isfinite(sol.f) and np.all(np.isfinite(sol.x)) for sol in mine):
                 raise ReconstructionError(f"L-BFGS produced a non-finite result for sample {i}")
             best = int(np.argmin([sol.f for sol in mine]))
-            full = np.zeros(self.n_modes)
-            full[first:] = mine[best].x
+            full, tilt = layout.unpack_numpy(mine[best].x)
             coefficients = full.copy()
             coefficients[:FIRST_FREE] = 0.0
             result = Reconstruction(
@@ -256,16 +341,27 @@ class LbfgsReconstructor:
                 all_objectives=[sol.f for sol in mine],
             )
             if frames:
-                self._describe_fit(result, objective, full, i)
+                self._describe_fit(result, objective, full, tilt, i)
+            elif tilt is not None:  # NCC: the sub-pixel part only (each plane also has its whole-pixel shift)
+                result.pointing = tilt.copy()
             results.append(result)
         return results
 
-    def _describe_fit(self, result: Reconstruction, objective: FrameObjective, full: np.ndarray, sample: int) -> None:
-        """The spot's position and the closed-form part of the fit, for the quality report."""
-        step = tilt_per_pixel(self.model.pixel_scale)
-        result.shift_px = (float(full[TILT] / step), float(full[TIP] / step))
-        a = torch.as_tensor(full[None], dtype=self.model.dtype, device=self.model.device)
-        fit: PlaneFit = objective.fit(a, rows=[sample])
+    def _describe_fit(
+        self, result: Reconstruction, objective: FrameObjective, full: np.ndarray, tilt: np.ndarray | None, sample: int
+    ) -> None:
+        """Each plane's pointing and the closed-form part of the fit, for the quality report."""
+        n_planes = objective.n_planes
+        if tilt is None:  # one pair shared by every plane: the coefficients' tip and tilt
+            tilt = np.repeat(full[None, TIP : TILT + 1], n_planes, axis=0)
+            full = full.copy()
+            full[TIP : TILT + 1] = 0.0
+        result.pointing = tilt.copy()
+        result.shift_px = tilt[:, ::-1] / tilt_per_pixel(self.model.pixel_scale)  # (Z_3, Z_2) = (rows, cols)
+        m = self.model
+        a = torch.as_tensor(full[None], dtype=m.dtype, device=m.device)
+        t = torch.as_tensor(tilt[None], dtype=m.dtype, device=m.device)
+        fit: PlaneFit = objective.fit(a, rows=[sample], plane_tilt=t)
         result.fit = {
             name: [float(v) for v in getattr(fit, name)[0].double().cpu()]
             for name in ("flux", "background", "chi2", "r2", "inside", "pixels")

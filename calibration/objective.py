@@ -118,19 +118,26 @@ class NCCObjective:
         """NCC at the best shift, (S, K), of model amplitudes (S, K, H, W) against the data."""
         return self._terms(amplitudes, self._rows(rows, amplitudes.shape[0]))[3]
 
-    def __call__(self, coefficients: torch.Tensor, rows: Sequence[int] | None = None) -> torch.Tensor:
-        """Objective per row, (S,), for coefficients (S, n_modes); minimum -K at a perfect match."""
-        amplitudes = self.model.amplitude(coefficients, self.factor)
+    def __call__(
+        self, coefficients: torch.Tensor, rows: Sequence[int] | None = None, plane_tilt: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Objective per row, (S,), for coefficients (S, n_modes); minimum -K at a perfect match (autograd)."""
+        if plane_tilt is None:
+            amplitudes = self.model.amplitude(coefficients, self.factor)
+        else:
+            amplitudes = self.model.focal_field(coefficients, self.factor, plane_tilt).abs()
         return -self.ncc(amplitudes, rows).sum(dim=1)
 
     def value_and_grad(
-        self, coefficients: torch.Tensor, rows: Sequence[int] | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self, coefficients: torch.Tensor, rows: Sequence[int] | None = None, plane_tilt: torch.Tensor | None = None
+    ):
         """f (S,) and df/da (S, n_modes), computed directly (no autograd graph).
 
+        With `plane_tilt` (S, K, 2), each plane's own sub-pixel pointing (waves of Z_2, Z_3):
+        f, df/da and df/dt (S, K, 2).
         With f_k = sum(P T) / (n sigma): df_k/dP = T / (n sigma) - f_k (P - mu) / (n sigma^2).
         """
-        amplitudes, vjp = self.model.amplitude_vjp(coefficients, self.factor)
+        amplitudes, vjp = self.model.amplitude_vjp(coefficients, self.factor, plane_tilt)
         with torch.no_grad():
             mu, sigma, rolled, f = self._terms(amplitudes, self._rows(rows, amplitudes.shape[0]))
             n = amplitudes.shape[-2] * amplitudes.shape[-1]
@@ -139,4 +146,5 @@ class NCCObjective:
             grad_p = amplitudes * c1
             grad_p.sub_(c1 * mu[..., None, None])
             grad_p.addcmul_(rolled, (-1.0 / (n * sigma))[..., None, None])
-        return -f.sum(dim=1), vjp(grad_p)
+        grads = vjp(grad_p)
+        return (-f.sum(dim=1), grads) if plane_tilt is None else (-f.sum(dim=1), *grads)

@@ -52,7 +52,10 @@ class SampleResult(BaseModel):
     evaluations: int
     residual_rms: float | None = None
     efficiency: float | None = None
-    shift_px: list[float] | None = None  # the spot's fitted (rows, cols) offset from pixel (H // 2, W // 2)
+    # frames: each plane's fitted spot position, [rows, cols] pixels from pixel (H // 2, W // 2), and
+    # the planes' RMS distance from their mean position (pixels)
+    shift_px: list[list[float]] | None = None
+    pointing_spread_px: float | None = None
     planes: list[PlaneQuality] | None = None
     warnings: list[str] = []
 
@@ -83,7 +86,8 @@ def _result(r, truth: np.ndarray | None, notes: list[str], diversity) -> SampleR
         seconds=r.seconds,
         objective=r.objective if np.isfinite(r.objective) else None,
         evaluations=r.evaluations,
-        shift_px=None if r.shift_px is None else list(r.shift_px),
+        shift_px=None if r.shift_px is None else np.asarray(r.shift_px, float).tolist(),
+        pointing_spread_px=None if r.shift_px is None else pointing_spread(r.shift_px),
         planes=None if planes is None else [PlaneQuality(**p) for p in planes],
         warnings=[*notes, *warnings(r, diversity)],
     )
@@ -92,6 +96,12 @@ def _result(r, truth: np.ndarray | None, notes: list[str], diversity) -> SampleR
         eff = float(efficiency(r.coefficients, truth))
         item.efficiency = eff if np.isfinite(eff) else None
     return item
+
+
+def pointing_spread(shift_px: np.ndarray) -> float:
+    """RMS distance (pixels) of the planes' spot positions (K, 2) from their mean."""
+    d = np.asarray(shift_px, float) - np.mean(shift_px, axis=0)
+    return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
 def method_stages(settings: ReconstructionConfig) -> list[str]:

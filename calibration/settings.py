@@ -44,7 +44,9 @@ class ReconstructionConfig(ReconstructionSettings):
 
     init: Literal["zero", "random"] = Field("zero", description="first start: zero, or drawn from the protocol")
     starts: int = Field(1, ge=1, le=1000, description="L-BFGS starts; the best objective is kept")
-    shared_shift: bool = Field(True, description="one focal shift for all planes (False: the paper's per plane)")
+    shared_shift: bool = Field(
+        False, description="one pointing for all planes (False: each plane its own sub-pixel pointing)"
+    )
     pupil_pixels: int | None = Field(None, ge=16, le=4096, description="model sampling; None: by mode count")
     method_fourier: Literal["mft", "fft"] = Field("mft", description="matrix Fourier transform or padded FFT")
     dtype: Literal["float32", "float64"] = Field("float32", description="precision of the model")

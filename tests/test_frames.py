@@ -90,9 +90,51 @@ def test_spot_position_is_fitted_to_a_fraction_of_a_pixel():
     truth = truth_of(10, 0.15, 4)
     truth[1], truth[2] = 1.7 * tilt_per_pixel(0.25), -2.3 * tilt_per_pixel(0.25)  # +1.7 px in x, -2.3 px in y
     prep = prepare_frames(intensities(truth, 64) * 1e4, 0.25)
-    r = reconstruct(prep.frames, 10)[0]
-    assert r.shift_px == pytest.approx((-2.3, 1.7), abs=0.02)
-    assert residual_rms(r.coefficients, truth) < 2e-3
+    for shared in (True, False):
+        r = reconstruct(prep.frames, 10, shared_shift=shared)[0]
+        assert np.allclose(r.shift_px, [(-2.3, 1.7)] * 3, atol=0.02)  # every plane, rows and cols
+        assert residual_rms(r.coefficients, truth) < 2e-3
+
+
+def pointed_intensities(truths: np.ndarray, shifts_px: np.ndarray, size: int = 64) -> np.ndarray:
+    """Noiseless |E|^2 (S, K, size, size), plane k of sample s moved by shifts_px[s, k] = (rows, cols)."""
+    m = PhaseDiversityModel(truths.shape[1], 128, (size, size), 0.25, dtype=torch.float64)
+    tilt = np.stack([shifts_px[..., 1], shifts_px[..., 0]], axis=-1) * tilt_per_pixel(0.25)  # (Z_2, Z_3) = (x, y)
+    with torch.no_grad():
+        return m.intensity(torch.as_tensor(truths), DIV, torch.as_tensor(tilt)).numpy()
+
+
+def test_planes_with_their_own_pointing_are_reconstructed_as_well_as_co_pointed_ones():
+    """Each plane moved on its own by up to 1 lambda F/D per axis: as good as the same samples co-pointed,
+    and each plane's fitted position within a small fraction of a pixel of where it was put."""
+    rng = np.random.default_rng(7)
+    truths = np.stack([truth_of(15, 0.25, 20 + s) for s in range(4)])
+    shifts = rng.uniform(-4.0, 4.0, (4, 3, 2))  # pixels of 0.25 lambda F/D: up to 1 lambda F/D
+    moved = prepare_frames(pointed_intensities(truths, shifts) * 1e4, 0.25).frames
+    still = prepare_frames(pointed_intensities(truths, np.zeros_like(shifts)) * 1e4, 0.25).frames
+    for r_moved, r_still, truth, shift in zip(
+        reconstruct(moved, 15), reconstruct(still, 15), truths, shifts, strict=True
+    ):
+        assert residual_rms(r_moved.coefficients, truth) < max(1.2 * residual_rms(r_still.coefficients, truth), 2e-4)
+        assert np.abs(r_moved.shift_px - shift).max() < 0.02
+        assert np.abs(r_still.shift_px).max() < 0.02
+    shared = reconstruct(moved, 15, shared_shift=True)  # one position for all planes cannot match them
+    assert min(residual_rms(r.coefficients, t) for r, t in zip(shared, truths, strict=True)) > 5e-3
+
+
+def test_per_plane_pointing_with_photon_and_read_noise():
+    """12-bit frames of 1e5 photons, planes moved apart by sub-pixel amounts: near the co-pointed accuracy."""
+    truths = np.stack([truth_of(15, 0.2, 30 + s) for s in range(3)])
+    shifts = np.random.default_rng(8).uniform(-1.5, 1.5, (3, 3, 2))
+    cam = CameraModel(photons=1e5, background=20.0, read_noise=3.0, gain=1.0, bit_depth=12, peak_fraction=0.8)
+    errors = {}
+    for name, s in (("moved", shifts), ("still", np.zeros_like(shifts))):
+        prep = prepare_frames(expose(pointed_intensities(truths, s), cam, 9), 0.25)
+        rs = reconstruct(prep.frames, 15)
+        errors[name] = np.median([residual_rms(r.coefficients, t) for r, t in zip(rs, truths, strict=True)])
+        if name == "moved":
+            assert max(np.abs(r.shift_px - sh).max() for r, sh in zip(rs, s, strict=True)) < 0.1
+    assert errors["moved"] < 1.3 * errors["still"], errors
 
 
 def test_a_halo_reaching_the_border_costs_no_accuracy():

@@ -142,8 +142,8 @@ def test_hybrid_on_camera_frames_matches_its_amplitude_accuracy(shipped, fixed_s
 @pytest.mark.parametrize("modes", [50, 100])
 def test_the_shipped_high_mode_networks_beat_zero_init_lbfgs_at_their_mode_count(modes):
     """8 protocol samples (seed 101 x modes, made at 384 px): the network's guess alone has a
-    lower mean residual than L-BFGS from zero (which ends in wrong minima on the strong
-    ones), and it loads with a card that serves its own mode count only."""
+    lower mean residual than L-BFGS from zero with the planes' pointing shared (which ends in
+    wrong minima on the strong ones), and it loads with a card that serves its own mode count only."""
     network = TrainedNetwork(resolve_model_path(None, modes))
     assert network.card.modes == modes and network.card.samples_seen > 100_000
     with pytest.raises(NetworkMismatchError, match=f"trained for {modes} modes"):
@@ -151,7 +151,7 @@ def test_the_shipped_high_mode_networks_beat_zero_init_lbfgs_at_their_mode_count
     truth = sample_coefficients(modes, 8, np.random.default_rng(101 * modes))
     amps = make_amplitudes(truth, diversity=DIV)
     net = NetworkReconstructor(network, modes, 0.25).reconstruct_batch(amps, DIV)
-    zero = LbfgsReconstructor(modes).reconstruct_batch(amps, DIV, "zero")
+    zero = LbfgsReconstructor(modes, shared_shift=True).reconstruct_batch(amps, DIV, "zero")
 
     def mean_residual(rs):
         return np.mean([residual_rms(r.coefficients, t) for r, t in zip(rs, truth, strict=True)])

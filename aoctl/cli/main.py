@@ -47,13 +47,13 @@ def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: b
         dest="shared_shift",
         action="store_true",
         default=None,
-        help="match all planes at one focal shift (default)",
+        help="all planes at one pointing: only for planes known to share it",
     )
     shift.add_argument(
         "--per-plane-shift",
         dest="shared_shift",
         action="store_false",
-        help="the paper's objective: each plane at its own best shift",
+        help="each plane at its own sub-pixel pointing (default): the beam moves between exposures",
     )
     p.add_argument("--pupil-pixels", type=int, help="model pupil sampling (default: by mode count)")
     p.add_argument("--fourier", dest="method_fourier", choices=["mft", "fft"], help="propagation path")

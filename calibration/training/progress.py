@@ -41,7 +41,8 @@ class Progress:
         if not self.enabled:
             return
         now = time.perf_counter()
-        if not self.tty and self._last_print is not None and now - self._last_print < self.every_s and done < self.total:
+        recent = self._last_print is not None and now - self._last_print < self.every_s
+        if not self.tty and recent and done < self.total:
             return
         self._last_print = now
         rate = self.rate()
