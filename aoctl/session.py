@@ -6,7 +6,6 @@ One code path for `aoctl calibrate` in-process and for the daemon's calibrate jo
 from __future__ import annotations
 
 import logging
-import re
 from collections.abc import Callable
 from pathlib import Path
 
@@ -19,6 +18,7 @@ from .config import Config
 from .control.calibrate import (
     Calibration,
     CalibrationResult,
+    FocalEstimate,
     IterationResult,
     model_shape,
     new_run_dir,
@@ -54,29 +54,21 @@ def focal_model_shape(devices: Devices, config: Config) -> tuple[int, int]:
     return model_shape(devices.focal_camera, config.calibration)
 
 
-def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[PhaseDiversitySet], np.ndarray]:
-    """data -> Noll coefficients (waves) of its one sample: [reconstruction] settings, with the
-    calibration's modes and method."""
+def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[PhaseDiversitySet], FocalEstimate]:
+    """data -> the reconstruction of its one sample (coefficients, warnings, each plane's position):
+    [reconstruction] settings, with the calibration's modes and method."""
     from calibration.quality import warnings
     from calibration.reconstruct import make_reconstructor, objective_kind, prepared_input
 
     c = config.calibration
     settings = ReconstructionConfig.of(config.reconstruction, modes=c.modes, method=c.method)
     run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
-    said: set[str] = set()  # each kind of warning once; a calibration would repeat it every iteration
 
-    def reconstruct(data: PhaseDiversitySet) -> np.ndarray:
+    def reconstruct(data: PhaseDiversitySet) -> FocalEstimate:
         inputs, notes = prepared_input(data, objective_kind(settings, data))
         result = run(inputs, 0)[0]
-        for line in [*notes[0], *warnings(result, data.diversity)]:
-            where, _, what = line.partition(":")  # "plane k (diversity a)": the rest with its numbers dropped
-            kind = where + re.sub(r"\d[\d.e+-]*", "#", what)
-            if kind in said:
-                log.debug("focal reconstruction: %s", line)
-            else:
-                said.add(kind)
-                log.warning("focal reconstruction: %s (said once; the same again is logged at debug level)", line)
-        return result.coefficients
+        said = (*notes[0], *warnings(result, data.diversity))
+        return FocalEstimate(result.coefficients, said, result.shift_px)
 
     return reconstruct
 

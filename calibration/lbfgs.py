@@ -91,13 +91,13 @@ class _Layout:
 
 
 def pointing_start(frames: RecordedFrames, pixel_scale: float) -> np.ndarray:
-    """(S, K, 2) starting tip and tilt (waves of Z_2, Z_3) of each plane from the frames' centroids.
+    """(S, K, 2) starting tip and tilt (waves of Z_2, Z_3) of each plane: its centroid on the camera.
 
-    Defocus does not move a spot's centroid and the aberration is the planes' common part,
-    so the differences between the planes' centroids are the differences of their pointing;
-    their mean is put on the axis (a zero start, as docs/frames.md measured for the
-    common position).  Each centroid is taken above the plane's 2nd-percentile level, on
-    its trusted pixels only.
+    Each centroid is taken above the plane's 2nd-percentile level, on its trusted pixels only.  Defocus
+    does not move a centroid; the aberration moves every plane's alike (its coma and tilt), which the fit
+    then takes up.  Each plane its own start, the common part included: the in-focus spot's basin is about
+    lambda F/D wide, so started on the axis it was left behind when the planes lay 6-9 px off it (2 of 24
+    tuning samples, seed 2030), while the defocused planes, whose basins are wide, found their places.
     """
     images, weights = np.asarray(frames.images, float), np.asarray(frames.weights, float)
     h, w = images.shape[-2:]
@@ -107,10 +107,9 @@ def pointing_start(frames: RecordedFrames, pixel_scale: float) -> np.ndarray:
     )
     signal = np.where(usable, np.clip(images - level[..., None, None], 0.0, None), 0.0)
     total = np.maximum(signal.sum(axis=(-2, -1)), np.finfo(float).tiny)
-    rows = (signal.sum(axis=-1) @ np.arange(h)) / total
-    cols = (signal.sum(axis=-2) @ np.arange(w)) / total
-    centre = np.stack([cols, rows], axis=-1)  # (S, K, 2): x, y
-    return (centre - centre.mean(axis=1, keepdims=True)) * tilt_per_pixel(pixel_scale)
+    rows = (signal.sum(axis=-1) @ np.arange(h)) / total - h // 2
+    cols = (signal.sum(axis=-2) @ np.arange(w)) / total - w // 2
+    return np.stack([cols, rows], axis=-1) * tilt_per_pixel(pixel_scale)  # (S, K, 2): x, y
 
 
 class ReconstructionError(AoctlError):
@@ -289,8 +288,8 @@ class LbfgsReconstructor:
         `data` is field amplitudes (NCC objective) or `RecordedFrames` (frame objective).
         `settings` overrides the reconstructor's stopping rules for this call.  `pointing`
         (S, K, 2) or (S, P, K, 2), frames only: each plane's starting tip and tilt in waves
-        of (Z_2, Z_3); by default `pointing_start` (each plane's centroid against the
-        others', their mean on the axis).  `seconds` is the batch's wall time divided by S.
+        of (Z_2, Z_3); by default `pointing_start` (each plane's centroid).  `seconds` is
+        the batch's wall time divided by S.
         """
         t0 = time.perf_counter()
         frames = isinstance(data, RecordedFrames)
@@ -307,9 +306,11 @@ class LbfgsReconstructor:
         layout = self.layout(frames, n_planes)
         tilts = None
         if frames or layout.n_planes:
-            if pointing is None and frames:
+            if pointing is None and frames and layout.n_planes:
                 pointing = pointing_start(data, self.model.pixel_scale)
-            elif pointing is None:  # NCC: its data were centred plane by plane (preprocess.centre_on_mass)
+            elif pointing is None:
+                # shared frames: on the axis (docs/frames.md measured it better than a centroid for one
+                # shared position); NCC: its data were centred plane by plane (preprocess.centre_on_mass)
                 pointing = np.zeros((n_samples, n_planes, 2))
             tilts = np.asarray(pointing, float)
             if tilts.ndim == 3:

@@ -35,6 +35,9 @@ CHI2_GOOD = 2.0  # chi2 per usable pixel of a fit that explains the frame down t
 EXCESS_WRONG = 0.2  # unexplained fraction of the signal above which a fit is a wrong solution
 EXCESS_MISMATCH = 1e-3  # ... above which (with chi2 over CHI2_GOOD) the optics differ from the model
 OUTSIDE_WARN = 0.05  # warn when the model puts more than this fraction of a plane's light off the frame
+# NCC fits (amplitudes): warn below this mean NCC over the planes.  The hybrid escalates below 0.995
+# (HybridOptions.accept_ncc); a fit that ends below 0.99 after its stages has not matched its data.
+NCC_WARN = 0.99
 
 
 def plane_quality(result: Reconstruction) -> list[dict] | None:
@@ -85,6 +88,12 @@ def warnings(result: Reconstruction, diversity) -> list[str]:
     """One line per problem a user must know of (empty for a fit that explains its frames)."""
     planes = plane_quality(result)
     if planes is None:
+        ncc = -result.objective / len(diversity)  # NaN for the network alone: nothing fitted, nothing said
+        if ncc < NCC_WARN:
+            return [
+                f"poor match (mean NCC {ncc:.4f} over the planes, under {NCC_WARN}): a wrong solution, "
+                "or data unlike the model"
+            ]
         return []
     out = []
     for k, p in enumerate(planes):

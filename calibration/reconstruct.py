@@ -105,12 +105,13 @@ def pointing_spread(shift_px: np.ndarray) -> float:
 
 
 def method_stages(settings: ReconstructionConfig) -> list[str]:
-    """The stages `settings.method` may run, in order (the JSON report's `stages`)."""
-    if settings.method == "nn":
+    """The stages `settings`' method may run, in order (the JSON report's `stages`)."""
+    method = settings.resolved_method()
+    if method == "nn":
         return ["network"]
-    if settings.method == "lbfgs":
+    if method == "lbfgs":
         return ["lbfgs"]
-    return hybrid_options(settings).stages(network=settings.method == "hybrid")
+    return hybrid_options(settings).stages(network=method == "hybrid")
 
 
 def hybrid_options(settings: ReconstructionConfig) -> HybridOptions:
@@ -120,7 +121,7 @@ def hybrid_options(settings: ReconstructionConfig) -> HybridOptions:
 def make_reconstructor(
     settings: ReconstructionConfig, shape: tuple[int, int], pixel_scale: float, diversity
 ) -> Callable[[np.ndarray, int], list[Reconstruction]]:
-    """(data, index of its first sample) -> results, by `settings.method`.
+    """(data, index of its first sample) -> results, by `settings`' method (`resolved_method`).
 
     The data are normalised amplitudes (S, K, H, W) for the NCC objective or
     `RecordedFrames` for the frame objective.
@@ -129,8 +130,9 @@ def make_reconstructor(
     starts from seed + i, whatever the batches.
     """
     device = resolve_device(settings.device)
+    method = settings.resolved_method()
     lbfgs = None
-    if settings.method != "nn":
+    if method != "nn":
         lbfgs = LbfgsReconstructor(
             settings.modes,
             shape=shape,
@@ -142,16 +144,16 @@ def make_reconstructor(
             device=device,
             settings=LbfgsOptions(max_iter=settings.max_iter),
         )
-    if settings.method == "lbfgs":
+    if method == "lbfgs":
         return lambda amplitudes, first: lbfgs.reconstruct_batch(
             amplitudes, diversity, settings.init, settings.starts, settings.seed + first
         )
-    if settings.method == "misell":
+    if method == "misell":
         staged = HybridReconstructor(None, lbfgs, pixel_scale, hybrid_options(settings))
         return lambda amplitudes, first: staged.reconstruct_batch(amplitudes, diversity, seed_offset=first)
     network = TrainedNetwork(resolve_model_path(settings.model, settings.modes), device=device)
     network.check(settings.modes, pixel_scale, shape, diversity)
-    if settings.method == "nn":
+    if method == "nn":
         net = NetworkReconstructor(network, settings.modes, pixel_scale)
         return lambda amplitudes, first: net.reconstruct_batch(amplitudes, diversity)
     hybrid = HybridReconstructor(network, lbfgs, pixel_scale, hybrid_options(settings))
@@ -198,5 +200,9 @@ def reconstruct_set(
         if progress is not None:
             progress(hi, data.n_samples)
     return ReconstructionReport(
-        method=settings.method, stages=method_stages(settings), objective=kind, modes=settings.modes, results=results
+        method=settings.resolved_method(),
+        stages=method_stages(settings),
+        objective=kind,
+        modes=settings.modes,
+        results=results,
     )

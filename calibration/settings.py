@@ -22,9 +22,10 @@ class ReconstructionSettings(_Settings):
     """config.toml [reconstruction]: the reconstruction of `aoctl reconstruct` and of each calibration step."""
 
     modes: int = Field(25, ge=4, le=1000, description="Noll modes j = 1..modes reconstructed (piston, tilt: 0)")
-    method: Literal["lbfgs", "nn", "hybrid", "misell"] = Field(
-        "lbfgs",
-        description="lbfgs; nn: the network alone; hybrid: the network's start, then L-BFGS, then Misell "
+    method: Literal["auto", "lbfgs", "nn", "hybrid", "misell"] = Field(
+        "auto",
+        description="auto: hybrid where a network serves the mode count (model, or a shipped one), else misell; "
+        "lbfgs: one L-BFGS start; nn: the network alone; hybrid: the network's start, then L-BFGS, then Misell "
         "and scattered starts where the fit is poor; misell: the same stages from zero, no network",
     )
     objective: Literal["auto", "frames", "ncc"] = Field(
@@ -52,6 +53,16 @@ class ReconstructionConfig(ReconstructionSettings):
     dtype: Literal["float32", "float64"] = Field("float32", description="precision of the model")
     max_iter: int = Field(500, ge=1, description="L-BFGS iterations per start")
     seed: int = Field(0, ge=0, description="seed of the random starts")
+
+    def resolved_method(self) -> str:
+        """The method a run uses: `auto` is the hybrid where a network serves the mode count (`model`, or a
+        shipped one), else misell (the same stages from zero): on the paper's protocol one L-BFGS start from
+        zero alone ends in wrong minima."""
+        if self.method != "auto":
+            return self.method
+        from .network import shipped_model
+
+        return "hybrid" if self.model is not None or shipped_model(self.modes) is not None else "misell"
 
     @classmethod
     def of(cls, settings: ReconstructionSettings, **options) -> ReconstructionConfig:

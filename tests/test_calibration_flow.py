@@ -5,7 +5,7 @@ reconstructor a stub, so each rule is checked alone and fast (the slow tests run
 import numpy as np
 import pytest
 
-from aoctl.control.calibrate import Acquisition, Calibration, CalibrationAborted, CalibrationConfig
+from aoctl.control.calibrate import Acquisition, Calibration, CalibrationAborted, CalibrationConfig, FocalEstimate
 from drivers.errors import DeviceError
 
 N = 45
@@ -48,6 +48,8 @@ class ScriptedCalibration(Calibration):
         k = len(self.config.diversity)
         acq = Acquisition(
             frames=np.ones((k, 1, 8, 8), np.uint16),
+            averaged=np.ones((k, 8, 8)),
+            wander_px=np.zeros((k, 1, 2)),
             backgrounds=np.zeros(k),
             exposures_s=np.full(k, 1e-3),
         )
@@ -63,9 +65,9 @@ def calibration(tmp_path, estimates, **settings) -> tuple[ScriptedCalibration, S
     loop = StubLoop()
     calls = []
 
-    def reconstruct(data) -> np.ndarray:
+    def reconstruct(data) -> FocalEstimate:
         calls.append(1)
-        return estimates(len(calls) - 1, loop.reference.copy())
+        return FocalEstimate(estimates(len(calls) - 1, loop.reference.copy()))
 
     config = CalibrationConfig(realisable_update=False, auto_exposure=False, register_focal=False, **settings)
     cal = ScriptedCalibration(loop, StubCamera(), reconstruct, config, tmp_path / "run")

@@ -50,9 +50,36 @@ def test_generate_and_reconstruct_json(dataset, capsys):
         assert r["residual_rms"] == pytest.approx(np.sqrt(np.sum((found - truth)[3:] ** 2)))
 
 
+def test_without_method_or_modes_the_config_chooses_the_hybrid(tmp_path, capsys):
+    """[reconstruction] modes 25 and method auto: the hybrid (the shipped unet25), at its accuracy on
+    paper-protocol samples."""
+    d = tmp_path / "set25.npz"
+    assert (
+        main(["dataset", "generate", "--modes", "25", "--count", "2", "--seed", "5", "--pupil-pixels", "256", str(d)])
+        == 0
+    )
+    code, out, _ = run(["reconstruct", str(d), "--json"], capsys)
+    report = json.loads(out)
+    assert code == 0 and report["method"] == "hybrid" and report["modes"] == 25
+    assert all(r["efficiency"] > 0.99 for r in report["results"]), report["results"]
+
+
 def test_readable_table(dataset, capsys):
     code, out, _ = run(
-        ["reconstruct", str(dataset), "--modes", "10", *MODEL, "--starts", "2", "--init", "random"], capsys
+        [
+            "reconstruct",
+            str(dataset),
+            "--modes",
+            "10",
+            *MODEL,
+            "--method",
+            "lbfgs",
+            "--starts",
+            "2",
+            "--init",
+            "random",
+        ],
+        capsys,
     )
     lines = out.strip().splitlines()
     assert code == 0 and "method lbfgs" in lines[0] and "residual" in lines[1]

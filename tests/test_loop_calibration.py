@@ -1,6 +1,7 @@
 """The closed loop and the NCPA calibration on the simulated bench (a coarser lenslet array, for speed)."""
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -396,10 +397,11 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
 
     def sometimes_wrong(data):
         calls["n"] += 1
-        estimate = np.array(good(data))
+        estimate = good(data)
+        coefficients = estimate.coefficients.copy()
         if calls["n"] == 2:  # the estimate made after iteration 1: badly wrong
-            estimate[6] += 0.3
-        return estimate
+            coefficients[6] += 0.3
+        return replace(estimate, coefficients=coefficients)
 
     settings = cfg.calibration.model_copy(update={"iterations": 3})
     cal = Calibration(loop, dev.focal_camera, sometimes_wrong, settings, tmp_path / "run", truth=dev.truth)

@@ -30,9 +30,13 @@ EXIT_INPUT, EXIT_INTERNAL = 2, 70
 CLIENT_VERBS = ("status", "loop", "watch", "send", "history", "bridge")  # they read [daemon] only: a fast start
 
 
-def _add_reconstruction_flags(p: argparse.ArgumentParser, with_modes_required: bool = False) -> None:
-    p.add_argument("--modes", type=int, required=with_modes_required, help="Noll modes j = 1..N")
-    p.add_argument("--method", choices=["lbfgs", "nn", "hybrid", "misell"], help="reconstruction method")
+def _add_reconstruction_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--modes", type=int, help="Noll modes j = 1..N (default [reconstruction] modes)")
+    p.add_argument(
+        "--method",
+        choices=["auto", "lbfgs", "nn", "hybrid", "misell"],
+        help="reconstruction method (default [reconstruction] method, auto: hybrid where a network serves the modes)",
+    )
     p.add_argument(
         "--objective",
         choices=["auto", "frames", "ncc"],
@@ -109,7 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="INPUT",
         help="an .npz (images, diversity, pixel_scale[, kind]) or one TIFF/PNG per plane",
     )
-    _add_reconstruction_flags(rec, with_modes_required=True)
+    _add_reconstruction_flags(rec)
     rec.add_argument("--diversity", type=float, nargs="+", help="waves of Z_4 per image file")
     rec.add_argument("--pixel-scale", type=float, help="lambda F/D per pixel, for image files")
     rec.add_argument("--kind", choices=["intensity", "amplitude"], help="what image files hold (default intensity)")
@@ -175,7 +179,7 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
         report = reconstruct_set(
             data,
             settings,
-            progress=steps.counter(f"reconstructing ({settings.method})"),
+            progress=steps.counter(f"reconstructing ({settings.resolved_method()})"),
             saturation=args.saturation,
             camera=camera,
         )
@@ -283,7 +287,7 @@ def cmd_demo(args: argparse.Namespace, config: Config) -> int:
     say(
         f"simulated bench: {settings.modes} Noll modes, planes at {list(spec.diversity)} waves of Z4, "
         f"{spec.size}x{spec.size} px at {spec.pixel_scale} lambda F/D, made at {spec.pupil_pixels} px "
-        f"across the pupil; reconstructing with {settings.method} ({settings.init} init, "
+        f"across the pupil; reconstructing with {settings.resolved_method()} ({settings.init} init, "
         f"{settings.starts} start(s))"
     )
     data = PhaseDiversitySet(

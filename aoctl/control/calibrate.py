@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+import re
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +36,7 @@ from drivers.truth import BenchTruth
 
 from .calibration_settings import CalibrationConfig
 from .diversity_check import DiversityCheck, measure_diversity
+from .frame_stack import aligned_mean, aligned_saturated_mean
 from .loop import ClosedLoop
 from .planning import realisable
 from .registration import PROBES, CanonicalFrames, FocalRegistration, RegistrationError, measure
@@ -45,6 +47,11 @@ BORDER_PX = 4  # the focal frame's background: the median of its outer 4 pixels 
 # Tuned on the simulated bench's seeds 0-9 (docs/decisions.md):
 TARGET_PEAK = 0.6  # auto-exposure: the brightest pixel at this share of full scale
 LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exposure: the halo counts
+# registration: frames averaged per probe at the least.  The beam's wander between frames (0.2 lambda F/D
+# RMS on the simulated bench) moves an M-frame mean by 0.2 / sqrt(M) lambda F/D of a probe's 2 lambda F/D:
+# at M = 16 the registration's shear read 0.025 on the bench, over the 0.02 at which frames are mapped
+# pixel for pixel, and the resampled frames' Strehl read 0.016 low
+PROBE_FRAMES = 64
 CONVERGED_STREHL_CHANGE = 0.002  # stop_when_converged: a Strehl change below this between iterations
 MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
 
@@ -53,6 +60,18 @@ __all__ = ["CalibrationAborted", "CalibrationConfig", "CalibrationResult", "Iter
 
 class CalibrationAborted(Exception):
     """The run was asked to stop; the previous reference has been restored."""
+
+
+POINTING_TESTED_LD = 1.0  # planes this far (lambda F/D) from their mean position are reconstructed as co-pointed
+
+
+@dataclass(frozen=True)
+class FocalEstimate:
+    """What the reconstruction of one diversity set gives the calibration."""
+
+    coefficients: np.ndarray  # Noll, waves
+    warnings: tuple[str, ...] = ()  # what the reconstruction noticed (masked pixels, poor matches, ...)
+    shift_px: np.ndarray | None = None  # (K, 2) each plane's fitted spot position (rows, cols), pixels
 
 
 class IterationResult(BaseModel):
@@ -69,6 +88,12 @@ class IterationResult(BaseModel):
         False, description="the update lowered the Strehl: the best reference was restored and measured again"
     )
     rejected_strehl: float | None = Field(None, description="where rejected: the Strehl the undone update gave")
+    plane_shift_px: list[list[float]] | None = Field(
+        None, description="each plane's fitted spot position (rows, cols) pixels from the frame's centre"
+    )
+    wander_px: float | None = Field(
+        None, description="RMS distance (pixels) of single frames from their plane's mean position (beam wander)"
+    )
 
 
 class CalibrationResult(BaseModel):
@@ -126,16 +151,14 @@ class Acquisition(BaseModel):
     model_config = ConfigDict(arbitrary_types_allowed=True)
 
     frames: np.ndarray  # (K, M, H, W) as the models see them (canonical, MODEL_SHAPE with register_focal)
+    averaged: np.ndarray  # (K, H, W) each plane's frames moved onto their mean position and averaged
+    wander_px: np.ndarray  # (K, M, 2) each frame's centroid from its plane's mean, (rows, cols) pixels
     camera_frames: np.ndarray | None = None  # (K, M, H', W') as the camera took them, where they differ
     backgrounds: np.ndarray  # (K,) ADU, per plane
     exposures_s: np.ndarray  # (K,) the focal exposure of each plane
     long_frames: np.ndarray | None = None  # (M, H, W) the in-focus plane at long_exposure_s
     long_exposure_s: float | None = None
     true_strehl: float | None = None  # the truth's (a simulator), while the in-focus frames were taken
-
-    @property
-    def averaged(self) -> np.ndarray:
-        return self.frames.astype(float).mean(axis=1)
 
 
 class BestSoFar:
@@ -193,6 +216,8 @@ class Calibration:
         self.step_progress: StepCallback = silent  # (what, done, total) of the steps within an iteration
         self._phase = "start"  # what the acquisition under way is for, as progress names it
         self.warnings: list[str] = []
+        self._warned: set[str] = set()
+        self.plane_shift_px: np.ndarray | None = None
 
     # --- steps -------------------------------------------------------------------------
     def acquire(self, reference: np.ndarray) -> Acquisition:
@@ -230,8 +255,11 @@ class Calibration:
         if self._canonical is not None and long_frames is not None:
             long_frames = self._canonical(long_frames, full)
         backgrounds = np.array([background_level(plane, BORDER_PX) for plane in stack])
+        aligned = [aligned_mean(plane, full) for plane in stack]
         return Acquisition(
             frames=stack,
+            averaged=np.stack([a for a, _ in aligned]),
+            wander_px=np.stack([w for _, w in aligned]),
             camera_frames=None if self._canonical is None else camera,
             backgrounds=backgrounds,
             exposures_s=np.array(exposures),
@@ -259,7 +287,7 @@ class Calibration:
             if not exposure_set[0]:  # one exposure for every probe: the base's
                 self._expose(self.focus)
                 exposure_set[0] = True
-            return np.mean([self._grab() for _ in range(c.frames_per_plane)], axis=0), tilt
+            return np.mean([self._grab() for _ in range(max(c.frames_per_plane, PROBE_FRAMES))], axis=0), tilt
 
         try:
             frame_shape = self.camera.frame_shape
@@ -297,6 +325,16 @@ class Calibration:
     def _warn(self, line: str) -> None:
         log.warning("%s", line)
         self.warnings.append(line)
+
+    def _warn_once(self, line: str) -> None:
+        """A warning kept once per kind (the line with its numbers left out): the same thing seen again in
+        a later iteration is logged at debug level only."""
+        kind = re.sub(r"\d[\d.e+-]*", "#", line)
+        if kind in self._warned:
+            log.debug("%s", line)
+            return
+        self._warned.add(kind)
+        self._warn(line)
 
     def _note_parked(self, alpha: float) -> None:
         """A warning (once per run) when the loop sits at the mirror's limits with no gain (ClosedLoop.parked)."""
@@ -350,9 +388,11 @@ class Calibration:
             return short
         long = acq.long_frames.astype(float)
         full = float(2**self.camera.bit_depth - 1)
-        saturated = long.max(axis=0) >= full
+        # moved onto their mean position as the short ones are: a halo blurred by the beam's wander would
+        # count the core's light again beside the short frames' core
+        mean, saturated = aligned_saturated_mean(long, full)
         ratio = acq.long_exposure_s / acq.exposures_s[self.focus]
-        scaled = (long.mean(axis=0) - background_level(long, BORDER_PX)) / ratio
+        scaled = (mean - background_level(long, BORDER_PX)) / ratio
         return np.where(saturated, short, scaled)
 
     def check_diversity(self, acq: Acquisition, estimate: np.ndarray) -> DiversityCheck | None:
@@ -381,14 +421,28 @@ class Calibration:
         return strehl_from_image(self.focus_image(acq), self._strehl_model)
 
     def estimate(self, acq: Acquisition) -> np.ndarray:
+        """The focus wavefront's Noll coefficients (waves) from `acq`; the reconstruction's warnings and
+        each plane's position are kept (`warnings`, `plane_shift_px`)."""
+        c = self.config
         data = PhaseDiversitySet(
             images=acq.averaged[None],
-            diversity=np.asarray(self.config.diversity),
-            pixel_scale=self.config.pixel_scale,
+            diversity=np.asarray(c.diversity),
+            pixel_scale=c.pixel_scale,
             kind="intensity",
             saturation=float(2**self.camera.bit_depth - 1),
         )
-        return self.reconstruct(data)
+        out = self.reconstruct(data)
+        for line in out.warnings:
+            self._warn_once(f"focal reconstruction: {line}")
+        self.plane_shift_px = out.shift_px
+        if out.shift_px is not None:
+            apart = np.linalg.norm(out.shift_px - out.shift_px.mean(axis=0), axis=1).max() * c.pixel_scale
+            if apart > POINTING_TESTED_LD:
+                self._warn_once(
+                    f"the diversity planes lie up to {apart:.2f} lambda F/D from their mean position, beyond the "
+                    f"{POINTING_TESTED_LD:g} the reconstruction is tested for: the beam moves between the planes"
+                )
+        return out.coefficients
 
     # --- the run -----------------------------------------------------------------------
     def run(self, progress: Callable[[IterationResult], None] | None = None) -> CalibrationResult:
@@ -479,6 +533,8 @@ class Calibration:
             true_strehl=acq.true_strehl,
             rejected=rejected,
             rejected_strehl=rejected_strehl,
+            plane_shift_px=None if self.plane_shift_px is None else self.plane_shift_px.tolist(),
+            wander_px=float(np.sqrt(np.mean(np.sum(acq.wander_px**2, axis=-1)))),
         )
 
     def next_reference(self, k: int, state: _RunState, initial: np.ndarray) -> np.ndarray:
