@@ -11,7 +11,12 @@ plane, read noise 3 e-, background 20 e- per pixel, peak at 80 % of full scale, 
 Every sample is appended to a JSON-lines file as it finishes (resumable); `--summary` prints
 the table.  Seeds: 2031 reports; 2030 is the tuning seed (the pointing start was chosen there).
 
-    python bench/pointing.py --modes 25 --count 60 --cameras clean b12_p1e6 b8_p1e5
+    python bench/pointing.py --seed 2031 --modes 25 --count 60            # every camera and pointing
+    python bench/pointing.py --seed 2031 --modes 50 --count 30 --cameras clean b12_p1e6
+    python bench/pointing.py --seed 2031 --modes 100 --count 20 --cameras clean
+    python bench/pointing.py --seed 2031 --modes 25 --count 60 --cameras clean b8_p1e5 --shared-shift  # before
+    python bench/pointing.py --seed 2030 --modes 25 --count 24 --cameras clean b8_p1e5 --pointings sub whole \
+        --start zero                                                     # the tuning of the pointing start
     python bench/pointing.py --summary
 """
 
