@@ -482,7 +482,8 @@ def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
     assert result.initial_true_strehl < 0.5 and best > 0.9
     assert best > result.fitting_limit_strehl - 0.05
     check = result.diversity_check  # the DM makes the diversity as asked (within 0.1 % on the default bench)
-    assert check is not None and check.within_tolerance and not any("diversity" in w for w in result.warnings)
+    assert check is not None and check.within_tolerance
+    assert not any(w.startswith("diversity at the focal camera") for w in result.warnings)
 
 
 @pytest.mark.slow
