@@ -126,7 +126,8 @@ class SimulatedBench:
         y = m_inv[1, 0] * self.pupil.x + m_inv[1, 1] * self.pupil.y
         dy, dx = f.axis_offset_px  # the optical axis off pixel (H // 2, W // 2): a tilt of the camera's own
         self._axis_tilt = (dx * f.pixel_scale / 2) * self.pupil.x + (dy * f.pixel_scale / 2) * self.pupil.y
-        self._focal_dm = self._wavefront_per_volt(x * f.mirror_scale, y * f.mirror_scale)  # (E, N, N)
+        ox, oy = f.mirror_offset
+        self._focal_dm = self._wavefront_per_volt(x * f.mirror_scale + ox, y * f.mirror_scale + oy)  # (E, N, N)
         self._focal_zernike = zernike_basis(self.n_modes, x, y)  # (Z, N, N), in the camera's frame
         self._pupil_tilt = self.pupil.basis(3)  # piston, tip, tilt on the grid itself
         self.propagator = Propagator(f.pupil_pixels, (f.size, f.size), f.pixel_scale)

@@ -49,7 +49,12 @@ class FocalSettings(_Section):
     read_noise_e: float = Field(2.0, ge=0, description="read noise, electrons RMS")
     e_per_adu: float = Field(100.0, gt=0, description="conversion gain at camera gain 1, electrons per ADU")
     bit_depth: int = Field(12, ge=8, le=16, description="ADC bits")
-    jitter_lambda_d: float = Field(0.0, ge=0, description="RMS pointing jitter per frame, lambda/D")
+    jitter_lambda_d: float = Field(
+        0.2,
+        ge=0,
+        description="the beam's wander between frames: RMS pointing per axis, lambda/D, drawn afresh for every "
+        "frame (a lab sees 0.1-0.3; 0: the planes of a set share their pointing, as no lab's do)",
+    )
     bias_adu: float = Field(0.0, ge=0, description="the camera's offset, ADU, on every pixel")
     flip_x: bool = Field(False, description="the camera mirrored left-right (columns reversed)")
     rotation_deg: float = Field(0.0, ge=-180, le=180, description="the camera turned about the optical axis")
@@ -63,6 +68,12 @@ class FocalSettings(_Section):
         description="the focal path images the mirror at this share of the WFS's scale (its pupil spans this share "
         "of the beam): the mirror's shapes, its tilt and the diversity among them, look magnified there; the "
         "aberrations stay as they are",
+    )
+    mirror_offset: tuple[float, float] = Field(
+        (0.02, 0.0),
+        description="(x, y) the focal path's view of the mirror off the WFS's, in beam radii (a relay's alignment): "
+        "the mirror's defocus then brings tilt at the focal camera, 2 x 4 sqrt(3) x offset lambda/D per wave, so "
+        "each diversity plane lands at its own place",
     )
 
 

@@ -28,7 +28,7 @@ PROBES = 5  # images measure() takes: the base, then +- PROBE_WAVES of Noll 2 an
 MAX_ASYMMETRY = 0.1
 MAX_SHEAR = 0.1
 # Within these of a signed permutation at the nominal scale, frames are mapped pixel for pixel (exact)
-SNAP_SCALE = 0.02  # and the shear below this
+SNAP_SCALE = 0.02
 SNAP_DEG = 1.0
 SPOT_RADIUS_PX = 24  # the spot's light is summed this far from its peak: 6 lambda/D at 0.25 lambda F/D per px
 BORDER_PX = 4  # the background: the median of the frame's outer ring (calibration.preprocess)
@@ -56,6 +56,14 @@ class FocalRegistration(BaseModel):
         """(2, 2) camera px per lambda/D of spot motion in (x = col, y = row): a Noll 2 of a waves moves the
         spot 4 a lambda/D along +x (docs/conventions.md)."""
         return np.asarray(self.px_per_wave, float) / 4.0
+
+    @property
+    def similarity(self) -> np.ndarray:
+        """(2, 2) the rotation (and flip) times one scale nearest `transform`: what a camera of square pixels
+        can be.  The rest (unequal axes, shear, up to MAX_SHEAR) comes from the probes: a bimorph's tip/tilt
+        carries coma, and a focal path that sees the mirror off-centre turns that coma into tilt."""
+        u, _, vt = np.linalg.svd(self.transform)
+        return (u @ vt) / self.pixel_scale
 
     @property
     def flipped(self) -> bool:
@@ -171,13 +179,11 @@ class CanonicalFrames:
 
     def __init__(self, registration: FocalRegistration, shape: tuple[int, int], pixel_scale: float) -> None:
         self.registration, self.shape, self.pixel_scale = registration, (int(shape[0]), int(shape[1])), pixel_scale
-        t = registration.transform * pixel_scale  # camera px per canonical px, (x, y)
+        t = registration.similarity * pixel_scale  # camera px per canonical px, (x, y)
         turn = registration.rotation_deg
         quarter = round(turn / 90.0)
         self.exact = bool(
-            abs(turn - 90.0 * quarter) < SNAP_DEG
-            and abs(registration.pixel_scale / pixel_scale - 1) < SNAP_SCALE
-            and registration.shear < SNAP_SCALE
+            abs(turn - 90.0 * quarter) < SNAP_DEG and abs(registration.pixel_scale / pixel_scale - 1) < SNAP_SCALE
         )
         if self.exact:  # a signed permutation at the nominal scale: whole pixels, no interpolation
             t = np.round(t / np.sqrt(abs(np.linalg.det(t))))
