@@ -11,7 +11,8 @@ Test sets follow the paper protocol (seed 2026, never used to choose a setting),
   optics package we did not write; its camera pixels integrate over their area.
 Rows: L-BFGS from zero and the hybrid (at the mode counts with a shipped network), with the frame objective (`frames`,
 the default for intensities) and the paper's NCC of preprocessed amplitudes (`ncc`).
-`--crb` measures the error at 0.1 waves RMS against the Cramer-Rao bound, 1e4-1e7 photons.
+`--crb` measures the error at 0.1 waves RMS against the Cramer-Rao bound, 1e4-1e7 photons, with
+each plane's pointing fitted (the default; its bound has them as nuisance parameters too).
 Every sample is appended to a JSON-lines file as it finishes (resumable); `--summary`
 prints the tables.
 
@@ -209,7 +210,15 @@ def run_crb(args: argparse.Namespace) -> None:
             photons=photons, background=2.0, read_noise=2.0, gain=1.0, bit_depth=24, peak_fraction=None
         )
         for a in range(n_aberrations):
-            bound = crb_rms(bound_model, truths[a], spec.diversity, photons, background=2.0, read_noise=2.0)
+            bound = crb_rms(
+                bound_model,
+                truths[a],
+                spec.diversity,
+                photons,
+                background=2.0,
+                read_noise=2.0,
+                per_plane_pointing=not rec.shared_shift,
+            )
             frames = np.stack(
                 [camera.expose(intensity[a], np.random.default_rng([SEED, a, e])) for e in range(exposures)]
             )
@@ -219,6 +228,7 @@ def run_crb(args: argparse.Namespace) -> None:
             err = np.sqrt(np.mean(np.sum((est[:, 3:] - truths[a, 3:]) ** 2, axis=1)))
             row = {
                 "crb": True,
+                "pointing": "shared" if rec.shared_shift else "per plane",
                 "photons": photons,
                 "aberration": a,
                 "exposures": exposures,

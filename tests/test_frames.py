@@ -208,19 +208,27 @@ def test_a_poor_match_carries_its_warning():
 
 
 def test_the_bound_agrees_with_the_scatter_of_noisy_reconstructions():
-    """60 exposures of one 0.1-wave aberration: RMS error of the fit against the Cramer-Rao bound."""
+    """60 exposures of one 0.1-wave aberration: RMS error of the fit against the Cramer-Rao bound, with each
+    plane's pointing fitted (the default) and with one shared pointing; the planes' own pointing is 4 more
+    nuisance parameters, so its bound is higher."""
     n_modes, photons = 10, 1e5
     truth = truth_of(n_modes, 0.1, 10)
     model = PhaseDiversityModel(n_modes, 64, (64, 64), 0.25, dtype=torch.float64)
-    bound = crb_rms(model, truth, DIV, photons, background=2.0, read_noise=2.0)
     with torch.no_grad():
         inten = model.intensity(torch.as_tensor(truth[None]), DIV)[0].numpy()
     cam = CameraModel(photons=photons, background=2.0, read_noise=2.0, gain=1.0, bit_depth=20, peak_fraction=None)
     frames = np.stack([cam.expose(inten, np.random.default_rng([r, 5])) for r in range(60)])
     prep = prepare_frames(frames, 0.25, camera=CameraNoise(1.0, 2.0))
-    est = np.array([r.coefficients for r in reconstruct(prep.frames, n_modes, init=np.tile(truth, (60, 1)))])
-    rms = np.sqrt(np.mean(np.sum((est[:, 3:] - truth[3:]) ** 2, axis=1)))
-    assert 0.8 < rms / bound < 1.3, (rms, bound)
+    bounds = {}
+    for shared in (False, True):
+        bounds[shared] = crb_rms(
+            model, truth, DIV, photons, background=2.0, read_noise=2.0, per_plane_pointing=not shared
+        )
+        fits = reconstruct(prep.frames, n_modes, init=np.tile(truth, (60, 1)), shared_shift=shared)
+        est = np.array([r.coefficients for r in fits])
+        rms = np.sqrt(np.mean(np.sum((est[:, 3:] - truth[3:]) ** 2, axis=1)))
+        assert 0.8 < rms / bounds[shared] < 1.3, (shared, rms, bounds[shared])
+    assert bounds[False] > bounds[True]
     # photon noise alone: the bound falls as 1 / sqrt(photons)
     poisson = crb_rms(model, truth, DIV, photons)
     assert crb_rms(model, truth, DIV, 10 * photons) == pytest.approx(poisson / np.sqrt(10), rel=1e-3)

@@ -55,6 +55,7 @@ def _run_dir(tmp_path, rejected: bool = True, with_final: bool = True):
             iteration=k, strehl=0.95 if bad else strehl, residual_rms=defocus, coefficients=coeffs.tolist(),
             reference=ref, seconds=4.0, true_strehl=strehl - 0.003, rejected=bad,
             rejected_strehl=strehl if bad else None,
+            plane_shift_px=[[0.5 * k, -1.25], [0.0, 0.0], [-0.5, 1.25 * k]], wander_px=0.8,
         ))  # fmt: skip
     if with_final:
         save("final", 0.012)
@@ -122,6 +123,7 @@ def test_aoctl_report_makes_one_self_contained_page(tmp_path, capsys):
     assert "vertical coma" in html and "primary spherical" in html  # the coefficient table, named
     assert "0.985 estimated, 0.984 true" in html  # the final measurement, not the best estimate
     assert "update rejected (it gave 0.9000)" in html
+    assert "(+1.50, -1.25)" in html and "(-0.50, +3.75)" in html  # each plane's position, iteration 3
 
 
 def test_a_run_without_the_final_measurement_or_a_frames_file_still_reports(tmp_path):

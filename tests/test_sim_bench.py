@@ -34,7 +34,7 @@ def centroids(frame: np.ndarray, b: SimulatedBench, half: int = 5) -> np.ndarray
 
 
 def test_flat_bench_gives_a_diffraction_limited_focus_and_spots_on_the_grid():
-    b = bench(aberrations=FLAT)
+    b = bench(aberrations=FLAT, focal=FocalSettings(jitter_lambda_d=0.0))  # the beam held still: on the axis
     assert b.true_strehl() == pytest.approx(1.0, abs=1e-9)
     with SimFocalCamera(b) as cam, SimShackHartmannCamera(b) as wfs:
         cam.configure(exposure_s=0.001)
@@ -162,6 +162,19 @@ def test_focal_pixel_scale_is_configurable():
         cam.configure(exposure_s=0.0002)
         frame = cam.grab().pixels
     assert frame.shape == (64, 64) and np.argmax(frame) == 32 * 64 + 32
+
+
+def test_the_beam_wanders_between_frames_by_its_setting():
+    """Default jitter 0.2 lambda F/D RMS per axis: the spot's centroid moves from frame to frame by about that."""
+    b = bench(aberrations=FLAT)
+    with SimFocalCamera(b) as cam:
+        cam.configure(exposure_s=0.001)
+        frames = [cam.grab().pixels.astype(float) for _ in range(40)]
+    f = b.settings.focal
+    rows = np.arange(f.size)
+    centres = np.array([[fr.sum(axis=1) @ rows, fr.sum(axis=0) @ rows] / fr.sum() for fr in frames])
+    spread = centres.std(axis=0) * f.pixel_scale  # lambda F/D, per axis
+    assert np.all((spread > 0.12) & (spread < 0.3)), spread
 
 
 def test_real_time_mode_paces_frames_and_settling():
