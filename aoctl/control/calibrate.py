@@ -36,7 +36,7 @@ from drivers.truth import BenchTruth
 
 from .calibration_settings import CalibrationConfig
 from .diversity_check import DiversityCheck, measure_diversity
-from .frame_stack import aligned_mean, aligned_saturated_mean
+from .frame_stack import aligned_mean, aligned_saturated_mean, centroid_px
 from .loop import ClosedLoop
 from .planning import realisable
 from .registration import PROBES, CanonicalFrames, FocalRegistration, RegistrationError, measure
@@ -388,11 +388,14 @@ class Calibration:
             return short
         long = acq.long_frames.astype(float)
         full = float(2**self.camera.bit_depth - 1)
-        # moved onto their mean position as the short ones are: a halo blurred by the beam's wander would
-        # count the core's light again beside the short frames' core
-        mean, saturated = aligned_saturated_mean(long, full)
         ratio = acq.long_exposure_s / acq.exposures_s[self.focus]
-        scaled = (mean - background_level(long, BORDER_PX)) / ratio
+        background = background_level(long, BORDER_PX)
+        # moved onto the short frames' position (theirs clipped as a long exposure clips, so the centroids
+        # compare like with like): a halo blurred or moved by the beam's wander would count the core's
+        # light again beside the short frames' core, or miss it
+        target = centroid_px(np.clip(short * ratio + background, None, full))
+        mean, saturated = aligned_saturated_mean(long, full, target)
+        scaled = (mean - background) / ratio
         return np.where(saturated, short, scaled)
 
     def check_diversity(self, acq: Acquisition, estimate: np.ndarray) -> DiversityCheck | None:

@@ -50,17 +50,20 @@ def aligned_mean(frames: np.ndarray, full_scale: float | None = None) -> tuple[n
     return np.mean([fourier_shift(x, -d) for x, d in zip(f, offsets, strict=True)], axis=0), offsets
 
 
-def aligned_saturated_mean(frames: np.ndarray, full_scale: float, margin_px: int = 2) -> tuple[np.ndarray, np.ndarray]:
-    """Frames (M, H, W) that saturate on purpose (a long exposure for the halo) moved onto their mean
-    centroid and averaged, and the mask (H, W) of the pixels not to be trusted: those at or near full
-    scale in any moved frame, grown by `margin_px`, where the clipped plateau's Fourier shift rings.
+def aligned_saturated_mean(
+    frames: np.ndarray, full_scale: float, target_px: np.ndarray | None = None, margin_px: int = 2
+) -> tuple[np.ndarray, np.ndarray]:
+    """Frames (M, H, W) that saturate on purpose (a long exposure for the halo) moved onto `target_px`
+    (the centroid, (row, col) px, of a frame clipped the same way; default their mean centroid) and
+    averaged, and the mask (H, W) of the pixels not to be trusted: those at or near full scale in any
+    moved frame, grown by `margin_px`, where the clipped plateau's Fourier shift rings.
 
     Clipping does not move a centroid differently from frame to frame, so their differences are the
     pointing's as for unsaturated frames."""
     f = np.asarray(frames, float)
     centres = np.stack([centroid_px(x) for x in f])
-    offsets = centres - centres.mean(axis=0)
+    offsets = centres - (centres.mean(axis=0) if target_px is None else np.asarray(target_px, float))
     moved = np.stack([fourier_shift(x, -d) for x, d in zip(f, offsets, strict=True)])
     near = (moved >= 0.95 * full_scale).any(axis=0)
     kernel = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
-    return moved.mean(axis=0), cv2.dilate(near.astype(np.uint8), kernel).astype(bool) | (f >= full_scale).any(axis=0)
+    return moved.mean(axis=0), cv2.dilate(near.astype(np.uint8), kernel).astype(bool)
