@@ -49,7 +49,7 @@ def test_paper_objective_and_float64_fft_path_also_converge(small_aberrations):
     truth, amps = small_aberrations
     per_plane = LbfgsReconstructor(25, shared_shift=False)
     assert residual_rms(per_plane.reconstruct(amps[0], DIV).coefficients, truth[0]) < 1e-3
-    fft64 = LbfgsReconstructor(25, method="fft", dtype=torch.float64)
+    fft64 = LbfgsReconstructor(25, method="fft", dtype=torch.float64, shared_shift=True)
     assert residual_rms(fft64.reconstruct(amps[1], DIV).coefficients, truth[1]) < 1e-3
 
 
@@ -70,7 +70,7 @@ def test_reconstruction_survives_a_shifted_frame(small_aberrations):
 
 def test_best_of_k_random_starts_is_reproducible_and_picks_the_lowest(small_aberrations):
     _, amps = small_aberrations
-    rec = LbfgsReconstructor(25, settings=None)
+    rec = LbfgsReconstructor(25, settings=None, shared_shift=True)  # the starts' bookkeeping, not the pointing
     r1 = rec.reconstruct(amps[0], DIV, init="random", n_starts=3, seed=7)
     r2 = rec.reconstruct(amps[0], DIV, init="random", n_starts=3, seed=7)
     assert np.array_equal(r1.coefficients, r2.coefficients)
@@ -173,7 +173,7 @@ def test_batched_lbfgs_follows_torch_lbfgs_problem_by_problem():
 
 def test_a_batch_of_samples_gives_what_each_gives_alone(small_aberrations):
     truth, amps = small_aberrations
-    rec = LbfgsReconstructor(25)
+    rec = LbfgsReconstructor(25, shared_shift=True)  # batching, not the pointing: the cheaper model
     together = rec.reconstruct_batch(amps, DIV, init="random", n_starts=2, seed=3)
     for i, r in enumerate(together):
         alone = rec.reconstruct(amps[i], DIV, init="random", n_starts=2, seed=3 + i)
