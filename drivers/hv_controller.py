@@ -32,6 +32,7 @@ from .hv_frames import (
     TABLE_SAFE,
     TABLE_SCALARS,
 )
+from .hv_inherit import HeldState, bring_down
 from .hv_protocol import MAX_ELECTRODES, V1, ControllerVersion, HVProtocol, NakError, Transport, named_bits
 from .mirror import ElectrodeLayout, FirmwareLimits, MirrorDriver
 from .transports import SerialTransport, UsbTransport
@@ -150,13 +151,20 @@ class HVController(MirrorDriver):
             p.timeout_s = 1.25 * v.max_reply_ms / 1000
         status = p.status()
         self._check_faults(status.fault_bits, clear=True)
-        if (status.flag_bits or 0) & (FLAG_ARMED | FLAG_RAMPING):  # a previous host left it armed
-            log.warning("HV controller was still armed at open: disarmed, it ramps to its safe codes")
+        watchdog_ms = round(c.watchdog_s * 1000)
+        ramp_ms = self._ramp_interval_ms()
+        flags = status.flag_bits or 0
+        if flags & FLAG_RAMPING:
+            log.warning("HV controller: a firmware ramp was running at open, in its own steps (protocol 2 has no "
+                        "command to stop it): waited for its end")  # fmt: skip
+        elif flags & FLAG_ARMED:  # an earlier host left it armed: its disarm ramp must not break our limits
+            held = HeldState.read(p)
+            log.warning("HV controller was still armed at open (watchdog %s, its step limit %d codes)",
+                        f"{held.watchdog_ms} ms" if held.watchdog_ms else "off", held.max_step)  # fmt: skip
+            bring_down(p, held, self.limit_tables(), ramp_ms / 1000, watchdog_ms, ramp_ms)
         p.arm(False)  # the limit tables can only be set while disarmed
         self._wait_ramp()
         self._install_tables()
-        watchdog_ms = round(c.watchdog_s * 1000)
-        ramp_ms = self._ramp_interval_ms()
         held = p.set_watchdog(watchdog_ms, ramp_ms)
         if list(held) != [watchdog_ms, ramp_ms]:
             raise DeviceFault(f"HV controller holds watchdog {list(held)}, set {[watchdog_ms, ramp_ms]}")

@@ -291,6 +291,10 @@ class HVProtocol:
     def set_watchdog(self, timeout_ms: int, ramp_interval_ms: int) -> np.ndarray:
         return self._exchange(WATCHDOG, 2, [timeout_ms, ramp_interval_ms], 2).words()
 
+    def query_watchdog(self) -> np.ndarray:
+        """(timeout ms, ramp interval ms) as the controller holds them; changes nothing."""
+        return self._exchange(WATCHDOG, 0, None, 2).words()
+
     def heartbeat(self) -> None:
         self._exchange(HEARTBEAT, 0, None, 0)
 
