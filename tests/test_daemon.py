@@ -304,6 +304,7 @@ def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
         c.request("loop.stop")
 
 
+@pytest.mark.slow  # a whole calibration job (9 s on an idle 2-core machine)
 def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives(tmp_path):
     d = ThreadDaemon(write_config(tmp_path))
     try:
