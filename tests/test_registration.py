@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from aoctl.control.registration import (
+    MAX_SHEAR,
     PROBE_WAVES,
     CanonicalFrames,
     FocalRegistration,
@@ -128,3 +129,17 @@ def test_a_clipped_core_stays_marked_saturated_through_the_resampling():
     assert (raw >= 4095).sum() > 4 and (out >= 4095).sum() >= (raw >= 4095).sum()
     unmarked = canonical(raw)  # without the level, interpolation leaves clipped pixels below it
     assert (unmarked >= 4095).sum() < (out >= 4095).sum()
+
+
+def test_frames_are_mapped_by_the_similarity_nearest_the_probes_map():
+    """Unequal axes from the mirror's tilt (the default bench measured 16.2 and 15.4 px per wave): a camera of
+    square pixels is mapped by one scale and a rotation, pixel for pixel where that is the nominal one."""
+    reg = FocalRegistration(
+        px_per_wave=((16.16, 0.28), (-0.07, 15.38)), centre_px=(64.0, 64.0), frame_shape=(128, 128), asymmetry=0.02
+    )
+    assert 0.02 < reg.shear < MAX_SHEAR
+    s = reg.similarity
+    assert np.allclose(s @ s.T, np.eye(2) / reg.pixel_scale**2)  # a rotation times one scale
+    assert CanonicalFrames(reg, (128, 128), 0.25).exact
+    frame = np.random.default_rng(0).random((128, 128))
+    assert np.array_equal(CanonicalFrames(reg, (128, 128), 0.25)(frame), frame.astype(np.float32))
