@@ -96,7 +96,7 @@ def pointing_start(frames: RecordedFrames, pixel_scale: float) -> np.ndarray:
     Each centroid is taken above the plane's 2nd-percentile level, on its trusted pixels only.  Defocus
     does not move a centroid; the aberration moves every plane's alike (its coma and tilt), which the fit
     then takes up.  Each plane its own start, the common part included: the in-focus spot's basin is about
-    lambda F/D wide, so started on the axis it was left behind when the planes lay 6-9 px off it (2 of 24
+    lambda F/D wide, so started on the axis it was left behind when the planes lay 6-9 px off it (3 of 24
     tuning samples, seed 2030), while the defocused planes, whose basins are wide, found their places.
     """
     images, weights = np.asarray(frames.images, float), np.asarray(frames.weights, float)
@@ -306,12 +306,14 @@ class LbfgsReconstructor:
         layout = self.layout(frames, n_planes)
         tilts = None
         if frames or layout.n_planes:
-            if pointing is None and frames and layout.n_planes:
-                pointing = pointing_start(data, self.model.pixel_scale)
-            elif pointing is None:
-                # shared frames: on the axis (docs/frames.md measured it better than a centroid for one
-                # shared position); NCC: its data were centred plane by plane (preprocess.centre_on_mass)
-                pointing = np.zeros((n_samples, n_planes, 2))
+            if pointing is None:
+                # per-plane frames: each plane's centroid.  Shared frames: on the axis (docs/frames.md
+                # measured it better than a centroid for one shared position).  NCC: its data were centred
+                # plane by plane (preprocess.centre_on_mass)
+                per_plane = frames and layout.n_planes
+                pointing = (
+                    pointing_start(data, self.model.pixel_scale) if per_plane else np.zeros((n_samples, n_planes, 2))
+                )
             tilts = np.asarray(pointing, float)
             if tilts.ndim == 3:
                 tilts = np.repeat(tilts[:, None], n_starts, axis=1)

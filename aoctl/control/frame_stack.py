@@ -38,13 +38,18 @@ def fourier_shift(frame: np.ndarray, shift_px: np.ndarray) -> np.ndarray:
     return np.fft.ifft2(np.fft.fft2(frame) * phase).real
 
 
+def offsets_px(frames: np.ndarray, target_px: np.ndarray | None = None) -> np.ndarray:
+    """Each frame's centroid (M, 2) from `target_px` (row, col), by default from the frames' mean centroid."""
+    centres = np.stack([centroid_px(x) for x in frames])
+    return centres - (centres.mean(axis=0) if target_px is None else np.asarray(target_px, float))
+
+
 def aligned_mean(frames: np.ndarray, full_scale: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The frames (M, H, W) of one plane moved onto their mean centroid and averaged, and each frame's
     offset (M, 2) pixels from that mean.  Frames with a pixel at `full_scale` are averaged unmoved:
     a clipped plateau moved by a Fourier shift would ring and hide the saturation."""
     f = np.asarray(frames, float)
-    centres = np.stack([centroid_px(x) for x in f])
-    offsets = centres - centres.mean(axis=0)
+    offsets = offsets_px(f)
     if len(f) == 1 or (full_scale is not None and np.any(f >= full_scale)):
         return f.mean(axis=0), offsets
     return np.mean([fourier_shift(x, -d) for x, d in zip(f, offsets, strict=True)], axis=0), offsets
@@ -61,8 +66,7 @@ def aligned_saturated_mean(
     Clipping does not move a centroid differently from frame to frame, so their differences are the
     pointing's as for unsaturated frames."""
     f = np.asarray(frames, float)
-    centres = np.stack([centroid_px(x) for x in f])
-    offsets = centres - (centres.mean(axis=0) if target_px is None else np.asarray(target_px, float))
+    offsets = offsets_px(f, target_px)
     moved = np.stack([fourier_shift(x, -d) for x, d in zip(f, offsets, strict=True)])
     near = (moved >= 0.95 * full_scale).any(axis=0)
     kernel = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
