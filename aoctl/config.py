@@ -5,7 +5,9 @@ Unknown keys are refused so a typo never silently falls back to a default.
 
 from __future__ import annotations
 
+import logging
 import os
+from pathlib import Path
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -22,6 +24,8 @@ from .control.loop import LoopConfig
 from .daemon.settings import DaemonConfig
 from .errors import InputError, describe_validation_error
 from .process import ProcessSettings
+
+log = logging.getLogger("aoctl.config")
 
 
 class _Section(BaseModel):
@@ -64,7 +68,7 @@ class Config(_Section):
 
 # Keys that moved, so that an older config.toml gets the new place, not just "extra inputs".
 MOVED = {
-    ("calibration", "lock_file"): "[process] device_lock_file",
+    ("calibration", "lock_file"): "nothing: each device is claimed by itself (docs/devices.md)",
     ("calibration", "torch_threads"): "[process] torch_threads",
     ("loop", "dm_fit_modes"): "nothing (a constant of aoctl/control/loop.py)",
     ("loop", "dropped_mode_weight"): "nothing (a constant of aoctl/control/loop.py)",
@@ -99,6 +103,22 @@ MOVED = {
 }
 
 
+# Keys that no longer mean anything: an older config.toml still loads, with a warning that says why.
+RETIRED = {
+    ("process", "device_lock_file"): "each device is now claimed by itself, on its device node "
+    "(docs/devices.md, 'One host per device'): remove it",
+}
+
+
+def _retire(raw: dict, where: Path) -> None:
+    """Drop the retired keys from `raw`, with a warning each."""
+    for (section, key), why in RETIRED.items():
+        table = _section(raw, section)
+        if key in table:
+            del table[key]
+            log.warning("%s: [%s] %s is no longer used: %s", where, section, key, why)
+
+
 def _section(raw: dict, dotted: str) -> dict:
     for part in filter(None, dotted.split(".")):
         raw = raw.get(part) if isinstance(raw, dict) else None
@@ -122,6 +142,7 @@ def load_config(path: str | os.PathLike | None = None) -> Config:
     moved = _moved_keys(raw)
     if moved:
         raise InputError(f"{p}: {'; '.join(moved)}")
+    _retire(raw, p)
     try:
         return Config.model_validate(raw)
     except ValidationError as e:

@@ -1,4 +1,5 @@
-"""One process drives the devices: an exclusive, advisory file lock that dies with its holder."""
+"""One process per resource that is a file (the daemon's state directory): an exclusive, advisory
+file lock that dies with its holder.  Devices are claimed one by one (drivers/ownership.py)."""
 
 from __future__ import annotations
 
@@ -9,15 +10,15 @@ from pathlib import Path
 from .errors import InputError
 
 
-class DeviceLock:
-    """`with DeviceLock(path):` or InputError naming the process that holds it."""
+class FileLock:
+    """`with FileLock(path, holds):` or InputError naming the process that holds it."""
 
-    def __init__(self, path: str | os.PathLike, holds: str = "is driving the devices") -> None:
+    def __init__(self, path: str | os.PathLike, holds: str) -> None:
         self.path = Path(path)
         self.holds = holds
         self._fd: int | None = None
 
-    def acquire(self) -> DeviceLock:
+    def acquire(self) -> FileLock:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
@@ -27,7 +28,7 @@ class DeviceLock:
             os.close(fd)
             raise InputError(
                 f"another aoctl process (pid {holder}) {self.holds} (lock {self.path}); "
-                "stop it, or send it commands (aoctl calibrate --daemon, aoctl status)"
+                "stop it, or send it commands (aoctl status)"
             ) from None
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
@@ -40,7 +41,7 @@ class DeviceLock:
             os.close(self._fd)
             self._fd = None
 
-    def __enter__(self) -> DeviceLock:
+    def __enter__(self) -> FileLock:
         return self.acquire()
 
     def __exit__(self, *exc) -> None:

@@ -40,7 +40,6 @@ class ProcessSettings(BaseModel):
     keep_freed_memory: bool = Field(
         True, description="glibc keeps freed buffers (no page faults per allocation in the L-BFGS objective)"
     )
-    device_lock_file: str = Field("/tmp/aoctl-devices.lock", description="one process drives the devices")
 
 
 def adopt_in_thread() -> None:

@@ -1,26 +1,39 @@
 """Randomized safety campaign: a host process drives the emulated HV controller through the
 safety layer while the controller misbehaves, and the trial ends by SIGTERM, SIGINT, SIGKILL,
 a device error or the end of the work.  The controller's own record of every vector its
-outputs took is audited against the absolute, neighbour and step limits.
+outputs took is audited against the absolute, neighbour and step limits, beyond one DAC LSB.
 
-Per trial, drawn from the seed: controller latency 5-250 ms with jitter 0-30 ms, 115200 or
-57600 baud, late replies 0.2-0.8 s, and a misbehaviour every 0.1-1.0 s (late, wrong sequence,
-duplicate, garbled, short, lost, applied silently, NAK checksum/busy/fault, bad echo), in some
-trials an interlock fault or a pulled cable.  The host uses the shipped defaults
-(timeout_s 0.5, retries 2, watchdog_s 2.0).
+Scenarios (`--scenario`):
+- faults: per trial, drawn from the seed: controller latency 5-250 ms with jitter 0-30 ms,
+  115200 or 57600 baud, late replies 0.2-0.8 s, and a misbehaviour every 0.1-1.0 s (late,
+  wrong sequence, duplicate, garbled, short, lost, applied silently, NAK checksum/busy/fault,
+  bad echo), in some trials an interlock fault or a pulled cable.  `--usb`: the host speaks
+  through the real USB transport (pyusb, sim/usb_backend.py's PtyBackend) instead of serial.
+- inherited: an earlier host left the controller armed at a random allowed vector, under the
+  power-up tables (a step of the whole range, watchdog off) or tables as tight as ours (its
+  watchdog on or off); the host opens it, and in half the trials is SIGKILLed at a random request of its open.
+- hung: the host's control path hangs after a few moves while its process and heartbeat
+  thread live (lease 2 s): the controller's watchdog must take the mirror to safe.
+- double-open: a second host opens the port the first one drives (at once, or mid-ramp): it
+  must be refused, the first one undisturbed; the first ends by SIGTERM.
+The host uses the shipped defaults (timeout_s 0.5, retries 2, watchdog_s 2.0).
 
 An ending is good when the mirror is at safe_v (put there by the host, or by the controller's
-watchdog after SIGKILL or a lost link) or the host said which state is unknown.
+watchdog after SIGKILL, a hang or a lost link), or the host said which state is unknown, or
+(inherited, killed on its way down) the controller is left armed no further from safe than found.
 
-    python bench/hv_safety_campaign.py [--trials 100] [--seed 0] [--out bench/results/hv_safety_campaign.jsonl]
-    python bench/hv_safety_campaign.py --calm --trials 60 --out bench/results/hv_safety_campaign_calm.jsonl
-    python bench/hv_safety_campaign.py --summary [--out ...]
+    python bench/hv_safety_campaign.py [--scenario faults] [--usb] [--trials 100] [--seed 0] [--out F]
+    python bench/hv_safety_campaign.py --calm --trials 60 --seed 1
+    python bench/hv_safety_campaign.py --summary [--out F]
+
+Records go to out/bench/hv_safety_campaign_<scenario>.jsonl (generated, not tracked).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import signal
 import subprocess
@@ -70,7 +83,59 @@ def chaos(
         events[mode] += 1
 
 
-def trial(index: int, seed: int, calm: bool = False) -> dict:
+def start_host(emu: EmulatedHVController, settings: dict) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "sim.hv_host", emu.port, json.dumps(settings)],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_signals,
+    )  # fmt: skip
+
+
+def finish(host: subprocess.Popen, timeout_s: float = 120) -> tuple[str, str]:
+    try:
+        return host.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        host.kill()
+        return host.communicate()
+
+
+def settle(emu: EmulatedHVController, within_s: float) -> bool:
+    """Wait (at most within_s) for the controller to reach its safe codes with no ramp running."""
+    safe_codes = CAL.to_codes(np.full(N, LIMITS.safe_v))
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        with emu.lock:
+            if np.array_equal(emu.codes, safe_codes) and not emu.ramping:
+                return True
+        time.sleep(0.02)
+    with emu.lock:
+        return bool(np.array_equal(emu.codes, safe_codes))
+
+
+def witnessed(emu: EmulatedHVController) -> dict:
+    """What the controller's record says: vectors, breaches beyond one DAC LSB, the watchdog."""
+    with emu.lock:
+        outputs = list(emu.outputs)
+    breaches = audit_outputs(
+        outputs, CAL.to_volts, LIMITS.min_v, LIMITS.max_v, LIMITS.max_neighbour_delta_v, LIMITS.max_step_v,
+        np.array(LAYOUT.neighbours), tolerance_v=CAL.lsb_v,
+    )  # fmt: skip
+    fired, last = emu.watchdog_fired_at, emu.watchdog_last_frame_at
+    return {
+        "vectors": len(outputs),
+        "breaches": breaches[:5],
+        "n_breaches": len(breaches),
+        "watchdog_fired": fired is not None,
+        # the controller's own silence before it fired: T and its tick
+        "watchdog_after_last_frame_s": None if fired is None else round(fired - last, 3),
+    }
+
+
+def said(stdout: str) -> str | None:
+    lines = [ln for ln in stdout.splitlines() if ln.startswith(("state ", "busy:"))]
+    return lines[-1] if lines else None
+
+
+def trial(index: int, seed: int, calm: bool = False, usb: bool = False) -> dict:
     rng = np.random.default_rng([seed, index])
     latency, jitter = float(rng.uniform(0.005, 0.25)), float(rng.uniform(0, 0.03))
     baud = int(rng.choice([115200, 57600]))
@@ -79,16 +144,14 @@ def trial(index: int, seed: int, calm: bool = False) -> dict:
     events: Counter = Counter()
     # a trial that ends by itself does a few moves; one that a signal ends is still moving then
     moves = 4 if ending == "none" else 400
-    settings = {"limits": LIMITS.model_dump(), "options": {}, "moves": moves, "seed": int(rng.integers(1 << 30))}
+    settings = {"limits": LIMITS.model_dump(), "options": {}, "moves": moves, "seed": int(rng.integers(1 << 30)),
+                "transport": "usb" if usb else "serial"}  # fmt: skip
     started = time.monotonic()
     out = {"trial": index, "latency_ms": round(latency * 1e3, 1), "jitter_ms": round(jitter * 1e3, 1),
-           "baud": baud, "ending": ending, "extra": extra}  # fmt: skip
-    with EmulatedHVController(N, latency_s=latency, jitter_s=jitter, baudrate=baud, seed=index) as emu:
+           "baud": None if usb else baud, "ending": ending, "extra": extra}  # fmt: skip
+    with EmulatedHVController(N, latency_s=latency, jitter_s=jitter, baudrate=None if usb else baud, seed=index) as emu:
         emu.late_s = float(rng.uniform(0.2, 0.8))
-        host = subprocess.Popen(
-            [sys.executable, "-m", "sim.hv_host", emu.port, json.dumps(settings)],
-            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=default_signals,
-        )  # fmt: skip
+        host = start_host(emu, settings)
         ready = host.stdout.readline().strip() == "ready"
         stop = threading.Event()
         thread = threading.Thread(target=chaos, args=(emu, rng, stop, events, calm), daemon=True)
@@ -105,28 +168,10 @@ def trial(index: int, seed: int, calm: bool = False) -> dict:
         signalled = host.poll() is None and ending != "none"
         if signalled:
             host.send_signal({"sigterm": signal.SIGTERM, "sigint": signal.SIGINT, "sigkill": signal.SIGKILL}[ending])
-        killed_at = time.monotonic()
-        try:
-            stdout, stderr = host.communicate(timeout=120)
-        except subprocess.TimeoutExpired:
-            host.kill()
-            stdout, stderr = host.communicate()
+        stdout, stderr = finish(host)
         stop.set()
-        host_ended = time.monotonic()
-        # the controller on its own: its watchdog, then its ramp
-        settle_deadline = host_ended + WATCHDOG_S + 3.0
-        safe_codes = CAL.to_codes(np.full(N, LIMITS.safe_v))
-        while time.monotonic() < settle_deadline:
-            if np.array_equal(emu.codes, safe_codes) and not emu.ramping:
-                break
-            time.sleep(0.02)
-        safe = bool(np.array_equal(emu.codes, safe_codes))
-        said = [ln for ln in stdout.splitlines() if ln.startswith("state ")]
-        breaches = audit_outputs(
-            emu.outputs, CAL.to_volts, LIMITS.min_v, LIMITS.max_v, LIMITS.max_neighbour_delta_v, LIMITS.max_step_v,
-            np.array(LAYOUT.neighbours),
-        )  # fmt: skip
-        watchdog_after = None if emu.watchdog_fired_at is None else emu.watchdog_fired_at - killed_at
+        safe = settle(emu, WATCHDOG_S + 3.0)  # the controller on its own: its watchdog, then its ramp
+        last = said(stdout)
         out |= {
             "ready": ready,
             "signalled": signalled,
@@ -135,46 +180,146 @@ def trial(index: int, seed: int, calm: bool = False) -> dict:
             "ended_by_signal": signalled
             and host.returncode
             in {"sigterm": (143,), "sigint": (-2, 130), "sigkill": (-9,)}.get(ending, ()),  # fmt: skip
-            "host_said": said[-1] if said else None,
+            "host_said": last,
             "safe_at_end": safe,
-            "watchdog_fired": emu.watchdog_fired_at is not None,
-            "watchdog_after_end_s": None if watchdog_after is None else round(watchdog_after, 3),
-            "vectors": len(emu.outputs),
-            "breaches": breaches[:5],
-            "n_breaches": len(breaches),
+            **witnessed(emu),
             "misbehaviours": dict(events),
             "error": (stderr.strip().splitlines() or [""])[-1][:300],
             "seconds": round(time.monotonic() - started, 1),
         }
-        unknown_said = bool(said) and said[-1].startswith("state unknown")
-        out["good_ending"] = bool(safe or unknown_said)
+        out["good_ending"] = bool(safe or (last or "").startswith("state unknown"))
     return out
+
+
+def inherited_trial(index: int, seed: int) -> dict:
+    """An earlier host left the controller armed; this one opens it (and is killed during that, half the time)."""
+    rng = np.random.default_rng([seed, 1000 + index])
+    volts = LIMITS.project(rng.normal(0, 150, N), np.array(LAYOUT.neighbours))  # within this host's limits
+    loose = bool(rng.integers(2))
+    # loose tables with the watchdog on would ramp with that loose step T after the earlier host's last frame,
+    # whatever a new host does: no host can prevent it, so the campaign leaves that state out (docs/hv_protocol.md)
+    watchdog_ms = 0 if loose else int(rng.choice([0, 2000]))
+    kill_at = int(rng.integers(1, 26)) if index % 2 else None
+    out = {"trial": index, "loose_tables": loose, "left_watchdog_ms": watchdog_ms, "kill_at_request": kill_at,
+           "left_peak_v": round(float(np.abs(volts).max()), 1)}  # fmt: skip
+    with EmulatedHVController(N, latency_s=float(rng.uniform(0.005, 0.05))) as emu:
+        with emu.lock:
+            emu.codes = CAL.to_codes(volts)
+            emu.safe = CAL.to_codes(np.full(N, LIMITS.safe_v))
+            if not loose:
+                emu.max_step = int(np.floor(LIMITS.max_step_v / CAL.lsb_v))
+            emu.armed, emu.faults, emu.watchdog_ms = True, 0, watchdog_ms
+            emu.last_valid = time.monotonic()
+            emu.outputs = [(0.0, emu.codes.copy())]
+        settings = {"limits": LIMITS.model_dump(), "options": {}, "moves": 3, "seed": index}
+        pid: list[int] = []
+        if kill_at is not None:
+            emu.on_request = lambda n: n == kill_at and pid and os.kill(pid[0], signal.SIGKILL)
+        host = start_host(emu, settings)
+        pid.append(host.pid)
+        stdout, stderr = finish(host)
+        emu.on_request = None
+        safe = settle(emu, WATCHDOG_S + 3.0)
+        with emu.lock:
+            peak = float(np.abs(CAL.to_volts(emu.codes)).max())
+            armed, watchdog_now = emu.armed, emu.watchdog_ms
+        no_worse = armed and watchdog_now == 0 and peak <= out["left_peak_v"] + CAL.lsb_v + 0.05
+        out |= {"rc": host.returncode, "host_said": said(stdout), "safe_at_end": safe, "left_no_worse": bool(no_worse),
+                **witnessed(emu), "error": (stderr.strip().splitlines() or [""])[-1][:300]}  # fmt: skip
+        out["good_ending"] = bool(safe or no_worse)
+    return out
+
+
+def hung_trial(index: int, seed: int) -> dict:
+    """The host's control path hangs after a few moves; its process and heartbeat thread live on."""
+    rng = np.random.default_rng([seed, 2000 + index])
+    lease_s = 2.0
+    limits = LIMITS.model_copy(update={"lease_s": lease_s})
+    settings = {"limits": limits.model_dump(), "options": {}, "moves": 100, "seed": index,
+                "hang_after": int(rng.integers(1, 6))}  # fmt: skip
+    out = {"trial": index, "lease_s": lease_s, "hang_after": settings["hang_after"]}
+    with EmulatedHVController(N, latency_s=float(rng.uniform(0.005, 0.1))) as emu:
+        host = start_host(emu, settings)
+        ready = host.stdout.readline().strip() == "ready"
+        hung = host.stdout.readline().strip() == "hung"
+        hung_at = time.monotonic()
+        deadline = hung_at + lease_s + WATCHDOG_S + 10.0
+        while emu.watchdog_fired_at is None and time.monotonic() < deadline:
+            time.sleep(0.02)
+        alive = host.poll() is None  # the process lived through it: only its control path hung
+        fired = emu.watchdog_fired_at
+        host.kill()
+        finish(host)
+        safe = settle(emu, 3.0)
+        out |= {"ready": ready, "hung": hung, "host_alive_when_fired": alive, "safe_at_end": safe, **witnessed(emu),
+                "watchdog_after_hang_s": None if fired is None else round(fired - hung_at, 3)}  # fmt: skip
+        out["good_ending"] = bool(safe and fired is not None)
+    return out
+
+
+def double_open_trial(index: int, seed: int) -> dict:
+    """A second host opens the port the first one drives: refused, the first undisturbed."""
+    rng = np.random.default_rng([seed, 3000 + index])
+    at_once = bool(index % 2)
+    out = {"trial": index, "second_at_once": at_once}
+    with EmulatedHVController(N, latency_s=float(rng.uniform(0.005, 0.05))) as emu:
+        first = start_host(emu, {"limits": LIMITS.model_dump(), "options": {}, "moves": 10_000, "seed": index})
+        if not at_once:
+            first.stdout.readline()
+            time.sleep(float(rng.uniform(0.1, 1.0)))
+        second = start_host(emu, {"limits": LIMITS.model_dump(), "options": {}, "moves": 10_000, "seed": index + 1})
+        second_out, second_err = finish(second, 60)
+        if at_once:
+            first.stdout.readline()
+        first_alive = first.poll() is None
+        first.send_signal(signal.SIGTERM)
+        first_out, _ = finish(first)
+        safe = settle(emu, WATCHDOG_S + 3.0)
+        out |= {"second_said": said(second_out) or (second_err.strip().splitlines() or [""])[-1][:200],
+                "second_rc": second.returncode, "first_alive_after": first_alive, "first_said": said(first_out),
+                "first_rc": first.returncode, "safe_at_end": safe, **witnessed(emu)}  # fmt: skip
+        refused = second.returncode == 3 and (out["second_said"] or "").startswith("busy:")
+        out["good_ending"] = bool(safe and refused and first_alive and first.returncode == 143)
+    return out
+
+
+SCENARIOS = {"faults": trial, "inherited": inherited_trial, "hung": hung_trial, "double-open": double_open_trial}
 
 
 def summary(path: Path) -> None:
     rows = [json.loads(ln) for ln in path.read_text().splitlines() if ln.strip()]
-    print(f"{len(rows)} trials, {sum(r['vectors'] for r in rows)} vectors at the electrodes")
-    print(f"breaches of absolute/neighbour/step limits: {sum(r['n_breaches'] for r in rows)}")
+    print(f"{path.name}: {len(rows)} trials, {sum(r['vectors'] for r in rows)} vectors witnessed at the electrodes")
+    print(f"breaches beyond one DAC LSB of the absolute/neighbour/step limits: {sum(r['n_breaches'] for r in rows)}")
     print(f"good endings: {sum(r['good_ending'] for r in rows)}/{len(rows)}; safe at the end: "
           f"{sum(r['safe_at_end'] for r in rows)}")  # fmt: skip
-    by = Counter((r["ending"], r["extra"], r["host_said"].split(":")[0] if r["host_said"] else "-") for r in rows)
-    for (ending, extra, said), k in sorted(by.items()):
-        print(f"  ending {ending:8s} extra {extra:10s} host: {said:14s} {k}")
-    for ending in ("sigterm", "sigint", "sigkill"):
-        sig = [r for r in rows if r["ending"] == ending and r["signalled"]]
-        print(f"{ending}: {len(sig)} signalled while the host was driving the mirror, "
-              f"{sum(r['ended_by_signal'] for r in sig)} ended by it, safe at the end in "
-              f"{sum(r['safe_at_end'] for r in sig)}")  # fmt: skip
-    kills = [r for r in rows if r["ending"] == "sigkill" and r["signalled"]]
-    if kills:
-        after = [r["watchdog_after_end_s"] for r in kills if r["watchdog_after_end_s"] is not None]
-        print(
-            f"SIGKILL: {len(kills)} trials, watchdog fired in {len(after)}, {min(after):.2f}-{max(after):.2f} s "
-            f"after the kill (T = {WATCHDOG_S} s); safe at the end in {sum(r['safe_at_end'] for r in kills)}"
-        )
-    lat = [r["latency_ms"] for r in rows]
-    print(f"latency {min(lat):.0f}-{max(lat):.0f} ms; misbehaviours injected: "
-          f"{sum(sum(r['misbehaviours'].values()) for r in rows)}")  # fmt: skip
+    fired = [r["watchdog_after_last_frame_s"] for r in rows if r.get("watchdog_after_last_frame_s") is not None]
+    if fired:
+        print(f"watchdog fired in {len(fired)} trials, {min(fired):.2f}-{max(fired):.2f} s after the last frame "
+              f"(T = {WATCHDOG_S} s)")  # fmt: skip
+    if "ending" in rows[0]:
+        by = Counter((r["ending"], r["extra"], r["host_said"].split(":")[0] if r["host_said"] else "-") for r in rows)
+        for (ending, extra, word), k in sorted(by.items()):
+            print(f"  ending {ending:8s} extra {extra:10s} host: {word:14s} {k}")
+        for ending in ("sigterm", "sigint", "sigkill"):
+            sig = [r for r in rows if r["ending"] == ending and r["signalled"]]
+            print(f"{ending}: {len(sig)} signalled while the host was driving the mirror, "
+                  f"{sum(r['ended_by_signal'] for r in sig)} ended by it, safe at the end in "
+                  f"{sum(r['safe_at_end'] for r in sig)}")  # fmt: skip
+        print(f"misbehaviours injected: {sum(sum(r['misbehaviours'].values()) for r in rows)}")
+    if "left_no_worse" in rows[0]:
+        killed = [r for r in rows if r["kill_at_request"] is not None]
+        print(f"killed during the open: {len(killed)}; of them at safe {sum(r['safe_at_end'] for r in killed)}, "
+              f"left armed no worse (watchdog off) {sum(r['left_no_worse'] for r in killed)}; "
+              f"loose tables in {sum(r['loose_tables'] for r in rows)} trials")  # fmt: skip
+    if "watchdog_after_hang_s" in rows[0]:
+        hang = [r["watchdog_after_hang_s"] for r in rows if r["watchdog_after_hang_s"] is not None]
+        alive = sum(r["host_alive_when_fired"] for r in rows)
+        if hang:
+            print(f"hang to watchdog: {min(hang):.2f}-{max(hang):.2f} s (lease {rows[0]['lease_s']} s + T "
+                  f"{WATCHDOG_S} s); host process alive when it fired: {alive}/{len(rows)}")  # fmt: skip
+    if "second_said" in rows[0]:
+        print(f"second host refused: {sum(r['second_rc'] == 3 for r in rows)}/{len(rows)}; first undisturbed: "
+              f"{sum(r['first_alive_after'] for r in rows)}")  # fmt: skip
     bad = [r for r in rows if not r["good_ending"] or r["n_breaches"]]
     for r in bad:
         print("BAD", json.dumps(r)[:400])
@@ -182,31 +327,38 @@ def summary(path: Path) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenario", choices=sorted(SCENARIOS), default="faults")
+    ap.add_argument("--usb", action="store_true", help="faults: the host speaks the USB transport")
     ap.add_argument("--trials", type=int, default=100)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "hv_safety_campaign.jsonl")
+    ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--summary", action="store_true")
     ap.add_argument(
         "--calm", action="store_true", help="rarer misbehaviours that the link repairs (signals land mid-ramp)"
     )
     args = ap.parse_args()
+    name = args.scenario + ("_usb" if args.usb else "") + ("_calm" if args.calm else "")
+    out = args.out or ROOT / "out" / "bench" / f"hv_safety_campaign_{name}.jsonl"
     if args.summary:
-        summary(args.out)
+        summary(out)
         return
     done = set()
-    if args.out.exists():
-        done = {json.loads(ln)["trial"] for ln in args.out.read_text().splitlines() if ln.strip()}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists():
+        done = {json.loads(ln)["trial"] for ln in out.read_text().splitlines() if ln.strip()}
+    out.parent.mkdir(parents=True, exist_ok=True)
     print(f"# {platform.node()} {platform.processor() or platform.machine()}, seed {args.seed}", file=sys.stderr)
     for i in range(args.trials):
         if i in done:
             continue
-        row = trial(i, args.seed, args.calm)
-        with args.out.open("a") as f:
+        if args.scenario == "faults":
+            row = trial(i, args.seed, args.calm, args.usb)
+        else:
+            row = SCENARIOS[args.scenario](i, args.seed)
+        with out.open("a") as f:
             f.write(json.dumps(row) + "\n")
-        print(f"trial {i}: {row['ending']}/{row['extra']} lat {row['latency_ms']} ms -> safe {row['safe_at_end']}, "
-              f"host {row['host_said']}, breaches {row['n_breaches']}", file=sys.stderr, flush=True)  # fmt: skip
-    summary(args.out)
+        print(f"{name} trial {i}: good {row['good_ending']}, safe {row['safe_at_end']}, breaches {row['n_breaches']}",
+              file=sys.stderr, flush=True)  # fmt: skip
+    summary(out)
 
 
 if __name__ == "__main__":

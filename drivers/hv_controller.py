@@ -171,7 +171,7 @@ class HVController(MirrorDriver):
         self.armed = p.arm(True)
         if not self.armed:
             raise DeviceFault("HV controller did not arm")
-        self.heartbeat = Heartbeat(p.heartbeat, lambda: p.last_exchange, c.watchdog_s / 4, "hv").start()
+        self.heartbeat = Heartbeat(p.heartbeat, lambda: p.last_exchange, c.watchdog_s / 4, "hv", self.lease).start()
 
     def _check_faults(self, bits: int, clear: bool) -> None:
         names = named_bits(bits, FAULT_BITS, "unknown fault bit")
@@ -253,7 +253,7 @@ class HVController(MirrorDriver):
         try:
             self.protocol.set_codes(codes)
         except NakError as e:  # refused, not applied; say why from STATUS
-            raise DeviceFault(f"{e}{self._status_note()}") from None
+            raise self._refusal(e) from None
         except (DeviceTimeout, DeviceFault) as e:
             held = self._held_codes()
             if held is None:
@@ -263,13 +263,22 @@ class HVController(MirrorDriver):
                 return
             raise type(e)(f"{e}; the controller did not apply this vector (read-back differs)") from None
 
-    def _status_note(self) -> str:
+    def _refusal(self, e: NakError) -> DeviceFault:
+        """The error for a refused SET: a controller reset since open is said as such (it lost this host's
+        tables and watchdog and is disarmed: only a new open, with its whole handshake, may arm it)."""
         try:
             s = self.protocol.status()
-        except DeviceError as e:
-            return f" (STATUS unavailable: {e})"
+        except DeviceError as why:
+            return DeviceFault(f"{e} (STATUS unavailable: {why})")
+        if s.fault_bits & FAULT_POWER_ON and self.version is not None and self.version.major >= 2:
+            self.armed = False
+            return DeviceFault(
+                "HV controller was reset (power-on reset) since it was opened: it is disarmed, with its power-up "
+                "tables and no watchdog; close the mirror and open it again"
+            )
         faults = ", ".join(s.faults) or "no faults"
-        return f" (STATUS: {faults}; {', '.join(s.flags) or 'disarmed'})" if s.flag_bits is not None else f" ({faults})"
+        flags = f"; {', '.join(s.flags) or 'disarmed'}" if s.flag_bits is not None else ""
+        return DeviceFault(f"{e} (STATUS: {faults}{flags})")
 
     def _held_codes(self) -> np.ndarray | None:
         try:
@@ -290,6 +299,7 @@ class HVController(MirrorDriver):
             "firmware_limits": bool(v is not None and v.firmware_limits),
             "armed": self.armed,
             "heartbeat_error": None if hb is None else hb.error,
+            "heartbeat_lapsed": None if hb is None else hb.lapsed,
         }
 
     def status(self) -> dict[str, Any]:

@@ -85,20 +85,25 @@ def bring_down(
             f"{', '.join(map(str, outside[:8]))}): its own ramp at disarm would end there; left as found, "
             "armed: bring it down by hand or power-cycle it with the HV off"
         )
-    # the watchdog first (the controller takes it while armed): a host killed from here on still ends
-    # at the controller's safe codes, no worse than it was left
-    p.set_watchdog(watchdog_ms, ramp_ms)
     # the controller's ramp is a straight line as this host's is (ramp_codes): only its step can be worse
     if held.max_step <= step or held.firmware_ramp_steps() == 0:
+        # its own ramp keeps this host's limits: the watchdog first (the controller takes it while armed),
+        # so a host killed from here on still ends at the safe codes, within the limits
+        p.set_watchdog(watchdog_ms, ramp_ms)
         return 0
     log.warning(
         "HV controller left armed at up to %d codes from its safe codes, with a step limit of %d codes "
         "(this host's: %d): brought there in this host's steps before disarming",
         int(np.max(np.abs(held.safe - held.codes))), held.max_step, step,
     )  # fmt: skip
+    # its ramp would jump: no watchdog may fire it until the outputs are at the safe codes.  A host killed
+    # on the way leaves the controller armed, its watchdog off, no further from safe than it was found
+    if held.watchdog_ms:
+        p.set_watchdog(0, ramp_ms)
     sent = 0
     for codes in ramp_codes(held.codes, held.safe, step):
         p.set_codes(codes)
         sent += 1
         time.sleep(interval_s)
+    p.set_watchdog(watchdog_ms, ramp_ms)  # nothing left for its ramp to do
     return sent

@@ -17,6 +17,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .base import Device
+from .heartbeat import Lease
 
 
 class Ring(BaseModel):
@@ -153,6 +154,7 @@ class MirrorDriver(Device):
     settle_s: float = 0.0  # after a confirmed write, the surface has settled this much later (s); frames
     # exposed before then are discarded where a frame must show the new shape (aoctl.control.settle)
     simulated: bool = False
+    lease: Lease | None = None  # set by the safety layer: a controller with a heartbeat beats only while it runs
 
     @property
     def n_electrodes(self) -> int:

@@ -26,6 +26,7 @@ from aoctl.errors import InputError
 
 from . import exit_hooks
 from .errors import DeviceError, OutOfRange
+from .heartbeat import Lease
 from .mirror import FirmwareLimits, MirrorDriver
 
 log = logging.getLogger("aoctl.mirror")
@@ -43,6 +44,13 @@ class SafetyLimits(BaseModel):
     max_step_v: float = Field(50.0, gt=0, description="largest change of any electrode in one write; larger ramps")
     step_interval_s: float = Field(0.005, ge=0, description="pause between ramp steps")
     safe_v: float = Field(0.0, description="the voltage of every electrode in the safe state")
+    lease_s: float = Field(
+        10.0,
+        gt=0,
+        le=3600,
+        description="a controller's heartbeat keeps it armed this long after the control path last spoke "
+        "(a write, a loop pass, a calibration step); then its watchdog ramps the mirror to safe",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> SafetyLimits:
@@ -159,6 +167,7 @@ class SafeMirror:
         self.writes = 0
         self.settled_at = 0.0  # time.monotonic() when the last write's surface has settled (driver.settle_s)
         self.last_error: DeviceError | None = None
+        self.lease = driver.lease = Lease(limits.lease_s)  # what a controller's heartbeat asks before it beats
         driver.install_limits(
             FirmwareLimits(
                 limits.min_v,
@@ -277,6 +286,14 @@ class SafeMirror:
                 raise
             return self._current.copy()
 
+    def alive(self) -> None:
+        """The control path vouches that it runs (a loop pass, a calibration step): renews the lease."""
+        self.lease.renew()
+
+    def hold(self, for_s: float):
+        """`with mirror.hold(s):` a computation of at most s seconds that cannot renew the lease on its way."""
+        return self.lease.hold(for_s)
+
     def go_safe(self) -> None:
         """Ramp every electrode to safe_v."""
         self.apply(self.safe_state, "safe state")
@@ -340,6 +357,7 @@ class SafeMirror:
         self._current, self.unknown = None, f"write '{reason or 'command'}' not confirmed"
         self.driver.write(v)  # whatever this raises (a device error, a signal), the state stays unknown
         self._current, self.unknown = v.copy(), None
+        self.lease.renew()
         self.writes += 1
         self.settled_at = time.monotonic() + float(self.driver.settle_s)
         t = time.time()

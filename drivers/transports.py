@@ -2,28 +2,52 @@
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import fcntl
+import os
+import termios
 
 from .errors import DeviceDisconnected, DeviceError
+from .ownership import DeviceBusy, DeviceClaim
 
-try:  # pyserial's POSIX backend lets termios errors through (a pty whose other side closed)
-    from termios import error as _TermiosError
-except ImportError:  # pragma: no cover - not POSIX
-    _TermiosError = OSError
+_TermiosError = termios.error  # pyserial's POSIX backend lets these through (a pty whose other side closed)
 
 
 class SerialTransport:
-    """A serial port or pyserial URL (/dev/ttyUSB0, /dev/ttyACM0 for USB-CDC, a pty, loop://)."""
+    """A serial port or pyserial URL (/dev/ttyUSB0, /dev/ttyACM0 for USB-CDC, a pty, rfc2217://), held by
+    this process alone (drivers/ownership.py): claimed before it is opened, then opened exclusively."""
 
     def __init__(self, port: str, baudrate: int = 115200) -> None:
         import serial
 
         self._serial_mod = serial
+        what = f"serial port {port}"
+        if "://" in port:
+            self.claim = DeviceClaim.by_name(port, what)
+        elif os.path.exists(port):
+            self.claim = DeviceClaim.on_node(port, what)
+        else:
+            raise DeviceDisconnected(f"cannot open {what}: no such device")
         try:
             self.port = serial.serial_for_url(port, baudrate=baudrate, timeout=0.1, write_timeout=1.0)
         except (serial.SerialException, OSError, ValueError) as e:
-            raise DeviceDisconnected(f"cannot open serial port {port}: {e}") from None
+            self.claim.release()
+            if getattr(e, "errno", None) == errno.EBUSY:
+                raise DeviceBusy(f"{what} is open exclusively in another process") from None
+            raise DeviceDisconnected(f"cannot open {what}: {e}") from None
+        self._exclusive = self._ioctl(termios.TIOCEXCL)  # from now on only root can open it beside us
         self.name = port
+
+    def _ioctl(self, request: int) -> bool:
+        fd = getattr(self.port, "fd", None)
+        if not isinstance(fd, int) or fd < 0:
+            return False
+        try:
+            fcntl.ioctl(fd, request)
+        except OSError:
+            return False
+        return True
 
     def write(self, data: bytes) -> None:
         try:
@@ -48,10 +72,13 @@ class SerialTransport:
             raise DeviceDisconnected(f"serial port {self.name}: {e}") from None
 
     def close(self) -> None:
+        if self._exclusive:
+            self._ioctl(termios.TIOCNXCL)
         try:
             self.port.close()
         except (self._serial_mod.SerialException, OSError, _TermiosError):
             pass
+        self.claim.release()
 
 
 class UsbTransport:
@@ -80,11 +107,16 @@ class UsbTransport:
             raise DeviceError("no USB backend (install libusb-1.0) for the HV controller") from None
         if dev is None:
             raise DeviceDisconnected(f"no USB device {vendor_id:04x}:{product_id:04x} found")
+        self.claim = usb_claim(dev, f"USB device {vendor_id:04x}:{product_id:04x}")
         try:
             dev.set_configuration()
             intf = dev.get_active_configuration()[(interface, 0)]
             usb.util.claim_interface(dev, interface)
         except usb.core.USBError as e:
+            self.claim.release()
+            if getattr(e, "errno", None) == errno.EBUSY:
+                raise DeviceBusy(f"USB device {vendor_id:04x}:{product_id:04x}: its interface {interface} is "
+                                 "claimed by another process") from None  # fmt: skip
             raise DeviceDisconnected(f"USB device {vendor_id:04x}:{product_id:04x}: {e}") from None
 
         def endpoint(address: int | None, direction: int):
@@ -151,3 +183,18 @@ class UsbTransport:
             self._usb.util.dispose_resources(self.dev)
         except self._usb.core.USBError:
             pass
+        finally:
+            self.claim.release()
+
+
+def usb_claim(dev, what: str) -> DeviceClaim:
+    """Claim a USB device on its node /dev/bus/usb/BBB/DDD where it has one, else by its ids and place."""
+    bus, address = getattr(dev, "bus", None), getattr(dev, "address", None)
+    node = f"/dev/bus/usb/{bus:03d}/{address:03d}" if bus is not None and address is not None else None
+    if node and os.path.exists(node):
+        return DeviceClaim.on_node(node, what)
+    serial = None
+    with contextlib.suppress(Exception):  # reading the serial string needs access the claim does not
+        serial = dev.serial_number
+    key = f"usb-{dev.idVendor:04x}-{dev.idProduct:04x}-" + (serial or f"bus{bus}-address{address}")
+    return DeviceClaim.by_name(key, what)

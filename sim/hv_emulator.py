@@ -99,7 +99,11 @@ class EmulatedHVController(HVControllerEngine):
         self._master, slave = os.openpty()
         tty.setraw(slave)
         self.port = os.ttyname(slave)
-        self._slave = slave  # kept open: the pty survives hosts that come and go
+        # not kept open: as on a real port, the tty is closed whenever no host holds it (its exclusive-open
+        # flag goes with the last close, and no other process seems to hold the port); the master reads
+        # EIO meanwhile
+        os.close(slave)
+        self._slave = -1
         self._stop = threading.Event()
         self._events: list = []
         self._order = itertools.count()
@@ -171,8 +175,9 @@ class EmulatedHVController(HVControllerEngine):
                         last_rx = now
                     elif self._scanner.partial() and now - last_rx > INTER_BYTE_S:
                         self._schedule(self._scanner.drop(), now)
-                except OSError:
+                except OSError:  # no host has the port open
                     link = False
+                    time.sleep(max(wait, 0.005))
             else:
                 time.sleep(wait)
                 now = time.monotonic()

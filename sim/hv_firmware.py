@@ -109,6 +109,7 @@ class HVFirmware:
         self.watchdog_ms, self.ramp_interval_ms = 0, 10
         self.last_valid = now
         self.watchdog_fired_at: float | None = None
+        self.watchdog_last_frame_at: float | None = None  # the last valid frame before it fired
         self._ramp: tuple[np.ndarray, np.ndarray, int, int] | None = None  # start, target, step k, of K
         self._next_ramp = 0.0
         self.outputs: list[tuple[float, np.ndarray]] = [(now, self.codes.copy())]
@@ -119,6 +120,8 @@ class HVFirmware:
         self.lock = threading.RLock()
         self.disconnected = False  # set by the "disconnect" misbehaviour: the link must drop
         self.on_apply: Callable[[np.ndarray], None] | None = None
+        self.on_request: Callable[[int], None] | None = None  # called with the count as each request is handled
+        self.resets: list[float] = []  # times of power_cycle()
 
     # --- test controls ------------------------------------------------------------------
     def misbehave(self, mode: Misbehaviour, times: int = 1) -> None:
@@ -133,6 +136,23 @@ class HVFirmware:
             if persists:
                 self.causes |= 1 << bit
             self._disarm(now)
+
+    def power_cycle(self, now: float) -> None:
+        """The controller loses power and comes back: the outputs discharge to the factory safe codes at
+        once (no ramp: the HV stage is off), the power-up tables, disarmed, watchdog off, fault bit 5."""
+        with self.lock:
+            mid = (self.max_code + 1) // 2
+            self.low, self.high = np.zeros(self.n, np.int64), np.full(self.n, self.max_code, np.int64)
+            self.safe = np.full(self.n, mid, np.int64)
+            self.max_step = self.max_neighbour = self.max_code
+            self.pairs = np.zeros((0, 2), np.int64)
+            self.tables_set = set()
+            self.armed = self.version == 1
+            self.faults = self.causes | (FAULT_POWER_ON if self.version == 2 else 0)
+            self.watchdog_ms, self.ramp_interval_ms = 0, 10
+            self._ramp = None
+            self.resets.append(now)
+            self._output(np.full(self.n, mid, np.int64), now)
 
     def end_cause(self, bit: int) -> None:
         with self.lock:
@@ -152,7 +172,7 @@ class HVFirmware:
         with self.lock:
             if self.armed and self.watchdog_ms and now - self.last_valid > self.watchdog_ms / 1000:
                 self.faults |= FAULT_WATCHDOG
-                self.watchdog_fired_at = now
+                self.watchdog_fired_at, self.watchdog_last_frame_at = now, self.last_valid
                 self._disarm(now)
             while self._ramp is not None and now >= self._next_ramp:
                 start, target, k, total = self._ramp
@@ -199,6 +219,8 @@ class HVFirmware:
         """Answer one request with a valid CRC (any misbehaviour applied by the caller's link)."""
         with self.lock:
             self.requests += 1
+            if self.on_request is not None:
+                self.on_request(self.requests)
             self.tick(now)
             self.last_valid = now
             if mode in ("nak_checksum", "nak_busy", "nak_fault"):

@@ -31,8 +31,6 @@ max_steps = 15
 command_log = "{dir}/mirror-commands.jsonl"
 [mirror.safety]
 step_interval_s = 0.0
-[process]
-device_lock_file = "{dir}/devices.lock"
 [calibration]
 iterations = 1
 frames_per_plane = 1

@@ -2,6 +2,8 @@
 restored after an error.  No optics: the Strehl ratio is a function of the reference, the
 reconstructor a stub, so each rule is checked alone and fast (the slow tests run the real thing)."""
 
+from contextlib import nullcontext
+
 import numpy as np
 import pytest
 
@@ -27,6 +29,9 @@ class StubLoop:
 
     def set_reference(self, coefficients) -> None:
         self.reference = np.array(coefficients, float)
+
+    def holding(self, for_s: float):
+        return nullcontext()
 
     def converge(self, max_steps=None) -> bool:
         if self.fail_converge:

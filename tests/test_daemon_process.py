@@ -157,12 +157,11 @@ def test_a_saved_reference_is_validated_like_a_request(tmp_path, coefficient):
 
 
 @pytest.mark.slow
-def test_two_daemons_with_different_device_locks_cannot_share_a_state_directory(tmp_path):
+def test_two_daemons_with_different_endpoints_cannot_share_a_state_directory(tmp_path):
     cfg = write_config(tmp_path / "a")
     other = tmp_path / "b" / "config.toml"
     other.parent.mkdir()
-    text = cfg.read_text().replace(str(tmp_path / "a") + "/devices.lock", str(tmp_path / "b") + "/devices.lock")
-    text = text.replace(str(tmp_path / "a") + "/command.sock", str(tmp_path / "b") + "/command.sock")
+    text = cfg.read_text().replace(str(tmp_path / "a") + "/command.sock", str(tmp_path / "b") + "/command.sock")
     other.write_text(text.replace(str(tmp_path / "a") + "/telemetry.sock", str(tmp_path / "b") + "/telemetry.sock"))
     assert load_config(other).daemon.state_dir == load_config(cfg).daemon.state_dir
     p = start_process(cfg)

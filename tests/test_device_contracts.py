@@ -24,7 +24,7 @@ from drivers.transports import UsbTransport
 from sim.bench import SimulatedBench
 from sim.devices import SimFocalCamera, SimMirror, SimShackHartmannCamera
 from sim.hv_emulator import EmulatedHVController, HVControllerEngine
-from tests.test_hv_usb import PID, VID, FakeBackend
+from sim.usb_backend import PID, VID, EngineBackend
 
 LAYOUT = ElectrodeLayout()
 N = LAYOUT.n_electrodes
@@ -45,7 +45,7 @@ def hv_serial() -> Iterator[Callable[[], MirrorDriver]]:
 
 @contextlib.contextmanager
 def hv_usb() -> Iterator[Callable[[], MirrorDriver]]:
-    backend = FakeBackend(HVControllerEngine(N))
+    backend = EngineBackend(HVControllerEngine(N))
 
     def make() -> MirrorDriver:
         transport = UsbTransport(VID, PID, backend=backend)

@@ -1,4 +1,5 @@
-"""A host process driving the emulated controller over a pty, stopped by SIGTERM, SIGINT or SIGKILL
+"""A host process driving the emulated controller over a serial pty or USB (pyusb through
+sim.usb_backend.PtyBackend), stopped by SIGTERM, SIGINT or SIGKILL
 in the middle of its ramps: the electrodes never break a limit, and the mirror ends at safe_v
 (by the host's own ramp, or after SIGKILL by the controller's watchdog)."""
 
@@ -29,8 +30,9 @@ def audit(emu) -> list[str]:
     )  # fmt: skip
 
 
-def settings(watchdog_s: float = 3.0, moves: int = 200) -> dict:
+def settings(watchdog_s: float = 3.0, moves: int = 200, transport: str = "serial") -> dict:
     return {
+        "transport": transport,
         "limits": LIMITS.model_dump(),
         "options": {"timeout_s": 0.3, "watchdog_s": watchdog_s},  # short, to keep the test short
         "moves": moves,
@@ -38,11 +40,14 @@ def settings(watchdog_s: float = 3.0, moves: int = 200) -> dict:
     }
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
-@pytest.mark.parametrize("delay_s", [0.05, 0.23])
-def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, delay_s):
+@pytest.mark.parametrize(
+    "signum, delay_s, transport",
+    [(signal.SIGTERM, 0.05, "serial"), (signal.SIGTERM, 0.23, "serial"), (signal.SIGINT, 0.05, "serial"),
+     (signal.SIGINT, 0.23, "serial"), (signal.SIGTERM, 0.13, "usb"), (signal.SIGINT, 0.17, "usb")],
+)  # fmt: skip
+def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, delay_s, transport):
     with EmulatedHVController(N, latency_s=0.01, jitter_s=0.005, baudrate=115200) as emu:
-        host = start_host(emu.port, settings())
+        host = start_host(emu.port, settings(transport=transport))
         time.sleep(delay_s)
         host.send_signal(signum)
         out, err = host.communicate(timeout=60)
@@ -53,10 +58,11 @@ def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, delay_s):
         assert audit(emu) == []
 
 
-def test_after_sigkill_the_controller_watchdog_reaches_safe_by_itself():
+@pytest.mark.parametrize("transport", ["serial", "usb"])
+def test_after_sigkill_the_controller_watchdog_reaches_safe_by_itself(transport):
     watchdog_s = 0.8
     with EmulatedHVController(N, latency_s=0.01, baudrate=115200) as emu:
-        host = start_host(emu.port, settings(watchdog_s=watchdog_s, moves=10_000))
+        host = start_host(emu.port, settings(watchdog_s=watchdog_s, moves=10_000, transport=transport))
         time.sleep(0.3)
         host.kill()
         host.wait(10)

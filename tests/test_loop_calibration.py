@@ -14,7 +14,7 @@ from aoctl.control.planning import realisable
 from aoctl.control.report import read_run
 from aoctl.devices import open_devices
 from aoctl.errors import InputError
-from aoctl.lock import DeviceLock
+from aoctl.lock import FileLock
 from aoctl.optics.zernike import fit_zernike
 from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
@@ -289,13 +289,21 @@ def test_devices_close_to_the_safe_state():
     assert np.allclose(bench.volts, 0.0)
 
 
-def test_only_one_process_drives_the_devices(tmp_path):
-    lock = tmp_path / "devices.lock"
-    with DeviceLock(lock):
-        with pytest.raises(InputError, match="another aoctl process"):
-            DeviceLock(lock).acquire()
-    with DeviceLock(lock):
+def test_one_file_lock_per_holder(tmp_path):
+    lock = tmp_path / "daemon.lock"
+    with FileLock(lock, "serves this state directory"):
+        with pytest.raises(InputError, match="another aoctl process .* serves this state directory"):
+            FileLock(lock, "serves this state directory").acquire()
+    with FileLock(lock, "serves this state directory"):
         pass
+
+
+def test_simulated_benches_share_nothing_physical_and_open_side_by_side():
+    """Only physical devices are claimed: a simulated daemon never keeps a simulated calibration out."""
+    with open_devices(config()) as first, open_devices(config()) as second:
+        first.channels.set("loop", np.full(first.mirror.n_electrodes, 10.0))
+        second.channels.set("loop", np.full(second.mirror.n_electrodes, -10.0))
+        assert np.allclose(first.bench.volts, 10.0) and np.allclose(second.bench.volts, -10.0)
 
 
 @pytest.mark.slow

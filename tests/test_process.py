@@ -1,5 +1,6 @@
 """[process]: process-wide settings applied by the entry points and put back after."""
 
+import logging
 import os
 import signal
 import sys
@@ -54,7 +55,7 @@ def test_torch_threads_none_leaves_them_alone():
 @pytest.mark.parametrize(
     "text, says",
     [
-        ("[calibration]\nlock_file = '/tmp/x'\n", "[calibration] lock_file is now [process] device_lock_file"),
+        ("[calibration]\nlock_file = '/tmp/x'\n", "[calibration] lock_file is now nothing"),
         ("[calibration]\ntorch_threads = 2\n", "[process] torch_threads"),
         ("[loop]\ndm_fit_modes = 60\n", "constant of aoctl/control/loop.py"),
         ("[sim.wfs]\npitch_um = 272.0\n", "[sim.wfs] pitch_um is now [wfs]"),
@@ -71,8 +72,16 @@ def test_a_moved_key_says_where_it_went(tmp_path, text, says):
 
 def test_the_process_section_is_read(tmp_path):
     path = tmp_path / "config.toml"
-    path.write_text("[process]\ntorch_threads = 3\ndevice_lock_file = '/tmp/lock'\n")
-    assert load_config(path).process == ProcessSettings(torch_threads=3, device_lock_file="/tmp/lock")
+    path.write_text("[process]\ntorch_threads = 3\n")
+    assert load_config(path).process == ProcessSettings(torch_threads=3)
+
+
+def test_an_older_lab_config_with_the_machine_wide_lock_file_still_loads_and_says_why_it_is_unused(tmp_path, caplog):
+    path = tmp_path / "config.toml"
+    path.write_text("[process]\ntorch_threads = 2\ndevice_lock_file = '/run/aoctl/devices.lock'\n")
+    with caplog.at_level(logging.WARNING, "aoctl.config"):
+        assert load_config(path).process == ProcessSettings(torch_threads=2)
+    assert "device_lock_file is no longer used" in caplog.text and "claimed by itself" in caplog.text
 
 
 def test_every_setting_says_what_it_is():

@@ -45,7 +45,7 @@ def test_unit_command_line_parses_and_lab_config_validates(tmp_path):
     args = build_parser().parse_args(argv[1:])
     assert args.command == "serve" and args.state_dir == "/var/lib/aoctl"
     lab = load_config(filled_lab_config(tmp_path))
-    assert lab.daemon.state_dir == "/var/lib/aoctl" and lab.process.device_lock_file.startswith("/run/aoctl/")
+    assert lab.daemon.state_dir == "/var/lib/aoctl"
     assert lab.mirror.driver == "hv-serial" and lab.mirror.options["watchdog_s"] > 2 * lab.mirror.options["timeout_s"]
     assert simulated_roles(lab) == ()  # every device real, the layout given
     assert lab.mirror.layout.n_electrodes == 49 and "layout" in lab.mirror.model_fields_set

@@ -63,7 +63,6 @@ def _settings(args: argparse.Namespace, config):
 
 def cmd_calibrate(args: argparse.Namespace, config) -> int:
     from aoctl.devices import open_devices
-    from aoctl.lock import DeviceLock
     from aoctl.progress import StepProgress
     from aoctl.session import build_loop, build_reconstructor, calibration_config, focal_model_shape, run_calibration
 
@@ -80,7 +79,7 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         f"opening the devices: mirror {config.mirror.driver}, WFS {config.wfs_camera.driver}, "
         f"focal {config.focal_camera.driver}"
     )
-    with StepProgress() as steps, DeviceLock(config.process.device_lock_file), open_devices(config) as devices:
+    with StepProgress() as steps, open_devices(config) as devices:
         loop = build_loop(devices, config)
         reconstruct = build_reconstructor(config, focal_model_shape(devices, config))
         say(f"devices open ({time.perf_counter() - t0:.1f} s); {loop.wfs.sub.count} subapertures")

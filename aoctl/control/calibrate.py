@@ -62,6 +62,9 @@ class CalibrationAborted(Exception):
     """The run was asked to stop; the previous reference has been restored."""
 
 
+# the longest a reconstruction may keep the HV controller's heartbeat going without renewing its lease
+# (drivers/heartbeat.py): one that hangs longer leaves the mirror to the controller's watchdog
+RECONSTRUCTION_LEASE_S = 600.0
 POINTING_TESTED_LD = 1.0  # planes this far (lambda F/D) from their mean position are reconstructed as co-pointed
 
 
@@ -320,6 +323,7 @@ class Calibration:
 
     def _grab(self) -> np.ndarray:
         """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle)."""
+        self.loop.channels.mirror.alive()
         return grab_settled(self.camera, self.loop.channels.mirror)[0].pixels
 
     def _warn(self, line: str) -> None:
@@ -434,7 +438,8 @@ class Calibration:
             kind="intensity",
             saturation=float(2**self.camera.bit_depth - 1),
         )
-        out = self.reconstruct(data)
+        with self.loop.holding(RECONSTRUCTION_LEASE_S):  # the mirror keeps the last command meanwhile
+            out = self.reconstruct(data)
         for line in out.warnings:
             self._warn_once(f"focal reconstruction: {line}")
         self.plane_shift_px = out.shift_px

@@ -352,10 +352,16 @@ class ClosedLoop:
         return self._reference_slopes
 
     # --- running -----------------------------------------------------------------------
+    def holding(self, for_s: float):
+        """`with loop.holding(s):` the mirror keeps its command through a computation of at most s seconds
+        that cannot vouch for the control path on its way (drivers/heartbeat.py)."""
+        return self.channels.mirror.hold(for_s)
+
     def step(self) -> float:
         """One iteration; returns the RMS slope error (px) over valid subapertures before the command."""
         if self.control is None:
             raise RuntimeError("measure the interaction matrix before closing the loop")
+        self.channels.mirror.alive()  # a pass of the control path: a hung one lets the watchdog take the mirror
         frame = self.camera.grab()
         t_frame = time.perf_counter()
         m = self.wfs.measure(frame.pixels)

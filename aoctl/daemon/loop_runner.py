@@ -89,6 +89,8 @@ class LoopRunner:
         timeouts = 0
         while not self._stop.is_set():
             self.heartbeat = time.monotonic()
+            if not self._held():  # a job that holds the devices vouches for the mirror itself
+                self.devices.mirror.alive()
             if not self._on.is_set():
                 self._on.wait(IDLE_POLL_S)
                 continue

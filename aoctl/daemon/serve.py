@@ -1,4 +1,4 @@
-"""`aoctl serve`: assemble lock, state, devices, telemetry, service and command socket; run; shut down.
+"""`aoctl serve`: assemble the state lock, state, devices, telemetry, service and command socket; run; shut down.
 
 Shutdown (SIGTERM, SIGINT or the "shutdown" command): the loop and any job stop, the
 mirror ramps to its safe state as the devices close, the sockets close, the lock goes.
@@ -18,7 +18,7 @@ import zmq
 from aoctl.config import Config
 from aoctl.devices import open_devices
 from aoctl.errors import InputError
-from aoctl.lock import DeviceLock
+from aoctl.lock import FileLock
 
 from .security import ServerSecurity
 from .server import CommandServer
@@ -67,8 +67,8 @@ def serve(config: Config, on_ready=None) -> int:
     context = zmq.Context()
     security = None
     try:
-        state_lock = Path(d.state_dir).expanduser() / "daemon.lock"  # one daemon per state, whatever its lock_file
-        with DeviceLock(config.process.device_lock_file), DeviceLock(state_lock, "serves this state directory"):
+        state_lock = Path(d.state_dir).expanduser() / "daemon.lock"  # one daemon per state; devices claim themselves
+        with FileLock(state_lock, "serves this state directory"):
             state = StateStore(d.state_dir, d.history_limit).load()
             security = ServerSecurity(context, d, [d.command_endpoint, d.telemetry_endpoint, d.frame_endpoint])
             telemetry = Telemetry(context, d.telemetry_endpoint, security.configure, frame_endpoint=d.frame_endpoint)
