@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from calibration.settings import ReconstructionSettings
 from drivers.camera import CameraSettings
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafetyLimits
+from drivers.safety_limits import SafetyLimits
 from drivers.wfs_geometry import WfsGeometry
 from sim.settings import BenchSettings
 

@@ -50,7 +50,8 @@ sys.path.insert(0, str(ROOT))
 
 from drivers.dac import ChannelCalibration  # noqa: E402
 from drivers.mirror import ElectrodeLayout  # noqa: E402
-from drivers.safety import SafetyLimits  # noqa: E402
+from drivers.projection import project  # noqa: E402
+from drivers.safety_limits import SafetyLimits  # noqa: E402
 from sim.electrode_audit import audit_outputs  # noqa: E402
 from sim.hv_emulator import EmulatedHVController  # noqa: E402
 
@@ -194,7 +195,7 @@ def trial(index: int, seed: int, calm: bool = False, usb: bool = False) -> dict:
 def inherited_trial(index: int, seed: int) -> dict:
     """An earlier host left the controller armed; this one opens it (and is killed during that, half the time)."""
     rng = np.random.default_rng([seed, 1000 + index])
-    volts = LIMITS.project(rng.normal(0, 150, N), np.array(LAYOUT.neighbours))  # within this host's limits
+    volts = project(LIMITS, rng.normal(0, 150, N), np.array(LAYOUT.neighbours))  # within this host's limits
     loose = bool(rng.integers(2))
     # loose tables with the watchdog on would ramp with that loose step T after the earlier host's last frame,
     # whatever a new host does: no host can prevent it, so the campaign leaves that state out (docs/hv_protocol.md)

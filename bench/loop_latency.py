@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers.projection import project  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -56,7 +58,7 @@ def run(steps: int) -> dict:
         v = dev.channels.total()
         t = time.perf_counter()
         for _ in range(100):
-            mirror.limits.project(v, mirror.neighbours)
+            project(mirror.limits, v, mirror.neighbours)
         stage["projection_ms"] = (time.perf_counter() - t) / 100 * 1e3
         t = time.perf_counter()
         for _ in range(100):

@@ -1,131 +1,42 @@
-"""The safety layer around every mirror driver, whichever driver it is.
+"""The interlock around every mirror driver, whichever driver it is.
 
 Nothing reaches a driver except through `SafeMirror.apply`, which refuses non-finite
 values, voltages outside the absolute limits and neighbouring segments further apart
 than the plate tolerates (bimorph piezo plates crack under large local gradients), and
 ramps any large change in steps no larger than the slew limit.  The mirror ramps to its
-safe state on close, after a driver error, at interpreter exit and on SIGTERM.  Every
-vector written to the driver is logged with its time.
+safe state on close, after a driver error, at interpreter exit and on SIGTERM.  It knows
+what the outputs hold only from the controller's confirmation (drivers/mirror_state.py);
+the limits are drivers/safety_limits.py, the records of its writes drivers/mirror_record.py.
 """
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import threading
 import time
-from collections import deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from aoctl.errors import InputError
 
 from . import exit_hooks
 from .errors import DeviceError, OutOfRange
 from .heartbeat import Lease
-from .mirror import FirmwareLimits, MirrorDriver
+from .mirror import MirrorDriver
+from .mirror_record import CommandLog, History
+from .mirror_state import Known, MirrorState, Unknown
+from .projection import project
+from .safety_limits import SafetyLimits
+
+__all__ = ["SafeMirror", "StateUnknown"]
 
 log = logging.getLogger("aoctl.mirror")
 CLOSE_READ_TRIES = 3  # read-backs at close before the state is given up as unknown
-
-
-class SafetyLimits(BaseModel):
-    """Limits of config.toml [mirror.safety]; no caller can exceed them."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    min_v: float = Field(-300.0, description="lowest voltage of any electrode, V")
-    max_v: float = Field(300.0, description="highest voltage of any electrode, V")
-    max_neighbour_delta_v: float = Field(200.0, gt=0, description="largest difference between adjacent segments")
-    max_step_v: float = Field(50.0, gt=0, description="largest change of any electrode in one write; larger ramps")
-    step_interval_s: float = Field(0.005, ge=0, description="pause between ramp steps")
-    safe_v: float = Field(0.0, description="the voltage of every electrode in the safe state")
-    lease_s: float = Field(
-        10.0,
-        gt=0,
-        le=3600,
-        description="a controller's heartbeat keeps it armed this long after the control path last spoke "
-        "(a write, a loop pass, a calibration step); then its watchdog ramps the mirror to safe",
-    )
-
-    @model_validator(mode="after")
-    def _check(self) -> SafetyLimits:
-        if not self.min_v < self.max_v:
-            raise ValueError("min_v must be below max_v")
-        if not self.min_v <= self.safe_v <= self.max_v:
-            raise ValueError("safe_v must lie within [min_v, max_v]")
-        return self
-
-    def violations(self, volts: np.ndarray, neighbours: np.ndarray) -> str | None:
-        """Why `volts` may not be applied (one line), or None."""
-        v = np.asarray(volts, float)
-        bad = ~np.isfinite(v)
-        if bad.any():
-            return f"electrode {int(np.flatnonzero(bad)[0])} is {v[bad][0]} (NaN/inf refused)"
-        lo, hi = v < self.min_v - 1e-9, v > self.max_v + 1e-9
-        if lo.any() or hi.any():
-            i = int(np.flatnonzero(lo | hi)[0])
-            return f"electrode {i} at {v[i]:.1f} V is outside [{self.min_v:g}, {self.max_v:g}] V"
-        if len(neighbours):
-            d = np.abs(v[neighbours[:, 0]] - v[neighbours[:, 1]])
-            k = int(np.argmax(d))
-            if d[k] > self.max_neighbour_delta_v + 1e-9:
-                i, j = neighbours[k]
-                return (
-                    f"electrodes {i} and {j} differ by {d[k]:.1f} V, more than the "
-                    f"{self.max_neighbour_delta_v:g} V neighbours may"
-                )
-        return None
-
-    def excess(self, volts: np.ndarray, neighbours: np.ndarray) -> float:
-        """How far (V) `volts` is beyond the absolute and neighbour limits at worst; 0 if allowed."""
-        v = np.asarray(volts, float)
-        if not np.all(np.isfinite(v)):
-            return math.inf
-        worst = max(float(np.max(v - self.max_v)), float(np.max(self.min_v - v)), 0.0)
-        if len(neighbours):
-            d = np.abs(v[neighbours[:, 0]] - v[neighbours[:, 1]])
-            worst = max(worst, float(np.max(d)) - self.max_neighbour_delta_v)
-        return worst
-
-    def narrowed(self, margin_v: float) -> SafetyLimits:
-        """These limits pulled in by margin_v (a DAC step): vectors within them stay within these after
-        rounding to codes.  For callers that saturate (the loop's projection and constrained fit)."""
-        if margin_v <= 0:
-            return self
-        return self.model_copy(
-            update={
-                "min_v": self.min_v + margin_v,
-                "max_v": self.max_v - margin_v,
-                "max_neighbour_delta_v": max(self.max_neighbour_delta_v - 2 * margin_v, margin_v),
-            }
-        )
-
-    def project(self, volts: np.ndarray, neighbours: np.ndarray, iterations: int = 200) -> np.ndarray:
-        """The nearest-looking allowed vector: clip, then pull violating neighbours together.
-
-        For callers (the loop) that saturate rather than fail; `apply` still checks the result.
-        """
-        v = np.clip(np.nan_to_num(np.asarray(volts, float), nan=self.safe_v), self.min_v, self.max_v)
-        if not len(neighbours):
-            return v
-        i, j = neighbours[:, 0], neighbours[:, 1]
-        n = len(v)
-        limit = self.max_neighbour_delta_v * (1 - 1e-6)
-        for _ in range(iterations):
-            d = v[i] - v[j]
-            excess = np.sign(d) * np.maximum(np.abs(d) - limit, 0.0)
-            hit = excess != 0
-            if not hit.any():
-                break
-            corr = np.bincount(j, excess / 2, n) - np.bincount(i, excess / 2, n)
-            counts = np.bincount(i, hit, n) + np.bincount(j, hit, n)
-            v = np.clip(v + corr / np.maximum(counts, 1), self.min_v, self.max_v)
-        return v
+WriteListener = Callable[[float, np.ndarray, str], None]  # (unix time s, volts, reason) per confirmed write
 
 
 class StateUnknown(DeviceError):
@@ -159,26 +70,15 @@ class SafeMirror:
         # callers that saturate aim inside the limits by a DAC step, so the rounded vector is allowed
         self.command_limits = limits.narrowed(self.resolution_v)
         self.neighbours = np.array(driver.layout.neighbours, dtype=int).reshape(-1, 2)
-        self.history: deque[tuple[float, np.ndarray]] = deque(maxlen=history)
-        self.command_log = Path(command_log) if command_log else None
-        self._current: np.ndarray | None = None
-        self.unknown: str | None = "not open"
+        self.history = History(history)
+        self.listeners: list[WriteListener] = [self.history] + ([CommandLog(command_log)] if command_log else [])
+        self.state: MirrorState = Unknown("not open")
         self._lock = threading.RLock()
         self.writes = 0
         self.settled_at = 0.0  # time.monotonic() when the last write's surface has settled (driver.settle_s)
         self.last_error: DeviceError | None = None
         self.lease = driver.lease = Lease(limits.lease_s)  # what a controller's heartbeat asks before it beats
-        driver.install_limits(
-            FirmwareLimits(
-                limits.min_v,
-                limits.max_v,
-                limits.max_neighbour_delta_v,
-                limits.max_step_v,
-                limits.safe_v,
-                limits.step_interval_s,
-                tuple(map(tuple, self.neighbours.tolist())),
-            )
-        )
+        driver.install_limits(limits.firmware(self.neighbours))
 
     @property
     def n_electrodes(self) -> int:
@@ -202,7 +102,7 @@ class SafeMirror:
             exit_hooks.register(self)
             try:
                 self._read_state("open")
-                problem = self.limits.violations(self._current, self.neighbours)
+                problem = self.limits.violations(self.state.volts, self.neighbours)
                 if problem:
                     log.warning(
                         "%s: controller holds an unsafe state at open (%s); ramping to safe", self.name, problem
@@ -240,9 +140,8 @@ class SafeMirror:
         try:
             self.driver.close()
         finally:
-            if self.unknown is None:
-                self.unknown = "closed"
-                self._current = None
+            if isinstance(self.state, Known):
+                self.state = Unknown("closed")
 
     def __enter__(self) -> SafeMirror:
         return self.open()
@@ -273,18 +172,18 @@ class SafeMirror:
         with self._lock:
             if not self.driver.is_open:
                 raise DeviceError(f"{self.name}: not open")
-            if self._current is None:
+            if isinstance(self.state, Unknown):
                 self._read_state(reason or "command")
             try:
                 self._walk(target, reason)
             except DeviceError as e:
                 self.last_error = e
-                if self._current is None:
-                    self.unknown = f"{self.unknown} ({type(e).__name__}: {e})"
+                if isinstance(self.state, Unknown):
+                    self.state = Unknown(f"{self.state} ({type(e).__name__}: {e})")
                 with exit_hooks.shielded():
                     self._recover()
                 raise
-            return self._current.copy()
+            return self.state.volts.copy()
 
     def alive(self) -> None:
         """The control path vouches that it runs (a loop pass, a calibration step): renews the lease."""
@@ -301,25 +200,33 @@ class SafeMirror:
     def applied(self) -> np.ndarray:
         """The last vector the controller confirmed (V); StateUnknown if it is not known."""
         with self._lock:
-            if self._current is None:
-                raise StateUnknown(f"{self.name}: state unknown ({self.unknown})")
-            return self._current.copy()
+            state = self.state
+            if isinstance(state, Unknown):
+                raise StateUnknown(f"{self.name}: state unknown ({state})")
+            return state.volts.copy()
 
     @property
     def last_applied(self) -> np.ndarray | None:
         """The last confirmed vector (V), None while unknown; does not wait for a ramp in progress."""
-        cur = self._current
-        return None if cur is None else cur.copy()
+        state = self.state
+        return state.volts.copy() if isinstance(state, Known) else None
+
+    @property
+    def unknown(self) -> str | None:
+        """Why the state is unknown (one line), None while it is known."""
+        state = self.state
+        return None if isinstance(state, Known) else str(state)
 
     def status(self) -> dict[str, Any]:
-        cur = self._current
+        state = self.state
+        known = isinstance(state, Known)
         return {
             "name": self.name,
             "driver": self.driver.status(),
             "writes": self.writes,
-            "state": "known" if cur is not None else "unknown",
-            "unknown": self.unknown,
-            "max_abs_v": None if cur is None else float(np.max(np.abs(cur))),
+            "state": "known" if known else "unknown",
+            "unknown": None if known else str(state),
+            "max_abs_v": float(np.max(np.abs(state.volts))) if known else None,
             "limits": self.limits.model_dump(),
             "simulated": self.simulated,
         }
@@ -330,22 +237,23 @@ class SafeMirror:
         try:
             held = np.asarray(self.driver.read_back(), float)
         except DeviceError as e:
-            self.unknown = f"{(self.unknown or why).split('; read-back failed')[0]}; read-back failed: {e}"
-            log.error("%s: state unknown, refusing to move: %s", self.name, self.unknown)
+            reason = self.state.reason if isinstance(self.state, Unknown) else why
+            self.state = Unknown(reason, read_failure=str(e))
+            log.error("%s: state unknown, refusing to move: %s", self.name, self.state)
             raise StateUnknown(
-                f"{self.name}: the controller's state is unknown ({self.unknown}); refusing to move"
+                f"{self.name}: the controller's state is unknown ({self.state}); refusing to move"
             ) from None
         if held.shape != (self.n_electrodes,) or not np.all(np.isfinite(held)):
-            self.unknown = f"read-back gave {held.shape} non-finite or misshapen voltages"
-            raise StateUnknown(f"{self.name}: {self.unknown}; refusing to move")
-        self._current, self.unknown = held, None
+            self.state = Unknown(f"read-back gave {held.shape} non-finite or misshapen voltages")
+            raise StateUnknown(f"{self.name}: {self.state}; refusing to move")
+        self.state = Known(held)
 
     def _write(self, volts: np.ndarray, reason: str) -> None:
         """One write, checked against the limits and the known state, the state unknown until confirmed."""
         v = np.asarray(volts, float)
-        if self._current is None:
-            raise StateUnknown(f"{self.name}: state unknown ({self.unknown}); refusing to move")
-        now = self._current
+        if isinstance(self.state, Unknown):
+            raise StateUnknown(f"{self.name}: state unknown ({self.state}); refusing to move")
+        now = self.state.volts
         step = float(np.max(np.abs(v - now)))
         if not step <= self.limits.max_step_v + 1e-9:
             raise OutOfRange(f"{self.name}: refused: a step of {step:.2f} V, more than max_step_v")
@@ -354,22 +262,20 @@ class SafeMirror:
             was = self.limits.excess(now, self.neighbours)
             if not (was > 1e-9 and excess <= was + self.resolution_v + 1e-9):
                 raise OutOfRange(f"{self.name}: refused: {self.limits.violations(v, self.neighbours)}")
-        self._current, self.unknown = None, f"write '{reason or 'command'}' not confirmed"
+        self.state = Unknown(f"write '{reason or 'command'}' not confirmed")
         self.driver.write(v)  # whatever this raises (a device error, a signal), the state stays unknown
-        self._current, self.unknown = v.copy(), None
+        self.state = Known(v.copy())
         self.lease.renew()
         self.writes += 1
         self.settled_at = time.monotonic() + float(self.driver.settle_s)
         t = time.time()
-        self.history.append((t, v.copy()))
         log.debug("%s: applied %s (max |V| %.1f)", self.name, reason or "command", float(np.max(np.abs(v))))
-        if self.command_log is not None:
-            with self.command_log.open("a") as f:
-                f.write(json.dumps({"t": t, "reason": reason, "volts": [round(float(x), 4) for x in v]}) + "\n")
+        for listener in self.listeners:
+            listener(t, v, reason)
 
     def _walk(self, target: np.ndarray, reason: str) -> None:
         """Write the ramp from the current vector to `target`, step_interval_s apart."""
-        steps = self._ramp(self._current, target)
+        steps = self._ramp(self.state.volts, target)
         n = len(steps)
         for k, step in enumerate(steps, 1):
             self._write(step, reason if n == 1 else f"{reason} (ramp {k}/{n})")
@@ -392,15 +298,15 @@ class SafeMirror:
             if lsb:
                 q = np.asarray(self.driver.quantize(p), float)
                 if from_allowed and self.limits.excess(q, self.neighbours) > 1e-9:
-                    q = np.asarray(self.driver.quantize(self.command_limits.project(p, self.neighbours)), float)
+                    q = np.asarray(self.driver.quantize(project(self.command_limits, p, self.neighbours)), float)
                 p = q
             out.append(p)
         return out + [target]
 
     def _recover(self) -> None:
         """After a driver error: learn what the controller holds, then try to ramp it to safe."""
-        if self._current is not None:  # the error came before a write: still read what is held
-            self._current, self.unknown = None, "after a fault"
+        if isinstance(self.state, Known):  # the error came before a write: still read what is held
+            self.state = Unknown("after a fault")
         try:
             self._read_state("after a fault")
         except DeviceError as e:
@@ -410,7 +316,7 @@ class SafeMirror:
             self._walk(self.check(self.safe_state), "recovery to safe")
         except DeviceError as e:
             log.error("%s: could not ramp to the safe state after a fault: %s", self.name, e)
-            if self._current is None:  # a refused recovery step: the controller may have moved on its own
+            if isinstance(self.state, Unknown):  # a refused recovery step: the controller may have moved on its own
                 try:
                     self._read_state("after a failed recovery")
                 except DeviceError:

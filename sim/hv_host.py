@@ -24,7 +24,9 @@ from drivers import exit_hooks
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.mirror import ElectrodeLayout
 from drivers.ownership import DeviceBusy
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.projection import project
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 
 
 def driver(port: str, settings: dict, layout: ElectrodeLayout) -> HVController:
@@ -56,7 +58,7 @@ def main(port: str, settings: dict) -> int:
             if hang_after is not None and k == hang_after:
                 print("hung", flush=True)
                 threading.Event().wait()  # a deadlock: this thread never speaks to the mirror again
-            target = mirror.command_limits.project(rng.normal(0, limits.max_v, mirror.n_electrodes), mirror.neighbours)
+            target = project(mirror.command_limits, rng.normal(0, limits.max_v, mirror.n_electrodes), mirror.neighbours)
             mirror.apply(target, "trial")
     finally:
         mirror.close()

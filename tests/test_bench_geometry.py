@@ -18,7 +18,8 @@ from aoctl.errors import InputError
 from aoctl.session import build_loop
 from drivers.camera import Camera, RawFrame, Roi
 from drivers.errors import DeviceTimeout
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 from drivers.wfs_geometry import WfsGeometry
 from sim.bench import SimulatedBench
 from sim.devices import SimMirror, SimShackHartmannCamera

@@ -11,7 +11,7 @@ from aoctl.errors import InputError
 from drivers.cameras import OpenCVCamera, OpenCVCameraConfig, ReplayCamera, ReplayCameraConfig
 from drivers.errors import DeviceDisconnected, DeviceTimeout, OutOfRange
 from drivers.registry import make_camera, make_mirror
-from drivers.safety import SafetyLimits
+from drivers.safety_limits import SafetyLimits
 
 
 def frames(n=5, shape=(48, 64), dtype=np.uint8):

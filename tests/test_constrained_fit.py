@@ -6,7 +6,8 @@ from hypothesis import strategies as st
 
 from aoctl.control.constrained_fit import ConstrainedFit, constrained_lstsq
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafetyLimits
+from drivers.projection import project
+from drivers.safety_limits import SafetyLimits
 
 LAYOUT = ElectrodeLayout()
 N = LAYOUT.n_electrodes
@@ -38,7 +39,7 @@ def test_constrained_fit_is_allowed_and_no_allowed_direction_improves_it(seed):
 
     # convex problem: v is optimal iff no step towards another allowed point lowers the cost
     for _ in range(20):
-        p = LIMITS.project(rng.normal(0, 150, N), PAIRS)
+        p = project(LIMITS, rng.normal(0, 150, N), PAIRS)
         for t in (1e-3, 1e-2, 0.1):
             assert cost(v + t * (p - v)) >= cost(v) * (1 - 1e-5)
 

@@ -525,3 +525,22 @@ def test_every_field_of_every_command_refuses_confused_and_non_finite_values(dae
     assert reply["ok"] is False and reply["error"]["code"] == "bad_request", reply
     assert reply["id"] == (None if field == "id" else "fz")
     assert daemon.service.devices.mirror.writes == writes and daemon.service.jobs.running() is None
+
+
+def test_the_loop_thread_vouches_for_the_mirror_only_while_no_job_holds_the_devices(daemon):
+    """The heartbeat's lease (drivers/heartbeat.py) is renewed by the thread that commands the mirror: the
+    loop thread when idle or stepping, not while a job holds the devices (the job vouches itself)."""
+    lease, runner = daemon.service.devices.mirror.lease, daemon.service.runner
+    held = runner._held
+    try:
+        runner._held = lambda: True
+        patched = time.monotonic()
+        assert wait_until(lambda: runner.heartbeat > patched, 10.0)  # a pass began after: it sees the job
+        lease._until = time.monotonic() - 1.0  # lapsed: nobody vouched
+        for _ in range(3):  # three more whole passes of the loop thread
+            began = time.monotonic()
+            assert wait_until(lambda b=began: runner.heartbeat > b, 10.0)
+        assert lease.expired()  # a job "holds" the devices and says nothing: the loop thread does not cover it
+    finally:
+        runner._held = held
+    assert wait_until(lambda: not lease.expired(), 10.0)  # idle again: the loop thread's passes renew it

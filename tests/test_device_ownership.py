@@ -13,7 +13,8 @@ import pytest
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.mirror import ElectrodeLayout
 from drivers.ownership import DeviceBusy, DeviceClaim, holders
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 from sim.hv_emulator import EmulatedHVController
 from tests.hv_rig import start_host
 

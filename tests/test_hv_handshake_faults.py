@@ -18,7 +18,8 @@ from drivers.errors import DeviceFault
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.hv_frames import SET, encode_request
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
 from tests.hv_rig import ROOT, wait_until

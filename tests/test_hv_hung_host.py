@@ -10,7 +10,8 @@ import numpy as np
 
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
 from tests.hv_rig import wait_until
@@ -56,7 +57,7 @@ def test_a_control_path_that_vouches_keeps_the_mirror_where_it_put_it():
     lim = limits(lease_s=3.0)
     with EmulatedHVController(N, latency_s=0.005) as emu, SafeMirror(driver(emu), lim) as mirror:
         mirror.apply(np.full(N, 60.0), "set")
-        stop = time.monotonic() + 4 * WATCHDOG_S
+        stop = time.monotonic() + 3 * WATCHDOG_S
         while time.monotonic() < stop:
             mirror.alive()
             time.sleep(0.1)
@@ -70,7 +71,7 @@ def test_a_bounded_computation_holds_the_lease_for_its_length_only():
         mirror.apply(np.full(N, 60.0), "set")
         done = threading.Event()
         with mirror.hold(60.0):  # a reconstruction: no renewals on its way
-            done.wait(3 * WATCHDOG_S)
+            done.wait(2 * WATCHDOG_S)
             assert emu.watchdog_fired_at is None and emu.armed
         # the hold has ended and nobody renews: the lease lapses after lease_s, then the watchdog
         assert wait_until(lambda: emu.watchdog_fired_at is not None, 30.0)

@@ -12,7 +12,8 @@ import pytest
 from drivers.errors import DeviceFault
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
 

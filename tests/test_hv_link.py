@@ -13,7 +13,9 @@ from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.hv_frames import NAK_ARMED, NAK_LENGTH, NAK_LIMIT, NAK_NOT_ARMED, NAK_VALUE, TABLE_PAIRS, TABLE_SCALARS
 from drivers.hv_protocol import NakError
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafeMirror, SafetyLimits, StateUnknown
+from drivers.projection import project
+from drivers.safety import SafeMirror, StateUnknown
+from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
 from tests.hv_rig import wait_until
@@ -40,7 +42,7 @@ def audit(emu, hv, limits=LIMITS) -> list[str]:
 def pattern(scale: float) -> np.ndarray:
     """An allowed vector with neighbours apart (a tilt across the mirror)."""
     x = np.cos(np.arange(N) * 0.7)
-    return LIMITS.narrowed(600 / 65535).project(scale * x, PAIRS)
+    return project(LIMITS.narrowed(600 / 65535), scale * x, PAIRS)
 
 
 @pytest.mark.slow
@@ -113,7 +115,7 @@ def test_per_channel_calibration_never_makes_the_firmware_refuse_an_allowed_vect
         limits = LIMITS.model_copy(update={"min_v": -240, "max_v": 240})
         with SafeMirror(hv, limits) as m:
             for _ in range(15):
-                v = m.command_limits.project(rng.normal(0, 200, N), PAIRS)
+                v = project(m.command_limits, rng.normal(0, 200, N), PAIRS)
                 m.apply(v)  # would raise on any NAK
         assert audit(emu, hv, limits) == []
 
@@ -129,7 +131,7 @@ def test_limits_are_checked_on_what_the_dac_makes():
             assert abs(np.diff(hv.quantize(v)[[j, i]]))[0] > LIMITS.max_neighbour_delta_v
             with pytest.raises(OutOfRange, match="after rounding to DAC codes"):
                 m.apply(v)
-            m.apply(m.command_limits.project(v, PAIRS))  # the loop's projection is allowed after rounding
+            m.apply(project(m.command_limits, v, PAIRS))  # the loop's projection is allowed after rounding
             m.apply(np.full(N, 200.0))
             assert audit(emu, hv) == [] and m.resolution_v == pytest.approx(lsb)
 

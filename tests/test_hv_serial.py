@@ -8,7 +8,8 @@ from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout, OutOf
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.hv_frames import SET, crc16, encode_request
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 from sim.hv_emulator import EmulatedHVController
 
 LAYOUT = ElectrodeLayout()

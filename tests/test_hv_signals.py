@@ -11,7 +11,7 @@ import pytest
 
 from drivers.dac import ChannelCalibration
 from drivers.mirror import ElectrodeLayout
-from drivers.safety import SafetyLimits
+from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
 from tests.hv_rig import start_host, wait_until

@@ -18,7 +18,7 @@ from aoctl.lock import FileLock
 from aoctl.optics.zernike import fit_zernike
 from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
-from drivers.safety import SafetyLimits
+from drivers.safety_limits import SafetyLimits
 from drivers.wfs_geometry import WfsGeometry
 from sim.settings import AberrationSettings, BenchSettings, FocalSettings, WfsSettings
 

@@ -13,7 +13,9 @@ from hypothesis import strategies as st
 from drivers.channels import MirrorChannels
 from drivers.errors import DeviceFault, OutOfRange
 from drivers.mirror import ElectrodeLayout, MirrorDriver
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.projection import project
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 
 LAYOUT = ElectrodeLayout()
 N = LAYOUT.n_electrodes
@@ -88,7 +90,7 @@ def test_no_command_sequence_drives_the_mirror_outside_its_limits(commands):
 @settings(max_examples=100, deadline=None)
 @given(v=st.lists(st.floats(-1e4, 1e4), min_size=N, max_size=N).map(np.array))
 def test_projection_always_gives_an_allowed_vector(v):
-    p = LIMITS.project(v, PAIRS)
+    p = project(LIMITS, v, PAIRS)
     assert LIMITS.violations(p, PAIRS) is None
 
 

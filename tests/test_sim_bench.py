@@ -6,7 +6,8 @@ import pytest
 from aoctl.optics.imaging import PhaseDiversityModel
 from aoctl.optics.metrics import strehl_from_image
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
-from drivers.safety import SafeMirror, SafetyLimits
+from drivers.safety import SafeMirror
+from drivers.safety_limits import SafetyLimits
 from sim.bench import SimulatedBench
 from sim.devices import SimFocalCamera, SimMirror, SimShackHartmannCamera
 from sim.settings import AberrationSettings, BenchSettings, FocalSettings, TimingSettings

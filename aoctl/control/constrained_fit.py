@@ -6,8 +6,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from drivers.projection import project
+
 if TYPE_CHECKING:
-    from drivers.safety import SafetyLimits
+    from drivers.safety_limits import SafetyLimits
 
 
 class ConstrainedFit:
@@ -57,7 +59,7 @@ class ConstrainedFit:
             if k % 4 == 3 and np.max(np.abs(gv - z)) < tolerance and np.max(np.abs(z - z_old)) < tolerance:
                 break
         self._dual = u
-        return self.limits.project(v, self.pairs)
+        return project(self.limits, v, self.pairs)
 
 
 def constrained_lstsq(

@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from aoctl.optics.metrics import wavefront_rms
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
+from drivers.projection import project
 
 from .constrained_fit import ConstrainedFit
 from .settle import grab_settled
@@ -384,7 +385,7 @@ class ClosedLoop:
             wanted = now + self.config.gain * (self._best_within_limits(now, others, error) - now)
             self.stats.saturations += 1
             self.stats.saturated_run += 1
-        allowed = limits.project(wanted, mirror.neighbours)  # a no-op but for rounding
+        allowed = project(limits, wanted, mirror.neighbours)  # a no-op but for rounding
         self.channels.set("loop", allowed - others)
         s = self.stats
         now = time.perf_counter()
