@@ -20,7 +20,7 @@ from sim.settings import BenchSettings
 
 from .config_file import config_document
 from .control.calibration_settings import CalibrationConfig
-from .control.loop import LoopConfig
+from .control.loop_settings import LoopConfig
 from .daemon.settings import DaemonConfig
 from .errors import InputError, describe_validation_error
 from .process import ProcessSettings
@@ -93,11 +93,11 @@ MOVED = {
     ("", "dataset"): "the flags of aoctl dataset generate",
     ("loop", "reference_modes"): "nothing (a constant of aoctl/control/loop.py)",
     **{
-        ("calibration", key): "nothing (a constant of aoctl/control/calibrate.py)"
+        ("calibration", key): "nothing (a constant of aoctl/control/calibration_policy.py)"
         for key in ("target_peak", "strehl_exposure_factor", "converged_strehl_change")
     },
-    ("loop", "settle_fraction"): "nothing (a constant of aoctl/control/loop.py)",
-    ("loop", "settle_steps"): "nothing (a constant of aoctl/control/loop.py)",
+    ("loop", "settle_fraction"): "nothing (a constant of aoctl/control/loop_policy.py)",
+    ("loop", "settle_steps"): "nothing (a constant of aoctl/control/loop_policy.py)",
     ("sim.wfs", "adu_per_e"): "[sim.wfs] e_per_adu (electrons per ADU, 1 / the old value)",
     ("sim.focal", "adu_per_e"): "[sim.focal] e_per_adu (electrons per ADU, 1 / the old value)",
 }

@@ -9,8 +9,6 @@ import logging
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
 from calibration.dataset import PhaseDiversitySet
 from calibration.settings import ReconstructionConfig
 
@@ -29,7 +27,7 @@ from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 from .control.wfs_pupil import find_pupil
 from .devices import Devices
 from .errors import InputError
-from .progress import StepCallback
+from .progress import StepCallback, silent
 
 log = logging.getLogger("aoctl.calibration")
 
@@ -89,7 +87,7 @@ def run_calibration(
     devices: Devices,
     loop: ClosedLoop,
     config: Config,
-    reconstruct: Callable[[PhaseDiversitySet], np.ndarray],
+    reconstruct: Callable[[PhaseDiversitySet], FocalEstimate],
     progress: Callable[[IterationResult], None] | None = None,
     should_abort: Callable[[], bool] | None = None,
     step_progress: StepCallback | None = None,
@@ -101,11 +99,16 @@ def run_calibration(
     settings = calibration_config(config).calibration
     run_dir = new_run_dir(settings.run_root)
     write_config(run_dir, config)
-    cal = Calibration(loop, devices.focal_camera, reconstruct, settings, run_dir, truth=devices.truth)
-    if should_abort is not None:
-        cal.should_abort = should_abort
-    if step_progress is not None:
-        cal.step_progress = step_progress
+    cal = Calibration(
+        loop,
+        devices.focal_camera,
+        reconstruct,
+        settings,
+        run_dir,
+        truth=devices.truth,
+        should_abort=should_abort or (lambda: False),
+        step_progress=step_progress or silent,
+    )
     result = cal.run(progress=progress)
     if step_progress is not None:
         step_progress("writing the report", 0, 1)

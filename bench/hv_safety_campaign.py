@@ -14,8 +14,8 @@ Scenarios (`--scenario`):
   watchdog on or off); the host opens it, and in half the trials is SIGKILLed at a random request of its open.
 - hung: the host's control path hangs after a few moves while its process and heartbeat
   thread live (lease 2 s): the controller's watchdog must take the mirror to safe.
-- double-open: a second host opens the port the first one drives (at once, or mid-ramp): it
-  must be refused, the first one undisturbed; the first ends by SIGTERM.
+- double-open: a second host opens the port another one drives (mid-ramp, or both started at
+  once): the later one must be refused, the holder undisturbed; the holder ends by SIGTERM.
 The host uses the shipped defaults (timeout_s 0.5, retries 2, watchdog_s 2.0).
 
 An ending is good when the mirror is at safe_v (put there by the host, or by the controller's
@@ -259,28 +259,33 @@ def hung_trial(index: int, seed: int) -> dict:
 
 
 def double_open_trial(index: int, seed: int) -> dict:
-    """A second host opens the port the first one drives: refused, the first undisturbed."""
+    """A second host opens the port another one drives (started at once: whichever claims it second) —
+    refused, the one that holds it undisturbed."""
     rng = np.random.default_rng([seed, 3000 + index])
     at_once = bool(index % 2)
-    out = {"trial": index, "second_at_once": at_once}
+    out = {"trial": index, "at_once": at_once}
     with EmulatedHVController(N, latency_s=float(rng.uniform(0.005, 0.05))) as emu:
         first = start_host(emu, {"limits": LIMITS.model_dump(), "options": {}, "moves": 10_000, "seed": index})
         if not at_once:
             first.stdout.readline()
             time.sleep(float(rng.uniform(0.1, 1.0)))
         second = start_host(emu, {"limits": LIMITS.model_dump(), "options": {}, "moves": 10_000, "seed": index + 1})
-        second_out, second_err = finish(second, 60)
-        if at_once:
-            first.stdout.readline()
-        first_alive = first.poll() is None
-        first.send_signal(signal.SIGTERM)
-        first_out, _ = finish(first)
+        deadline = time.monotonic() + 60
+        while first.poll() is None and second.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)  # one of the two must give up: it was refused
+        refused, holder = (second, first) if second.poll() is not None or first.poll() is None else (first, second)
+        refused_out, refused_err = finish(refused, 10)
+        holder_alive = holder.poll() is None
+        holder.send_signal(signal.SIGTERM)
+        holder_out, _ = finish(holder)
         safe = settle(emu, WATCHDOG_S + 3.0)
-        out |= {"second_said": said(second_out) or (second_err.strip().splitlines() or [""])[-1][:200],
-                "second_rc": second.returncode, "first_alive_after": first_alive, "first_said": said(first_out),
-                "first_rc": first.returncode, "safe_at_end": safe, **witnessed(emu)}  # fmt: skip
-        refused = second.returncode == 3 and (out["second_said"] or "").startswith("busy:")
-        out["good_ending"] = bool(safe and refused and first_alive and first.returncode == 143)
+        out |= {"refused": "second" if refused is second else "first",
+                "refused_said": said(refused_out) or (refused_err.strip().splitlines() or [""])[-1][:200],
+                "refused_rc": refused.returncode, "holder_alive_after": holder_alive, "holder_said": said(holder_out),
+                "holder_rc": holder.returncode, "safe_at_end": safe, **witnessed(emu)}  # fmt: skip
+        was_refused = refused.returncode == 3 and (out["refused_said"] or "").startswith("busy:")
+        in_order = at_once or refused is second  # the one that came later is the one refused
+        out["good_ending"] = bool(safe and was_refused and in_order and holder_alive and holder.returncode == 143)
     return out
 
 
@@ -318,9 +323,10 @@ def summary(path: Path) -> None:
         if hang:
             print(f"hang to watchdog: {min(hang):.2f}-{max(hang):.2f} s (lease {rows[0]['lease_s']} s + T "
                   f"{WATCHDOG_S} s); host process alive when it fired: {alive}/{len(rows)}")  # fmt: skip
-    if "second_said" in rows[0]:
-        print(f"second host refused: {sum(r['second_rc'] == 3 for r in rows)}/{len(rows)}; first undisturbed: "
-              f"{sum(r['first_alive_after'] for r in rows)}")  # fmt: skip
+    if "refused_said" in rows[0]:
+        print(f"the later host refused: {sum(r['refused_rc'] == 3 for r in rows)}/{len(rows)} (started at once: "
+              f"{sum(r['at_once'] for r in rows)}); the holder undisturbed and ended by SIGTERM: "
+              f"{sum(r['holder_alive_after'] and r['holder_rc'] == 143 for r in rows)}")  # fmt: skip
     bad = [r for r in rows if not r["good_ending"] or r["n_breaches"]]
     for r in bad:
         print("BAD", json.dumps(r)[:400])

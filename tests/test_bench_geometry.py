@@ -130,7 +130,7 @@ def test_a_mirrored_and_turned_focal_camera_is_registered_through_the_loop(tmp_p
         acq = cal.acquire(before)
         reg = cal.registration
         assert reg.flipped and abs(reg.rotation_deg - 90) < 1.5 and abs(reg.pixel_scale / 0.25 - 1) < 0.02
-        assert cal._canonical.exact and acq.frames.shape[-2:] == (128, 128)
+        assert cal.acquisition.canonical.exact and acq.frames.shape[-2:] == (128, 128)
         assert acq.camera_frames.shape == acq.frames.shape  # both kept, the camera's as it took them
         assert np.array_equal(loop.reference, before)  # the probes are gone again
         assert (tmp_path / "run" / "registration.json").exists() and (tmp_path / "registration.json").exists()

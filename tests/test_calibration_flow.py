@@ -65,8 +65,9 @@ class ScriptedCalibration(Calibration):
         return acq.true_strehl
 
 
-def calibration(tmp_path, estimates, **settings) -> tuple[ScriptedCalibration, StubLoop]:
-    """`estimates(k, reference)` gives the reconstruction after the k-th acquisition (k = 0 first)."""
+def calibration(tmp_path, estimates, should_abort=None, **settings) -> tuple[ScriptedCalibration, StubLoop]:
+    """`estimates(k, reference)` gives the reconstruction after the k-th acquisition (k = 0 first);
+    `should_abort(cal)` is asked before every iteration."""
     loop = StubLoop()
     calls = []
 
@@ -75,7 +76,10 @@ def calibration(tmp_path, estimates, **settings) -> tuple[ScriptedCalibration, S
         return FocalEstimate(estimates(len(calls) - 1, loop.reference.copy()))
 
     config = CalibrationConfig(realisable_update=False, auto_exposure=False, register_focal=False, **settings)
-    cal = ScriptedCalibration(loop, StubCamera(), reconstruct, config, tmp_path / "run")
+    holder = []
+    abort = (lambda: should_abort(holder[0])) if should_abort else (lambda: False)
+    cal = ScriptedCalibration(loop, StubCamera(), reconstruct, config, tmp_path / "run", should_abort=abort)
+    holder.append(cal)
     cal.acquired = []
     return cal, loop
 
@@ -147,8 +151,7 @@ def test_when_the_restore_fails_too_the_original_error_surfaces(tmp_path):
 
 
 def test_an_abort_restores_the_reference(tmp_path):
-    cal, loop = calibration(tmp_path, perfect, iterations=5)
-    cal.should_abort = lambda: len(cal.acquired) >= 2
+    cal, loop = calibration(tmp_path, perfect, iterations=5, should_abort=lambda cal: len(cal.acquired) >= 2)
     with pytest.raises(CalibrationAborted):
         cal.run()
     assert np.allclose(loop.reference, 0.0)

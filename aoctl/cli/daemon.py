@@ -182,7 +182,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 
 def calibrate_via_daemon(args: argparse.Namespace, config, settings) -> int:
     """`aoctl calibrate --daemon`: the same run as a job of the running daemon, with the same output."""
-    from aoctl.control.calibrate import CalibrationResult, IterationResult
+    from aoctl.control.calibration_result import CalibrationResult, IterationResult
 
     from .calibrate import print_result, show_iteration
 

@@ -18,7 +18,7 @@ import numpy as np
 
 from calibration.preprocess import background_level
 
-BORDER_PX = 4  # the background: the median of the frame's outer 4 pixels
+BORDER_PX = 4  # a focal frame's background: the median of its outer 4 pixels (calibration.preprocess)
 
 
 def centroid_px(frame: np.ndarray) -> np.ndarray:

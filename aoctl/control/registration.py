@@ -20,6 +20,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from aoctl.errors import AoctlError
 from calibration.preprocess import background_level
 
+from .frame_stack import BORDER_PX
+
 PROBE_WAVES = 0.5  # Noll 2/3 amplitude of the probes: a 2 lambda/D move, well inside any focal frame
 PROBES = 5  # images measure() takes: the base, then +- PROBE_WAVES of Noll 2 and of Noll 3
 # A registration is refused beyond these: the + and - probes not symmetric about the base (the image did
@@ -31,7 +33,6 @@ MAX_SHEAR = 0.1
 SNAP_SCALE = 0.02
 SNAP_DEG = 1.0
 SPOT_RADIUS_PX = 24  # the spot's light is summed this far from its peak: 6 lambda/D at 0.25 lambda F/D per px
-BORDER_PX = 4  # the background: the median of the frame's outer ring (calibration.preprocess)
 
 
 class RegistrationError(AoctlError):

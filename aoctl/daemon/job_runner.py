@@ -11,7 +11,7 @@ import logging
 import threading
 from collections.abc import Callable
 
-from aoctl.control.calibrate import CalibrationAborted
+from aoctl.control.acquisition import CalibrationAborted
 from aoctl.errors import InputError
 from aoctl.process import adopt_in_thread
 from drivers.errors import DeviceError, OutOfRange

@@ -11,7 +11,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 
-from aoctl.control.calibrate import CalibrationResult
+from aoctl.control.calibration_result import CalibrationResult
 
 from .jobs import JobInfo
 from .state import CalibrationRecord, ReferenceRecord
@@ -199,8 +199,8 @@ class InteractionResult(_Result):
     modes_kept: int
     singular_values: list[float]
     noise_floor: float = Field(
-        description="the matrix's noise along a mode, RMS over the modes, times aoctl.control.loop.NOISE_MARGIN, "
-        "px/V: a mode is kept only above its own noise times that margin"
+        description="the matrix's noise along a mode, RMS over the modes, times "
+        "aoctl.control.control_matrix.NOISE_MARGIN, px/V: a mode is kept only above its own noise times that margin"
     )
     dropped_for_noise: int = Field(
         description="real-looking modes (above NOTABLE_MODE_SHARE of the largest) dropped as within that noise"

@@ -13,8 +13,9 @@ from aoctl.errors import InputError, describe_validation_error
 from aoctl.optics.imaging import PhaseDiversityModel
 from calibration.preprocess import background_level
 
-from ..calibrate import BORDER_PX, CalibrationResult
+from ..calibration_result import CalibrationResult
 from ..calibration_settings import CalibrationConfig
+from ..frame_stack import BORDER_PX
 
 
 @dataclass

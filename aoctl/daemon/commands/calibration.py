@@ -8,7 +8,8 @@ from collections.abc import Callable
 import numpy as np
 
 from aoctl.config import Config
-from aoctl.control.calibrate import Calibration, new_run_dir
+from aoctl.control.acquisition import DiversityAcquisition
+from aoctl.control.run_record import RunRecorder, new_run_dir
 from aoctl.errors import InputError
 from aoctl.files import atomic_write
 from aoctl.session import build_reconstructor, calibration_config, focal_model_shape, run_calibration
@@ -60,17 +61,17 @@ class CalibrationCommands:
         config = calibration_config(p.config.model_copy(update={"calibration": settings}))
 
         def work(job: Job) -> dict:
-            cal = Calibration(  # acquisitions only: no reconstruction
+            run_dir = new_run_dir(config.calibration.run_root)
+            planes = DiversityAcquisition(  # acquisitions only: no reconstruction
                 p.loop,
                 p.devices.focal_camera,
-                lambda data: None,
                 config.calibration,
-                new_run_dir(config.calibration.run_root),
+                RunRecorder(run_dir, config.calibration.run_root),
                 truth=p.devices.truth,
+                should_abort=job.cancel_requested.is_set,
             )
-            cal.should_abort = job.cancel_requested.is_set
-            acq = cal.acquire(p.loop.reference.copy())
-            path = cal.run_dir / "planes.npz"
+            acq = planes.acquire(p.loop.reference.copy())
+            path = run_dir / "planes.npz"
             averaged = acq.averaged
             atomic_write(
                 path,
@@ -87,7 +88,7 @@ class CalibrationCommands:
                 "diversity": list(settings.diversity),
                 "background_adu": acq.backgrounds.tolist(),
                 "exposures_s": acq.exposures_s.tolist(),
-                "strehl": cal.strehl(acq),
+                "strehl": planes.strehl(acq),
                 "true_strehl": acq.true_strehl,
             }
 

@@ -1,0 +1,250 @@
+"""Acquiring a diversity set through the loop (Rodimkov et al. sec. 4.2): the procedure that talks to
+the devices.  For each diversity alpha the loop holds reference + alpha Z_4 until it converges, the
+focal exposure is set, the focal camera records M frames (the in-focus plane also at a longer
+exposure, so the faint halo counts), each plane shift-and-added onto its mean position.  With
+register_focal the focal camera is first measured against the mirror by tip/tilt probes, and every
+frame is mapped into the models' frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+
+from aoctl.errors import InputError
+from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.optics.metrics import strehl_from_image
+from aoctl.progress import StepCallback, silent
+from calibration.preprocess import background_level
+from drivers.truth import BenchTruth
+
+from .calibration_policy import exposure_factor, exposure_found
+from .calibration_result import Acquisition
+from .calibration_settings import CalibrationConfig
+from .frame_stack import BORDER_PX, aligned_mean, aligned_saturated_mean, centroid_px
+from .loop import ClosedLoop
+from .registration import PROBES, CanonicalFrames, FocalRegistration, measure
+from .run_record import Notes, RunRecorder
+from .settle import grab_settled
+
+log = logging.getLogger("aoctl.calibration")
+LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exposure: the halo counts (seeds 0-9)
+# registration: frames averaged per probe at the least.  The beam's wander between frames (0.2 lambda F/D
+# RMS on the simulated bench) moves an M-frame mean by 0.2 / sqrt(M) lambda F/D of a probe's 2 lambda F/D:
+# at M = 16 the registration's shear read 0.025 on the bench, over the 0.02 at which frames are mapped
+# pixel for pixel, and the resampled frames' Strehl read 0.016 low
+PROBE_FRAMES = 64
+MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
+
+
+class CalibrationAborted(Exception):
+    """The run was asked to stop; the previous reference has been restored."""
+
+
+def model_shape(camera, config: CalibrationConfig) -> tuple[int, int]:
+    """The focal frame the models see: MODEL_SHAPE with register_focal (frames are resampled into it), else
+    the camera's own frames, which must then be that shape."""
+    if config.register_focal:
+        return MODEL_SHAPE
+    shape = camera.frame_shape
+    if shape != MODEL_SHAPE:
+        raise InputError(
+            f"the focal camera delivers {shape[0]} x {shape[1]} frames; without calibration.register_focal the "
+            f"models need {MODEL_SHAPE[0]} x {MODEL_SHAPE[1]} (set an ROI, or register_focal = true)"
+        )
+    return shape
+
+
+def focus_plane(diversity) -> int:
+    """The in-focus plane: the one of least |diversity|."""
+    return int(np.argmin(np.abs(np.asarray(diversity))))
+
+
+class DiversityAcquisition:
+    """Diversity sets on open devices: the loop, the focal camera and the calibration settings."""
+
+    def __init__(
+        self,
+        loop: ClosedLoop,
+        focal_camera,
+        config: CalibrationConfig,
+        recorder: RunRecorder,
+        notes: Notes | None = None,
+        truth: BenchTruth | None = None,
+        should_abort: Callable[[], bool] = lambda: False,
+        step_progress: StepCallback = silent,
+    ) -> None:
+        self.loop, self.camera, self.config, self.recorder, self.truth = loop, focal_camera, config, recorder, truth
+        self.notes = notes or Notes()
+        self.should_abort = should_abort  # checked before every plane and probe
+        self.step_progress = step_progress  # (what, done, total) of the planes and probes
+        self.shape = model_shape(focal_camera, config)
+        self.focus = focus_plane(config.diversity)
+        self.registration: FocalRegistration | None = None
+        self.canonical: CanonicalFrames | None = None
+        self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
+        self._strehl_model = PhaseDiversityModel(4, 128, self.shape, config.pixel_scale)
+
+    def strehl(self, acq: Acquisition) -> float:
+        """The Strehl ratio of `acq`'s in-focus image (focus_image), against the diffraction-limited model."""
+        return strehl_from_image(focus_image(acq, self.focus, self.full_scale), self._strehl_model)
+
+    @property
+    def full_scale(self) -> float:
+        return float(2**self.camera.bit_depth - 1)
+
+    def check_abort(self) -> None:
+        if self.should_abort():
+            raise CalibrationAborted("calibration aborted")
+
+    def acquire(self, reference: np.ndarray, phase: str = "start") -> Acquisition:
+        """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after.
+        `phase` names what the acquisition is for in the progress lines."""
+        c = self.config
+        if c.register_focal and self.registration is None:
+            self.register(reference)
+        frames, exposures = [], []
+        true_strehl = long_frames = long_exposure = None
+        try:
+            for k, alpha in enumerate(c.diversity):
+                self.check_abort()
+                self.step_progress(f"{phase}: diversity planes", k, len(c.diversity))
+                r = reference.copy()
+                r[3] += alpha
+                self.loop.set_reference(r)
+                self.loop.converge()
+                self._note_parked(alpha)
+                if c.auto_exposure:
+                    self.expose(k)
+                exposures.append(self.camera.settings.exposure_s)
+                frames.append(np.stack([self.grab() for _ in range(c.frames_per_plane)]))
+                if k == self.focus:
+                    long_frames, long_exposure = self._long_exposure()
+                    if self.truth is not None:
+                        true_strehl = self.truth.true_strehl()
+        finally:
+            self.loop.set_reference(reference)
+        self.step_progress(f"{phase}: diversity planes", len(c.diversity), len(c.diversity))
+        if c.realisable_update:
+            self.loop.converge()  # the mirror back on the reference: the base of the next update
+        camera = np.stack(frames)
+        full = self.full_scale
+        stack = camera if self.canonical is None else self.canonical(camera, full)
+        if self.canonical is not None and long_frames is not None:
+            long_frames = self.canonical(long_frames, full)
+        backgrounds = np.array([background_level(plane, BORDER_PX) for plane in stack])
+        aligned = [aligned_mean(plane, full) for plane in stack]
+        return Acquisition(
+            frames=stack,
+            averaged=np.stack([a for a, _ in aligned]),
+            wander_px=np.stack([w for _, w in aligned]),
+            camera_frames=None if self.canonical is None else camera,
+            backgrounds=backgrounds,
+            exposures_s=np.array(exposures),
+            long_frames=long_frames,
+            long_exposure_s=long_exposure,
+            true_strehl=true_strehl,
+        )
+
+    def register(self, reference: np.ndarray) -> FocalRegistration:
+        """Measure the focal camera against the mirror (aoctl/control/registration.py) with the loop on
+        `reference` plus tip/tilt probes; the reference is restored after.  RegistrationError if poor."""
+        c = self.config
+        exposure_set = [not c.auto_exposure]
+        probes = [0]
+
+        def image_at(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            self.check_abort()
+            self.step_progress("registering the focal camera: tip/tilt probes", probes[0], PROBES)
+            probes[0] += 1
+            r = reference.copy()
+            r[:3] += delta
+            self.loop.set_reference(r)
+            self.loop.converge()
+            tilt = self.loop.modal.coefficients(self.loop.measure())[1:3]  # what the mirror made, as the WFS sees
+            if not exposure_set[0]:  # one exposure for every probe: the base's
+                self.expose(self.focus)
+                exposure_set[0] = True
+            return np.mean([self.grab() for _ in range(max(c.frames_per_plane, PROBE_FRAMES))], axis=0), tilt
+
+        try:
+            reg = measure(image_at, self.camera.frame_shape, time.time())
+            self.step_progress("registering the focal camera: tip/tilt probes", PROBES, PROBES)
+        finally:
+            self.loop.set_reference(reference)
+        self.loop.converge()
+        self.registration = reg
+        self.canonical = CanonicalFrames(reg, self.shape, c.pixel_scale)
+        log.info("%s (%s)", reg.summary(), "pixel for pixel" if self.canonical.exact else "resampled")
+        previous = self.recorder.previous_registration(self.notes)  # the last run's: this one is checked against it
+        changed = None if previous is None else reg.differs_from(previous)
+        if changed:
+            self.notes.warn(f"the focal camera changed since the last calibration's registration: {changed}")
+        self.recorder.registration(reg)
+        return reg
+
+    def grab(self) -> np.ndarray:
+        """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle)."""
+        self.loop.channels.mirror.alive()
+        return grab_settled(self.camera, self.loop.channels.mirror)[0].pixels
+
+    def _note_parked(self, alpha: float) -> None:
+        """A warning (once per run) when the loop sits at the mirror's limits with no gain (ClosedLoop.parked)."""
+        if self.loop.parked() and not any(w.startswith("mirror held") for w in self.notes.lines):
+            self.notes.warn(
+                f"mirror held at its safety limits with no gain in slope error (diversity {alpha:+g} waves): "
+                "the references ask for more stroke than the mirror has"
+            )
+
+    def expose(self, plane: int, tries: int = 6) -> None:
+        """Set the focal exposure so the brightest pixel of plane `plane` sits near TARGET_PEAK of full
+        scale (calibration_policy.exposure_factor): a bright spot is not saturated, a spread one is not
+        lost in the quantisation."""
+        c = self.config
+        full = self.full_scale
+        exposure = self._exposures.get(plane, self.camera.settings.exposure_s)
+        for _ in range(tries):
+            exposure = float(np.clip(exposure, c.min_exposure_s, c.max_exposure_s))
+            self.camera.configure(exposure_s=exposure)
+            pixels = self.grab()
+            factor = exposure_factor(float(pixels.max()), float(pixels.max()) - background_level(pixels, BORDER_PX),
+                                     full)  # fmt: skip
+            if exposure_found(factor, exposure, c.max_exposure_s):
+                break
+            exposure *= float(np.clip(factor, 0.1, 10.0))
+        self._exposures[plane] = self.camera.settings.exposure_s
+
+    def _long_exposure(self) -> tuple[np.ndarray | None, float | None]:
+        """Frames of the in-focus plane at LONG_EXPOSURE_FACTOR x its exposure (None where the camera cannot
+        make it twice as long), then the exposure put back."""
+        c = self.config
+        short = self.camera.settings.exposure_s
+        self.camera.configure(exposure_s=min(short * LONG_EXPOSURE_FACTOR, c.max_exposure_s))
+        try:
+            long_exposure = self.camera.settings.exposure_s
+            if long_exposure < 2 * short:
+                return None, None
+            return np.stack([self.grab() for _ in range(c.frames_per_plane)]), long_exposure
+        finally:
+            self.camera.configure(exposure_s=short)
+
+
+def focus_image(acq: Acquisition, focus: int, full_adu: float) -> np.ndarray:
+    """The in-focus plane of `acq`, background off, in ADU at its exposure: where a long exposure was taken,
+    its unsaturated pixels (scaled), so the faint halo is measured; the short frames elsewhere."""
+    short = acq.averaged[focus] - acq.backgrounds[focus]
+    if acq.long_frames is None:
+        return short
+    long = acq.long_frames.astype(float)
+    ratio = acq.long_exposure_s / acq.exposures_s[focus]
+    background = background_level(long, BORDER_PX)
+    # moved onto the short frames' position (theirs clipped as a long exposure clips, so the centroids
+    # compare like with like): a halo blurred or moved by the beam's wander would count the core's
+    # light again beside the short frames' core, or miss it
+    target = centroid_px(np.clip(short * ratio + background, None, full_adu))
+    mean, saturated = aligned_saturated_mean(long, full_adu, target)
+    scaled = (mean - background) / ratio
+    return np.where(saturated, short, scaled)

@@ -1,0 +1,108 @@
+"""What a calibration run gives and keeps: each diversity set acquired, each reconstruction's estimate,
+each iteration's numbers and the run's result (result.json), as typed values."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from .diversity_check import DiversityCheck
+from .registration import FocalRegistration
+
+
+@dataclass(frozen=True)
+class FocalEstimate:
+    """What the reconstruction of one diversity set gives the calibration."""
+
+    coefficients: np.ndarray  # Noll, waves
+    warnings: tuple[str, ...] = ()  # what the reconstruction noticed (masked pixels, poor matches, ...)
+    shift_px: np.ndarray | None = None  # (K, 2) each plane's fitted spot position (rows, cols), pixels
+
+
+class IterationResult(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    iteration: int
+    strehl: float = Field(description="estimated from the in-focus image, after this iteration's update")
+    residual_rms: float = Field(description="RMS (waves) of the focus wavefront estimated after the update")
+    coefficients: list[float] = Field(description="that estimate, Noll, waves")
+    reference: list[float] = Field(description="the reference after this iteration, Noll, waves")
+    seconds: float
+    true_strehl: float | None = None
+    rejected: bool = Field(
+        False, description="the update lowered the Strehl: the best reference was restored and measured again"
+    )
+    rejected_strehl: float | None = Field(None, description="where rejected: the Strehl the undone update gave")
+    plane_shift_px: list[list[float]] | None = Field(
+        None, description="each plane's fitted spot position (rows, cols) pixels from the frame's centre"
+    )
+    wander_px: float | None = Field(
+        None, description="RMS distance (pixels) of single frames from their plane's mean position (beam wander)"
+    )
+
+
+class CalibrationResult(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    initial_strehl: float
+    initial_true_strehl: float | None = None
+    iterations: list[IterationResult]
+    reference: list[float]
+    best_iteration: int
+    final_strehl: float | None = Field(
+        None,
+        description="the reference left on the loop (best_iteration's) measured once more after the last "
+        "iteration: a fresh measurement, not the best of the noisy estimates that chose it",
+    )
+    final_true_strehl: float | None = Field(None, description="simulated bench only: the true Strehl then")
+    run_dir: str
+    fitting_limit_strehl: float | None = Field(
+        None,
+        description="simulated bench only: the best Strehl of a least-squares mirror fit within the safety limits "
+        "(holding the focal spot where it is when hold_pointing is set)",
+    )
+    fitting_limit_unlimited_strehl: float | None = Field(None, description="the same fit without the limits")
+    truth_available: bool = Field(
+        False,
+        description="whether the devices offered a truth (drivers.truth: a simulator): without it, true_strehl "
+        "and the fitting limits are absent because nothing can know them, not because they were lost",
+    )
+    registration: FocalRegistration | None = Field(
+        None, description="the focal camera against the mirror, as measured at the start (register_focal)"
+    )
+    diversity_check: DiversityCheck | None = Field(
+        None, description="the diversity the focal camera saw at the start, measured from its planes"
+    )
+    warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
+
+    def best_measured(self) -> tuple[float, float | None]:
+        """The Strehl, estimated and true, that best_iteration measured (what chose it)."""
+        if self.best_iteration == 0:
+            return self.initial_strehl, self.initial_true_strehl
+        best = next(i for i in self.iterations if i.iteration == self.best_iteration)
+        return best.strehl, best.true_strehl
+
+    def left_on_loop(self) -> tuple[float, float | None]:
+        """The Strehl, estimated and true, of the reference the run left on the loop: its final measurement
+        (a run made before there was one: what its best iteration measured)."""
+        if self.final_strehl is not None:
+            return self.final_strehl, self.final_true_strehl
+        return self.best_measured()
+
+
+class Acquisition(BaseModel):
+    """One set of planes: averaged frames (K, H, W) in ADU and the individual ones, in the models' frame."""
+
+    model_config = ConfigDict(arbitrary_types_allowed=True)
+
+    frames: np.ndarray  # (K, M, H, W) as the models see them (canonical, the models' shape with register_focal)
+    averaged: np.ndarray  # (K, H, W) each plane's frames moved onto their mean position and averaged
+    wander_px: np.ndarray  # (K, M, 2) each frame's centroid from its plane's mean, (rows, cols) pixels
+    camera_frames: np.ndarray | None = None  # (K, M, H', W') as the camera took them, where they differ
+    backgrounds: np.ndarray  # (K,) ADU, per plane
+    exposures_s: np.ndarray  # (K,) the focal exposure of each plane
+    long_frames: np.ndarray | None = None  # (M, H, W) the in-focus plane at long_exposure_s
+    long_exposure_s: float | None = None
+    true_strehl: float | None = None  # the truth's (a simulator), while the in-focus frames were taken
