@@ -38,3 +38,53 @@ def test_import_contracts_are_kept():
     assert tool is not None, "import-linter is a dev dependency: pip install -e '.[dev]'"
     out = subprocess.run([tool, "--no-cache"], cwd=ROOT, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-3000:]
+
+
+def _module_imports(package: Path, prefix: str) -> dict[str, set[str]]:
+    """Each module of `package` -> the modules of the same package it imports (at the top or in a function)."""
+    import ast
+
+    graph: dict[str, set[str]] = {}
+    for path in package.rglob("*.py"):
+        name = ".".join((prefix, *path.relative_to(package).with_suffix("").parts)).removesuffix(".__init__")
+        found: set[str] = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                base = node.module or ""
+                if node.level:  # relative: level 1 is the module's own package
+                    parts = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
+                    parts = parts[: len(parts) - (node.level - 1)]
+                    base = ".".join([*parts, base]) if base else ".".join(parts)
+                found.add(base)
+            elif isinstance(node, ast.Import):
+                found.update(alias.name for alias in node.names)
+        graph[name] = {m for m in found if m.startswith(prefix + ".") and m != name}
+    return graph
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state: dict[str, int] = {}
+
+    def visit(node: str, path: list[str]) -> list[str] | None:
+        state[node] = 1
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return [*path, node, nxt]
+            if nxt in graph and not state.get(nxt):
+                found = visit(nxt, [*path, node])
+                if found:
+                    return found
+        state[node] = 2
+        return None
+
+    for start in sorted(graph):
+        if not state.get(start):
+            found = visit(start, [])
+            if found:
+                return found
+    return None
+
+
+def test_no_module_of_the_commands_or_the_control_imports_one_that_imports_it_back():
+    for package, prefix in ((ROOT / "aoctl" / "cli", "aoctl.cli"), (ROOT / "aoctl" / "control", "aoctl.control")):
+        assert _cycle(_module_imports(package, prefix)) is None, _cycle(_module_imports(package, prefix))

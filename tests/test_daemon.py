@@ -289,9 +289,7 @@ def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
     with daemon.client() as c:
         faults.mirror_naks_after = daemon.service.devices.mirror.driver.commands + 3  # the loop's 3rd step on
         c.request("loop.start")
-        deadline = time.monotonic() + 10
-        while c.request("status")["loop"]["running"] and time.monotonic() < deadline:
-            time.sleep(0.05)
+        assert wait_until(lambda: not c.request("status")["loop"]["running"], 30.0)  # stopped by the fault
         status = c.request("status")
         assert not status["loop"]["running"] and "DeviceFault" in status["fault"]
         with pytest.raises(DaemonError, match="device_error"):

@@ -49,7 +49,7 @@ def test_sigterm_stops_cleanly_with_the_mirror_safe_and_a_second_daemon_is_refus
     try:
         wait_ready(cfg, p)
         line = refused_serve(cfg)
-        assert f"pid {p.pid}" in line and "devices.lock" in line
+        assert f"pid {p.pid}" in line and "serves this state directory" in line
         config = load_config(cfg)
         with DaemonClient(config.daemon) as c:
             job = c.request("interaction.measure")
@@ -119,7 +119,7 @@ def test_kill_9_of_the_daemon_mid_writes_keeps_the_last_acknowledged_reference(t
 
         t = threading.Thread(target=hammer)
         t.start()
-        time.sleep(1.5)
+        assert wait_until(lambda: len(acknowledged) >= 20, 60.0)  # state writes under way
     finally:
         p.send_signal(signal.SIGKILL)
         p.wait()
@@ -344,12 +344,18 @@ def test_a_hung_subscriber_to_full_frames_costs_bounded_memory_and_sees_its_loss
             ready = sub.stdout.readline().split()
             assert ready[0] == "ready"
             frame_mb = int(ready[2]) * int(ready[3]) * 4 / 2**20
-            time.sleep(2.0)
+
+            def steps_now() -> int:
+                return c.request("status")["loop"]["steps"]
+
+            start = steps_now()
+            assert wait_until(lambda: steps_now() > start + 20, 60.0)  # the subscriber's queue is full by now
             before = rss_mb(p.pid)
-            steps_before = c.request("status")["loop"]["steps"]
-            time.sleep(8.0)
+            steps_before = steps_now()
+            # enough frames that keeping them all for the hung subscriber would grow the daemon by 300 MB
+            assert wait_until(lambda: (steps_now() - steps_before) * frame_mb > 300, 120.0)
             grown = rss_mb(p.pid) - before
-            steps = c.request("status")["loop"]["steps"] - steps_before
+            steps = steps_now() - steps_before
             # kept for the hung subscriber, every frame would be steps x frame_mb
             assert steps * frame_mb > 200, (steps, frame_mb)
             assert grown < 100, f"the daemon grew by {grown:.0f} MB while {steps} frames of {frame_mb:.1f} MB went out"

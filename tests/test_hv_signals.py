@@ -41,14 +41,15 @@ def settings(watchdog_s: float = 3.0, moves: int = 200, transport: str = "serial
 
 
 @pytest.mark.parametrize(
-    "signum, delay_s, transport",
-    [(signal.SIGTERM, 0.05, "serial"), (signal.SIGTERM, 0.23, "serial"), (signal.SIGINT, 0.05, "serial"),
-     (signal.SIGINT, 0.23, "serial"), (signal.SIGTERM, 0.13, "usb"), (signal.SIGINT, 0.17, "usb")],
+    "signum, after_vectors, transport",
+    [(signal.SIGTERM, 2, "serial"), (signal.SIGTERM, 9, "serial"), (signal.SIGINT, 2, "serial"),
+     (signal.SIGINT, 9, "serial"), (signal.SIGTERM, 5, "usb"), (signal.SIGINT, 7, "usb")],
 )  # fmt: skip
-def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, delay_s, transport):
+def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, after_vectors, transport):
+    """The signal lands once the controller latched `after_vectors` of the host's ramps' vectors."""
     with EmulatedHVController(N, latency_s=0.01, jitter_s=0.005, baudrate=115200) as emu:
         host = start_host(emu.port, settings(transport=transport))
-        time.sleep(delay_s)
+        assert wait_until(lambda: emu.frames_applied >= after_vectors, 30.0)
         host.send_signal(signum)
         out, err = host.communicate(timeout=60)
         assert "state known" in out, err[-2000:]
@@ -63,7 +64,7 @@ def test_after_sigkill_the_controller_watchdog_reaches_safe_by_itself(transport)
     watchdog_s = 0.8
     with EmulatedHVController(N, latency_s=0.01, baudrate=115200) as emu:
         host = start_host(emu.port, settings(watchdog_s=watchdog_s, moves=10_000, transport=transport))
-        time.sleep(0.3)
+        assert wait_until(lambda: emu.frames_applied >= 3, 30.0)  # armed, mid-ramp
         host.kill()
         host.wait(10)
         killed = time.monotonic()

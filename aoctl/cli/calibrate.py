@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 from aoctl.errors import InputError
 
+from .calibration_output import print_result, show_iteration
 from .common import add_config_flag, say, with_flags
 
 
@@ -100,46 +99,3 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         )
     print_result(result, plots, args.json, time.perf_counter() - t0)
     return 0
-
-
-ITERATION_HEADER = f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual (waves)':>16} {'s':>6}"
-
-
-def show_iteration(item) -> None:
-    """One live progress line: iteration, estimated and true Strehl, residual (waves), seconds."""
-    if item.iteration == 1:
-        say(ITERATION_HEADER)
-    true = f"{item.true_strehl:7.3f}" if item.true_strehl is not None else "      -"
-    say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:16.4f} {item.seconds:6.1f}")
-
-
-def headline(result) -> str:
-    """Start -> final Strehl: the final one measured afresh on the reference left on the loop, not the best
-    of the noisy estimates that chose it; the truth and fitting limit where the drivers offer them."""
-    final, final_true = result.left_on_loop()
-    where = f"estimated on the reference left on the loop, iteration {result.best_iteration}'s"
-    if not result.truth_available:
-        return (
-            f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; no true Strehl: these drivers offer no truth)"
-        )
-    true = "" if final_true is None else f"true {result.initial_true_strehl:.3f} -> {final_true:.3f}, "
-    return (
-        f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; {true}"
-        f"mirror fitting limit {result.fitting_limit_strehl:.3f})"
-    )
-
-
-def print_result(result, plots, as_json: bool, seconds: float) -> None:
-    """The result on stdout (with --json the result document alone); what it noticed on stderr."""
-    for line in result.warnings:
-        say(f"warning: {line}")
-    if as_json:
-        print(json.dumps(result.model_dump(exclude_none=True)))
-        return
-    print(f"{headline(result)}; {seconds:.0f} s")
-    if result.registration is not None:
-        print(result.registration.summary())
-    if result.diversity_check is not None:
-        print(result.diversity_check.summary())
-    names = ", ".join(Path(p).name for p in plots)
-    print(f"report: {result.run_dir}/report.html ({names}, result.json, iterations.jsonl, frames/)")

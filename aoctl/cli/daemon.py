@@ -184,7 +184,7 @@ def calibrate_via_daemon(args: argparse.Namespace, config, settings) -> int:
     """`aoctl calibrate --daemon`: the same run as a job of the running daemon, with the same output."""
     from aoctl.control.calibration_result import CalibrationResult, IterationResult
 
-    from .calibrate import print_result, show_iteration
+    from .calibration_output import print_result, show_iteration
 
     arguments = {k: getattr(args, k) for k in ("iterations", "modes", "gain") if getattr(args, k) is not None}
     with client(config) as c:

@@ -11,7 +11,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
@@ -315,24 +315,24 @@ def cmd_demo(args: argparse.Namespace, config: Config) -> int:
     return 0
 
 
+# the device and compute commands: run inside the process settings ([process])
+COMMANDS: dict[str, Callable[[argparse.Namespace, object], int]] = {
+    "reconstruct": cmd_reconstruct,
+    "dataset": cmd_dataset_generate,
+    "demo": cmd_demo,
+    "train": lambda args, config: train.cmd_train(args),
+    "calibrate": calibrate.cmd_calibrate,
+    "report": lambda args, config: calibrate.cmd_report(args),
+    "serve": daemon.cmd_serve,
+}
+
+
 def _run(args: argparse.Namespace, config, parser: argparse.ArgumentParser) -> int:
     """The device and compute commands, inside the process settings."""
-    if args.command == "reconstruct":
-        return cmd_reconstruct(args, config)
-    if args.command == "dataset":
-        return cmd_dataset_generate(args, config)
-    if args.command == "demo":
-        return cmd_demo(args, config)
-    if args.command == "train":
-        return train.cmd_train(args)
-    if args.command == "calibrate":
-        return calibrate.cmd_calibrate(args, config)
-    if args.command == "report":
-        return calibrate.cmd_report(args)
-    if args.command == "serve":
-        return daemon.cmd_serve(args, config)
-    parser.error(f"unknown command {args.command}")  # pragma: no cover
-    return 2
+    command = COMMANDS.get(args.command)
+    if command is None:  # pragma: no cover - argparse knows the same commands
+        parser.error(f"unknown command {args.command}")
+    return command(args, config)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
