@@ -55,7 +55,10 @@ def _module_imports(package: Path, prefix: str) -> dict[str, set[str]]:
                     parts = name.split(".") if path.name == "__init__.py" else name.split(".")[:-1]
                     parts = parts[: len(parts) - (node.level - 1)]
                     base = ".".join([*parts, base]) if base else ".".join(parts)
-                found.add(base)
+                if node.module is None:  # from . import a, b: the submodules a and b
+                    found.update(f"{base}.{alias.name}" for alias in node.names)
+                else:
+                    found.add(base)
             elif isinstance(node, ast.Import):
                 found.update(alias.name for alias in node.names)
         graph[name] = {m for m in found if m.startswith(prefix + ".") and m != name}

@@ -72,7 +72,7 @@ def peak_v(emu) -> float:
     return float(np.abs(emu.volts()).max())
 
 
-@pytest.mark.parametrize("k", [2, 7, 12])
+@pytest.mark.parametrize("k", [12, pytest.param(2, marks=pytest.mark.slow), pytest.param(7, marks=pytest.mark.slow)])
 def test_sigkill_during_the_open_of_a_fresh_controller_ends_at_safe(k):
     with EmulatedHVController(N, latency_s=0.01) as emu:
         assert killed_at_request(emu, k) == -signal.SIGKILL
@@ -81,7 +81,9 @@ def test_sigkill_during_the_open_of_a_fresh_controller_ends_at_safe(k):
         assert breaches(emu) == []
 
 
-@pytest.mark.parametrize("k", [4, 9, 14, 20])
+@pytest.mark.parametrize(
+    "k", [9, 20, pytest.param(4, marks=pytest.mark.slow), pytest.param(14, marks=pytest.mark.slow)]
+)
 def test_sigkill_while_bringing_down_an_inherited_state_is_never_worse_and_the_next_host_finishes(k):
     """Left armed at 250 V with loose tables: a kill before its end leaves it armed, no higher, watchdog
     off (its loose ramp never runs); the next host brings it down in steps; nothing jumps."""

@@ -19,7 +19,7 @@ from tests.hv_rig import wait_until
 LAYOUT = ElectrodeLayout()
 N = LAYOUT.n_electrodes
 LSB_V = 600 / 65535
-WATCHDOG_S = 1.0
+WATCHDOG_S = 0.7
 
 
 def limits(lease_s: float) -> SafetyLimits:

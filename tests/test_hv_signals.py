@@ -42,8 +42,10 @@ def settings(watchdog_s: float = 3.0, moves: int = 200, transport: str = "serial
 
 @pytest.mark.parametrize(
     "signum, after_vectors, transport",
-    [(signal.SIGTERM, 2, "serial"), (signal.SIGTERM, 9, "serial"), (signal.SIGINT, 2, "serial"),
-     (signal.SIGINT, 9, "serial"), (signal.SIGTERM, 5, "usb"), (signal.SIGINT, 7, "usb")],
+    [(signal.SIGTERM, 2, "serial"), (signal.SIGINT, 9, "serial"), (signal.SIGTERM, 5, "usb"),
+     pytest.param(signal.SIGTERM, 9, "serial", marks=pytest.mark.slow),
+     pytest.param(signal.SIGINT, 2, "serial", marks=pytest.mark.slow),
+     pytest.param(signal.SIGINT, 7, "usb", marks=pytest.mark.slow)],
 )  # fmt: skip
 def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, after_vectors, transport):
     """The signal lands once the controller latched `after_vectors` of the host's ramps' vectors."""

@@ -186,6 +186,7 @@ def test_no_mode_within_the_matrix_noise_is_integrated(rig):
         loop.update_control()
 
 
+@pytest.mark.slow  # a loop run to the limits on the bench: the README's command stays under 3 min
 def test_a_loop_parked_at_the_limits_is_reported_and_clears(rig):
     _, dev, loop = rig
     assert not loop.parked()
@@ -353,6 +354,7 @@ def test_fitting_limit_with_free_pointing_spends_no_volts_on_tip_and_tilt(rig):
     assert held <= before + 1e-3 and held_after < held - 0.1  # holding the spot there costs the volts
 
 
+@pytest.mark.slow  # a loop run to the limits on the bench: the README's command stays under 3 min
 def test_a_saturated_loop_settles_near_the_best_command_within_the_limits(rig):
     """A reference beyond the limits: the loop holds a command within them whose slope error is near
     the least the limits allow (clipping each command instead would let it wander along them)."""
@@ -430,6 +432,7 @@ def test_an_update_that_lowers_the_strehl_is_undone(rig, tmp_path):
     assert [p.strehl for p in record.panels][2:4] == [it[1].rejected_strehl, it[1].strehl]
 
 
+@pytest.mark.slow  # a loop run to the limits on the bench: the README's command stays under 3 min
 def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     _, dev, loop = rig
     loop.set_reference(np.zeros(25))
