@@ -261,6 +261,7 @@ def test_shipped_config_is_the_default():
     assert load_config(Path(__file__).parents[1] / "config.toml") == Config()
 
 
+@pytest.mark.slow  # a fresh interpreter per command: the README's command stays under 3 min
 def test_console_script_end_to_end(tmp_path):
     """The installed entry point: real process, real exit code, no traceback on bad input."""
     bad = write_npz(tmp_path / "bad.npz", images=np.full((3, 32, 32), np.inf))

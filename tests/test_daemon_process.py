@@ -73,6 +73,7 @@ def test_sigterm_stops_cleanly_with_the_mirror_safe_and_a_second_daemon_is_refus
         assert stop(p) == 0
 
 
+@pytest.mark.slow  # six processes killed mid-write
 def test_kill_9_during_state_writes_leaves_a_readable_state(tmp_path):
     """A child rewrites the state as fast as it can; killed at random moments, the state always loads."""
     code = (

@@ -81,9 +81,7 @@ def test_sigkill_during_the_open_of_a_fresh_controller_ends_at_safe(k):
         assert breaches(emu) == []
 
 
-@pytest.mark.parametrize(
-    "k", [9, 20, pytest.param(4, marks=pytest.mark.slow), pytest.param(14, marks=pytest.mark.slow)]
-)
+@pytest.mark.parametrize("k", [9, *(pytest.param(k, marks=pytest.mark.slow) for k in (4, 14, 20))])
 def test_sigkill_while_bringing_down_an_inherited_state_is_never_worse_and_the_next_host_finishes(k):
     """Left armed at 250 V with loose tables: a kill before its end leaves it armed, no higher, watchdog
     off (its loose ramp never runs); the next host brings it down in steps; nothing jumps."""

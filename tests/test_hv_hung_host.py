@@ -7,6 +7,7 @@ import threading
 import time
 
 import numpy as np
+import pytest
 
 from drivers.hv_controller import HVController, HVControllerConfig
 from drivers.mirror import ElectrodeLayout
@@ -65,6 +66,7 @@ def test_a_control_path_that_vouches_keeps_the_mirror_where_it_put_it():
         assert np.allclose(emu.volts(), 60.0, atol=0.01)
 
 
+@pytest.mark.slow
 def test_a_bounded_computation_holds_the_lease_for_its_length_only():
     lim = limits(lease_s=0.3)
     with EmulatedHVController(N, latency_s=0.005) as emu, SafeMirror(driver(emu), lim) as mirror:
