@@ -5,7 +5,7 @@ whose diagnosis looked at 100, 101 and 108; seeds 200-211 (`--seed-base 200`) ch
 
 Per draw: the true Strehl per iteration against the mirror's fitting limit (within the safety limits,
 the spot held), the registration found, the largest voltage, whether the loop was parked at the limits,
-and the run's warnings.  Results append to bench/results/bench_variants.jsonl; a draw already there is
+and the run's warnings.  Results append to out/bench/bench_variants.jsonl; a draw already there is
 skipped (the run resumes).
 
     python bench/bench_variants.py [--iterations 5] [--only NAME ...] [--seed-base 200] [--out FILE]
@@ -31,7 +31,7 @@ from aoctl.devices import open_devices  # noqa: E402
 from aoctl.process import ProcessSettings, applied  # noqa: E402
 from aoctl.session import build_loop, build_reconstructor, focal_model_shape, run_calibration  # noqa: E402
 
-OUT = ROOT / "bench" / "results" / "bench_variants.jsonl"
+OUT = ROOT / "out" / "bench" / "bench_variants.jsonl"
 
 # name -> (config.toml sections as a dict, what it tests)
 VARIANTS: dict[str, tuple[dict, str]] = {
@@ -158,6 +158,7 @@ def main() -> None:
         print(table(args.out))
         return
     done = set()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.out.exists():
         done = {json.loads(line)["variant"] for line in args.out.read_text().splitlines() if line.strip()}
     with applied(ProcessSettings()):

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-OUT = Path(__file__).resolve().parent / "results" / "calibration_protocol.jsonl"
+OUT = Path(__file__).resolve().parents[1] / "out" / "bench" / "calibration_protocol.jsonl"
 
 
 def run_seed(seed: int, iterations: int, later_gain: float | None = None, objective: str | None = None) -> dict:

@@ -34,7 +34,7 @@ from lbfgs_protocol import _ci
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
-RESULTS = HERE / "results"
+RESULTS = HERE.parent / "out" / "bench"
 DEFAULT_OUT = RESULTS / "camera_frames.jsonl"
 SEED = 2026
 MAX_SHIFT_PX = 7.0

@@ -12,7 +12,7 @@ Phases (each a separate daemon process on the fast simulated bench of tests/daem
            one line on stderr, exit 2, and the file is left as it was
 
     python bench/daemon_campaign.py [--hang-s 300] [--kills 3] [--seed 0] [--phases load hang kill corrupt]
-Results: bench/results/daemon_campaign.json.
+Results: out/bench/daemon_campaign.json.
 """
 
 from __future__ import annotations
@@ -274,7 +274,7 @@ def main() -> None:
     ap.add_argument("--kills", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--phases", nargs="*", default=["load", "hang", "kill", "corrupt"])
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "daemon_campaign.json")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench" / "daemon_campaign.json")
     ap.add_argument("--realtime", action="store_true", help="load: cameras at their frame rates (simulated clock off)")
     ap.add_argument(
         "--client-processes", action="store_true", help="load: each polling client a process of its own (not a thread)"

@@ -9,7 +9,7 @@ with tcp://127.0.0.1 endpoints, measures the interaction matrix, closes the loop
 3. what one loop message costs the publishing thread (the loop's share at 100 Hz).
 
     python bench/daemon_latency.py [--requests 3000] [--window 15] [--repeats 3] [--coarse]
-                                   [--out bench/results/daemon.jsonl]
+                                   [--out out/bench/daemon.jsonl]
 
 The simulated cameras render their frames on the daemon's CPU (on the lab PC the sensor
 does that), so on a 2-core machine the loop, the renderer and the client share the cores.
@@ -178,7 +178,7 @@ def main() -> int:
     ap.add_argument("--window", type=float, default=15.0)
     ap.add_argument("--coarse", action="store_true", help="272 um lenslets (~280 subapertures): a faster loop")
     ap.add_argument("--repeats", type=int, default=3, help="alternating runs per telemetry rate")
-    ap.add_argument("--out", default=str(ROOT / "bench" / "results" / "daemon.jsonl"))
+    ap.add_argument("--out", default=str(ROOT / "out" / "bench" / "daemon.jsonl"))
     args = ap.parse_args()
     machine = {
         "cpu": platform.processor() or platform.machine(),

@@ -24,7 +24,7 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
-DEFAULT_OUT = HERE / "results" / "lbfgs_protocol.jsonl"
+DEFAULT_OUT = HERE.parent / "out" / "bench" / "lbfgs_protocol.jsonl"
 
 
 def test_set(modes: int, count: int, seed: int) -> Path:

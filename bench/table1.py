@@ -30,7 +30,7 @@ from lbfgs_protocol import _ci
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
-RESULTS = HERE / "results"
+RESULTS = HERE.parent / "out" / "bench"
 DEFAULT_OUT = RESULTS / "table1.jsonl"
 METHODS = ("net", "zero", "random", "misell", "hybrid")
 NAMES = {

@@ -5,7 +5,7 @@
 The loop rate is the steps counted over the window. Repeats alternate off and on.
 
     python bench/web_cost.py [--window 20] [--repeats 3]
-Results are appended to bench/results/web_cost.jsonl.
+Results are appended to out/bench/web_cost.jsonl.
 """
 
 from __future__ import annotations
@@ -67,8 +67,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--window", type=float, default=20.0)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--out", type=Path, default=ROOT / "bench" / "results" / "web_cost.jsonl")
+    ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench" / "web_cost.jsonl")
     args = ap.parse_args()
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     for k in range(args.repeats):
         for web in (False, True):
             r = one(args.window, web) | {"repeat": k, "window_s": args.window, "machine": platform.machine(),
