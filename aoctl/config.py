@@ -18,11 +18,11 @@ from drivers.safety_limits import SafetyLimits
 from drivers.wfs_geometry import WfsGeometry
 from sim.settings import BenchSettings
 
-from .config_file import config_document
 from .control.calibration_settings import CalibrationConfig
 from .control.loop_settings import LoopConfig
+from .core.config_file import config_document
+from .core.errors import InputError, describe_validation_error
 from .daemon.settings import DaemonConfig
-from .errors import InputError, describe_validation_error
 from .process import ProcessSettings
 
 log = logging.getLogger("aoctl.config")

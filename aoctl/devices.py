@@ -23,7 +23,7 @@ from drivers.safety import SafeMirror
 from drivers.truth import BenchTruth
 
 from .config import CameraConfig, Config
-from .errors import InputError
+from .core.errors import InputError
 
 ROLES = ("mirror", "wfs_camera", "focal_camera")
 log = logging.getLogger("aoctl.devices")

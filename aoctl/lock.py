@@ -7,7 +7,7 @@ import fcntl
 import os
 from pathlib import Path
 
-from .errors import InputError
+from .core.errors import InputError
 
 
 class FileLock:

@@ -64,7 +64,7 @@ def applied(settings: ProcessSettings, safe_mirror_on_signals: bool = True) -> I
     import torch
     from threadpoolctl import threadpool_limits
 
-    from aoctl.optics.allocator import keep_freed_memory
+    from aoctl.core.optics.allocator import keep_freed_memory
     from drivers import exit_hooks
 
     threads, interval = torch.get_num_threads(), sys.getswitchinterval()

@@ -25,9 +25,9 @@ from .control.calibrate import (
 from .control.loop import REFERENCE_MODES, ClosedLoop
 from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 from .control.wfs_pupil import find_pupil
+from .core.errors import InputError
+from .core.progress import StepCallback, silent
 from .devices import Devices
-from .errors import InputError
-from .progress import StepCallback, silent
 
 log = logging.getLogger("aoctl.calibration")
 

@@ -52,7 +52,7 @@ INTEGRATE = 3  # hcipy camera variants: each pixel integrates 3 x 3 sub-samples
 
 
 def camera_of(variant: str):
-    from aoctl.optics.camera import CameraModel
+    from aoctl.core.optics.camera import CameraModel
 
     bits, photons = variant.removeprefix("hcipy_").split("_")
     return CameraModel(photons=float(photons[1:]), background=20.0, read_noise=3.0, bit_depth=int(bits[1:]))
@@ -129,7 +129,7 @@ def _done(out: Path) -> set[tuple]:
 def run(args: argparse.Namespace) -> None:
     import torch
 
-    from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
+    from aoctl.core.optics.metrics import efficiency, residual_rms, wavefront_rms
     from calibration.dataset import load_npz
     from calibration.network import shipped_model
     from calibration.quality import warnings
@@ -187,8 +187,8 @@ def run_crb(args: argparse.Namespace) -> None:
     """RMS error at 0.1 waves (25 modes, zero start, noise measured in the frames) against the bound."""
     import torch
 
-    from aoctl.optics.camera import CameraModel
-    from aoctl.optics.imaging import PhaseDiversityModel
+    from aoctl.core.optics.camera import CameraModel
+    from aoctl.core.optics.imaging import PhaseDiversityModel
     from calibration.crb import crb_rms
     from calibration.frames import prepare_frames
     from calibration.lbfgs import LbfgsReconstructor

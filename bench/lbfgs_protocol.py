@@ -47,7 +47,7 @@ def _init_worker(threads: int) -> None:
 
 
 def _run(task: dict) -> dict:
-    from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
+    from aoctl.core.optics.metrics import efficiency, residual_rms, wavefront_rms
     from calibration.dataset import load_npz
     from calibration.lbfgs import LbfgsReconstructor
 

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import torch
 
-from aoctl.optics.allocator import keep_freed_memory
+from aoctl.core.optics.allocator import keep_freed_memory
 from calibration.lbfgs import LbfgsReconstructor, default_pupil_pixels
 from calibration.protocol import sample_coefficients
 from calibration.synthetic import SyntheticSpec, render

@@ -52,8 +52,8 @@ def test_set(modes: int, count: int, seed: int, pointing: str, camera: str):
     """A PhaseDiversitySet of intensities and the true positions (count, 3, 2) in pixels."""
     import torch
 
-    from aoctl.optics.camera import CameraModel
-    from aoctl.optics.imaging import PhaseDiversityModel
+    from aoctl.core.optics.camera import CameraModel
+    from aoctl.core.optics.imaging import PhaseDiversityModel
     from calibration.dataset import PhaseDiversitySet
     from calibration.frame_objective import tilt_per_pixel
     from calibration.protocol import sample_coefficients
@@ -103,7 +103,7 @@ def _done(out: Path) -> set[tuple]:
 def run(args: argparse.Namespace) -> None:
     import torch
 
-    from aoctl.optics.metrics import efficiency, residual_rms
+    from aoctl.core.optics.metrics import efficiency, residual_rms
     from calibration.reconstruct import make_reconstructor, pointing_spread, prepared_input
     from calibration.settings import ReconstructionConfig
 

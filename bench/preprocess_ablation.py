@@ -38,7 +38,7 @@ def main() -> None:
     import torch
     from camera_frames import test_set
 
-    from aoctl.optics.metrics import efficiency, residual_rms
+    from aoctl.core.optics.metrics import efficiency, residual_rms
     from calibration.dataset import load_npz
     from calibration.lbfgs import LbfgsReconstructor
 

@@ -18,7 +18,7 @@ import torch
 sys.path.insert(0, os.path.dirname(__file__))
 from lbfgs_protocol import test_set  # noqa: E402
 
-from aoctl.optics.metrics import residual_rms  # noqa: E402
+from aoctl.core.optics.metrics import residual_rms  # noqa: E402
 from calibration.dataset import load_npz  # noqa: E402
 from calibration.lbfgs import LbfgsReconstructor  # noqa: E402
 

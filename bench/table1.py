@@ -48,7 +48,7 @@ PAPER = {  # Table 1: mean residual RMS (waves), seconds per sample
 
 
 def test_set(modes: int, count: int, seed: int, variant: str) -> Path:
-    from aoctl.optics.camera import CameraModel
+    from aoctl.core.optics.camera import CameraModel
     from calibration.dataset import save_npz
     from calibration.synthetic import SyntheticSpec, generate
 
@@ -113,7 +113,7 @@ def _inputs(data, objective: str):
 def run(args: argparse.Namespace) -> None:
     import torch
 
-    from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
+    from aoctl.core.optics.metrics import efficiency, residual_rms, wavefront_rms
     from calibration.dataset import load_npz
 
     torch.set_num_threads(args.threads)

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.imaging import PhaseDiversityModel
 
 FIRST_MODE = 3  # coefficient index of Noll j = 4
 FIRST_FITTED = 1  # tip and tilt are fitted as nuisance parameters

@@ -23,8 +23,8 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from aoctl.errors import InputError, describe_validation_error
-from aoctl.files import atomic_write, read_image
+from aoctl.core.errors import InputError, describe_validation_error
+from aoctl.core.files import atomic_write, read_image
 
 from .preprocess import intensity_to_amplitude, normalise_amplitude
 

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.imaging import PhaseDiversityModel
 
 from .objective import sample_rows
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 from .dataset import PhaseDiversitySet
 from .frame_defects import full_scale, hot_pixels

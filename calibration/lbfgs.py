@@ -21,9 +21,9 @@ from typing import Literal
 import numpy as np
 import torch
 
-from aoctl.errors import AoctlError
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.pupil import PupilSpec
+from aoctl.core.errors import AoctlError
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.pupil import PupilSpec
 
 from .batched_lbfgs import LbfgsOptions, minimise_batch
 from .frame_objective import TILT, TIP, FrameObjective, PlaneFit, tilt_per_pixel

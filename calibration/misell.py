@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from aoctl.optics.propagation import Propagator
-from aoctl.optics.pupil import Pupil, PupilSpec
+from aoctl.core.optics.propagation import Propagator
+from aoctl.core.optics.pupil import Pupil, PupilSpec
 
 DEFOCUS = 3  # coefficient index of Noll j = 4
 

@@ -15,10 +15,10 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from aoctl.errors import InputError, describe_validation_error
-from aoctl.files import atomic_write
-from aoctl.optics.pupil import coordinates
-from aoctl.optics.zernike import fit_zernike
+from aoctl.core.errors import InputError, describe_validation_error
+from aoctl.core.files import atomic_write
+from aoctl.core.optics.pupil import coordinates
+from aoctl.core.optics.zernike import fit_zernike
 
 from .unet import UNet, UNetSpec, pupil_mask
 

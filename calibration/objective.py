@@ -17,7 +17,7 @@ from collections.abc import Sequence
 
 import torch
 
-from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.imaging import PhaseDiversityModel
 
 
 def sample_rows(rows: Sequence[int] | None, count: int, n_samples: int) -> list[int]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 BORDER_FRACTION = 1.0 / 16.0  # width of the peripheral background frame, fraction of the side
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from aoctl.optics.zernike import radial_order
+from aoctl.core.optics.zernike import radial_order
 
 
 def radial_orders(n_modes: int) -> np.ndarray:

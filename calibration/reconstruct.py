@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict
 
-from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
-from aoctl.optics.torch_device import resolve_device
+from aoctl.core.optics.metrics import efficiency, residual_rms, wavefront_rms
+from aoctl.core.optics.torch_device import resolve_device
 
 from .batched_lbfgs import LbfgsOptions
 from .dataset import PhaseDiversitySet

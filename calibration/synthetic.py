@@ -14,9 +14,9 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from aoctl.optics.camera import CameraModel
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.pupil import PupilSpec
+from aoctl.core.optics.camera import CameraModel
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.pupil import PupilSpec
 
 from .augment import augment
 from .dataset import PhaseDiversitySet

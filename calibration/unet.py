@@ -17,7 +17,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from aoctl.optics.pupil import coordinates
+from aoctl.core.optics.pupil import coordinates
 
 TARGET_SCALE_WAVES = 3.0
 DEPTH = 5

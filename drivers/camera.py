@@ -15,7 +15,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from aoctl.errors import describe_validation_error
+from aoctl.core.errors import describe_validation_error
 
 from .base import Device
 from .errors import OutOfRange

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from aoctl.errors import InputError
-from aoctl.files import IMAGE_SUFFIXES, read_image
+from aoctl.core.errors import InputError
+from aoctl.core.files import IMAGE_SUFFIXES, read_image
 
 from .camera import Camera, CameraSettings
 from .errors import DeviceDisconnected, DeviceError, DeviceTimeout

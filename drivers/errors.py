@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from aoctl.errors import AoctlError
+from aoctl.core.errors import AoctlError
 
 
 class DeviceError(AoctlError):

@@ -24,7 +24,7 @@ from importlib.metadata import entry_points
 
 from pydantic import BaseModel, ValidationError
 
-from aoctl.errors import AoctlError, InputError, describe_validation_error
+from aoctl.core.errors import AoctlError, InputError, describe_validation_error
 
 from .camera import Camera
 from .errors import DeviceError

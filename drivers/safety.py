@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 from . import exit_hooks
 from .errors import DeviceError, OutOfRange

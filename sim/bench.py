@@ -20,10 +20,10 @@ import numpy as np
 import torch
 
 from aoctl.control.constrained_fit import constrained_lstsq
-from aoctl.optics.metrics import strehl_from_field
-from aoctl.optics.propagation import Propagator
-from aoctl.optics.pupil import Pupil, PupilSpec
-from aoctl.optics.zernike import fit_zernike, zernike_basis
+from aoctl.core.optics.metrics import strehl_from_field
+from aoctl.core.optics.propagation import Propagator
+from aoctl.core.optics.pupil import Pupil, PupilSpec
+from aoctl.core.optics.zernike import fit_zernike, zernike_basis
 from calibration.protocol import sample_coefficients
 from drivers.mirror import ElectrodeLayout
 from drivers.wfs_geometry import WfsGeometry

@@ -13,8 +13,8 @@ from aoctl.control.calibrate import Calibration, model_shape
 from aoctl.control.settle import MAX_DISCARDS, grab_settled
 from aoctl.control.wfs import grid_subapertures
 from aoctl.control.wfs_pupil import find_pupil
+from aoctl.core.errors import InputError
 from aoctl.devices import open_devices
-from aoctl.errors import InputError
 from aoctl.session import build_loop
 from drivers.camera import Camera, RawFrame, Roi
 from drivers.errors import DeviceTimeout

@@ -6,8 +6,8 @@ import pytest
 import tifffile
 
 from aoctl.config import CameraConfig, Config, MirrorConfig, load_config
+from aoctl.core.errors import InputError
 from aoctl.devices import open_devices
-from aoctl.errors import InputError
 from drivers.cameras import OpenCVCamera, OpenCVCameraConfig, ReplayCamera, ReplayCameraConfig
 from drivers.errors import DeviceDisconnected, DeviceTimeout, OutOfRange
 from drivers.registry import make_camera, make_mirror

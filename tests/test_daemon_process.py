@@ -15,11 +15,11 @@ import pytest
 import zmq
 
 from aoctl.config import load_config
+from aoctl.core.errors import InputError
 from aoctl.daemon.client import DaemonClient, DaemonUnavailable
 from aoctl.daemon.security import ServerSecurity, generate_keys, is_local
 from aoctl.daemon.settings import DaemonConfig
 from aoctl.daemon.state import StateStore
-from aoctl.errors import InputError
 
 from .daemon_rig import log_of, start_process, wait_ready, write_config
 from .hv_rig import wait_until

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.errors import InputError
-from aoctl.optics.camera import CameraModel
+from aoctl.core.errors import InputError
+from aoctl.core.optics.camera import CameraModel
 from calibration import augment as aug
 from calibration.dataset import PhaseDiversitySet, load_npz, save_npz
 from calibration.preprocess import background_level, centre_on_mass, intensity_to_amplitude

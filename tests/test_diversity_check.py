@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from aoctl.control.diversity_check import DIVERSITY_TOLERANCE, measure_diversity, second_moments, symmetric_planes
-from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.imaging import PhaseDiversityModel
 
 
 @pytest.fixture(scope="module")

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.optics.camera import CameraModel
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.metrics import residual_rms
+from aoctl.core.optics.camera import CameraModel
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.metrics import residual_rms
 from calibration.crb import crb_rms
 from calibration.dataset import PhaseDiversitySet
 from calibration.frame_defects import full_scale

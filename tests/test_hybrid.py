@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.errors import InputError
-from aoctl.optics.metrics import residual_rms
+from aoctl.core.errors import InputError
+from aoctl.core.optics.metrics import residual_rms
 from calibration.hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
 from calibration.lbfgs import LbfgsReconstructor
 from calibration.network import NetworkMismatchError, TrainedNetwork, resolve_model_path, save_model
@@ -122,7 +122,7 @@ def test_files_that_could_run_code_or_do_not_match_are_refused(tmp_path, capsys)
 
 def test_hybrid_on_camera_frames_matches_its_amplitude_accuracy(shipped, fixed_set):
     """The same 12 samples as 12-bit camera frames (1e6 photons, read noise, background)."""
-    from aoctl.optics.camera import CameraModel
+    from aoctl.core.optics.camera import CameraModel
     from calibration.frames import prepare_frames
     from calibration.preprocess import intensity_to_amplitude
 

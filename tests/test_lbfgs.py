@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.metrics import residual_rms
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.metrics import residual_rms
 from calibration.lbfgs import LbfgsReconstructor, default_pupil_pixels
 from calibration.objective import NCCObjective
 

@@ -12,10 +12,10 @@ from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop, LoopConfig
 from aoctl.control.planning import realisable
 from aoctl.control.report import read_run
+from aoctl.core.errors import InputError
+from aoctl.core.optics.zernike import fit_zernike
 from aoctl.devices import open_devices
-from aoctl.errors import InputError
 from aoctl.lock import FileLock
-from aoctl.optics.zernike import fit_zernike
 from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
 from drivers.safety_limits import SafetyLimits

@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.optics import metrics
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.pupil import Pupil, PupilSpec
+from aoctl.core.optics import metrics
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.pupil import Pupil, PupilSpec
 
 
 def test_residual_rms_ignores_piston_and_tilt_and_matches_the_map():

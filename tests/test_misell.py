@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.optics.metrics import residual_rms, wavefront_rms
-from aoctl.optics.propagation import Propagator
-from aoctl.optics.pupil import Pupil, PupilSpec
+from aoctl.core.optics.metrics import residual_rms, wavefront_rms
+from aoctl.core.optics.propagation import Propagator
+from aoctl.core.optics.pupil import Pupil, PupilSpec
 from calibration.hybrid import HybridOptions, HybridReconstructor
 from calibration.lbfgs import LbfgsReconstructor
 from calibration.misell import MisellOptions, MisellStart, PhaseDifferenceFit

@@ -11,7 +11,7 @@ import pytest
 import torch
 
 from aoctl.config import load_config
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 from aoctl.process import ProcessSettings, adopt_in_thread, applied
 
 

@@ -2,7 +2,7 @@
 
 import io
 
-from aoctl.progress import StepProgress
+from aoctl.core.progress import StepProgress
 
 
 def test_without_a_terminal_each_step_prints_its_start_and_its_end_with_the_time():

@@ -4,10 +4,10 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.propagation import Propagator
-from aoctl.optics.pupil import Pupil, PupilSpec
-from aoctl.optics.zernike import zernike_derivatives
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.propagation import Propagator
+from aoctl.core.optics.pupil import Pupil, PupilSpec
+from aoctl.core.optics.zernike import zernike_derivatives
 from calibration.protocol import sample_coefficients
 
 DIV = [-0.5, 0.0, 0.5]
@@ -86,7 +86,7 @@ def test_twin_image_ambiguity_and_diversity_resolves_it():
     # Twin W'(x, y) = -W(-x, -y): U' = conj(U(-x)), so E' = conj(E) and |E'| = |E| on the focal
     # plane.  A Noll mode of order n picks up -(-1)^n.  With diversity alpha the twin's plane
     # is the original's plane at -alpha: the planes swap, and the pair tells the two apart.
-    from aoctl.optics.zernike import radial_order
+    from aoctl.core.optics.zernike import radial_order
 
     rng = np.random.default_rng(5)
     m = PhaseDiversityModel(15, 64, (64, 64), 0.25, dtype=torch.float64)

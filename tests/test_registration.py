@@ -17,9 +17,9 @@ from aoctl.control.registration import (
     measure,
     spot_centre,
 )
-from aoctl.optics.propagation import Propagator
-from aoctl.optics.pupil import Pupil, PupilSpec
-from aoctl.optics.zernike import zernike_basis
+from aoctl.core.optics.propagation import Propagator
+from aoctl.core.optics.pupil import Pupil, PupilSpec
+from aoctl.core.optics.zernike import zernike_basis
 
 N_PUPIL = 64
 SHAPE = (128, 128)

@@ -12,8 +12,8 @@ from aoctl.cli.main import main
 from aoctl.config import Config
 from aoctl.control.calibrate import CalibrationResult, IterationResult, write_config
 from aoctl.control.report import plots, read_run, write_report
-from aoctl.errors import InputError
-from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.core.errors import InputError
+from aoctl.core.optics.imaging import PhaseDiversityModel
 
 DIVERSITY = (-0.5, 0.0, 0.5)
 

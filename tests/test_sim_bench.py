@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.metrics import strehl_from_image
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.metrics import strehl_from_image
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.safety import SafeMirror
 from drivers.safety_limits import SafetyLimits

@@ -12,8 +12,8 @@ import pytest
 
 from aoctl.cli.main import build_parser
 from aoctl.config import load_config
+from aoctl.core.errors import InputError
 from aoctl.devices import simulated_roles
-from aoctl.errors import InputError
 
 SYSTEMD = Path(__file__).parents[1] / "systemd"
 

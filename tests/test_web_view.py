@@ -16,7 +16,7 @@ from aoctl.bridge.web import check_host
 from aoctl.bridge.web.feed import latest_focal, to_json, wavefront_map
 from aoctl.bridge.web.layout import electrode_geometry
 from aoctl.config import load_config
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 from drivers.mirror import ElectrodeLayout
 
 from .daemon_rig import start_process, wait_ready, write_config

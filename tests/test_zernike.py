@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from aoctl.optics import zernike as z
-from aoctl.optics.pupil import Pupil, PupilSpec
+from aoctl.core.optics import zernike as z
+from aoctl.core.optics.pupil import Pupil, PupilSpec
 
 # Noll's table (J. Opt. Soc. Am. 66, 207 (1976)), j = 1..22 -> (n, m)
 NOLL_TABLE = [

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import time
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 from .calibration_output import print_result, show_iteration
 from .common import add_config_flag, say, with_flags
@@ -61,8 +61,8 @@ def _settings(args: argparse.Namespace, config):
 
 
 def cmd_calibrate(args: argparse.Namespace, config) -> int:
+    from aoctl.core.progress import StepProgress
     from aoctl.devices import open_devices
-    from aoctl.progress import StepProgress
     from aoctl.session import build_loop, build_reconstructor, calibration_config, focal_model_shape, run_calibration
 
     settings = _settings(args, config)

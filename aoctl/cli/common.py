@@ -8,7 +8,7 @@ from collections.abc import Iterable
 
 from pydantic import BaseModel, ValidationError
 
-from aoctl.errors import InputError, describe_validation_error
+from aoctl.core.errors import InputError, describe_validation_error
 
 
 def with_flags(section: BaseModel, args: argparse.Namespace, keys: Iterable[str]):

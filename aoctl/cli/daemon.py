@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 from .common import add_config_flag, say, with_flags
 

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from pydantic import ValidationError
 
 from aoctl import __version__
-from aoctl.errors import AoctlError, InputError, describe_validation_error
+from aoctl.core.errors import AoctlError, InputError, describe_validation_error
 
 from . import calibrate, daemon, train
 from .common import say, with_flags
@@ -170,7 +170,7 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
         if args.diversity is None or args.pixel_scale is None:
             raise InputError("image files need --diversity (one value per file) and --pixel-scale")
         data = from_image_files(args.inputs, args.diversity, args.pixel_scale, args.kind or "intensity")
-    from aoctl.progress import StepProgress
+    from aoctl.core.progress import StepProgress
 
     from .reconstruction_output import check_map_path, coefficient_table, match_lines, summary_table, write_maps
 
@@ -218,7 +218,7 @@ def _dataset_defaults():
 
 
 def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
-    from aoctl.optics.camera import CameraModel
+    from aoctl.core.optics.camera import CameraModel
     from calibration.dataset import save_npz
     from calibration.synthetic import SyntheticSpec, generate
 
@@ -263,8 +263,8 @@ def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
 def cmd_demo(args: argparse.Namespace, config: Config) -> int:
     import numpy as np
 
-    from aoctl.optics.metrics import efficiency, residual_rms, wavefront_rms
-    from aoctl.optics.zernike import noll_to_nm
+    from aoctl.core.optics.metrics import efficiency, residual_rms, wavefront_rms
+    from aoctl.core.optics.zernike import noll_to_nm
     from calibration.dataset import PhaseDiversitySet
     from calibration.protocol import sample_coefficients
     from calibration.reconstruct import reconstruct_set

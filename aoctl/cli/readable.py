@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from aoctl.optics.metrics import wavefront_rms
+from aoctl.core.optics.metrics import wavefront_rms
 
 
 def local_time(t: float | None) -> str:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 MAX_COLUMNS = 6  # samples shown side by side in the coefficient table (--json for every one)
 MAX_MAPS = 12  # samples drawn by --map
@@ -40,7 +40,7 @@ def match_lines(report) -> list[str]:
 
 
 def coefficient_table(report) -> str:
-    from aoctl.optics.zernike import noll_name
+    from aoctl.core.optics.zernike import noll_name
 
     shown = report.results[:MAX_COLUMNS]
     head = f"{'j':>3} {'aberration':<30}" + "".join(f" {'sample ' + str(i):>9}" for i in range(len(shown)))

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 FLAGS = {  # flag -> (settings path, type, help)
     "--modes": (("data", "modes"), int, "Noll modes of the protocol"),

@@ -14,10 +14,10 @@ from collections.abc import Callable
 
 import numpy as np
 
-from aoctl.errors import InputError
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.metrics import strehl_from_image
-from aoctl.progress import StepCallback, silent
+from aoctl.core.errors import InputError
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.metrics import strehl_from_image
+from aoctl.core.progress import StepCallback, silent
 from calibration.preprocess import background_level
 from drivers.truth import BenchTruth
 

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from aoctl.optics.imaging import PhaseDiversityModel
-from aoctl.optics.metrics import wavefront_rms
-from aoctl.progress import StepCallback, silent
+from aoctl.core.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.metrics import wavefront_rms
+from aoctl.core.progress import StepCallback, silent
 from calibration.dataset import PhaseDiversitySet
 from drivers.truth import BenchTruth
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.core.optics.imaging import PhaseDiversityModel
 
 # Warn when the measured diversity differs from the configured one by more than this share.  Not
 # tuned: the measurement scatters by 0.5-1 % between runs on the simulated benches (BENCHMARKS.md)

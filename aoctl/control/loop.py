@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from aoctl.optics.metrics import wavefront_rms
+from aoctl.core.optics.metrics import wavefront_rms
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
 from drivers.projection import project

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from aoctl.errors import AoctlError
+from aoctl.core.errors import AoctlError
 from calibration.preprocess import background_level
 
 from .frame_stack import BORDER_PX

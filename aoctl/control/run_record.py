@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aoctl.files import atomic_write
+from aoctl.core.files import atomic_write
 
 from .calibration_result import Acquisition, CalibrationResult, IterationResult
 from .registration import FocalRegistration

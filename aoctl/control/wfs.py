@@ -17,7 +17,7 @@ from functools import cache
 
 import numpy as np
 
-from aoctl.optics.zernike import zernike_basis, zernike_derivatives
+from aoctl.core.optics.zernike import zernike_basis, zernike_derivatives
 from drivers.wfs_geometry import WfsGeometry
 
 

@@ -13,7 +13,7 @@ import math
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 from drivers.wfs_geometry import WfsGeometry
 
 MIN_LATTICE_CONTRAST = 0.3  # |profile at the lenslet frequency| / its mean: well below this there are no spots

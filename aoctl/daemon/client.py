@@ -15,7 +15,7 @@ from collections.abc import Callable, Iterable, Iterator
 
 import zmq
 
-from aoctl.errors import AoctlError
+from aoctl.core.errors import AoctlError
 
 from .security import client_configure
 from .settings import DaemonConfig

@@ -12,7 +12,7 @@ import threading
 from collections.abc import Callable
 
 from aoctl.control.acquisition import CalibrationAborted
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 from aoctl.process import adopt_in_thread
 from drivers.errors import DeviceError, OutOfRange
 

@@ -17,7 +17,7 @@ from typing import Annotated, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from aoctl.errors import describe_validation_error
+from aoctl.core.errors import describe_validation_error
 
 SCHEMA_VERSION = 1
 

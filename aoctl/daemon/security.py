@@ -16,7 +16,7 @@ import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 from .settings import CurveSettings, DaemonConfig
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import zmq
 
 from aoctl.config import Config
+from aoctl.core.errors import InputError
 from aoctl.devices import open_devices
-from aoctl.errors import InputError
 from aoctl.lock import FileLock
 
 from .security import ServerSecurity

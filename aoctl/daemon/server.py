@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import zmq
 
-from aoctl.errors import AoctlError
+from aoctl.core.errors import AoctlError
 
 from . import messages as msg
 from .messages import ProtocolError

@@ -14,8 +14,8 @@ import time
 import numpy as np
 
 from aoctl.config import Config
+from aoctl.core.errors import InputError
 from aoctl.devices import Devices
-from aoctl.errors import InputError
 from aoctl.session import build_loop
 
 from .commands import ServiceParts

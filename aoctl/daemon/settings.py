@@ -6,8 +6,8 @@ import os
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from aoctl.config_file import config_document
-from aoctl.errors import InputError, describe_validation_error
+from aoctl.core.config_file import config_document
+from aoctl.core.errors import InputError, describe_validation_error
 
 
 class CurveSettings(BaseModel):

@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from aoctl.errors import InputError, describe_validation_error
-from aoctl.files import atomic_write
+from aoctl.core.errors import InputError, describe_validation_error
+from aoctl.core.files import atomic_write
 
 from .messages import Coefficients
 

@@ -24,7 +24,7 @@ import time
 import numpy as np
 import zmq
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 from .messages import to_json
 from .topics import TOPIC_MODELS

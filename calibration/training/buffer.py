@@ -20,8 +20,8 @@ import numpy as np
 import torch
 import torch.multiprocessing as tmp
 
-from aoctl.errors import AoctlError
-from aoctl.optics.allocator import keep_freed_memory
+from aoctl.core.errors import AoctlError
+from aoctl.core.optics.allocator import keep_freed_memory
 
 
 class GeneratorDiedError(AoctlError):

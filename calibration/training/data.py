@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from aoctl.optics.pupil import coordinates
-from aoctl.optics.zernike import zernike_basis
+from aoctl.core.optics.pupil import coordinates
+from aoctl.core.optics.zernike import zernike_basis
 
 from ..protocol import sample_coefficients
 from ..synthetic import Renderer, SyntheticSpec

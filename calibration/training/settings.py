@@ -7,8 +7,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from aoctl.config_file import read_toml
-from aoctl.errors import InputError, describe_validation_error
+from aoctl.core.config_file import read_toml
+from aoctl.core.errors import InputError, describe_validation_error
 
 from ..unet import UNetSpec
 

@@ -27,9 +27,9 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from aoctl.errors import InputError
-from aoctl.files import atomic_write
-from aoctl.progress import StepProgress
+from aoctl.core.errors import InputError
+from aoctl.core.files import atomic_write
+from aoctl.core.progress import StepProgress
 
 from ..augment import augment
 from ..network import ModelCard, save_model

@@ -53,7 +53,7 @@ def _finite(a: np.ndarray) -> list:
 
 def wavefront_map(coefficients: list[float]) -> dict:
     from aoctl.control.wfs import modes_to_map
-    from aoctl.optics.metrics import wavefront_rms
+    from aoctl.core.optics.metrics import wavefront_rms
 
     c = np.asarray(coefficients, float)
     if c.size == 0:
@@ -78,9 +78,9 @@ def latest_focal(run_root: Path, pixel_scale: float, seen: dict) -> dict | None:
     if seen.get("key") == key:
         return seen["value"]
     from aoctl.control.report.record import focus_image
-    from aoctl.errors import InputError
-    from aoctl.optics.imaging import PhaseDiversityModel
-    from aoctl.optics.metrics import strehl_from_image
+    from aoctl.core.errors import InputError
+    from aoctl.core.optics.imaging import PhaseDiversityModel
+    from aoctl.core.optics.metrics import strehl_from_image
 
     try:
         image = focus_image(path)

@@ -8,8 +8,8 @@ import threading
 import time
 from pathlib import Path
 
+from aoctl.core.errors import InputError
 from aoctl.daemon.settings import DaemonConfig
-from aoctl.errors import InputError
 
 log = logging.getLogger("aoctl.web")
 

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 from jinja2 import Environment, PackageLoader, select_autoescape
 
-from aoctl.files import atomic_write
-from aoctl.optics.metrics import wavefront_rms
-from aoctl.optics.zernike import noll_name
+from aoctl.core.files import atomic_write
+from aoctl.core.optics.metrics import wavefront_rms
+from aoctl.core.optics.zernike import noll_name
 
 from . import plots
 from .record import RunRecord, read_run

@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from aoctl.optics.metrics import wavefront_rms
+from aoctl.core.optics.metrics import wavefront_rms
 
 from ..wfs import modes_to_map
 from .record import RunRecord

@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
-from aoctl.errors import InputError, describe_validation_error
-from aoctl.optics.imaging import PhaseDiversityModel
+from aoctl.core.errors import InputError, describe_validation_error
+from aoctl.core.optics.imaging import PhaseDiversityModel
 from calibration.preprocess import background_level
 
 from ..calibration_result import CalibrationResult

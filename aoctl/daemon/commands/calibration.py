@@ -10,8 +10,8 @@ import numpy as np
 from aoctl.config import Config
 from aoctl.control.acquisition import DiversityAcquisition
 from aoctl.control.run_record import RunRecorder, new_run_dir
-from aoctl.errors import InputError
-from aoctl.files import atomic_write
+from aoctl.core.errors import InputError
+from aoctl.core.files import atomic_write
 from aoctl.session import build_reconstructor, calibration_config, focal_model_shape, run_calibration
 
 from .. import messages as msg

@@ -7,7 +7,7 @@ import time
 from typing import Any
 
 from aoctl import __version__
-from aoctl.optics.metrics import wavefront_rms
+from aoctl.core.optics.metrics import wavefront_rms
 
 from .. import messages as msg
 from ..topics import TOPIC_MODELS

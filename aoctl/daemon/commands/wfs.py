@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from aoctl.control.wfs import Measurement
-from aoctl.optics.metrics import wavefront_rms
+from aoctl.core.optics.metrics import wavefront_rms
 
 from . import ServiceParts
 

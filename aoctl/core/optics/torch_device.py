@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from aoctl.errors import InputError
+from aoctl.core.errors import InputError
 
 
 def resolve_device(name: str | torch.device) -> torch.device:
