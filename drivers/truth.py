@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 if TYPE_CHECKING:
     import numpy as np
 
-    from .safety import SafetyLimits
+    from .safety_limits import SafetyLimits
 
 
 @runtime_checkable
@@ -23,8 +23,10 @@ class BenchTruth(Protocol):
         ...
 
     def fitting_limit_strehl(
-        self, limits: SafetyLimits | None, neighbours: np.ndarray | None, free_pointing: bool
+        self, limits: SafetyLimits | None, neighbours: np.ndarray | None, *, hold_pointing: bool
     ) -> float:
         """The best Strehl ratio of a least-squares mirror fit to the focus path: within `limits` (for
-        the electrode pairs `neighbours`) or unlimited (None); tip/tilt free or held where it is."""
+        the electrode pairs `neighbours`) or unlimited (None); the focal spot held where it is
+        (`hold_pointing`, as [calibration] hold_pointing holds it) or free to move.  Keyword-only: a
+        simulator written for the older `free_pointing` (the opposite sense) fails loudly, not silently."""
         ...

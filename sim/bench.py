@@ -251,30 +251,30 @@ class SimulatedBench:
         return adu.to(torch.int32).numpy().astype(np.uint16)
 
     # --- what calibration can reach -----------------------------------------------------
-    def fitting_limit_strehl(self, limits=None, neighbours=None, free_pointing: bool = True) -> float:
+    def fitting_limit_strehl(self, limits=None, neighbours=None, *, hold_pointing: bool = False) -> float:
         """drivers.truth.BenchTruth: the Strehl of `fitting_limit` (common path included)."""
-        return self.fitting_limit(limits=limits, neighbours=neighbours, free_pointing=free_pointing)[1]
+        return self.fitting_limit(limits=limits, neighbours=neighbours, hold_pointing=hold_pointing)[1]
 
     def fitting_limit(
         self,
         include_common: bool = True,
         limits=None,
         neighbours: np.ndarray | None = None,
-        free_pointing: bool = True,
+        hold_pointing: bool = False,
     ) -> tuple[np.ndarray, float]:
         """Volts that best flatten the focus path (least squares of the influence functions), and its Strehl.
 
         The loop corrects the common path with the same mirror, so by default the fit is to
         common + NCPA (what the focus can reach); include_common=False fits the NCPA alone.
-        With `limits` (drivers.safety.SafetyLimits) and the electrode `neighbours` the fit
+        With `limits` (drivers.safety_limits.SafetyLimits) and the electrode `neighbours` the fit
         stays within them: what the mirror can really reach.  Piston costs nothing and is fitted
-        out; so is tip/tilt with `free_pointing` (the focal spot may move), while without it the
+        out; so is tip/tilt unless `hold_pointing` (the focal spot may move), while with it the
         fit must also keep the spot where it is, which costs volts where the mirror is at its limits.
         """
         m = self.pupil.mask
         c = self.ncpa_coefficients() + (self.common_coefficients() if include_common else 0.0)
         # what costs no Strehl is fitted out of both sides, so no volts are spent on it
-        ptt = np.linalg.qr(self._focal_zernike[: 3 if free_pointing else 1, m].T)[0]  # (P, 1 or 3) orthonormal
+        ptt = np.linalg.qr(self._focal_zernike[: 1 if hold_pointing else 3, m].T)[0]  # (P, 1 or 3) orthonormal
         a = self._focal_dm[:, m].T  # (P, E)
         a = a - ptt @ (ptt.T @ a)
         target = -np.tensordot(c, self._focal_zernike, 1)[m]

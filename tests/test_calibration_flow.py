@@ -7,7 +7,7 @@ from contextlib import nullcontext
 import numpy as np
 import pytest
 
-from aoctl.control.calibrate import Acquisition, Calibration, CalibrationAborted, CalibrationConfig, FocalEstimate
+from aoctl.control.calibrate import Acquisition, Calibration, CalibrationConfig, Cancelled, FocalEstimate
 from drivers.errors import DeviceError
 
 N = 45
@@ -152,7 +152,7 @@ def test_when_the_restore_fails_too_the_original_error_surfaces(tmp_path):
 
 def test_an_abort_restores_the_reference(tmp_path):
     cal, loop = calibration(tmp_path, perfect, iterations=5, should_abort=lambda cal: len(cal.acquired) >= 2)
-    with pytest.raises(CalibrationAborted):
+    with pytest.raises(Cancelled, match="previous reference is restored"):
         cal.run()
     assert np.allclose(loop.reference, 0.0)
 

@@ -338,16 +338,16 @@ def test_fitting_limit_within_the_safety_limits(rig):
     assert tight.violations(v_tight, mirror.neighbours) is None and tighter < limited
 
 
-def test_fitting_limit_with_free_pointing_spends_no_volts_on_tip_and_tilt(rig):
+def test_fitting_limit_with_the_pointing_free_spends_no_volts_on_tip_and_tilt(rig):
     _, dev, _ = rig
     b, mirror = dev.bench, dev.mirror
     _, before = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)
-    _, held = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, free_pointing=False)
+    _, held = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, hold_pointing=True)
     saved = b.ncpa.copy()
     try:
         b.ncpa[1:3] += [3.0, -2.0]  # waves of tip and tilt: they move the spot, they cost no Strehl
         _, after = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours)
-        _, held_after = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, free_pointing=False)
+        _, held_after = b.fitting_limit(limits=mirror.limits, neighbours=mirror.neighbours, hold_pointing=True)
     finally:
         b.ncpa[:] = saved
     assert abs(after - before) < 2e-3

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from aoctl.core.errors import InputError
+from aoctl.core.errors import Cancelled, InputError
 from aoctl.core.optics.imaging import PhaseDiversityModel
 from aoctl.core.optics.metrics import strehl_from_image
 from aoctl.core.progress import StepCallback, silent
@@ -38,10 +38,6 @@ LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exp
 # pixel for pixel, and the resampled frames' Strehl read 0.016 low
 PROBE_FRAMES = 64
 MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
-
-
-class CalibrationAborted(Exception):
-    """The run was asked to stop; the previous reference has been restored."""
 
 
 def model_shape(camera, config: CalibrationConfig) -> tuple[int, int]:
@@ -98,7 +94,7 @@ class DiversityAcquisition:
 
     def check_abort(self) -> None:
         if self.should_abort():
-            raise CalibrationAborted("calibration aborted")
+            raise Cancelled("calibration cancelled; the previous reference is restored")
 
     def acquire(self, reference: np.ndarray, phase: str = "start") -> Acquisition:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after.

@@ -21,13 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
+from aoctl.core.errors import Cancelled
 from aoctl.core.optics.imaging import PhaseDiversityModel
 from aoctl.core.optics.metrics import wavefront_rms
 from aoctl.core.progress import StepCallback, silent
 from calibration.dataset import PhaseDiversitySet
 from drivers.truth import BenchTruth
 
-from .acquisition import CalibrationAborted, DiversityAcquisition, focus_image, model_shape
+from .acquisition import DiversityAcquisition, focus_image, model_shape
 from .calibration_policy import BestSoFar, converged, damping_after, update_gain
 from .calibration_result import Acquisition, CalibrationResult, FocalEstimate, IterationResult
 from .calibration_settings import CalibrationConfig
@@ -41,7 +42,7 @@ log = logging.getLogger("aoctl.calibration")
 
 __all__ = [
     "Acquisition",
-    "CalibrationAborted",
+    "Cancelled",
     "CalibrationConfig",
     "CalibrationResult",
     "FocalEstimate",
@@ -294,7 +295,7 @@ class Calibration:
         if self.truth is None:
             return None
         mirror = self.loop.channels.mirror
-        free = not self.config.hold_pointing
+        hold = self.config.hold_pointing
         if within_limits:
-            return self.truth.fitting_limit_strehl(mirror.limits, mirror.neighbours, free)
-        return self.truth.fitting_limit_strehl(None, None, free)
+            return self.truth.fitting_limit_strehl(mirror.limits, mirror.neighbours, hold_pointing=hold)
+        return self.truth.fitting_limit_strehl(None, None, hold_pointing=hold)

@@ -9,6 +9,11 @@ class InputError(AoctlError, ValueError):
     """Bad input: a file, an array, a configuration value or a message that cannot be used."""
 
 
+class Cancelled(Exception):
+    """Work stopped because someone asked it to (a job's cancel, an abort, Ctrl-C in training), at a point
+    where what was there before is restored or what was done is saved: the message says which."""
+
+
 def describe_validation_error(error, flag: bool = False) -> str:
     """One line for the first problem of a pydantic ValidationError: 'where: what'.
 

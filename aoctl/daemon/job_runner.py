@@ -11,7 +11,6 @@ import logging
 import threading
 from collections.abc import Callable
 
-from aoctl.control.acquisition import CalibrationAborted
 from aoctl.core.errors import InputError
 from aoctl.process import adopt_in_thread
 from drivers.errors import DeviceError, OutOfRange
@@ -81,7 +80,7 @@ class JobRunner:
         """Run the work; its outcome as the job's state, result or error."""
         try:
             job.finish("done", result=work(job))
-        except (Cancelled, CalibrationAborted) as e:
+        except Cancelled as e:  # a cancel asked of the job (a calibration restores its reference first)
             job.finish("cancelled", error={"code": "cancelled", "message": str(e)})
         except (DeviceError, OutOfRange) as e:
             self.runner.on_fault(e)

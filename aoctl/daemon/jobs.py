@@ -10,11 +10,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
+from aoctl.core.errors import Cancelled
+
 JobState = Literal["running", "done", "failed", "cancelled"]
-
-
-class Cancelled(Exception):
-    """Raised inside a job when its cancel was asked for."""
 
 
 class JobInfo(BaseModel):

@@ -27,7 +27,7 @@ import torch
 import torch.distributed as dist
 from torch.nn.parallel import DistributedDataParallel
 
-from aoctl.core.errors import InputError
+from aoctl.core.errors import Cancelled, InputError
 from aoctl.core.files import atomic_write
 from aoctl.core.progress import StepProgress
 
@@ -42,7 +42,7 @@ from .settings import TrainingSettings, load_settings, to_toml
 LOG_EVERY = 25  # steps between training-loss log lines
 
 
-class TrainingInterrupted(Exception):
+class TrainingInterrupted(Cancelled):
     """Ctrl-C (SIGINT) stopped training at a step boundary; the checkpoint of that step is saved."""
 
     def __init__(self, step: int, saved: bool) -> None:
