@@ -7,7 +7,9 @@ from __future__ import annotations
 
 import logging
 import os
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -66,17 +68,30 @@ class Config(_Section):
     daemon: DaemonConfig = DaemonConfig()
 
 
-# Keys that moved, so that an older config.toml gets the new place, not just "extra inputs".
-MOVED = {
-    ("calibration", "lock_file"): "nothing: each device is claimed by itself (docs/devices.md)",
-    ("calibration", "torch_threads"): "[process] torch_threads",
-    ("loop", "dm_fit_modes"): "nothing (a constant of aoctl/control/loop.py)",
-    ("loop", "dropped_mode_weight"): "nothing (a constant of aoctl/control/loop.py)",
-    ("loop", "realisable_fraction"): "nothing (a constant of aoctl/control/planning.py)",
+# An older config.toml keeps working: a key that moved is read from its old place (a warning says where
+# it lives now), a key that no longer means anything is dropped (a warning says why).  The lab's file is
+# never rewritten; the warnings say what to change in it.
+RENAMED: dict[tuple[str, str], tuple[str, str, Callable[[Any], Any] | None, str]] = {
+    ("calibration", "torch_threads"): ("process", "torch_threads", None, ""),
     **{
-        ("sim.wfs", key): "[wfs] (one geometry for the loop and the simulator)"
+        ("sim.wfs", key): ("wfs", key, None, " (one geometry for the loop and the simulator)")
         for key in ("wavelength_um", "beam_mm", "pitch_um", "focal_mm", "pixel_um")
     },
+    ("sim.wfs", "adu_per_e"): ("sim.wfs", "e_per_adu", lambda v: 1.0 / v, " (electrons per ADU, 1 / the old value)"),
+    ("sim.focal", "adu_per_e"): (
+        "sim.focal",
+        "e_per_adu",
+        lambda v: 1.0 / v,
+        " (electrons per ADU, 1 / the old value)",
+    ),
+}
+RETIRED = {
+    ("calibration", "lock_file"): "each device is claimed by itself (docs/devices.md)",
+    ("process", "device_lock_file"): "each device is now claimed by itself, on its device node "
+    "(docs/devices.md, 'One host per device')",
+    ("loop", "dm_fit_modes"): "a constant of aoctl/control/loop.py",
+    ("loop", "dropped_mode_weight"): "a constant of aoctl/control/loop.py",
+    ("loop", "realisable_fraction"): "a constant of aoctl/control/planning.py",
     **{
         ("reconstruction", key): f"the flag {flag} of aoctl reconstruct"
         for key, flag in {
@@ -91,47 +106,53 @@ MOVED = {
         }.items()
     },
     ("", "dataset"): "the flags of aoctl dataset generate",
-    ("loop", "reference_modes"): "nothing (a constant of aoctl/control/loop.py)",
+    ("loop", "reference_modes"): "a constant of aoctl/control/loop.py",
     **{
-        ("calibration", key): "nothing (a constant of aoctl/control/calibration_policy.py)"
+        ("calibration", key): "a constant of aoctl/control/calibration_policy.py"
         for key in ("target_peak", "strehl_exposure_factor", "converged_strehl_change")
     },
-    ("loop", "settle_fraction"): "nothing (a constant of aoctl/control/loop_policy.py)",
-    ("loop", "settle_steps"): "nothing (a constant of aoctl/control/loop_policy.py)",
-    ("sim.wfs", "adu_per_e"): "[sim.wfs] e_per_adu (electrons per ADU, 1 / the old value)",
-    ("sim.focal", "adu_per_e"): "[sim.focal] e_per_adu (electrons per ADU, 1 / the old value)",
+    ("loop", "settle_fraction"): "a constant of aoctl/control/loop_policy.py",
+    ("loop", "settle_steps"): "a constant of aoctl/control/loop_policy.py",
 }
 
 
-# Keys that no longer mean anything: an older config.toml still loads, with a warning that says why.
-RETIRED = {
-    ("process", "device_lock_file"): "each device is now claimed by itself, on its device node "
-    "(docs/devices.md, 'One host per device'): remove it",
-}
-
-
-def _retire(raw: dict, where: Path) -> None:
-    """Drop the retired keys from `raw`, with a warning each."""
-    for (section, key), why in RETIRED.items():
-        table = _section(raw, section)
-        if key in table:
-            del table[key]
-            log.warning("%s: [%s] %s is no longer used: %s", where, section, key, why)
-
-
-def _section(raw: dict, dotted: str) -> dict:
+def _section(raw: dict, dotted: str, make: bool = False) -> dict:
     for part in filter(None, dotted.split(".")):
+        if make and not isinstance(raw.get(part), dict):
+            raw[part] = {}
         raw = raw.get(part) if isinstance(raw, dict) else None
     return raw if isinstance(raw, dict) else {}
 
 
-def _moved_keys(raw: dict) -> list[str]:
-    """One phrase per key of an older config.toml that now lives elsewhere."""
-    out = []
-    for (section, key), where in MOVED.items():
-        if key in _section(raw, section):
-            out.append(f"[{section}] {key} is now {where}" if section else f"[{key}] is now {where}")
-    return out
+def _name(section: str, key: str) -> str:
+    return f"[{section}] {key}" if section else f"[{key}]"
+
+
+def _migrate(raw: dict, where: Path) -> None:
+    """Older keys of `raw` moved to their new places, or dropped; a warning for each."""
+    for (section, key), (new_section, new_key, convert, note) in RENAMED.items():
+        old = _section(raw, section)
+        if key not in old:
+            continue
+        value = old.pop(key)
+        try:
+            value = convert(value) if convert is not None else value
+        except (TypeError, ValueError, ZeroDivisionError):
+            raise InputError(f"{where}: {_name(section, key)} = {value!r} cannot be read as {new_key}") from None
+        target = _section(raw, new_section, make=True)
+        if new_key in target and target[new_key] != value:
+            raise InputError(
+                f"{where}: {_name(section, key)} and {_name(new_section, new_key)} are both set, to different "
+                f"values: remove the old one"
+            )
+        target[new_key] = value
+        log.warning("%s: %s is now %s%s: read from the old place this time; move it there",
+                    where, _name(section, key), _name(new_section, new_key), note)  # fmt: skip
+    for (section, key), why in RETIRED.items():
+        table = raw if not section else _section(raw, section)
+        if key in table:
+            del table[key]
+            log.warning("%s: %s is no longer used (now %s): remove it", where, _name(section, key), why)
 
 
 def load_config(path: str | os.PathLike | None = None) -> Config:
@@ -139,10 +160,7 @@ def load_config(path: str | os.PathLike | None = None) -> Config:
     p, raw = config_document(path)
     if p is None:
         return Config()
-    moved = _moved_keys(raw)
-    if moved:
-        raise InputError(f"{p}: {'; '.join(moved)}")
-    _retire(raw, p)
+    _migrate(raw, p)
     try:
         return Config.model_validate(raw)
     except ValidationError as e:

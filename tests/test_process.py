@@ -53,21 +53,50 @@ def test_torch_threads_none_leaves_them_alone():
 
 
 @pytest.mark.parametrize(
-    "text, says",
+    "text, says, where, value",
     [
-        ("[calibration]\nlock_file = '/tmp/x'\n", "[calibration] lock_file is now nothing"),
-        ("[calibration]\ntorch_threads = 2\n", "[process] torch_threads"),
-        ("[loop]\ndm_fit_modes = 60\n", "constant of aoctl/control/loop.py"),
-        ("[sim.wfs]\npitch_um = 272.0\n", "[sim.wfs] pitch_um is now [wfs]"),
-        ("[sim.focal]\nadu_per_e = 0.01\n", "[sim.focal] e_per_adu"),
+        ("[calibration]\ntorch_threads = 2\n", "[calibration] torch_threads is now [process] torch_threads",
+         ("process", "torch_threads"), 2),
+        ("[sim.wfs]\npitch_um = 272.0\n", "[sim.wfs] pitch_um is now [wfs] pitch_um", ("wfs", "pitch_um"), 272.0),
+        ("[sim.focal]\nadu_per_e = 0.01\n", "[sim.focal] e_per_adu", ("sim", "focal", "e_per_adu"), 100.0),
     ],
-)
-def test_a_moved_key_says_where_it_went(tmp_path, text, says):
+)  # fmt: skip
+def test_a_moved_key_is_read_from_its_old_place_and_says_where_it_lives_now(tmp_path, caplog, text, says, where, value):
     path = tmp_path / "config.toml"
     path.write_text(text)
-    with pytest.raises(InputError, match=None) as e:
+    with caplog.at_level(logging.WARNING, "aoctl.config"):
+        config = load_config(path)
+    for part in where:
+        config = getattr(config, part)
+    assert config == pytest.approx(value)
+    assert says in caplog.text and "move it there" in caplog.text
+
+
+@pytest.mark.parametrize(
+    "text, says",
+    [
+        ("[calibration]\nlock_file = '/tmp/x'\n", "[calibration] lock_file is no longer used"),
+        ("[loop]\ndm_fit_modes = 60\n", "constant of aoctl/control/loop.py"),
+        ("[reconstruction]\ninit = 'zero'\n", "the flag --init of aoctl reconstruct"),
+        ("[dataset]\ncount = 3\n", "[dataset] is no longer used"),
+    ],
+)
+def test_a_retired_key_is_dropped_with_a_line_that_says_why(tmp_path, caplog, text, says):
+    path = tmp_path / "config.toml"
+    path.write_text(text)
+    with caplog.at_level(logging.WARNING, "aoctl.config"):
+        assert load_config(path) is not None
+    assert says in caplog.text and "remove it" in caplog.text
+
+
+def test_an_old_and_a_new_key_that_disagree_are_refused(tmp_path):
+    path = tmp_path / "config.toml"
+    path.write_text("[calibration]\ntorch_threads = 2\n[process]\ntorch_threads = 3\n")
+    with pytest.raises(InputError, match="both set, to different values"):
         load_config(path)
-    assert says in str(e.value) and "\n" not in str(e.value)
+    path.write_text("[sim.wfs]\nadu_per_e = 0\n")
+    with pytest.raises(InputError, match="cannot be read as e_per_adu"):
+        load_config(path)
 
 
 def test_the_process_section_is_read(tmp_path):
