@@ -156,7 +156,7 @@ def _migrate(raw: dict, where: Path) -> None:
 
 
 def load_config(path: str | os.PathLike | None = None) -> Config:
-    """`path`, else $AOCTL_CONFIG, else the built-in defaults (which the shipped config.toml repeats)."""
+    """`path`, else $AOCTL_CONFIG, else the built-in defaults (the shipped config.toml shows those a lab sets)."""
     p, raw = config_document(path)
     if p is None:
         return Config()

@@ -352,3 +352,20 @@ def test_camera_keys_of_the_file_are_read_and_checked(tmp_path, capsys):
     half = write_npz(tmp_path / "half.npz", images=img, gain=np.float64(2.0))
     code, _, err = run(["reconstruct", half, "--modes", "10"], capsys)
     assert code == 2 and "gain and read_noise come together" in err
+
+
+def test_the_settings_reference_is_generated_from_the_models_and_config_toml_shows_what_a_lab_sets():
+    import tomllib
+    from pathlib import Path
+
+    from aoctl import settings_reference
+
+    root = Path(__file__).parents[1]
+    shipped = tomllib.loads((root / "config.toml").read_text())
+    committed = (root / "docs" / "settings.md").read_text()
+    assert committed == settings_reference.render(shipped), (
+        "run: python -m aoctl.settings_reference config.toml docs/settings.md"
+    )
+    shown = settings_reference._shown(shipped)
+    assert 40 <= len(shown) <= 65, len(shown)  # about 60: what a lab sets, not every knob
+    assert not any(key.startswith("sim") for key in shown)  # the simulator's settings are not a lab's
