@@ -20,11 +20,11 @@ from drivers.safety_limits import SafetyLimits
 from drivers.wfs_geometry import WfsGeometry
 from sim.settings import BenchSettings
 
-from .control.calibration_settings import CalibrationConfig
-from .control.loop_settings import LoopConfig
+from .control.calibration_settings import CalibrationSettings
+from .control.loop_settings import LoopSettings
 from .core.config_file import config_document
 from .core.errors import InputError, describe_validation_error
-from .daemon.settings import DaemonConfig
+from .daemon.settings import DaemonSettings
 from .process import ProcessSettings
 
 log = logging.getLogger("aoctl.config")
@@ -34,7 +34,7 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class MirrorConfig(_Section):
+class MirrorSettings(_Section):
     """[mirror]: which driver, its options, the electrode layout and the safety limits."""
 
     driver: str = Field("sim", description="sim | hv-serial | hv-usb | an 'aoctl.mirrors' entry point")
@@ -44,7 +44,7 @@ class MirrorConfig(_Section):
     command_log: str | None = Field(None, description="JSON-lines file of every applied vector")
 
 
-class CameraConfig(_Section):
+class CameraDeviceSettings(_Section):
     """[wfs_camera] / [focal_camera]: driver, its options, and the starting camera settings."""
 
     driver: str = Field("sim", description="sim | opencv | replay | genicam | an 'aoctl.cameras' entry point")
@@ -58,14 +58,14 @@ class Config(_Section):
     )
     process: ProcessSettings = ProcessSettings()
     wfs: WfsGeometry = WfsGeometry()
-    loop: LoopConfig = LoopConfig()
-    calibration: CalibrationConfig = CalibrationConfig()
+    loop: LoopSettings = LoopSettings()
+    calibration: CalibrationSettings = CalibrationSettings()
     reconstruction: ReconstructionSettings = ReconstructionSettings()
-    mirror: MirrorConfig = MirrorConfig()
-    wfs_camera: CameraConfig = CameraConfig()
-    focal_camera: CameraConfig = CameraConfig()
+    mirror: MirrorSettings = MirrorSettings()
+    wfs_camera: CameraDeviceSettings = CameraDeviceSettings()
+    focal_camera: CameraDeviceSettings = CameraDeviceSettings()
     sim: BenchSettings = BenchSettings()
-    daemon: DaemonConfig = DaemonConfig()
+    daemon: DaemonSettings = DaemonSettings()
 
 
 # An older config.toml keeps working: a key that moved is read from its old place (a warning says where

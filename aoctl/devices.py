@@ -22,7 +22,7 @@ from drivers.registry import DriverContext, make_camera, make_mirror, opened
 from drivers.safety import SafeMirror
 from drivers.truth import BenchTruth
 
-from .config import CameraConfig, Config
+from .config import CameraDeviceSettings, Config
 from .core.errors import InputError
 
 ROLES = ("mirror", "wfs_camera", "focal_camera")
@@ -100,7 +100,7 @@ def open_devices(config: Config) -> Devices:
         mirror = enter(SafeMirror(driver, config.mirror.safety, command_log=config.mirror.command_log),
                        config.mirror.driver)  # fmt: skip
 
-        def camera(c: CameraConfig, role: str) -> Camera:
+        def camera(c: CameraDeviceSettings, role: str) -> Camera:
             if c.driver == "sim":
                 from sim.devices import SimFocalCamera, SimShackHartmannCamera
 

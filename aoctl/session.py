@@ -10,7 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from calibration.dataset import PhaseDiversitySet
-from calibration.settings import ReconstructionConfig
+from calibration.settings import ReconstructionOptions
 
 from .config import Config
 from .control.calibrate import (
@@ -59,7 +59,7 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
     from calibration.reconstruct import make_reconstructor, objective_kind, prepared_input
 
     c = config.calibration
-    settings = ReconstructionConfig.of(config.reconstruction, modes=c.modes, method=c.method)
+    settings = ReconstructionOptions.of(config.reconstruction, modes=c.modes, method=c.method)
     run = make_reconstructor(settings, shape, c.pixel_scale, c.diversity)
 
     def reconstruct(data: PhaseDiversitySet) -> FocalEstimate:

@@ -111,9 +111,9 @@ def test_set(modes: int, count: int, variant: str) -> Path:
 
 def _reconstructor(method: str, modes: int, objective: str, data):
     from calibration.reconstruct import make_reconstructor
-    from calibration.settings import ReconstructionConfig
+    from calibration.settings import ReconstructionOptions
 
-    settings = ReconstructionConfig(
+    settings = ReconstructionOptions(
         modes=modes, method="lbfgs" if method == "zero" else "hybrid", objective=objective, seed=10_000
     )
     return make_reconstructor(settings, data.shape, data.pixel_scale, data.diversity)

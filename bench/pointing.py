@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> None:
 
     from aoctl.core.optics.metrics import efficiency, residual_rms
     from calibration.reconstruct import make_reconstructor, pointing_spread, prepared_input
-    from calibration.settings import ReconstructionConfig
+    from calibration.settings import ReconstructionOptions
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -121,7 +121,7 @@ def run(args: argparse.Namespace) -> None:
                     continue
                 data, shift = test_set(modes, args.count, args.seed, pointing, camera)
                 inputs, notes = prepared_input(data, "frames")
-                settings = ReconstructionConfig(
+                settings = ReconstructionOptions(
                     modes=modes, method=args.method, objective="frames", shared_shift=args.method_shared, seed=10_000
                 )
                 rec = make_reconstructor(settings, data.shape, data.pixel_scale, data.diversity)

@@ -25,7 +25,7 @@ from .hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
 from .lbfgs import LbfgsReconstructor, Reconstruction, RecordedFrames
 from .network import TrainedNetwork, resolve_model_path
 from .quality import plane_quality, warnings
-from .settings import ReconstructionConfig
+from .settings import ReconstructionOptions
 
 ObjectiveKind = Literal["frames", "ncc"]
 
@@ -72,7 +72,7 @@ class ReconstructionReport(BaseModel):
     results: list[SampleResult]
 
 
-def objective_kind(settings: ReconstructionConfig, data: PhaseDiversitySet) -> ObjectiveKind:
+def objective_kind(settings: ReconstructionOptions, data: PhaseDiversitySet) -> ObjectiveKind:
     if settings.objective != "auto":
         return settings.objective
     return "frames" if data.kind == "intensity" else "ncc"
@@ -104,7 +104,7 @@ def pointing_spread(shift_px: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
-def method_stages(settings: ReconstructionConfig) -> list[str]:
+def method_stages(settings: ReconstructionOptions) -> list[str]:
     """The stages `settings`' method may run, in order (the JSON report's `stages`)."""
     method = settings.resolved_method()
     if method == "nn":
@@ -114,12 +114,12 @@ def method_stages(settings: ReconstructionConfig) -> list[str]:
     return hybrid_options(settings).stages(network=method == "hybrid")
 
 
-def hybrid_options(settings: ReconstructionConfig) -> HybridOptions:
+def hybrid_options(settings: ReconstructionOptions) -> HybridOptions:
     return HybridOptions(fallback_starts=settings.fallback_starts, seed=settings.seed)
 
 
 def make_reconstructor(
-    settings: ReconstructionConfig, shape: tuple[int, int], pixel_scale: float, diversity
+    settings: ReconstructionOptions, shape: tuple[int, int], pixel_scale: float, diversity
 ) -> Callable[[np.ndarray, int], list[Reconstruction]]:
     """(data, index of its first sample) -> results, by `settings`' method (`resolved_method`).
 
@@ -175,7 +175,7 @@ def prepared_input(
 
 def reconstruct_set(
     data: PhaseDiversitySet,
-    settings: ReconstructionConfig,
+    settings: ReconstructionOptions,
     progress: Callable[[int, int], None] | None = None,
     batch_size: int = 16,
     saturation: float | None = None,

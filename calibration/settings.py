@@ -1,8 +1,8 @@
 """Settings the calibration package owns.
 
 `ReconstructionSettings` is config.toml [reconstruction]: what a lab chooses once.
-`ReconstructionConfig` adds the options of a single `aoctl reconstruct` run (flags only: starts,
-sampling, precision, iteration limits), with their defaults here.  `DatasetConfig` holds the
+`ReconstructionOptions` adds the options of a single `aoctl reconstruct` run (flags only: starts,
+sampling, precision, iteration limits), with their defaults here.  `DatasetOptions` holds the
 defaults of `aoctl dataset generate` (flags only).  The application assembles the first into
 its Config; this package reads them alone.
 """
@@ -40,7 +40,7 @@ class ReconstructionSettings(_Settings):
     device: str = Field("cpu", description="torch device of the reconstruction: cpu, cuda or cuda:N")
 
 
-class ReconstructionConfig(ReconstructionSettings):
+class ReconstructionOptions(ReconstructionSettings):
     """[reconstruction] and the options of one run (command-line flags of `aoctl reconstruct`)."""
 
     init: Literal["zero", "random"] = Field("zero", description="first start: zero, or drawn from the protocol")
@@ -65,12 +65,12 @@ class ReconstructionConfig(ReconstructionSettings):
         return "hybrid" if self.model is not None or shipped_model(self.modes) is not None else "misell"
 
     @classmethod
-    def of(cls, settings: ReconstructionSettings, **options) -> ReconstructionConfig:
+    def of(cls, settings: ReconstructionSettings, **options) -> ReconstructionOptions:
         """The run's full options: `settings` and the given options (the rest at their defaults)."""
         return cls.model_validate({**settings.model_dump(), **options})
 
 
-class DatasetConfig(_Settings):
+class DatasetOptions(_Settings):
     """Defaults of `aoctl dataset generate` (the paper protocol)."""
 
     pupil_pixels: int = Field(512, ge=16, le=4096, description="pupil samples across; finer than any model")

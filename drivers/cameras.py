@@ -16,7 +16,7 @@ from .camera import Camera, CameraSettings
 from .errors import DeviceDisconnected, DeviceError, DeviceTimeout
 
 
-class OpenCVCameraConfig(BaseModel):
+class OpenCVCameraOptions(BaseModel):
     """A V4L2 index or path, a GStreamer pipeline, a URL, or a video file / image sequence (img_%04d.png)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -30,7 +30,7 @@ class OpenCVCameraConfig(BaseModel):
 class OpenCVCamera(Camera):
     """Any source cv2.VideoCapture opens; colour frames are converted to grey."""
 
-    def __init__(self, config: OpenCVCameraConfig, settings: CameraSettings | None = None) -> None:
+    def __init__(self, config: OpenCVCameraOptions, settings: CameraSettings | None = None) -> None:
         super().__init__(settings)
         self.config = config
         self.bit_depth = config.bit_depth
@@ -81,7 +81,7 @@ class OpenCVCamera(Camera):
         return frame
 
 
-class ReplayCameraConfig(BaseModel):
+class ReplayCameraOptions(BaseModel):
     """Recorded frames: a folder of TIFF/PNG files (sorted by name), or an .npz with `frames` (N, H, W)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -94,7 +94,7 @@ class ReplayCameraConfig(BaseModel):
 class ReplayCamera(Camera):
     """Serves recorded frames one by one, for offline runs of the loop and the calibration."""
 
-    def __init__(self, config: ReplayCameraConfig, settings: CameraSettings | None = None) -> None:
+    def __init__(self, config: ReplayCameraOptions, settings: CameraSettings | None = None) -> None:
         super().__init__(settings)
         self.config = config
         self._frames: list = []
@@ -141,7 +141,7 @@ class ReplayCamera(Camera):
         return frame
 
 
-class GenICamCameraConfig(BaseModel):
+class GenICamCameraOptions(BaseModel):
     """A GenICam (GigE Vision / USB3 Vision) camera through harvesters and a GenTL producer (.cti)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -156,7 +156,7 @@ class GenICamCameraConfig(BaseModel):
 class GenICamCamera(Camera):
     """Needs the optional extra `pip install aoctl[genicam]` and a vendor's GenTL producer."""
 
-    def __init__(self, config: GenICamCameraConfig, settings: CameraSettings | None = None) -> None:
+    def __init__(self, config: GenICamCameraOptions, settings: CameraSettings | None = None) -> None:
         super().__init__(settings)
         self.config = config
         self.bit_depth = config.bit_depth

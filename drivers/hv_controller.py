@@ -40,7 +40,7 @@ from .transports import SerialTransport, UsbTransport
 log = logging.getLogger("aoctl.drivers.hv")
 
 
-class HVControllerConfig(BaseModel):
+class HVControllerOptions(BaseModel):
     """config.toml [mirror] options for the serial or USB high-voltage controller."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -63,7 +63,7 @@ class HVControllerConfig(BaseModel):
     volts_per_code: list[float] | None = Field(None, description="per-channel calibration: slope")
 
     @model_validator(mode="after")
-    def _check(self) -> HVControllerConfig:
+    def _check(self) -> HVControllerOptions:
         if (self.offset_v is None) != (self.volts_per_code is None):
             raise ValueError("give both offset_v and volts_per_code, or neither")
         if not self.min_v < self.max_v:
@@ -78,7 +78,7 @@ class HVController(MirrorDriver):
 
     def __init__(
         self,
-        config: HVControllerConfig,
+        config: HVControllerOptions,
         layout: ElectrodeLayout | None = None,
         transport: Transport | None = None,
     ) -> None:

@@ -93,9 +93,9 @@ def _options(model: type[BaseModel], options: dict, where: str) -> BaseModel:
 
 def _hv(transport: str) -> Callable[[dict, ElectrodeLayout], MirrorDriver]:
     def make(options: dict, layout: ElectrodeLayout) -> MirrorDriver:
-        from .hv_controller import HVController, HVControllerConfig
+        from .hv_controller import HVController, HVControllerOptions
 
-        cfg = _options(HVControllerConfig, {**options, "transport": transport}, f"mirror hv-{transport}")
+        cfg = _options(HVControllerOptions, {**options, "transport": transport}, f"mirror hv-{transport}")
         return HVController(cfg, layout)
 
     return make
@@ -106,9 +106,9 @@ def _camera(kind: str) -> Callable[[dict], Camera]:
         from . import cameras
 
         model, cls = {
-            "opencv": (cameras.OpenCVCameraConfig, cameras.OpenCVCamera),
-            "replay": (cameras.ReplayCameraConfig, cameras.ReplayCamera),
-            "genicam": (cameras.GenICamCameraConfig, cameras.GenICamCamera),
+            "opencv": (cameras.OpenCVCameraOptions, cameras.OpenCVCamera),
+            "replay": (cameras.ReplayCameraOptions, cameras.ReplayCamera),
+            "genicam": (cameras.GenICamCameraOptions, cameras.GenICamCamera),
         }[kind]
         return cls(_options(model, options, f"camera {kind}"))
 

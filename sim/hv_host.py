@@ -2,7 +2,7 @@
 
     python -m sim.hv_host PORT SETTINGS_JSON
 
-SETTINGS_JSON: {"limits": {...SafetyLimits}, "options": {...HVControllerConfig}, "seed": 0,
+SETTINGS_JSON: {"limits": {...SafetyLimits}, "options": {...HVControllerOptions}, "seed": 0,
 "moves": 40, "transport": "serial" | "usb", "hang_after": null}.  With "usb" the real USB
 transport (pyusb) reaches the emulator on PORT through `sim.usb_backend.PtyBackend`.  Prints
 "ready" once the mirror is open, then ramps between random allowed vectors; the parent sends
@@ -21,7 +21,7 @@ import threading
 import numpy as np
 
 from drivers import exit_hooks
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.mirror import ElectrodeLayout
 from drivers.ownership import DeviceBusy
 from drivers.projection import project
@@ -37,8 +37,8 @@ def driver(port: str, settings: dict, layout: ElectrodeLayout) -> HVController:
         from .usb_backend import PID, VID, PtyBackend
 
         transport = UsbTransport(VID, PID, backend=PtyBackend(port))
-        return HVController(HVControllerConfig(transport="usb", **options), layout, transport=transport)
-    return HVController(HVControllerConfig(port=port, **options), layout)
+        return HVController(HVControllerOptions(transport="usb", **options), layout, transport=transport)
+    return HVController(HVControllerOptions(port=port, **options), layout)
 
 
 def main(port: str, settings: dict) -> int:

@@ -7,7 +7,7 @@ from contextlib import nullcontext
 import numpy as np
 import pytest
 
-from aoctl.control.calibrate import Acquisition, Calibration, CalibrationConfig, Cancelled, FocalEstimate
+from aoctl.control.calibrate import Acquisition, Calibration, CalibrationSettings, Cancelled, FocalEstimate
 from drivers.errors import DeviceError
 
 N = 45
@@ -75,7 +75,7 @@ def calibration(tmp_path, estimates, should_abort=None, **settings) -> tuple[Scr
         calls.append(1)
         return FocalEstimate(estimates(len(calls) - 1, loop.reference.copy()))
 
-    config = CalibrationConfig(realisable_update=False, auto_exposure=False, register_focal=False, **settings)
+    config = CalibrationSettings(realisable_update=False, auto_exposure=False, register_focal=False, **settings)
     holder = []
     abort = (lambda: should_abort(holder[0])) if should_abort else (lambda: False)
     cal = ScriptedCalibration(loop, StubCamera(), reconstruct, config, tmp_path / "run", should_abort=abort)

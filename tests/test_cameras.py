@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import tifffile
 
-from aoctl.config import CameraConfig, Config, MirrorConfig, load_config
+from aoctl.config import CameraDeviceSettings, Config, MirrorSettings, load_config
 from aoctl.core.errors import InputError
 from aoctl.devices import open_devices
-from drivers.cameras import OpenCVCamera, OpenCVCameraConfig, ReplayCamera, ReplayCameraConfig
+from drivers.cameras import OpenCVCamera, OpenCVCameraOptions, ReplayCamera, ReplayCameraOptions
 from drivers.errors import DeviceDisconnected, DeviceTimeout, OutOfRange
 from drivers.registry import make_camera, make_mirror
 from drivers.safety_limits import SafetyLimits
@@ -25,7 +25,7 @@ def test_opencv_camera_reads_a_generated_video(tmp_path):
     for f in frames():
         writer.write(cv2.cvtColor(f, cv2.COLOR_GRAY2BGR))
     writer.release()
-    with OpenCVCamera(OpenCVCameraConfig(source=path)) as cam:
+    with OpenCVCamera(OpenCVCameraOptions(source=path)) as cam:
         cam.configure(exposure_s=0.002, gain=2.0)
         got = [cam.grab() for _ in range(5)]
         with pytest.raises(DeviceTimeout, match="no frame"):
@@ -40,7 +40,7 @@ def test_opencv_camera_reads_a_generated_video(tmp_path):
 def test_opencv_camera_reads_a_16_bit_image_sequence_with_roi(tmp_path):
     for i, f in enumerate(frames(3, dtype=np.uint16)):
         cv2.imwrite(str(tmp_path / f"img_{i:04d}.png"), f)
-    cfg = OpenCVCameraConfig(source=str(tmp_path / "img_%04d.png"), bit_depth=16)
+    cfg = OpenCVCameraOptions(source=str(tmp_path / "img_%04d.png"), bit_depth=16)
     with OpenCVCamera(cfg) as cam:
         cam.configure(roi={"x": 8, "y": 4, "width": 16, "height": 10})
         g = cam.grab()
@@ -51,7 +51,7 @@ def test_opencv_camera_reads_a_16_bit_image_sequence_with_roi(tmp_path):
 
 def test_opencv_missing_source():
     with pytest.raises(DeviceDisconnected, match="cannot open"):
-        OpenCVCamera(OpenCVCameraConfig(source="/nonexistent/video.avi")).open()
+        OpenCVCamera(OpenCVCameraOptions(source="/nonexistent/video.avi")).open()
 
 
 def test_replay_camera_from_a_folder_and_an_npz(tmp_path):
@@ -59,18 +59,18 @@ def test_replay_camera_from_a_folder_and_an_npz(tmp_path):
     folder.mkdir()
     for i, f in enumerate(frames(3, dtype=np.uint16)):
         tifffile.imwrite(folder / f"{i:03d}.tif", f)
-    with ReplayCamera(ReplayCameraConfig(path=str(folder), loop=False)) as cam:
+    with ReplayCamera(ReplayCameraOptions(path=str(folder), loop=False)) as cam:
         values = [int(cam.grab().pixels[0, 0]) for _ in range(3)]
         with pytest.raises(DeviceTimeout, match="no frames left"):
             cam.grab()
     assert values == [1023, 2047, 3071] and cam.bit_depth == 16
     np.savez(tmp_path / "rec.npz", frames=np.stack(frames(2)))
-    with ReplayCamera(ReplayCameraConfig(path=str(tmp_path / "rec.npz"))) as cam:
+    with ReplayCamera(ReplayCameraOptions(path=str(tmp_path / "rec.npz"))) as cam:
         got = [int(cam.grab().pixels[0, 0]) for _ in range(3)]
     assert got == [85, 170, 85] and cam.bit_depth == 8  # loops
     np.savez(tmp_path / "bad.npz", images=np.zeros((2, 4, 4)))
     with pytest.raises(InputError, match="needs an array 'frames'"):
-        ReplayCamera(ReplayCameraConfig(path=str(tmp_path / "bad.npz"))).open()
+        ReplayCamera(ReplayCameraOptions(path=str(tmp_path / "bad.npz"))).open()
 
 
 def test_registry_builds_drivers_by_name_and_refuses_unknown_ones(tmp_path):
@@ -106,8 +106,8 @@ def test_config_opens_the_simulated_bench_and_refuses_bad_devices(tmp_path):
     with pytest.raises(InputError, match="min_v must be below max_v"):
         load_config(bad)
     mixed = Config(
-        mirror=MirrorConfig(safety=SafetyLimits(step_interval_s=0)),
-        wfs_camera=CameraConfig(driver="replay", options={"path": str(tmp_path / "missing")}),
+        mirror=MirrorSettings(safety=SafetyLimits(step_interval_s=0)),
+        wfs_camera=CameraDeviceSettings(driver="replay", options={"path": str(tmp_path / "missing")}),
     )
     with pytest.raises(InputError, match="mixes real devices"):
         open_devices(mixed)

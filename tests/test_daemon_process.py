@@ -18,7 +18,7 @@ from aoctl.config import load_config
 from aoctl.core.errors import InputError
 from aoctl.daemon.client import DaemonClient, DaemonUnavailable
 from aoctl.daemon.security import ServerSecurity, generate_keys, is_local
-from aoctl.daemon.settings import DaemonConfig
+from aoctl.daemon.settings import DaemonSettings
 from aoctl.daemon.state import StateStore
 
 from .daemon_rig import log_of, start_process, wait_ready, write_config
@@ -296,8 +296,8 @@ def test_binding_beyond_loopback_needs_curve():
     assert is_local("tcp://127.0.0.1:5555") and is_local("ipc:///tmp/x") and is_local("tcp://[::1]:5")
     assert not is_local("tcp://0.0.0.0:5555") and not is_local("tcp://*:5555") and not is_local("tcp://lab-pc:1")
     with pytest.raises(InputError, match="not a loopback"):
-        ServerSecurity(zmq.Context.instance(), DaemonConfig(), ["tcp://0.0.0.0:5555"])
-    ServerSecurity(zmq.Context.instance(), DaemonConfig(insecure_remote=True), ["tcp://0.0.0.0:5555"]).stop()
+        ServerSecurity(zmq.Context.instance(), DaemonSettings(), ["tcp://0.0.0.0:5555"])
+    ServerSecurity(zmq.Context.instance(), DaemonSettings(insecure_remote=True), ["tcp://0.0.0.0:5555"]).stop()
 
 
 def _free_port() -> int:

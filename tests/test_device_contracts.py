@@ -17,8 +17,8 @@ import pytest
 
 from drivers import testkit
 from drivers.camera import Camera
-from drivers.cameras import OpenCVCamera, OpenCVCameraConfig, ReplayCamera, ReplayCameraConfig
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.cameras import OpenCVCamera, OpenCVCameraOptions, ReplayCamera, ReplayCameraOptions
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.mirror import ElectrodeLayout, MirrorDriver
 from drivers.transports import UsbTransport
 from sim.bench import SimulatedBench
@@ -40,7 +40,7 @@ def sim_mirror() -> Iterator[Callable[[], MirrorDriver]]:
 @contextlib.contextmanager
 def hv_serial() -> Iterator[Callable[[], MirrorDriver]]:
     with EmulatedHVController(N, latency_s=0.002) as emu:
-        yield lambda: HVController(HVControllerConfig(port=emu.port, timeout_s=0.2), LAYOUT)
+        yield lambda: HVController(HVControllerOptions(port=emu.port, timeout_s=0.2), LAYOUT)
 
 
 @contextlib.contextmanager
@@ -49,7 +49,7 @@ def hv_usb() -> Iterator[Callable[[], MirrorDriver]]:
 
     def make() -> MirrorDriver:
         transport = UsbTransport(VID, PID, backend=backend)
-        return HVController(HVControllerConfig(transport="usb", timeout_s=0.05), LAYOUT, transport=transport)
+        return HVController(HVControllerOptions(transport="usb", timeout_s=0.05), LAYOUT, transport=transport)
 
     yield make
 
@@ -75,13 +75,13 @@ def _grey_frames(n: int, shape: tuple[int, int], top: int, dtype) -> list[np.nda
 
 def replay_camera(tmp_path) -> Camera:
     np.savez(tmp_path / "rec.npz", frames=np.stack(_grey_frames(4, (40, 56), 4095, np.uint16)))
-    return ReplayCamera(ReplayCameraConfig(path=str(tmp_path / "rec.npz")))
+    return ReplayCamera(ReplayCameraOptions(path=str(tmp_path / "rec.npz")))
 
 
 def opencv_camera(tmp_path) -> Camera:
     for i, f in enumerate(_grey_frames(6, (40, 56), 4095, np.uint16)):
         cv2.imwrite(str(tmp_path / f"img_{i:04d}.png"), f)
-    return OpenCVCamera(OpenCVCameraConfig(source=str(tmp_path / "img_%04d.png"), bit_depth=16))
+    return OpenCVCamera(OpenCVCameraOptions(source=str(tmp_path / "img_%04d.png"), bit_depth=16))
 
 
 CAMERAS: dict[str, Callable] = {

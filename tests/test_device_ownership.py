@@ -10,7 +10,7 @@ import sys
 import numpy as np
 import pytest
 
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.mirror import ElectrodeLayout
 from drivers.ownership import DeviceBusy, DeviceClaim, holders
 from drivers.safety import SafeMirror
@@ -23,7 +23,7 @@ LIMITS = SafetyLimits(min_v=-250, max_v=250, max_neighbour_delta_v=150, max_step
 
 
 def mirror(port: str) -> SafeMirror:
-    return SafeMirror(HVController(HVControllerConfig(port=port, timeout_s=0.3, watchdog_s=3.0)), LIMITS)
+    return SafeMirror(HVController(HVControllerOptions(port=port, timeout_s=0.3, watchdog_s=3.0)), LIMITS)
 
 
 def test_a_second_open_of_the_same_port_is_refused_and_sends_nothing():

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import DeviceFault
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.hv_frames import SET, encode_request
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafeMirror
@@ -95,7 +95,7 @@ def test_sigkill_while_bringing_down_an_inherited_state_is_never_worse_and_the_n
             and peak_v(emu) <= 250.0 + LSB_V
             or (not emu.armed and np.allclose(emu.volts(), 0.0, atol=0.01))
         )
-        with SafeMirror(HVController(HVControllerConfig(port=emu.port, timeout_s=0.3, watchdog_s=2.0)), LIMITS):
+        with SafeMirror(HVController(HVControllerOptions(port=emu.port, timeout_s=0.3, watchdog_s=2.0)), LIMITS):
             pass
         assert np.allclose(emu.volts(), 0.0, atol=0.01) and not emu.armed
         assert breaches(emu) == []
@@ -116,7 +116,7 @@ def test_sigkill_at_every_request_of_the_open(inherited):
 
 def test_power_loss_mid_frame_applies_nothing_and_the_watchdog_ends_at_safe():
     with EmulatedHVController(N, latency_s=0.005) as emu:
-        hv = HVController(HVControllerConfig(port=emu.port, timeout_s=0.3, watchdog_s=WATCHDOG_S), LAYOUT)
+        hv = HVController(HVControllerOptions(port=emu.port, timeout_s=0.3, watchdog_s=WATCHDOG_S), LAYOUT)
         mirror = SafeMirror(hv, LIMITS).open()
         mirror.apply(np.full(N, 100.0))
         applied = emu.frames_applied
@@ -133,7 +133,7 @@ def test_power_loss_mid_frame_applies_nothing_and_the_watchdog_ends_at_safe():
 
 def test_a_controller_reset_mid_session_is_said_and_never_rearmed_behind_the_hosts_back():
     with EmulatedHVController(N, latency_s=0.005) as emu:
-        hv = HVController(HVControllerConfig(port=emu.port, timeout_s=0.3, watchdog_s=2.0), LAYOUT)
+        hv = HVController(HVControllerOptions(port=emu.port, timeout_s=0.3, watchdog_s=2.0), LAYOUT)
         with SafeMirror(hv, LIMITS) as mirror:
             mirror.apply(np.full(N, 150.0))
             emu.power_cycle(time.monotonic())
@@ -146,7 +146,7 @@ def test_a_controller_reset_mid_session_is_said_and_never_rearmed_behind_the_hos
             assert emu.frames_applied == latched and not emu.armed
             assert hv.safety_report()["armed"] is False
         # a new open, with its whole handshake, arms it again under this host's tables
-        with SafeMirror(HVController(HVControllerConfig(port=emu.port, timeout_s=0.3, watchdog_s=2.0)), LIMITS) as m:
+        with SafeMirror(HVController(HVControllerOptions(port=emu.port, timeout_s=0.3, watchdog_s=2.0)), LIMITS) as m:
             m.apply(np.full(N, 40.0))
             assert np.allclose(emu.volts(), 40.0, atol=0.01) and emu.watchdog_ms == 2000
         reset = emu.resets[0]

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafeMirror
 from drivers.safety_limits import SafetyLimits
@@ -29,7 +29,7 @@ def limits(lease_s: float) -> SafetyLimits:
 
 
 def driver(emu) -> HVController:
-    return HVController(HVControllerConfig(port=emu.port, timeout_s=0.3, watchdog_s=WATCHDOG_S), LAYOUT)
+    return HVController(HVControllerOptions(port=emu.port, timeout_s=0.3, watchdog_s=WATCHDOG_S), LAYOUT)
 
 
 def test_a_hung_control_path_ends_at_safe_though_the_heartbeat_thread_lives():

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import DeviceFault
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafeMirror
 from drivers.safety_limits import SafetyLimits
@@ -25,7 +25,7 @@ LSB_V = 600 / 65535
 
 
 def driver(emu) -> HVController:
-    return HVController(HVControllerConfig(port=emu.port, timeout_s=0.5, watchdog_s=3.0), LAYOUT)
+    return HVController(HVControllerOptions(port=emu.port, timeout_s=0.5, watchdog_s=3.0), LAYOUT)
 
 
 def to_codes(volts: np.ndarray) -> np.ndarray:

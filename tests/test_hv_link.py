@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import DeviceFault, DeviceTimeout, OutOfRange
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.hv_frames import NAK_ARMED, NAK_LENGTH, NAK_LIMIT, NAK_NOT_ARMED, NAK_VALUE, TABLE_PAIRS, TABLE_SCALARS
 from drivers.hv_protocol import NakError
 from drivers.mirror import ElectrodeLayout
@@ -29,7 +29,7 @@ LIMITS = SafetyLimits(min_v=-250, max_v=250, max_neighbour_delta_v=150, max_step
 def driver(emu, **kw) -> HVController:
     # generous against a loaded test machine; the campaign in bench/ runs the shipped defaults
     options = {"port": emu.port, "timeout_s": 0.5, "watchdog_s": 3.0} | kw
-    return HVController(HVControllerConfig(**options), LAYOUT)
+    return HVController(HVControllerOptions(**options), LAYOUT)
 
 
 def audit(emu, hv, limits=LIMITS) -> list[str]:

@@ -5,7 +5,7 @@ import pytest
 
 from drivers.dac import ChannelCalibration
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout, OutOfRange
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.hv_frames import SET, crc16, encode_request
 from drivers.mirror import ElectrodeLayout
 from drivers.safety import SafeMirror
@@ -23,7 +23,7 @@ def emulator():
 
 
 def driver(emu, **kw):
-    return HVController(HVControllerConfig(port=emu.port, timeout_s=0.1, **kw), LAYOUT)
+    return HVController(HVControllerOptions(port=emu.port, timeout_s=0.1, **kw), LAYOUT)
 
 
 def test_crc_and_frame_layout():
@@ -123,7 +123,7 @@ def test_disconnect_mid_frame_is_reported(emulator):
 
 def test_missing_port_is_a_clear_error():
     with pytest.raises(DeviceDisconnected, match="cannot open serial port /dev/does-not-exist"):
-        HVController(HVControllerConfig(port="/dev/does-not-exist"), LAYOUT).open()
+        HVController(HVControllerOptions(port="/dev/does-not-exist"), LAYOUT).open()
 
 
 def test_out_of_dac_range_is_refused_before_sending(emulator):

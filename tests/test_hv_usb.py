@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from drivers.errors import DeviceDisconnected, DeviceTimeout
-from drivers.hv_controller import HVController, HVControllerConfig
+from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.mirror import ElectrodeLayout
 from drivers.transports import UsbTransport
 from sim.hv_emulator import HVControllerEngine
@@ -20,7 +20,7 @@ def fake():
 
 def controller(fake, **kw):
     transport = UsbTransport(VID, PID, backend=fake)
-    return HVController(HVControllerConfig(transport="usb", timeout_s=0.05, **kw), transport=transport)
+    return HVController(HVControllerOptions(transport="usb", timeout_s=0.05, **kw), transport=transport)
 
 
 def test_usb_bulk_round_trip_in_packets(fake):

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from aoctl.config import Config
-from aoctl.control.calibrate import Calibration, CalibrationConfig, write_config
+from aoctl.control.calibrate import Calibration, CalibrationSettings, write_config
 from aoctl.control.constrained_fit import constrained_lstsq
-from aoctl.control.loop import ClosedLoop, LoopConfig
+from aoctl.control.loop import ClosedLoop, LoopSettings
 from aoctl.control.planning import realisable
 from aoctl.control.report import read_run
 from aoctl.core.errors import InputError
@@ -36,9 +36,9 @@ def config(seed=0, ncpa=0.15, **cal) -> Config:
                 aberrations=AberrationSettings(ncpa_rms_waves=ncpa, drift_rms_waves=0.0),
             ),
             "wfs": WfsGeometry(pitch_um=PITCH),
-            "loop": LoopConfig(gain=0.6, max_steps=15),
+            "loop": LoopSettings(gain=0.6, max_steps=15),
             "mirror": base.mirror.model_copy(update={"safety": SafetyLimits(step_interval_s=0)}),
-            "calibration": CalibrationConfig(**{"iterations": 2, "frames_per_plane": 1, **cal}),
+            "calibration": CalibrationSettings(**{"iterations": 2, "frames_per_plane": 1, **cal}),
         }
     )
 

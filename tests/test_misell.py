@@ -145,13 +145,13 @@ def test_a_03_wave_aberration_is_recovered_from_noiseless_intensities_at_high_mo
     from calibration.dataset import PhaseDiversitySet
     from calibration.network import shipped_model
     from calibration.reconstruct import reconstruct_set
-    from calibration.settings import ReconstructionConfig
+    from calibration.settings import ReconstructionOptions
 
     truth = _scaled(modes, 2, 0.3, seed=modes)
     images = make_amplitudes(truth, pupil_pixels=512) ** 2
     data = PhaseDiversitySet(images=images, diversity=np.array(DIV), pixel_scale=0.25, coefficients=truth)
     method = "hybrid" if shipped_model(modes) else "misell"
-    report = reconstruct_set(data, ReconstructionConfig(modes=modes, method=method))
+    report = reconstruct_set(data, ReconstructionOptions(modes=modes, method=method))
     assert report.stages[-2:] == ["misell", "fallback"]
     for r in report.results:
         assert r.residual_rms < 1e-2, (method, r.residual_rms)

@@ -12,7 +12,7 @@ from aoctl.control.calibration_policy import (
     update_gain,
 )
 from aoctl.control.calibration_result import IterationResult
-from aoctl.control.calibration_settings import CalibrationConfig
+from aoctl.control.calibration_settings import CalibrationSettings
 from aoctl.control.loop_policy import PARKED_STEPS, SETTLE_STEPS, parked, settled
 
 
@@ -44,7 +44,7 @@ def test_an_update_is_kept_unless_it_lost_more_than_reject_worse_and_the_gain_ha
     best.offer(0.85, 3, np.full(3, 2.0))
     assert best.iteration == 2 and np.allclose(best.reference, 1.0)
     assert damping_after(True, 1.0) == 0.5 and damping_after(True, 0.5) == 0.25 and damping_after(False, 0.25) == 1
-    c = CalibrationConfig(gain=0.8, later_gain=0.5)
+    c = CalibrationSettings(gain=0.8, later_gain=0.5)
     assert update_gain(1, 1.0, c) == 0.8 and update_gain(2, 0.5, c) == 0.25
 
 

@@ -23,7 +23,7 @@ from caproto import AlarmSeverity, AlarmStatus, ChannelType
 from caproto.server import PVGroup, pvproperty
 
 from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable, subscribe
-from aoctl.daemon.settings import DaemonConfig
+from aoctl.daemon.settings import DaemonSettings
 
 log = logging.getLogger("aoctl.bridge")
 
@@ -65,7 +65,7 @@ class DaemonIOC(PVGroup):
     CALIBRATE = pvproperty(value=0, doc="write N > 0: calibrate with N iterations")
     JOB_CANCEL = pvproperty(name="JOB:CANCEL", value=0, doc="write 1: cancel the running job")
 
-    def __init__(self, *args, daemon: DaemonConfig, **kwargs) -> None:
+    def __init__(self, *args, daemon: DaemonSettings, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.daemon = daemon
         self._commands = DaemonClient(daemon, timeout_s=5.0)
@@ -227,7 +227,7 @@ class DaemonIOC(PVGroup):
             await pv.write(pv.value, status=AlarmStatus.COMM, severity=AlarmSeverity.INVALID_ALARM)
 
 
-def serve_ioc(daemon: DaemonConfig, prefix: str, interfaces: list[str] | None = None) -> int:
+def serve_ioc(daemon: DaemonSettings, prefix: str, interfaces: list[str] | None = None) -> int:
     """Run the IOC until interrupted; 0 on Ctrl-C."""
     from caproto.server import run
 

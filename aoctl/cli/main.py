@@ -24,7 +24,7 @@ from .common import say, with_flags
 
 if TYPE_CHECKING:
     from aoctl.config import Config
-    from calibration.settings import ReconstructionConfig
+    from calibration.settings import ReconstructionOptions
 
 EXIT_INPUT, EXIT_INTERNAL = 2, 70
 CLIENT_VERBS = ("status", "loop", "watch", "send", "history", "bridge")  # they read [daemon] only: a fast start
@@ -131,7 +131,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _reconstruction_settings(args: argparse.Namespace, config: Config) -> ReconstructionConfig:
+def _reconstruction_settings(args: argparse.Namespace, config: Config) -> ReconstructionOptions:
     keys = (
         "modes",
         "method",
@@ -148,9 +148,9 @@ def _reconstruction_settings(args: argparse.Namespace, config: Config) -> Recons
         "model",
         "fallback_starts",
     )
-    from calibration.settings import ReconstructionConfig
+    from calibration.settings import ReconstructionOptions
 
-    return with_flags(ReconstructionConfig.of(config.reconstruction), args, keys)
+    return with_flags(ReconstructionOptions.of(config.reconstruction), args, keys)
 
 
 def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
@@ -212,9 +212,9 @@ def _camera_noise(args: argparse.Namespace, kind):
 
 
 def _dataset_defaults():
-    from calibration.settings import DatasetConfig
+    from calibration.settings import DatasetOptions
 
-    return DatasetConfig()
+    return DatasetOptions()
 
 
 def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:

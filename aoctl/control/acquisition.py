@@ -23,7 +23,7 @@ from drivers.truth import BenchTruth
 
 from .calibration_policy import exposure_factor, exposure_found
 from .calibration_result import Acquisition
-from .calibration_settings import CalibrationConfig
+from .calibration_settings import CalibrationSettings
 from .frame_stack import BORDER_PX, aligned_mean, aligned_saturated_mean, centroid_px
 from .loop import ClosedLoop
 from .registration import PROBES, CanonicalFrames, FocalRegistration, measure
@@ -40,7 +40,7 @@ PROBE_FRAMES = 64
 MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
 
 
-def model_shape(camera, config: CalibrationConfig) -> tuple[int, int]:
+def model_shape(camera, config: CalibrationSettings) -> tuple[int, int]:
     """The focal frame the models see: MODEL_SHAPE with register_focal (frames are resampled into it), else
     the camera's own frames, which must then be that shape."""
     if config.register_focal:
@@ -66,7 +66,7 @@ class DiversityAcquisition:
         self,
         loop: ClosedLoop,
         focal_camera,
-        config: CalibrationConfig,
+        config: CalibrationSettings,
         recorder: RunRecorder,
         notes: Notes | None = None,
         truth: BenchTruth | None = None,

@@ -31,7 +31,7 @@ from drivers.truth import BenchTruth
 from .acquisition import DiversityAcquisition, focus_image, model_shape
 from .calibration_policy import BestSoFar, converged, damping_after, update_gain
 from .calibration_result import Acquisition, CalibrationResult, FocalEstimate, IterationResult
-from .calibration_settings import CalibrationConfig
+from .calibration_settings import CalibrationSettings
 from .diversity_check import DiversityCheck, measure_diversity
 from .loop import ClosedLoop
 from .planning import realisable
@@ -43,7 +43,7 @@ log = logging.getLogger("aoctl.calibration")
 __all__ = [
     "Acquisition",
     "Cancelled",
-    "CalibrationConfig",
+    "CalibrationSettings",
     "CalibrationResult",
     "FocalEstimate",
     "IterationResult",
@@ -84,7 +84,7 @@ class Calibration:
         loop: ClosedLoop,
         focal_camera,
         reconstruct: Callable[[PhaseDiversitySet], FocalEstimate],
-        config: CalibrationConfig,
+        config: CalibrationSettings,
         run_dir: Path,
         truth: BenchTruth | None = None,
         should_abort: Callable[[], bool] = lambda: False,

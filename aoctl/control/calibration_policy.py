@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from .calibration_result import IterationResult
-from .calibration_settings import CalibrationConfig
+from .calibration_settings import CalibrationSettings
 
 TARGET_PEAK = 0.6  # auto-exposure: the brightest pixel at this share of full scale
 CONVERGED_STREHL_CHANGE = 0.002  # stop_when_converged: a Strehl change below this between iterations
@@ -38,7 +38,7 @@ def damping_after(rejected: bool, damping: float) -> float:
     return 0.5 * damping if rejected else 1.0
 
 
-def update_gain(k: int, damping: float, config: CalibrationConfig) -> float:
+def update_gain(k: int, damping: float, config: CalibrationSettings) -> float:
     """The gain of iteration k's reference change (later_gain after the first, if set)."""
     return damping * (config.gain if k == 1 or config.later_gain is None else config.later_gain)
 

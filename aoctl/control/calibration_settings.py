@@ -8,7 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 
-class CalibrationConfig(BaseModel):
+class CalibrationSettings(BaseModel):
     """config.toml [calibration]."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)

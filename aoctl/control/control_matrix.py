@@ -10,7 +10,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 if TYPE_CHECKING:
-    from .loop_settings import LoopConfig
+    from .loop_settings import LoopSettings
 
 # A measured mode is kept only above this multiple of the interaction matrix's noise along one mode: the
 # plate's null pattern sits at 1.0 of it, its weakest real modes at 1.6-1.9 (the default bench, the
@@ -34,7 +34,7 @@ class ControlMatrix:
     dropped_for_noise: int = 0  # modes above NOTABLE_MODE_SHARE (and svd_threshold) dropped as within that noise
 
 
-def truncated_pinv(matrix: np.ndarray, config: LoopConfig, noise: np.ndarray | None = None) -> ControlMatrix:
+def truncated_pinv(matrix: np.ndarray, config: LoopSettings, noise: np.ndarray | None = None) -> ControlMatrix:
     """Pseudo-inverse keeping modes_kept singular values, or those above both svd_threshold x the largest
     and NOISE_MARGIN x the measurement noise along that mode (`noise`, same shape as `matrix`: |noise v|
     for the mode's volts v).  A mode the measurement cannot tell from its noise is never integrated: its
@@ -60,7 +60,7 @@ def truncated_pinv(matrix: np.ndarray, config: LoopConfig, noise: np.ndarray | N
 
 def control_matrix(
     interaction: np.ndarray,
-    config: LoopConfig,
+    config: LoopSettings,
     modal_fit: np.ndarray | None = None,
     noise: np.ndarray | None = None,
 ) -> ControlMatrix:

@@ -18,7 +18,7 @@ from drivers.channels import MirrorChannels
 from .wfs import Measurement
 
 if TYPE_CHECKING:
-    from .loop_settings import LoopConfig
+    from .loop_settings import LoopSettings
 
 # The modal pass (InteractionMeasurement._modal_pass): every mirror mode poked push-pull again as a
 # mode, the weak ones (the most volts per slope) far harder than one electrode at a time can.  Zonally a free
@@ -40,7 +40,7 @@ class InteractionMeasurement:
     """Pokes through `channels`, reads slopes with `measure` (a WFS measurement after the mirror settled)."""
 
     def __init__(
-        self, channels: MirrorChannels, measure: Callable[[], Measurement], n_subapertures: int, config: LoopConfig
+        self, channels: MirrorChannels, measure: Callable[[], Measurement], n_subapertures: int, config: LoopSettings
     ) -> None:
         self.channels, self.measure, self.n_subapertures, self.config = channels, measure, n_subapertures, config
 

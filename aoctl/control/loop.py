@@ -24,7 +24,7 @@ from .constrained_fit import ConstrainedFit
 from .control_matrix import ControlMatrix, control_matrix
 from .interaction import InteractionMeasurement
 from .loop_policy import parked, settled
-from .loop_settings import LoopConfig
+from .loop_settings import LoopSettings
 from .settle import grab_settled
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
 
@@ -75,7 +75,7 @@ class ClosedLoop:
         camera: Camera,
         wfs: ShackHartmann,
         modal: ModalReconstructor,
-        config: LoopConfig,
+        config: LoopSettings,
     ) -> None:
         self.channels, self.camera, self.wfs, self.modal, self.config = channels, camera, wfs, modal, config
         self.interaction: np.ndarray | None = None
@@ -255,7 +255,7 @@ class ClosedLoop:
 
     def set_gain(self, gain: float, leak: float | None = None) -> None:
         update = {"gain": gain} if leak is None else {"gain": gain, "leak": leak}
-        self.config = LoopConfig.model_validate({**self.config.model_dump(), **update})
+        self.config = LoopSettings.model_validate({**self.config.model_dump(), **update})
 
     def converge(self, max_steps: int | None = None) -> bool:
         """Step until the slope error is below converge_rms_px or has settled (True), or max_steps pass (False).

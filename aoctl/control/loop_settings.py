@@ -7,7 +7,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 
-class LoopConfig(BaseModel):
+class LoopSettings(BaseModel):
     """config.toml [loop]."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)

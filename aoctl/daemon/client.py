@@ -18,7 +18,7 @@ import zmq
 from aoctl.core.errors import AoctlError
 
 from .security import client_configure
-from .settings import DaemonConfig
+from .settings import DaemonSettings
 
 
 class DaemonError(AoctlError):
@@ -34,7 +34,7 @@ class DaemonUnavailable(AoctlError):
 
 
 class DaemonClient:
-    def __init__(self, config: DaemonConfig, endpoint: str | None = None, timeout_s: float = 10.0) -> None:
+    def __init__(self, config: DaemonSettings, endpoint: str | None = None, timeout_s: float = 10.0) -> None:
         self.endpoint = endpoint or config.command_endpoint
         self.timeout_s = timeout_s
         self._context = zmq.Context.instance()
@@ -98,7 +98,7 @@ class DaemonClient:
 
 
 def subscribe(
-    config: DaemonConfig, topics: Iterable[str] = ("",), endpoint: str | None = None, timeout_s: float | None = None
+    config: DaemonSettings, topics: Iterable[str] = ("",), endpoint: str | None = None, timeout_s: float | None = None
 ) -> Iterator[tuple[str, dict]]:
     """(topic, message) from the telemetry socket, and from the frame socket when "frame" (or every
     topic, "") is asked for; stops after timeout_s without a message (None: never).

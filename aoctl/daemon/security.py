@@ -18,7 +18,7 @@ from zmq.auth.thread import ThreadAuthenticator
 
 from aoctl.core.errors import InputError
 
-from .settings import CurveSettings, DaemonConfig
+from .settings import CurveSettings, DaemonSettings
 
 
 def is_local(endpoint: str) -> bool:
@@ -55,7 +55,7 @@ def _load(path: str | None, what: str, secret: bool) -> tuple[bytes, bytes | Non
 class ServerSecurity:
     """Checks the endpoints and, with CURVE, runs the authenticator; `configure(socket)` before bind."""
 
-    def __init__(self, context: zmq.Context, config: DaemonConfig, endpoints: list[str]) -> None:
+    def __init__(self, context: zmq.Context, config: DaemonSettings, endpoints: list[str]) -> None:
         curve: CurveSettings = config.curve
         self.authenticator: ThreadAuthenticator | None = None
         self._keys: tuple[bytes, bytes] | None = None
@@ -88,7 +88,7 @@ class ServerSecurity:
             self.authenticator.stop()
 
 
-def client_configure(config: DaemonConfig) -> Callable[[zmq.Socket], None]:
+def client_configure(config: DaemonSettings) -> Callable[[zmq.Socket], None]:
     """What a client does to its socket before connect: CURVE when it has keys configured."""
     if not config.client_secret_key and not config.server_public_key:
         return lambda socket: None

@@ -23,7 +23,7 @@ from aoctl.core.errors import AoctlError
 from . import messages as msg
 from .messages import ProtocolError
 from .service import AOService
-from .settings import DaemonConfig
+from .settings import DaemonSettings
 from .systemd import notify, watchdog_interval_s
 
 log = logging.getLogger("aoctl.server")
@@ -41,7 +41,7 @@ class Holder:
 
 class CommandServer:
     def __init__(
-        self, context: zmq.Context, endpoint: str, service: AOService, config: DaemonConfig, configure=None
+        self, context: zmq.Context, endpoint: str, service: AOService, config: DaemonSettings, configure=None
     ) -> None:
         self.service, self.config = service, config
         self.socket = context.socket(zmq.ROUTER)

@@ -38,7 +38,7 @@ class WebSettings(BaseModel):
     )
 
 
-class DaemonConfig(BaseModel):
+class DaemonSettings(BaseModel):
     """`aoctl serve` and the clients that talk to it."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -64,18 +64,18 @@ class DaemonConfig(BaseModel):
     server_public_key: str | None = Field(None, description="clients: the daemon's NAME.key (CURVE)")
 
 
-class ClientConfig(BaseModel):
+class ClientSettings(BaseModel):
     """What a thin client verb needs of config.toml: its [daemon] section (the rest is not read)."""
 
     model_config = ConfigDict(frozen=True)
 
-    daemon: DaemonConfig = DaemonConfig()
+    daemon: DaemonSettings = DaemonSettings()
 
 
-def load_client_config(path: str | os.PathLike | None = None) -> ClientConfig:
+def load_client_config(path: str | os.PathLike | None = None) -> ClientSettings:
     """The [daemon] section of `path` (or $AOCTL_CONFIG, or the defaults), without importing the devices."""
     p, raw = config_document(path)
     try:
-        return ClientConfig(daemon=DaemonConfig.model_validate(raw.get("daemon", {})))
+        return ClientSettings(daemon=DaemonSettings.model_validate(raw.get("daemon", {})))
     except ValidationError as e:
         raise InputError(f"{p}: daemon.{describe_validation_error(e)}") from None

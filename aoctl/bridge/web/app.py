@@ -13,14 +13,14 @@ from starlette.responses import FileResponse, JSONResponse, Response, StreamingR
 from starlette.routing import Route
 
 from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable
-from aoctl.daemon.settings import DaemonConfig
+from aoctl.daemon.settings import DaemonSettings
 
 from .feed import Feed
 
 STATIC = resources.files("aoctl.bridge.web") / "static"
 
 
-def make_app(feed: Feed, daemon: DaemonConfig) -> Starlette:
+def make_app(feed: Feed, daemon: DaemonSettings) -> Starlette:
     async def page(request: Request) -> Response:
         return FileResponse(str(STATIC / "index.html"), media_type="text/html")
 

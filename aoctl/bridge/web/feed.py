@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable, subscribe
-from aoctl.daemon.settings import DaemonConfig
+from aoctl.daemon.settings import DaemonSettings
 
 log = logging.getLogger("aoctl.web")
 
@@ -109,7 +109,7 @@ def latest_focal(run_root: Path, pixel_scale: float, seen: dict) -> dict | None:
 class Feed:
     """A snapshot of the daemon for the page, refreshed every 1/refresh_hz s on a thread of its own."""
 
-    def __init__(self, daemon: DaemonConfig, refresh_hz: float, run_root: Path, pixel_scale: float, layout: dict,
+    def __init__(self, daemon: DaemonSettings, refresh_hz: float, run_root: Path, pixel_scale: float, layout: dict,
                  limits: dict) -> None:  # fmt: skip
         self.daemon, self.period = daemon, 1.0 / refresh_hz
         self.run_root, self.pixel_scale = Path(run_root), pixel_scale

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from aoctl.core.errors import InputError
-from aoctl.daemon.settings import DaemonConfig
+from aoctl.daemon.settings import DaemonSettings
 
 log = logging.getLogger("aoctl.web")
 
@@ -32,7 +32,7 @@ def check_host(host: str, behind_proxy: bool) -> None:
 class WebView:
     """Serve the page at http://host:port/ until close(); `url` once started."""
 
-    def __init__(self, daemon: DaemonConfig, run_root: str | Path, pixel_scale: float, layout, limits) -> None:
+    def __init__(self, daemon: DaemonSettings, run_root: str | Path, pixel_scale: float, layout, limits) -> None:
         try:
             import uvicorn  # noqa: F401
             from starlette.applications import Starlette  # noqa: F401

@@ -14,7 +14,7 @@ from aoctl.core.optics.imaging import PhaseDiversityModel
 from calibration.preprocess import background_level
 
 from ..calibration_result import CalibrationResult
-from ..calibration_settings import CalibrationConfig
+from ..calibration_settings import CalibrationSettings
 from ..frame_stack import BORDER_PX
 
 
@@ -31,7 +31,7 @@ class FocusPanel:
 class RunRecord:
     run_dir: Path
     result: CalibrationResult
-    settings: CalibrationConfig
+    settings: CalibrationSettings
     panels: list[FocusPanel]
     diffraction_limited: np.ndarray  # (H, W) at the models' pixel scale, sums to 1
     missing: list[str] = field(default_factory=list)  # frame files the run should have written and did not
@@ -51,10 +51,10 @@ def _json(path: Path) -> dict:
         raise InputError(f"{path}: not readable as JSON ({e})") from None
 
 
-def _settings(run_dir: Path) -> CalibrationConfig:
+def _settings(run_dir: Path) -> CalibrationSettings:
     raw = _json(run_dir / "config.json").get("calibration", {})
     try:
-        return CalibrationConfig.model_validate(raw)
+        return CalibrationSettings.model_validate(raw)
     except ValidationError as e:
         raise InputError(f"{run_dir / 'config.json'}: calibration.{describe_validation_error(e)}") from None
 
