@@ -38,7 +38,7 @@ DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may
 # command: the saturated step may move them to make room, nothing else ever moves them back
 DROPPED_LEAK = 0.1
 # Noll modes of the reference: more than the calibration corrects, so that a reference moved by what the
-# mirror makes (its finer shapes included) is one the loop can reach (seed 2: 25 modes stalled, 45 reached 0.992)
+# mirror makes (its finer shapes included) is one the loop can reach
 REFERENCE_MODES = 45
 
 
@@ -260,8 +260,8 @@ class ClosedLoop:
     def converge(self, max_steps: int | None = None) -> bool:
         """Step until the slope error is below converge_rms_px or has settled (True), or max_steps pass (False).
 
-        Settled at the safety limits counts as converged: stepping on there let the saturated loop drift
-        (seed 8 of bench/calibration_protocol.py fell from 0.89 to 0.03 when converge ran on until parked)."""
+        Settled at the safety limits counts as converged: stepping on until parked lets a saturated loop
+        drift (docs/decisions.md, "converge at the limits")."""
         errors: list[float] = []
         for _ in range(max_steps or self.config.max_steps):
             errors.append(self.step())

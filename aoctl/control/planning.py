@@ -12,9 +12,7 @@ import numpy as np
 from .constrained_fit import constrained_lstsq
 from .loop import DROPPED_MODE_WEIGHT, ClosedLoop
 
-# Share of the safety limits a planned change may use.  0.95 against 1.0 on seeds 7-9 of
-# bench/calibration_protocol.py gave no gain once the loop stepped to the constrained command.
-REALISABLE_FRACTION = 1.0
+REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use (docs/decisions.md)
 
 
 def dm_to_zernike(loop: ClosedLoop) -> np.ndarray:
