@@ -5,6 +5,9 @@ fault refuses, the event bits "watchdog expired" and "power-on reset" are report
 cleared), disarm if a previous host left it armed, install and read back the firmware limits
 (the safety limits in codes), start the watchdog, arm, then a heartbeat thread keeps the
 idle link alive.  A v1 controller (no VERSION) is accepted only with `allow_no_watchdog`.
+
+About 320 lines: the open handshake (docs/hv_protocol.md, steps 1-6) is one sequence, kept whole so a
+reviewer can check it against the protocol page line by line.
 """
 
 from __future__ import annotations

@@ -12,6 +12,9 @@ thread) and keeps the link in sync with the controller whatever it answers:
   frame starts (`FrameScanner`); an unfinished frame is dropped after `inter_byte_s` of
   silence;
 - retries only where a resend is safe (a timeout, or a NAK for checksum or busy).
+
+About 320 lines: the link's rules (retries, stale replies, draining, sequence matching) share one
+state machine and are kept together with the page that specifies them (docs/hv_protocol.md).
 """
 
 from __future__ import annotations

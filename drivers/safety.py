@@ -7,6 +7,9 @@ ramps any large change in steps no larger than the slew limit.  The mirror ramps
 safe state on close, after a driver error, at interpreter exit and on SIGTERM.  It knows
 what the outputs hold only from the controller's confirmation (drivers/mirror_state.py);
 the limits are drivers/safety_limits.py, the records of its writes drivers/mirror_record.py.
+
+One module of about 320 lines on purpose: the whole path from a command to the electrodes (checks,
+ramps, the state through unconfirmed writes, the safe state on every ending) reads in one sitting.
 """
 
 from __future__ import annotations
