@@ -53,3 +53,33 @@ def test_moments_and_planes():
     assert symmetric_planes([-0.5, 0.5]) is None  # no focused plane: nothing to measure against
     with pytest.raises(ValueError, match="no light"):
         second_moments(np.zeros((1, 4, 4)))
+
+
+def fft_planes(astig_waves: float, diversity: np.ndarray, photons: float = 2e6, seed: int = 0) -> np.ndarray:
+    """Planes made without the project's optics: a numpy FFT of a 64-pixel pupil padded to 256 (0.25
+    lambda F/D per pixel), with Noll Z_6 astigmatism and the planes' Z_4, cropped to 96 x 96, photon noise."""
+    n, size, crop = 64, 256, 96
+    y, x = (np.mgrid[:n, :n] - (n - 1) / 2) / (n / 2)
+    r2 = x**2 + y**2
+    pupil = r2 <= 1
+    z4, z6 = np.sqrt(3) * (2 * r2 - 1), np.sqrt(6) * (x**2 - y**2)
+    rng = np.random.default_rng(seed)
+    out = []
+    for alpha in diversity:
+        field = np.zeros((size, size), complex)
+        field[:n, :n] = pupil * np.exp(2j * np.pi * (astig_waves * z6 + alpha * z4))
+        image = np.abs(np.fft.fftshift(np.fft.fft2(field))) ** 2
+        c = size // 2
+        image = image[c - crop // 2 : c + crop // 2, c - crop // 2 : c + crop // 2]
+        out.append(rng.poisson(image / image.sum() * photons).astype(float))
+    return np.stack(out)
+
+
+@pytest.mark.parametrize("scale", [0.9, 1.0, 1.1])
+def test_the_diversity_of_planes_made_by_other_code_is_measured(model, scale):
+    """The measurement against the project's model, on frames its model did not make."""
+    configured = np.array([-0.5, 0.0, 0.5])
+    c = np.zeros(25)
+    c[5] = 0.06  # Noll 6, as the frames carry it
+    check = measure_diversity(fft_planes(0.06, scale * configured), configured, c, model)
+    assert abs(check.scale - scale) < 0.03, check.scale
