@@ -207,6 +207,7 @@ def test_a_poor_match_carries_its_warning():
     assert len(lines) == 3
 
 
+@pytest.mark.slow  # seconds of work: the README's command stays under 3 min
 def test_the_bound_agrees_with_the_scatter_of_noisy_reconstructions():
     """60 exposures of one 0.1-wave aberration: RMS error of the fit against the Cramer-Rao bound, with each
     plane's pointing fitted (the default) and with one shared pointing; the planes' own pointing is 4 more

@@ -50,6 +50,7 @@ def test_strehl_from_image_is_one_for_a_perfect_spot_off_pixel_centre():
     assert metrics.strehl_from_image(img * 7.5, m) == pytest.approx(1.0, abs=0.01)
 
 
+@pytest.mark.slow  # seconds of work: the README's command stays under 3 min
 def test_strehl_from_image_agrees_with_the_field():
     m = PhaseDiversityModel(11, 128, (128, 128), 0.5, dtype=torch.float64)
     rng = np.random.default_rng(8)

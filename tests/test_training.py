@@ -80,6 +80,7 @@ def test_generators_never_run_ahead_of_what_the_trainer_allowed():
     assert sorted(buf.slot_chunk.tolist()) == [7, 8]
 
 
+@pytest.mark.slow  # seconds of work: the README's command stays under 3 min
 def test_a_dead_generator_is_reported():
     buf = CircularBuffer(capacity=2 * CHUNK, chunk=CHUNK, image_shape=(2, SIDE, SIDE), n_coefficients=3)
     with Generators(buf, StampedChunks(fail_at=3), n=2) as gens:
