@@ -22,11 +22,19 @@ import fcntl
 import os
 import re
 import stat
+import tempfile
 from pathlib import Path
 
 from .errors import DeviceError
 
 DEFAULT_LOCK_DIR = "/run/lock/aoctl"
+
+
+def _default_lock_dir() -> Path:
+    base = Path(DEFAULT_LOCK_DIR)
+    if base.is_dir() or os.access(base.parent, os.W_OK):
+        return base
+    return Path(tempfile.gettempdir()) / "aoctl-locks"  # a machine without /run/lock (not a systemd host)
 
 
 class DeviceBusy(DeviceError):
@@ -84,9 +92,10 @@ class DeviceClaim:
         return cls._locked(fd, what, path)
 
     @classmethod
-    def by_name(cls, key: str, what: str, lock_dir: str | os.PathLike = DEFAULT_LOCK_DIR) -> DeviceClaim:
-        """Claim a device that has no node, by a name of its own (a camera's serial number, a URL)."""
-        directory = Path(lock_dir)
+    def by_name(cls, key: str, what: str, lock_dir: str | os.PathLike | None = None) -> DeviceClaim:
+        """Claim a device that has no node, by a name of its own (a camera's serial number, a URL), in
+        `lock_dir` (default /run/lock/aoctl; where /run/lock cannot be written, the temporary folder's)."""
+        directory = Path(lock_dir) if lock_dir is not None else _default_lock_dir()
         try:
             if not directory.is_dir():
                 directory.mkdir(parents=True, exist_ok=True)

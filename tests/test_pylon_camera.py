@@ -1,0 +1,85 @@
+"""The pylon driver against pylon's own camera emulation (PYLON_CAMEMU): the real pylon stack, no hardware.
+
+Skipped where pypylon is not installed, unless AOCTL_REQUIRE_PYLON=1 (as .ci/run sets it): then a
+missing stack fails the test instead of hiding it."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("PYLON_CAMEMU", "2")  # read by pylon when it first enumerates: before the import
+try:
+    import pypylon  # noqa: F401
+except ImportError:
+    if os.environ.get("AOCTL_REQUIRE_PYLON") == "1":
+        raise
+    pytest.skip("pypylon not installed (pip install 'aoctl[pylon]')", allow_module_level=True)
+
+from drivers.camera import CameraSettings, Roi
+from drivers.errors import DeviceDisconnected, OutOfRange
+from drivers.ownership import DeviceBusy
+from drivers.pylon_camera import PylonCamera, PylonCameraOptions, list_cameras
+from drivers.registry import make_camera
+
+SERIAL = "0815-0000"
+
+
+def camera(**options) -> PylonCamera:
+    return PylonCamera(PylonCameraOptions(serial_number=SERIAL, **options), CameraSettings(exposure_s=0.002))
+
+
+def test_the_emulated_cameras_are_listed_with_their_serials():
+    found = list_cameras()
+    assert {"0815-0000", "0815-0001"} <= {c["serial"] for c in found}
+    assert all(c["stack"] == "pylon" and c["vendor"] == "Basler" for c in found)
+
+
+def test_frames_come_in_the_cameras_deepest_mono_format_with_its_stamps():
+    with camera() as cam:
+        assert cam.bit_depth == 16 and cam.status()["pixel_format"] == "Mono16"
+        first, second = cam.grab(), cam.grab()
+        assert first.pixels.shape == cam.frame_shape == cam.sensor_shape and first.pixels.dtype == np.uint16
+        assert second.device_frame_number == first.device_frame_number + 1  # the camera's block ids
+        assert first.device_timestamp is not None and abs(first.exposure_s - 0.002) < 1e-6
+        assert cam.status()["dropped"] == 0 and cam.status()["incomplete"] == 0
+
+
+def test_pixel_format_exposure_gain_and_roi_reach_the_camera():
+    with camera(pixel_format="Mono12") as cam:
+        cam.configure(exposure_s=0.005, gain=2.0, roi=Roi(x=16, y=8, width=320, height=240))
+        frame = cam.grab()
+        assert frame.pixels.shape == (240, 320) and frame.pixels.max() <= 4095 and cam.bit_depth == 12
+        assert abs(frame.exposure_s - 0.005) < 1e-6
+        assert abs(cam._node("Gain").GetValue() - 20 * np.log10(2.0)) < 0.01  # dB
+        assert cam._node("OffsetX").GetValue() == 16 and cam._node("Height").GetValue() == 240
+
+
+def test_a_request_the_camera_cannot_meet_is_refused_with_its_limits():
+    with camera() as cam:
+        with pytest.raises(OutOfRange, match=r"exposure \(us\) .* outside its \[1, 1e\+07\]"):
+            cam.configure(exposure_s=20.0)
+        with pytest.raises(OutOfRange, match="gain"):
+            cam.configure(gain=1e6)
+    with pytest.raises(OutOfRange, match="no pixel format Mono12p: Mono8, Mono10, Mono12, Mono16"):
+        camera(pixel_format="Mono12p").open()
+
+
+def test_a_camera_is_one_processs_and_an_absent_one_is_said():
+    with camera() as cam:
+        with pytest.raises(DeviceBusy, match=f"Basler camera {SERIAL} is held by another process"):
+            camera().open()
+        other = PylonCamera(PylonCameraOptions(serial_number="0815-0001"))
+        with other:  # the other camera is not blocked
+            assert other.grab().pixels.size
+        assert cam.grab().pixels.size
+    with pytest.raises(DeviceDisconnected, match="no Basler camera 9999 found"):
+        PylonCamera(PylonCameraOptions(serial_number="9999")).open()
+
+
+def test_the_config_names_it_like_any_driver():
+    cam = make_camera("pylon", {"serial_number": SERIAL, "pixel_format": "Mono8"})
+    with cam:
+        assert cam.grab().pixels.dtype == np.uint8 and cam.bit_depth == 8
