@@ -5,6 +5,7 @@ missing stack fails the test instead of hiding it."""
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -83,3 +84,17 @@ def test_the_config_names_it_like_any_driver():
     cam = make_camera("pylon", {"serial_number": SERIAL, "pixel_format": "Mono8"})
     with cam:
         assert cam.grab().pixels.dtype == np.uint8 and cam.bit_depth == 8
+
+
+def test_aoctl_cameras_lists_the_emulated_cameras_and_says_how_to_get_the_other_stacks(capsys):
+    from aoctl.cli.main import main
+
+    assert main(["cameras", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert {"0815-0000", "0815-0001"} <= {c["serial"] for c in doc["cameras"] if c["stack"] == "pylon"}
+    genicam = [m for m in doc["missing"] if m["stack"] == "genicam"]
+    assert genicam and ("aoctl[genicam]" in genicam[0]["install"] or "--cti" in genicam[0]["install"])
+    assert main(["cameras"]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split()[:4] == ["stack", "vendor", "model", "serial"]
+    assert any("0815-0001" in line for line in table[1:])

@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from aoctl import __version__
 from aoctl.core.errors import AoctlError, InputError, describe_validation_error
 
-from . import calibrate, daemon, train
+from . import calibrate, cameras, daemon, train
 from .common import say, with_flags
 
 if TYPE_CHECKING:
@@ -127,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_parser(sub)
     calibrate.add_parser(sub)
     calibrate.add_report_parser(sub)
+    cameras.add_parser(sub)
     daemon.add_parsers(sub)
     return parser
 
@@ -324,6 +325,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace, object], int]] = {
     "calibrate": calibrate.cmd_calibrate,
     "report": lambda args, config: calibrate.cmd_report(args),
     "serve": daemon.cmd_serve,
+    "cameras": cameras.cmd_cameras,
 }
 
 
