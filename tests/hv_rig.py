@@ -1,4 +1,5 @@
-"""Helpers for the HV controller tests: polling, and a host process to send signals to."""
+"""Helpers for the HV controller tests: polling, a host process to send signals to, the emulator's DAC, and
+the state an earlier host left on it."""
 
 from __future__ import annotations
 
@@ -9,7 +10,24 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from drivers.dac import ChannelCalibration
+from drivers.mirror import ElectrodeLayout
+
 ROOT = Path(__file__).parents[1]
+N = ElectrodeLayout().n_electrodes
+CAL = ChannelCalibration.uniform(N, -300.0, 300.0)  # the emulator's 16-bit DAC over the driver's default range
+
+
+def left_armed(emu, volts: np.ndarray, safe_v: float = 0.0) -> None:
+    """The state an earlier host left: armed at `volts` (V), the power-up tables (a step of the whole code
+    range), the watchdog off, and the outputs log starting there."""
+    with emu.lock:
+        emu.codes = CAL.to_codes(volts)
+        emu.safe = CAL.to_codes(np.full(N, safe_v))
+        emu.armed, emu.watchdog_ms, emu.faults = True, 0, 0
+        emu.outputs = [(0.0, emu.codes.copy())]
 
 
 def wait_until(condition, timeout_s: float, poll_s: float = 0.01) -> bool:

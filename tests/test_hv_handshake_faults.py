@@ -22,37 +22,21 @@ from drivers.safety import SafeMirror
 from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
-from tests.hv_rig import ROOT, wait_until
+from tests.hv_rig import CAL, ROOT, left_armed, wait_until
 
 LAYOUT = ElectrodeLayout()
 N = LAYOUT.n_electrodes
 PAIRS = np.array(LAYOUT.neighbours)
-LSB_V = 600 / 65535
+LSB_V = CAL.lsb_v
 LIMITS = SafetyLimits(min_v=-250, max_v=250, max_neighbour_delta_v=150, max_step_v=50, step_interval_s=0.002)
 WATCHDOG_S = 0.8
-
-
-def to_codes(volts) -> np.ndarray:
-    return np.rint((np.asarray(volts, float) + 300.0) / LSB_V).astype(np.int64)
-
-
-def to_volts(codes) -> np.ndarray:
-    return codes * LSB_V - 300.0
 
 
 def breaches(emu) -> list[str]:
     """Beyond one DAC LSB of this host's absolute, neighbour and step limits (power-cycle discharges apart)."""
     with emu.lock:
         outputs = list(emu.outputs)
-    return audit_outputs(outputs, to_volts, -250, 250, 150, 50, PAIRS, tolerance_v=LSB_V)
-
-
-def left_armed_at(emu, volts: float) -> None:
-    """An earlier host died armed at `volts` on every electrode, under the power-up tables, watchdog off."""
-    with emu.lock:
-        emu.codes = to_codes(np.full(N, volts))
-        emu.armed, emu.watchdog_ms, emu.faults = True, 0, 0
-        emu.outputs = [(0.0, emu.codes.copy())]
+    return audit_outputs(outputs, CAL.to_volts, -250, 250, 150, 50, PAIRS, tolerance_v=LSB_V)
 
 
 def killed_at_request(emu, k: int) -> int:
@@ -86,7 +70,7 @@ def test_sigkill_while_bringing_down_an_inherited_state_is_never_worse_and_the_n
     """Left armed at 250 V with loose tables: a kill before its end leaves it armed, no higher, watchdog
     off (its loose ramp never runs); the next host brings it down in steps; nothing jumps."""
     with EmulatedHVController(N, latency_s=0.01) as emu:
-        left_armed_at(emu, 250.0)
+        left_armed(emu, np.full(N, 250.0))
         assert killed_at_request(emu, k) == -signal.SIGKILL
         assert wait_until(lambda: not emu.ramping, 30.0)
         assert (
@@ -107,7 +91,7 @@ def test_sigkill_at_every_request_of_the_open(inherited):
     for k in range(1, 30):
         with EmulatedHVController(N, latency_s=0.01) as emu:
             if inherited:
-                left_armed_at(emu, 250.0)
+                left_armed(emu, np.full(N, 250.0))
             killed_at_request(emu, k)
             assert wait_until(lambda e=emu: not e.ramping and (not e.armed or e.watchdog_ms == 0), 30.0), k
             assert breaches(emu) == [], (k, breaches(emu)[:2])
@@ -122,7 +106,7 @@ def test_power_loss_mid_frame_applies_nothing_and_the_watchdog_ends_at_safe():
         applied = emu.frames_applied
         # the host loses power: its heartbeat and link stop, half a SET frame already on the line
         hv.heartbeat.stop()
-        frame = encode_request(SET, 99, N, to_codes(np.full(N, 150.0)))
+        frame = encode_request(SET, 99, N, CAL.to_codes(np.full(N, 150.0)))
         hv.transport.write(frame[: len(frame) // 2])
         hv.transport.close()
         assert wait_until(lambda: emu.watchdog_fired_at is not None, 30.0)
@@ -151,4 +135,4 @@ def test_a_controller_reset_mid_session_is_said_and_never_rearmed_behind_the_hos
             assert np.allclose(emu.volts(), 40.0, atol=0.01) and emu.watchdog_ms == 2000
         reset = emu.resets[0]
         after = [(t, c) for t, c in emu.outputs if t > reset]
-        assert audit_outputs(after, to_volts, -250, 250, 150, 50, PAIRS, tolerance_v=LSB_V) == []
+        assert audit_outputs(after, CAL.to_volts, -250, 250, 150, 50, PAIRS, tolerance_v=LSB_V) == []

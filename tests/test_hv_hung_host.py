@@ -15,11 +15,10 @@ from drivers.safety import SafeMirror
 from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
-from tests.hv_rig import wait_until
+from tests.hv_rig import CAL, wait_until
 
 LAYOUT = ElectrodeLayout()
 N = LAYOUT.n_electrodes
-LSB_V = 600 / 65535
 WATCHDOG_S = 0.7
 
 
@@ -50,7 +49,7 @@ def test_a_hung_control_path_ends_at_safe_though_the_heartbeat_thread_lives():
         finally:
             mirror.close()
         pairs = np.array(LAYOUT.neighbours)
-        assert audit_outputs(emu.outputs, lambda c: c * LSB_V - 300.0, -250, 250, 150, 50 + LSB_V, pairs) == []
+        assert audit_outputs(emu.outputs, CAL.to_volts, -250, 250, 150, 50 + CAL.lsb_v, pairs) == []
 
 
 def test_a_control_path_that_vouches_keeps_the_mirror_where_it_put_it():

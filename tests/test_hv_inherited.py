@@ -16,38 +16,21 @@ from drivers.safety import SafeMirror
 from drivers.safety_limits import SafetyLimits
 from sim.electrode_audit import audit_outputs
 from sim.hv_emulator import EmulatedHVController
+from tests.hv_rig import CAL, left_armed
 
 LAYOUT = ElectrodeLayout()
 N = LAYOUT.n_electrodes
 PAIRS = np.array(LAYOUT.neighbours)
 LIMITS = SafetyLimits(min_v=-250, max_v=250, max_neighbour_delta_v=150, max_step_v=50, step_interval_s=0.002)
-LSB_V = 600 / 65535
+LSB_V = CAL.lsb_v
 
 
 def driver(emu) -> HVController:
     return HVController(HVControllerOptions(port=emu.port, timeout_s=0.5, watchdog_s=3.0), LAYOUT)
 
 
-def to_codes(volts: np.ndarray) -> np.ndarray:
-    return np.rint((np.asarray(volts, float) + 300.0) / LSB_V).astype(np.int64)
-
-
-def to_volts(codes: np.ndarray) -> np.ndarray:
-    return codes * LSB_V - 300.0
-
-
-def left_armed(emu: EmulatedHVController, volts: np.ndarray, safe_v: float = 0.0) -> None:
-    """The state an earlier host left: armed at `volts`, the power-up tables (a step of the whole code
-    range), the watchdog off, and the outputs log starting there."""
-    with emu.lock:
-        emu.codes = to_codes(volts)
-        emu.safe = to_codes(np.full(N, safe_v))
-        emu.armed, emu.watchdog_ms, emu.faults = True, 0, 0
-        emu.outputs = [(0.0, emu.codes.copy())]
-
-
 def steps_v(emu: EmulatedHVController) -> np.ndarray:
-    v = np.array([to_volts(c) for _, c in emu.outputs])
+    v = np.array([CAL.to_volts(c) for _, c in emu.outputs])
     return np.abs(np.diff(v, axis=0)).max(axis=1)
 
 
@@ -57,7 +40,7 @@ def test_armed_at_250_v_with_the_power_up_tables_comes_down_in_this_hosts_steps(
         with caplog.at_level(logging.WARNING), SafeMirror(driver(emu), LIMITS) as m:
             assert np.allclose(m.applied(), 0.0, atol=0.01)
         assert "brought there in this host's steps" in caplog.text
-        breaches = audit_outputs(emu.outputs, to_volts, -250, 250, 150, 50 + LSB_V, PAIRS)
+        breaches = audit_outputs(emu.outputs, CAL.to_volts, -250, 250, 150, 50 + LSB_V, PAIRS)
         assert breaches == [], breaches[:3]
         assert len(emu.outputs) >= 6  # 250 V to 0 V in five steps of at most 50 V, not one
         assert np.allclose(emu.volts(), 0.0, atol=0.01) and not emu.armed
@@ -70,7 +53,7 @@ def test_outputs_beyond_this_hosts_window_break_it_less_at_every_step():
         with SafeMirror(driver(emu), LIMITS):
             pass
         assert steps_v(emu).max() <= 50 + LSB_V
-        peaks = [float(np.abs(to_volts(c)).max()) for _, c in emu.outputs]
+        peaks = [float(np.abs(CAL.to_volts(c)).max()) for _, c in emu.outputs]
         assert all(b <= a + LSB_V for a, b in zip(peaks, peaks[1:], strict=False))  # never further out
         assert np.allclose(emu.volts(), 0.0, atol=0.01)
 
@@ -102,8 +85,8 @@ def test_a_controller_armed_under_this_hosts_tables_is_disarmed_by_its_own_ramp(
 def test_a_firmware_ramp_running_at_open_is_waited_for_and_said(caplog):
     with EmulatedHVController(N) as emu:
         with emu.lock:
-            emu.codes = to_codes(np.full(N, 40.0))
-            emu.safe = to_codes(np.zeros(N))
+            emu.codes = CAL.to_codes(np.full(N, 40.0))
+            emu.safe = CAL.to_codes(np.zeros(N))
             emu.max_step = int(round(10.0 / LSB_V))  # its own ramp: 10 V a step, every 20 ms
             emu.ramp_interval_ms, emu.faults, emu.armed = 20, 0, True
             emu._disarm(time.monotonic())
