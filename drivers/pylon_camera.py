@@ -81,6 +81,7 @@ class PylonCamera(Camera):
         self.incomplete = 0
         self._last_block: int | None = None
         self._tick_s = 1e-9  # the time stamp's tick (ns on USB3 and the emulation)
+        self._exposure_s: float | None = None  # as the camera applied it
 
     # --- open / close ------------------------------------------------------------------
     def _find(self, pylon):
@@ -177,7 +178,7 @@ class PylonCamera(Camera):
         grabbing = self._cam.IsGrabbing()
         if grabbing:  # geometry and trigger change only while the camera is not streaming
             self._cam.StopGrabbing()
-        self._set_float("ExposureTime", settings.exposure_s * 1e6, "exposure (us)")
+        self._exposure_s = self._set_float("ExposureTime", settings.exposure_s * 1e6, "exposure (us)") * 1e-6
         self._set_float("Gain", 20 * math.log10(settings.gain), "gain (dB)")
         rows, cols = self.sensor_shape
         roi = settings.roi
@@ -234,8 +235,8 @@ class PylonCamera(Camera):
                 self.dropped += block - self._last_block - 1
             self._last_block = block
             pixels = np.array(result.GetArray(), copy=True)
-            exposure = float(self._node("ExposureTime").GetValue()) * 1e-6
-            return RawFrame(pixels, exposure, float(result.TimeStamp) * self._tick_s, block)
+            # the exposure the camera applied at the last configure (read back then, not once per frame)
+            return RawFrame(pixels, self._exposure_s, float(result.TimeStamp) * self._tick_s, block)
         finally:
             result.Release()
 
