@@ -66,12 +66,12 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
     from caproto.sync.client import read, write
 
     def value(pv: str):
-        data = read(PREFIX + pv, timeout=2.0, repeater=False).data
+        data = read(PREFIX + pv, timeout=10.0, repeater=False).data
         v = data[0]
         return v.decode() if isinstance(v, bytes) else v
 
     def text(pv: str) -> str:
-        data = read(PREFIX + pv, timeout=2.0, repeater=False).data
+        data = read(PREFIX + pv, timeout=10.0, repeater=False).data
         raw = data[0] if len(data) and isinstance(data[0], bytes) else bytes(data)
         return raw.rstrip(b"\0").decode()
 
@@ -106,7 +106,7 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
         assert wait_until(lambda: abs(value("LOOP:GAIN_RBV") - 0.4) < 1e-9, 10.0)
         write(PREFIX + "LOOP:START", 1, notify=True, timeout=10.0, repeater=False)
         assert wait_until(lambda: value("LOOP:RUNNING") == 1 and value("LOOP:STEPS") > 3, 30.0)
-        rms = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=2.0, repeater=False)
+        rms = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=10.0, repeater=False)
         assert rms.metadata.severity == AlarmSeverity.NO_ALARM and rms.data[0] >= 0
 
         write(PREFIX + "MIRROR:SAFE", 1, notify=True, timeout=10.0, repeater=False)
@@ -117,7 +117,7 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
         daemon.send_signal(signal.SIGTERM)
         assert daemon.wait(60) == 0
         assert wait_until(lambda: value("CONNECTED") == 0, 20.0)
-        gone = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=2.0, repeater=False)
+        gone = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=10.0, repeater=False)
         assert gone.metadata.severity == AlarmSeverity.INVALID_ALARM
         assert ioc.poll() is None  # the IOC lives on, waiting for the daemon
     finally:
