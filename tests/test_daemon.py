@@ -106,8 +106,17 @@ def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
         assert json.loads(state_file.read_text())["reference"]["note"] == "test"  # nothing saved
         c.request("reference.reset")
         history = c.request("reference.history", limit=5)["history"]
-    assert [h["source"] for h in history[:2]] == ["reset", "set"]
-    assert np.allclose(daemon.service.loop.reference, 0.0)
+        you = c.request("status")["control"]["you"]
+        assert [h["source"] for h in history[:2]] == ["reset", "set"] and history[0]["client"] == you
+        assert np.allclose(daemon.service.loop.reference, 0.0)
+        restored = c.request("reference.restore", back=1)  # the "set" above, back on the loop
+        assert restored["source"] == "restore" and restored["restored_from"] == history[1]["time"]
+        assert np.allclose(daemon.service.loop.reference[3:5], [0.02, 0.01])
+        assert json.loads(state_file.read_text())["reference"]["restored_from"] == history[1]["time"]
+        with pytest.raises(DaemonError, match="not_found"):
+            c.request("reference.restore", back=1000)
+        with pytest.raises(DaemonError, match="bad_request"):
+            c.request("reference.restore", back=0)
 
 
 def test_nan_in_a_request_is_refused(daemon):
@@ -236,7 +245,11 @@ def test_fuzzed_command_socket_leaves_the_daemon_alive_and_the_mirror_untouched(
     # larger than the socket's limit: libzmq drops the connection, no reply, daemon unharmed
     assert raw_exchange(endpoint, [b"", b" " * (5 * daemon.config.daemon.max_message_bytes)], 1.0) is None
     big = b'{"id":"big","cmd":"status","pad":"' + b"x" * 70000 + b'"}'
-    assert json.loads(raw_exchange(endpoint, [b"", big])[-1])["error"]["code"] == "too_large"
+    reply = json.loads(raw_exchange(endpoint, [b"", big])[-1])
+    assert reply["error"]["code"] == "too_large" and reply["id"] == "big"  # its id was readable: it comes back
+    huge_int = b'{"id":"digits","cmd":"job.status","job":' + b"9" * 5000 + b"}"
+    reply = json.loads(raw_exchange(endpoint, [b"", huge_int])[-1])
+    assert reply["error"]["code"] == "bad_request" and reply["id"] == "digits" and "job" in reply["error"]["message"]
     with daemon.client() as c:
         assert c.request("status")["daemon"]["pid"] > 0
         c.request("control.take", force=True)  # a fuzz message may have taken control legitimately
@@ -516,7 +529,7 @@ def test_every_field_of_every_command_refuses_confused_and_non_finite_values(dae
     model = messages.COMMANDS[cmd]
     for name, info in model.model_fields.items():  # the other required fields get valid values
         if info.is_required() and name not in fields:
-            fields[name] = {"coefficients": "[0]", "wfs_every": "0", "job": '"none"', "gain": "0.5"}[name]
+            fields[name] = {"coefficients": "[0]", "wfs_every": "0", "job": '"none"', "gain": "0.5", "back": "1"}[name]
     fields[field] = text
     payload = ("{" + ", ".join(f'"{k}": {v}' for k, v in fields.items()) + "}").encode()
     reply = json.loads(raw_exchange(daemon.config.daemon.command_endpoint, [b"", payload])[-1])

@@ -157,6 +157,44 @@ def test_a_saved_reference_is_validated_like_a_request(tmp_path, coefficient):
     assert state.read_text() == text  # left as it was
 
 
+def _calibration_record(**change) -> dict:
+    record = {"time": 1.0, "job": "j", "run_dir": "r", "initial_strehl": 0.5, "strehl": [0.8, 0.9],
+              "best_iteration": 2, "reference": [0.0, 0.01], "coefficients": [[0.0, 0.01], [0.0, 0.0]]}  # fmt: skip
+    return record | change
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"initial_strehl": "NaN"},
+        {"strehl": [0.8, "Infinity"]},
+        {"reference": ["NaN"]},
+        {"coefficients": [["NaN"]]},
+        {"best_iteration": 1.5},
+        {"strehl": "0.9"},
+    ],  # fmt: skip
+)
+def test_a_saved_calibration_record_is_validated_like_a_request(tmp_path, change):
+    """A record with NaN (or a value of the wrong type) is refused at start, naming the file, and never served."""
+    record = json.dumps(_calibration_record(**change)).replace('"NaN"', "NaN").replace('"Infinity"', "Infinity")
+    text = '{"version": 1, "calibrations": [' + record + "]}"
+    (tmp_path / "state.json").write_text(text)
+    with pytest.raises(InputError, match=r"state.json: invalid state \(calibrations\.0\."):
+        StateStore(tmp_path).load()
+    assert (tmp_path / "state.json").read_text() == text
+    (tmp_path / "state.json").write_text('{"version": 1, "calibrations": [' + json.dumps(_calibration_record()) + "]}")
+    assert StateStore(tmp_path).load().state.calibrations[0].strehl == [0.8, 0.9]  # a good one is read
+
+
+@pytest.mark.parametrize("which", ["interaction", "noise"])
+def test_saved_matrices_with_non_finite_values_are_refused(tmp_path, which):
+    arrays = {"interaction": np.ones((6, 2)), "control": np.ones((2, 6)), "noise": np.ones((6, 2))}
+    arrays[which][1, 1] = np.nan
+    np.savez(tmp_path / "matrices.npz", modes_kept=2, time=1.0, **arrays)
+    with pytest.raises(InputError, match=f"matrices.npz: the {which} matrix holds non-finite values"):
+        StateStore(tmp_path).load()
+
+
 @pytest.mark.slow
 def test_two_daemons_with_different_endpoints_cannot_share_a_state_directory(tmp_path):
     cfg = write_config(tmp_path / "a")

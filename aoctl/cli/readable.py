@@ -59,11 +59,14 @@ def history_table(result: dict, reference: bool) -> str:
     if not rows:
         return "(none)"
     if reference:
-        lines = [f"{'time':19s}  {'source':11s}  {'rms waves':>9s}  note"]
-        for r in rows:
+        # "back" is what reference.restore takes: 0 is the current one
+        lines = [f"{'back':>4s}  {'time':19s}  {'source':11s}  {'rms waves':>9s}  {'by':18s}  note"]
+        for back, r in enumerate(rows):
             c = np.asarray(r.get("coefficients") or [0.0], float)
             rms = float(wavefront_rms(c))
-            lines.append(f"{local_time(r.get('time')):19s}  {r.get('source', ''):11s}  {rms:9.4f}  {r.get('note', '')}")
+            by = r.get("client") or "-"
+            lines.append(f"{back:4d}  {local_time(r.get('time')):19s}  {r.get('source', ''):11s}  {rms:9.4f}  "
+                         f"{by:18s}  {r.get('note', '')}")  # fmt: skip
         return "\n".join(lines)
     lines = [f"{'time':19s}  {'job':12s}  {'Strehl':>13s}  {'best':>4s}  run"]
     for r in rows:

@@ -134,6 +134,14 @@ class ReferenceHistory(_Request):
     limit: int = Field(20, ge=1, le=1000)
 
 
+class ReferenceRestore(_Request):
+    """Back to an earlier reference: `back` 1 is the one before the current, as reference.history lists them;
+    saved as a new record that names the one it restored."""
+
+    cmd: Literal["reference.restore"]
+    back: int = Field(ge=1, le=1000)
+
+
 class InteractionMeasure(_Request):
     """Job: push-pull interaction matrix; the control matrix follows; both saved."""
 
@@ -215,6 +223,7 @@ REQUESTS = (
     ReferenceSet,
     ReferenceReset,
     ReferenceHistory,
+    ReferenceRestore,
     InteractionMeasure,
     DiversityAcquire,
     Calibrate,
@@ -237,6 +246,7 @@ CONTROLLING = frozenset(
         "mirror.flat",
         "reference.set",
         "reference.reset",
+        "reference.restore",
         "interaction.measure",
         "diversity.acquire",
         "calibrate",
@@ -282,6 +292,13 @@ def _number(text: str) -> float:
     return x if math.isfinite(x) else _NonFinite("nan")
 
 
+MAX_INTEGER_DIGITS = 30  # beyond any count this protocol takes; Python refuses past 4300 digits and loses the id
+
+
+def _integer(text: str) -> int | float:
+    return int(text) if len(text) <= MAX_INTEGER_DIGITS else _NonFinite("inf")
+
+
 def _non_finite(doc: Any, where: str = "") -> str | None:
     """The first field of `doc` holding a non-finite number, or None."""
     if isinstance(doc, _NonFinite):
@@ -299,10 +316,21 @@ def _non_finite(doc: Any, where: str = "") -> str | None:
     return None
 
 
+def readable_id(payload: bytes) -> str | None:
+    """The request's id if the frame parses as a JSON object with a string id, else None (for replies that
+    refuse the frame itself, such as too_large; a frame reaching here is at most 4 x max_message_bytes)."""
+    try:
+        doc = json.loads(payload, parse_constant=_constant, parse_float=_number, parse_int=_integer)
+    except (UnicodeDecodeError, ValueError, RecursionError):
+        return None
+    rid = doc.get("id") if isinstance(doc, dict) else None
+    return rid if isinstance(rid, str) and 0 < len(rid) <= 128 else None
+
+
 def parse_request(payload: bytes) -> tuple[str | None, _Request]:
     """(id, request) from one frame; ProtocolError (with whatever id could be read) otherwise."""
     try:
-        doc = json.loads(payload, parse_constant=_constant, parse_float=_number, parse_int=int)
+        doc = json.loads(payload, parse_constant=_constant, parse_float=_number, parse_int=_integer)
     except (UnicodeDecodeError, json.JSONDecodeError, RecursionError) as e:
         raise ProtocolError(BAD_REQUEST, f"not JSON: {e}") from None
     except ValueError as e:
@@ -312,7 +340,11 @@ def parse_request(payload: bytes) -> tuple[str | None, _Request]:
     rid = doc.get("id") if isinstance(doc.get("id"), str) and 0 < len(doc["id"]) <= 128 else None
     bad = _non_finite(doc)
     if bad:
-        raise ProtocolError(BAD_REQUEST, f"{bad}: not a finite number; requests carry finite numbers only", rid)
+        raise ProtocolError(
+            BAD_REQUEST,
+            f"{bad}: not a finite number (or more than {MAX_INTEGER_DIGITS} digits); requests carry finite numbers",
+            rid,
+        )
     cmd = doc.get("cmd")
     if not isinstance(cmd, str):
         raise ProtocolError(BAD_REQUEST, "missing string field 'cmd'", rid)

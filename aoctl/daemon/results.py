@@ -182,6 +182,7 @@ RESULTS: dict[str, Any] = {
     "reference.set": ReferenceRecord,
     "reference.reset": ReferenceRecord,
     "reference.history": ReferenceHistoryResult,
+    "reference.restore": ReferenceRecord,
     "interaction.measure": JobInfo,
     "diversity.acquire": JobInfo,
     "calibrate": JobInfo,

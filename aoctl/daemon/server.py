@@ -118,7 +118,9 @@ class CommandServer:
         payload = body[0].bytes
         if len(payload) > self.config.max_message_bytes:
             return msg.error_reply(
-                None, msg.TOO_LARGE, f"request of {len(payload)} bytes; the limit is {self.config.max_message_bytes}"
+                msg.readable_id(payload),
+                msg.TOO_LARGE,
+                f"request of {len(payload)} bytes; the limit is {self.config.max_message_bytes}",
             )
         rid = None
         try:
@@ -219,12 +221,13 @@ class CommandServer:
             "wfs.slopes": lambda r, c: s.wfs.slopes(),
             "wfs.wavefront": lambda r, c: s.wfs.wavefront(),
             "reference.get": lambda r, c: s.reference.get(),
-            "reference.set": lambda r, c: s.reference.set(r.coefficients, "set", r.note),
-            "reference.reset": lambda r, c: s.reference.set([], "reset"),
+            "reference.set": lambda r, c: s.reference.set(r.coefficients, "set", r.note, client=self.shown(c)),
+            "reference.reset": lambda r, c: s.reference.set([], "reset", client=self.shown(c)),
             "reference.history": lambda r, c: s.reference.history(r.limit),
+            "reference.restore": lambda r, c: s.reference.restore(r.back, client=self.shown(c)),
             "interaction.measure": lambda r, c: s.calibration.interaction_measure(),
             "diversity.acquire": lambda r, c: s.calibration.diversity_acquire(r.diversity, r.frames_per_plane),
-            "calibrate": lambda r, c: s.calibration.calibrate(r.iterations, r.modes, r.gain),
+            "calibrate": lambda r, c: s.calibration.calibrate(r.iterations, r.modes, r.gain, client=self.shown(c)),
             "calibration.history": lambda r, c: s.calibration.history(r.limit),
             "job.status": lambda r, c: s.job_runner.status(r.job),
             "job.cancel": lambda r, c: s.job_runner.cancel(r.job),

@@ -34,12 +34,19 @@ class ReferenceRecord(BaseModel):
 
     time: float = Field(description="Unix time of the change")
     coefficients: Coefficients
-    source: str = Field(description="set | reset | calibration | start")
+    source: str = Field(description="set | reset | calibration | restore | start")
     note: str = ""
+    client: str | None = Field(None, description="the client that asked for it, as status names clients")
+    job: str | None = Field(None, description="the calibration job that made it")
+    run_dir: str | None = Field(None, description="that calibration's run folder")
+    iteration: int | None = Field(None, ge=0, description="that calibration's iteration whose reference it is")
+    restored_from: float | None = Field(None, description="for a restore: the time of the record brought back")
 
 
 class CalibrationRecord(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """A calibration as saved; every number finite, as strictly checked as a request."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
 
     time: float
     job: str
@@ -52,7 +59,7 @@ class CalibrationRecord(BaseModel):
 
 
 class DaemonState(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
     version: int = STATE_VERSION
     reference: ReferenceRecord = ReferenceRecord(time=0.0, coefficients=[], source="start")
@@ -129,14 +136,16 @@ class StateStore:
             raise InputError(f"{p}: matrix shapes {m.interaction.shape} and {m.control.shape} do not match")
         if m.noise is not None and m.noise.shape != m.interaction.shape:
             raise InputError(f"{p}: noise matrix {m.noise.shape} does not match the interaction matrix")
-        if not np.all(np.isfinite(m.control)):
-            raise InputError(f"{p}: the control matrix holds non-finite values; move it away and measure again")
+        for name, matrix in (("interaction", m.interaction), ("control", m.control), ("noise", m.noise)):
+            if matrix is not None and not np.all(np.isfinite(matrix)):
+                raise InputError(f"{p}: the {name} matrix holds non-finite values; move it away and measure again")
         return m
 
     # --- changes -----------------------------------------------------------------------
-    def set_reference(self, coefficients, source: str, note: str = "") -> ReferenceRecord:
+    def set_reference(self, coefficients, source: str, note: str = "", **provenance) -> ReferenceRecord:
+        """Save a new reference; `provenance`: client, job, run_dir, iteration, restored_from."""
         record = ReferenceRecord(
-            time=time.time(), coefficients=[float(c) for c in coefficients], source=source, note=note
+            time=time.time(), coefficients=[float(c) for c in coefficients], source=source, note=note, **provenance
         )
         with self._lock:
             history = ([self.state.reference] if self.state.reference.source != "start" else []) + list(

@@ -94,7 +94,9 @@ class CalibrationCommands:
 
         return p.jobs.start("diversity.acquire", work)
 
-    def calibrate(self, iterations: int | None, modes: int | None, gain: float | None) -> dict:
+    def calibrate(
+        self, iterations: int | None, modes: int | None, gain: float | None, client: str | None = None
+    ) -> dict:
         p = self.p
         need_interaction(p)
         update = {k: v for k, v in {"iterations": iterations, "modes": modes, "gain": gain}.items() if v is not None}
@@ -122,7 +124,15 @@ class CalibrationCommands:
                 p.loop.set_reference(before)
                 p.telemetry.publish("calibration", {"job": job.id, "state": "ended without a result"})
                 raise
-            self.reference.set(result.reference, "calibration", note=f"job {job.id}, {result.run_dir}")
+            self.reference.set(
+                result.reference,
+                "calibration",
+                note=f"job {job.id}, {result.run_dir}",
+                client=client,
+                job=job.id,
+                run_dir=result.run_dir,
+                iteration=result.best_iteration,
+            )
             p.state.add_calibration(
                 CalibrationRecord(
                     time=time.time(),
