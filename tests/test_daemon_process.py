@@ -16,7 +16,7 @@ import zmq
 
 from aoctl.config import load_config
 from aoctl.core.errors import InputError
-from aoctl.daemon.client import DaemonClient, DaemonUnavailable
+from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable
 from aoctl.daemon.security import ServerSecurity, generate_keys, is_local
 from aoctl.daemon.settings import DaemonSettings
 from aoctl.daemon.state import StateStore
@@ -326,8 +326,36 @@ def test_curve_admits_only_authorised_clients(tmp_path):
         for who in (stranger, base):  # an unknown key, and no encryption at all
             with DaemonClient(who, timeout_s=1.0) as c, pytest.raises(DaemonUnavailable):
                 c.request("status")
+        # revoked: the key file removed while the console is connected; no restart
+        with DaemonClient(console, timeout_s=10.0) as open_connection:
+            open_connection.request("status")
+            (keys / "clients/console.key").rename(tmp_path / "console.key.revoked")
+            assert wait_until(lambda: _refused(open_connection), 60.0)  # checked every second
+            with DaemonClient(console, timeout_s=1.0) as c, pytest.raises(DaemonUnavailable):
+                c.request("status")  # a new connection is refused at the handshake
+        # given back and SIGHUP: admitted again
+        (tmp_path / "console.key.revoked").rename(keys / "clients/console.key")
+        p.send_signal(signal.SIGHUP)
+        assert wait_until(lambda: _admitted(console), 60.0)
+        assert p.poll() is None and "SIGHUP: reading authorized_clients again" in log_of(cfg)
     finally:
         assert stop(p) == 0
+
+
+def _refused(c: DaemonClient) -> bool:
+    try:
+        c.request("status")
+    except DaemonError as e:
+        return "not_authorized" in str(e)
+    return False
+
+
+def _admitted(config: DaemonSettings) -> bool:
+    try:
+        with DaemonClient(config, timeout_s=1.0) as c:
+            return c.request("status")["control"]["you"].startswith("curve:")
+    except DaemonUnavailable:
+        return False
 
 
 def test_binding_beyond_loopback_needs_curve():

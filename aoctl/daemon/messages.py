@@ -33,9 +33,10 @@ NOT_FOUND = "not_found"
 OUT_OF_RANGE = "out_of_range"  # the safety layer refused
 DEVICE_ERROR = "device_error"  # a driver reported a fault, timeout or lost link
 SHUTTING_DOWN = "shutting_down"
+NOT_AUTHORIZED = "not_authorized"  # a CURVE key removed from authorized_clients since it connected
 INTERNAL = "internal"
 ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, TOO_LARGE, SCHEMA_MISMATCH, NOT_CONTROLLER, BUSY, NOT_READY, NOT_FOUND,
-               OUT_OF_RANGE, DEVICE_ERROR, SHUTTING_DOWN, INTERNAL, "cancelled")  # fmt: skip
+               OUT_OF_RANGE, DEVICE_ERROR, SHUTTING_DOWN, NOT_AUTHORIZED, INTERNAL, "cancelled")  # fmt: skip
 
 MAX_REFERENCE_MODES = 200  # the schema's bound; the daemon refuses more than its loop's REFERENCE_MODES
 Coefficient = Annotated[float, Field(ge=-10.0, le=10.0, description="waves; beyond 10 is a mistake, not an NCPA")]

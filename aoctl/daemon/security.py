@@ -3,11 +3,15 @@
 Keys are zmq.auth certificate files: NAME.key (public) and NAME.key_secret (both keys),
 made by `aoctl keys generate`.  The daemon authorises clients whose NAME.key lies in
 `authorized_clients`; a client needs its own secret file and the daemon's public one.
+The folder is read again when it changes (checked every second, and at once on SIGHUP):
+a key removed from it is refused on new connections and its open connections' requests
+are answered `not_authorized` from then on.
 """
 
 from __future__ import annotations
 
 import ipaddress
+import logging
 import re
 from collections.abc import Callable
 from pathlib import Path
@@ -19,6 +23,8 @@ from zmq.auth.thread import ThreadAuthenticator
 from aoctl.core.errors import InputError
 
 from .settings import CurveSettings, DaemonSettings
+
+log = logging.getLogger("aoctl.security")
 
 
 def is_local(endpoint: str) -> bool:
@@ -74,9 +80,49 @@ class ServerSecurity:
         if not list(clients.glob("*.key")):
             raise InputError(f"daemon.curve.authorized_clients: {clients} holds no .key file; no client could connect")
         self._keys = (public, secret)
+        self._clients = clients
+        self._listing: tuple | None = None  # None: not read yet
+        self.authorized: frozenset[str] = frozenset()  # z85 public keys
         self.authenticator = ThreadAuthenticator(context)
         self.authenticator.start()
-        self.authenticator.configure_curve(domain="*", location=str(clients))
+        self.refresh()
+        # the authenticator asks `callback` at each CURVE handshake: it sees the set of the last refresh
+        self.authenticator.configure_curve_callback(domain="*", credentials_provider=self)
+
+    def callback(self, domain: str, client_key: bytes) -> bool:
+        """The ZAP decision for a connecting client (its z85 public key)."""
+        return client_key.decode() in self.authorized
+
+    def _list(self) -> tuple:
+        try:
+            return tuple(sorted((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in self._clients.glob("*.key")))
+        except OSError:  # the folder went away: nobody is authorised
+            return ()
+
+    def refresh(self) -> bool:
+        """Read `authorized_clients` again if it changed; True when it did."""
+        if self.authenticator is None:
+            return False
+        listing = self._list()
+        if listing == self._listing:
+            return False
+        keys = set()
+        for name, *_ in listing:
+            try:
+                public, _ = zmq.auth.load_certificate(self._clients / name)
+            except (ValueError, OSError) as e:
+                log.warning("authorized_clients: %s skipped (%s)", name, e)
+                continue
+            keys.add(public.decode())
+        gone, added = self.authorized - keys, keys - self.authorized
+        self.authorized, self._listing = frozenset(keys), listing
+        if gone or added:
+            log.info("authorized_clients: %d keys (%d removed, %d added)", len(keys), len(gone), len(added))
+        return True
+
+    def allows(self, client_key: str) -> bool:
+        """Whether a CURVE client (its z85 key) is still authorised; True without CURVE."""
+        return self.authenticator is None or client_key in self.authorized
 
     def configure(self, socket: zmq.Socket) -> None:
         if self._keys is not None:

@@ -62,8 +62,15 @@ def serve(config: Config, on_ready=None) -> int:
         if server is not None:
             server.shutdown_requested = True
 
+    def reload(signum, frame) -> None:
+        log.info("SIGHUP: reading authorized_clients again")
+        if server is not None:
+            server.reload_requested = True
+
     in_main = threading.current_thread() is threading.main_thread()  # tests may run it in a thread
     previous = {s: signal.signal(s, stop) for s in (signal.SIGTERM, signal.SIGINT)} if in_main else {}
+    if in_main:
+        previous[signal.SIGHUP] = signal.signal(signal.SIGHUP, reload)
     context = zmq.Context()
     security = None
     try:
@@ -77,7 +84,7 @@ def serve(config: Config, on_ready=None) -> int:
                     service = AOService(config, devices, state, telemetry)
                     try:
                         server = _bind(
-                            lambda: CommandServer(context, d.command_endpoint, service, d, security.configure),
+                            lambda: CommandServer(context, d.command_endpoint, service, d, security),
                             d.command_endpoint,
                         )
 

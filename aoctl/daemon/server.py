@@ -22,12 +22,14 @@ from aoctl.core.errors import AoctlError
 
 from . import messages as msg
 from .messages import ProtocolError
+from .security import ServerSecurity
 from .service import AOService
 from .settings import DaemonSettings
 from .systemd import notify, watchdog_interval_s
 
 log = logging.getLogger("aoctl.server")
 HEARTBEAT_S = 1.0  # the "heartbeat" telemetry topic
+AUTHORIZED_REFRESH_S = 1.0  # how often authorized_clients is checked for changes
 
 
 @dataclass
@@ -41,21 +43,27 @@ class Holder:
 
 class CommandServer:
     def __init__(
-        self, context: zmq.Context, endpoint: str, service: AOService, config: DaemonSettings, configure=None
+        self,
+        context: zmq.Context,
+        endpoint: str,
+        service: AOService,
+        config: DaemonSettings,
+        security: ServerSecurity | None = None,
     ) -> None:
-        self.service, self.config = service, config
+        self.service, self.config, self.security = service, config, security
         self.socket = context.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.LINGER, 0)
         self.socket.setsockopt(zmq.MAXMSGSIZE, 4 * config.max_message_bytes)
         self.socket.setsockopt(zmq.ROUTER_MANDATORY, 0)
-        if configure is not None:
-            configure(self.socket)
+        if security is not None:
+            security.configure(self.socket)
         self.socket.bind(endpoint)
         self.endpoint = self.socket.getsockopt_string(zmq.LAST_ENDPOINT)
         self.holder: Holder | None = None
         self._shown: dict[str, str] = {}  # connection key -> its shown name
         self._salt = os.urandom(16)  # connection names shown to clients cannot be turned into routing ids
         self.shutdown_requested = False
+        self.reload_requested = False  # SIGHUP: read authorized_clients again now
         self.handled = 0
         self._handlers = self._make_handlers()
 
@@ -64,7 +72,7 @@ class CommandServer:
         poller = zmq.Poller()
         poller.register(self.socket, zmq.POLLIN)
         watchdog = watchdog_interval_s()
-        next_ping = next_heartbeat = 0.0
+        next_ping = next_heartbeat = next_refresh = 0.0
         if ready is not None:
             ready()
         while not self.shutdown_requested:
@@ -77,6 +85,12 @@ class CommandServer:
                     self._handle(frames)
                     if self.shutdown_requested:
                         break
+            if self.security is not None and (self.reload_requested or time.monotonic() >= next_refresh):
+                self.reload_requested = False
+                next_refresh = time.monotonic() + AUTHORIZED_REFRESH_S
+                if self.security.refresh():
+                    keys = len(self.security.authorized)
+                    self.service.telemetry.event("security", f"authorized_clients read again: {keys} keys", keys=keys)
             if time.monotonic() >= next_heartbeat:
                 next_heartbeat = time.monotonic() + HEARTBEAT_S
                 self.service.publish_heartbeat()
@@ -116,6 +130,10 @@ class CommandServer:
         if len(body) != 1:
             return msg.error_reply(None, msg.BAD_REQUEST, f"a request is one frame, got {len(body)}")
         payload = body[0].bytes
+        if client.startswith("curve:") and self.security is not None and not self.security.allows(client[6:]):
+            return msg.error_reply(
+                msg.readable_id(payload), msg.NOT_AUTHORIZED, "this client's key is no longer in authorized_clients"
+            )
         if len(payload) > self.config.max_message_bytes:
             return msg.error_reply(
                 msg.readable_id(payload),

@@ -43,12 +43,13 @@ class LoopMessage(_Message, LoopStats):
 
 
 class EventMessage(_Message):
-    """Topic "event": loop started/stopped, faults, limits hit, control, reference, jobs, daemon."""
+    """Topic "event": loop started/stopped, faults, limits hit, control, the allow-list read again
+    (security), reference, jobs, daemon."""
 
     model_config = ConfigDict(extra="allow")
 
     topic: Literal["event"]
-    kind: Literal["loop", "fault", "limits", "control", "reference", "mirror", "job", "state", "daemon"]
+    kind: Literal["loop", "fault", "limits", "control", "security", "reference", "mirror", "job", "state", "daemon"]
     level: Literal["info", "warning", "error"]
     message: str
 
