@@ -109,7 +109,12 @@ def run_calibration(
         should_abort=should_abort or (lambda: False),
         step_progress=step_progress or silent,
     )
-    result = cal.run(progress=progress)
+    try:
+        result = cal.run(progress=progress)
+    except BaseException as error:
+        if (run_dir / "ended.json").exists():
+            error.add_note(f"the run's record: {run_dir} (aoctl report {run_dir})")
+        raise
     if step_progress is not None:
         step_progress("writing the report", 0, 1)
     plots = write_report(run_dir)

@@ -10,8 +10,11 @@ Phases (each a separate daemon process on the fast simulated bench of tests/daem
            one acknowledged (or one the calibration saved)
   corrupt  state.json and matrices.npz corrupted in every way below: the start is refused with
            one line on stderr, exit 2, and the file is left as it was
+  sigterm  SIGTERM at a random moment (--sigterm-window s) of a calibration, --sigterms times: the
+           time from the signal to the exit, the exit code, the mirror's last command (safe?)
 
     python bench/daemon_campaign.py [--hang-s 300] [--kills 3] [--seed 0] [--phases load hang kill corrupt]
+                                    [--sigterms 10 --sigterm-window 30]
 Results: out/bench/daemon_campaign.json.
 """
 
@@ -202,6 +205,52 @@ def phase_kill(folder: Path, kills: int, rng: np.random.Generator) -> dict:
             "reference_kept": sum(bool(o["reference_kept"]) for o in outcomes), "outcomes": outcomes}  # fmt: skip
 
 
+FAST_ONLY = (
+    "pitch_um = 272.0",
+    "photons = 1.2e6",
+    "samples_per_lenslet = 16",
+    "frames_per_plane = 1",
+    "max_steps = 15",
+)
+
+
+def default_bench_daemon(folder: Path):
+    """As `daemon`, on the default simulated bench (paper geometry, shipped calibration settings)."""
+    cfg = write_config(folder)
+    cfg.write_text("\n".join(x for x in cfg.read_text().splitlines() if x.strip() not in FAST_ONLY) + "\n")
+    p = start_process(cfg)
+    wait_ready(cfg, p, timeout_s=180)
+    return cfg, p, load_config(cfg)
+
+
+def phase_sigterm(
+    folder: Path, trials: int, window_s: float, rng: np.random.Generator, fast: bool, modes: int | None
+) -> dict:
+    outcomes = []
+    for k in range(trials):
+        cfg, p, config = (daemon if fast else default_bench_daemon)(folder / f"sigterm-{k}")
+        with DaemonClient(config.daemon) as c:
+            assert c.wait_job(c.request("interaction.measure")["job"])["state"] == "done"
+            c.request("loop.start")
+            job = c.request("calibrate", iterations=3, **({} if modes is None else {"modes": modes}))["job"]
+            time.sleep(float(rng.uniform(0.5, window_s)))
+            info = c.request("job.status", job=job)
+        t = time.monotonic()
+        p.send_signal(signal.SIGTERM)
+        code = p.wait(120)
+        took = time.monotonic() - t
+        commands = [json.loads(x) for x in (folder / f"sigterm-{k}" / "mirror-commands.jsonl").read_text().splitlines()]
+        last = commands[-1]
+        outcomes.append({"exit": code, "stop_s": round(took, 3), "job_state": info["state"],
+                         "job_message": info["message"], "safe": "safe" in last["reason"]
+                         and bool(np.allclose(last["volts"], 0.0))})  # fmt: skip
+    running = [o["stop_s"] for o in outcomes if o["job_state"] == "running"]
+    return {"trials": trials, "clean_exits": sum(o["exit"] == 0 for o in outcomes),
+            "ended_safe": sum(o["safe"] for o in outcomes), "during_a_job": len(running),
+            "stop_s_median": float(np.median(running)) if running else None,
+            "stop_s_max": max(running) if running else None, "outcomes": outcomes}  # fmt: skip
+
+
 GOOD_STATE = '{"version": 1, "reference": {"time": 1, "coefficients": [0, 0, 0, 0.01], "source": "set"}}'
 CORRUPT_STATE = {
     "truncated": GOOD_STATE[:40],
@@ -273,6 +322,10 @@ def main() -> None:
     ap.add_argument("--load-s", type=float, default=30.0)
     ap.add_argument("--kills", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--sigterms", type=int, default=10)
+    ap.add_argument("--sigterm-window", type=float, default=30.0, help="s after the calibration's start")
+    ap.add_argument("--sigterm-fast", action="store_true", help="sigterm on the fast test bench, not the default one")
+    ap.add_argument("--sigterm-modes", type=int, help="sigterm: the calibration's modes (default: config's)")
     ap.add_argument("--phases", nargs="*", default=["load", "hang", "kill", "corrupt"])
     ap.add_argument("--out", type=Path, default=ROOT / "out" / "bench" / "daemon_campaign.json")
     ap.add_argument("--realtime", action="store_true", help="load: cameras at their frame rates (simulated clock off)")
@@ -292,6 +345,10 @@ def main() -> None:
                 results["hang"] = phase_hang(folder / "hang", args.hang_s)
             elif phase == "kill":
                 results["kill"] = phase_kill(folder / "kill", args.kills, rng)
+            elif phase == "sigterm":
+                results["sigterm"] = phase_sigterm(
+                    folder / "sigterm", args.sigterms, args.sigterm_window, rng, args.sigterm_fast, args.sigterm_modes
+                )
             elif phase == "corrupt":
                 results["corrupt"] = phase_corrupt(folder / "corrupt")
             summary = {k: v for k, v in results[phase].items() if k != "outcomes"}

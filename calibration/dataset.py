@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import zipfile
 from pathlib import Path
 from typing import Any, Literal
 
@@ -24,7 +23,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from aoctl.core.errors import InputError, describe_validation_error
-from aoctl.core.files import atomic_write, read_image
+from aoctl.core.files import atomic_write, read_image, read_npz
 
 from .preprocess import intensity_to_amplitude, normalise_amplitude
 
@@ -149,13 +148,7 @@ def _validated(**fields: Any) -> PhaseDiversitySet:
 def load_npz(path: str | os.PathLike) -> PhaseDiversitySet:
     """Read and validate a phase-diversity .npz (see the module docstring)."""
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such file")
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            data = {key: z[key] for key in z.files}
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
-        raise InputError(f"{p}: not a readable .npz file ({e.__class__.__name__}: {e})") from None
+    data = read_npz(p, "a phase-diversity .npz")
     missing = [k for k in ("images", "diversity", "pixel_scale") if k not in data]
     if missing:
         raise InputError(f"{p}: missing key(s) {', '.join(missing)}")

@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 import torch
 
+from aoctl.core.cancel import raise_if_cancelled
 from aoctl.core.errors import AoctlError
 from aoctl.core.optics.imaging import PhaseDiversityModel
 from aoctl.core.optics.pupil import PupilSpec
@@ -198,6 +199,7 @@ class LbfgsReconstructor:
         m = self.model
 
         def evaluate(problems: np.ndarray, free: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            raise_if_cancelled()  # a job's cancel (or the daemon's SIGTERM) stops the search within one evaluation
             f = np.empty(len(problems))
             g = np.empty((len(problems), free.shape[1]))
             for lo in range(0, len(problems), self.chunk):

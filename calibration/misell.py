@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from aoctl.core.cancel import raise_if_cancelled
 from aoctl.core.optics.propagation import Propagator
 from aoctl.core.optics.pupil import Pupil, PupilSpec
 
@@ -148,6 +149,7 @@ class MisellStart:
         tiny = torch.finfo(torch.float32).tiny
         kept, rows, cols = self.options.outside_kept, *self._frame
         for _ in range(self.options.iterations):
+            raise_if_cancelled()
             for k, d in enumerate(factors):
                 e = self.propagator(u * d)
                 inside = e[:, rows, cols]

@@ -10,7 +10,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from aoctl.core.errors import InputError
-from aoctl.core.files import IMAGE_SUFFIXES, read_image
+from aoctl.core.files import IMAGE_SUFFIXES, read_image, read_npz
 
 from .camera import Camera, CameraSettings
 from .errors import DeviceDisconnected, DeviceError, DeviceTimeout
@@ -110,10 +110,10 @@ class ReplayCamera(Camera):
                 raise InputError(f"{p}: no TIFF or PNG frames in the folder")
             frames = [read_image(q) for q in files]
         elif p.suffix == ".npz" and p.is_file():
-            with np.load(p, allow_pickle=False) as z:
-                if "frames" not in z.files:
-                    raise InputError(f"{p}: an .npz replay needs an array 'frames' (N, H, W)")
-                frames = list(z["frames"])
+            z = read_npz(p, "an .npz replay")
+            if "frames" not in z:
+                raise InputError(f"{p}: an .npz replay needs an array 'frames' (N, H, W)")
+            frames = list(z["frames"])
         else:
             raise InputError(f"{p}: not a folder of frames or an .npz file")
         shapes = {f.shape for f in frames}

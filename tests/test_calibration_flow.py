@@ -2,6 +2,7 @@
 restored after an error.  No optics: the Strehl ratio is a function of the reference, the
 reconstructor a stub, so each rule is checked alone and fast (the slow tests run the real thing)."""
 
+import shutil
 from contextlib import nullcontext
 
 import numpy as np
@@ -155,6 +156,42 @@ def test_an_abort_restores_the_reference(tmp_path):
     with pytest.raises(Cancelled, match="previous reference is restored"):
         cal.run()
     assert np.allclose(loop.reference, 0.0)
+
+
+def test_a_run_that_does_not_finish_says_how_it_ended_and_what_it_did(tmp_path):
+    from aoctl.config import Config
+    from aoctl.control.calibration_result import RunEnding
+    from aoctl.control.report import read_run, write_report
+    from aoctl.control.run_record import write_config
+
+    cal, loop = calibration(tmp_path, perfect, iterations=5, should_abort=lambda cal: len(cal.acquired) >= 3)
+    write_config(cal.run_dir, Config())
+    with pytest.raises(Cancelled):
+        cal.run()
+    ending = RunEnding.model_validate_json((cal.run_dir / "ended.json").read_text())
+    assert ending.state == "cancelled" and ending.reference_restored and ending.phase == "iteration 2"
+    assert [i.iteration for i in ending.done.iterations] == [1, 2] and ending.done.best_iteration == 0
+    assert np.allclose(ending.done.reference, 0.0) and not (cal.run_dir / "result.json").exists()
+    shutil.rmtree(cal.run_dir / "frames")  # this scripted bench's frames are flat: no focus to show
+    record = read_run(cal.run_dir)  # `aoctl report` reads it
+    assert record.ending.state == "cancelled" and len(record.result.iterations) == 2
+    html = next(p for p in write_report(cal.run_dir) if p.suffix == ".html").read_text()
+    assert "This run did not finish: cancelled during iteration 2" in html and "was put back on the loop" in html
+
+
+@pytest.mark.parametrize("error, state", [(KeyboardInterrupt(), "interrupted"), (DeviceError("cable"), "failed")])
+def test_an_interrupt_or_a_failure_before_the_first_measurement_is_recorded_too(tmp_path, error, state):
+    from aoctl.control.calibration_result import RunEnding
+
+    def fails(k, reference):
+        raise error
+
+    cal, loop = calibration(tmp_path, fails, iterations=3)
+    with pytest.raises(type(error)):
+        cal.run()
+    ending = RunEnding.model_validate_json((cal.run_dir / "ended.json").read_text())
+    assert ending.state == state and ending.phase == "start" and ending.reference_restored
+    assert ending.done is not None and ending.done.iterations == []  # the start was measured, nothing more
 
 
 def test_stop_when_converged_ends_early(tmp_path):

@@ -190,12 +190,21 @@ def test_saturated_pixels_are_masked_and_said_or_refused_by_ncc(tmp_path, capsys
     assert code == 2 and "saturated" in err
 
 
-@pytest.mark.parametrize("content", [b"", b"not a zip file at all", b"PK\x03\x04garbage"])
-def test_unreadable_files(tmp_path, capsys, content):
+@pytest.mark.parametrize(
+    "content, says",
+    [
+        (b"", "not a phase-diversity .npz (empty"),
+        (b"not a zip file at all", "not a phase-diversity .npz (not a zip archive"),
+        (b"\x80\x04\x95pickled", "not a phase-diversity .npz (not a zip archive"),  # numpy would talk of pickles
+        (b"\x93NUMPY\x01\x00", "a single .npy array, not a phase-diversity .npz"),
+        (b"PK\x03\x04garbage", "not a readable .npz archive"),
+    ],
+)
+def test_unreadable_files(tmp_path, capsys, content, says):
     p = tmp_path / "broken.npz"
     p.write_bytes(content)
     code, _, err = run(["reconstruct", str(p), "--modes", "10"], capsys)
-    assert code == 2 and "not a readable .npz" in err
+    assert code == 2 and says in err and "pickle" not in err and len(err.strip().splitlines()) == 1
     png = tmp_path / "broken.png"
     png.write_bytes(content)
     code, _, err = run(

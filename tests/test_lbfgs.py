@@ -179,3 +179,31 @@ def test_a_batch_of_samples_gives_what_each_gives_alone(small_aberrations):
         alone = rec.reconstruct(amps[i], DIV, init="random", n_starts=2, seed=3 + i)
         assert residual_rms(r.coefficients, truth[i]) < 1e-3
         assert residual_rms(r.coefficients, alone.coefficients) < 5e-4  # float32 rounding differs in a batch
+
+
+def test_a_cancel_stops_the_search_at_its_next_evaluation(small_aberrations):
+    """A job's cancel (or the daemon's SIGTERM) ends a reconstruction within one objective evaluation,
+    in the thread that asked, and nowhere else."""
+    import threading
+
+    from aoctl.core.cancel import abort_when
+    from aoctl.core.errors import Cancelled
+
+    _, amps = small_aberrations
+    rec = LbfgsReconstructor(25)
+    asked = [0]
+
+    def should_abort() -> bool:
+        asked[0] += 1
+        return asked[0] > 3
+
+    with abort_when(should_abort, "stopped by the test"), pytest.raises(Cancelled, match="stopped by the test"):
+        rec.reconstruct(amps[0], DIV)
+    assert asked[0] == 4  # once per evaluation: three ran, the fourth was refused
+
+    other: list = []  # a reconstruction on another thread does not see this thread's cancel
+    with abort_when(lambda: True):
+        t = threading.Thread(target=lambda: other.append(rec.reconstruct(amps[0], DIV)))
+        t.start()
+        t.join()
+    assert len(other) == 1 and other[0].objective < -2.99

@@ -139,7 +139,9 @@ def test_a_run_without_the_final_measurement_or_a_frames_file_still_reports(tmp_
 @pytest.mark.parametrize(
     "spoil, says",
     [
-        (lambda run: (run / "result.json").unlink(), "result.json: not found"),
+        (lambda run: (run / "result.json").unlink(), "wrote no result.json and no ended.json: it was killed"),
+        (lambda run: [(run / n).unlink() for n in ("result.json", "config.json")], "result.json: not found"),
+        (lambda run: [(run / "result.json").unlink(), (run / "ended.json").write_text("{}")], "ended.json: state"),
         (lambda run: (run / "result.json").write_text("{"), "not readable as JSON"),
         (lambda run: (run / "result.json").write_text(json.dumps({"initial_strehl": "x"})), "result.json"),
         (lambda run: (run / "frames" / "iteration_01.npz").write_bytes(b"junk"), "not a frames file"),

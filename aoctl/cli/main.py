@@ -364,8 +364,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except AoctlError as e:
         print(f"aoctl: error: {e}", file=sys.stderr)
         return EXIT_INPUT
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as e:
         print("aoctl: interrupted", file=sys.stderr)
+        for note in getattr(e, "__notes__", ()):
+            print(f"aoctl: {note}", file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader went away (| head): nothing more to say to it
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

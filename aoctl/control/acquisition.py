@@ -37,6 +37,7 @@ LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exp
 # at M = 16 the registration's shear read 0.025 on the bench, over the 0.02 at which frames are mapped
 # pixel for pixel, and the resampled frames' Strehl read 0.016 low
 PROBE_FRAMES = 64
+CANCELLED = "calibration cancelled; the previous reference is restored"
 MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
 
 
@@ -94,7 +95,7 @@ class DiversityAcquisition:
 
     def check_abort(self) -> None:
         if self.should_abort():
-            raise Cancelled("calibration cancelled; the previous reference is restored")
+            raise Cancelled(CANCELLED)
 
     def acquire(self, reference: np.ndarray, phase: str = "start") -> Acquisition:
         """The planes of `reference` + alpha Z_4; the loop converged on each; the reference restored after.

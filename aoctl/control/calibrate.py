@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aoctl.core.cancel import abort_when
 from aoctl.core.errors import Cancelled
 from aoctl.core.optics.imaging import PhaseDiversityModel
 from aoctl.core.optics.metrics import wavefront_rms
@@ -28,9 +29,9 @@ from aoctl.core.progress import StepCallback, silent
 from calibration.dataset import PhaseDiversitySet
 from drivers.truth import BenchTruth
 
-from .acquisition import DiversityAcquisition, focus_image, model_shape
+from .acquisition import CANCELLED, DiversityAcquisition, focus_image, model_shape
 from .calibration_policy import BestSoFar, converged, damping_after, update_gain
-from .calibration_result import Acquisition, CalibrationResult, FocalEstimate, IterationResult
+from .calibration_result import Acquisition, CalibrationResult, FocalEstimate, IterationResult, RunEnding
 from .calibration_settings import CalibrationSettings
 from .diversity_check import DiversityCheck, measure_diversity
 from .loop import ClosedLoop
@@ -103,6 +104,8 @@ class Calibration:
         self.diversity_check: DiversityCheck | None = None
         self._phase = "start"  # what the acquisition under way is for, as progress names it
         self.plane_shift_px: np.ndarray | None = None
+        self._first: _Measured | None = None  # the start's measurement, once made
+        self._results: list[IterationResult] = []  # the iterations done so far
 
     @property
     def registration(self) -> FocalRegistration | None:
@@ -159,7 +162,8 @@ class Calibration:
             kind="intensity",
             saturation=self.acquisition.full_scale,
         )
-        with self.loop.holding(RECONSTRUCTION_LEASE_S):  # the mirror keeps the last command meanwhile
+        # the mirror keeps the last command meanwhile; a cancel stops the search within one evaluation
+        with self.loop.holding(RECONSTRUCTION_LEASE_S), abort_when(self.acquisition.should_abort, CANCELLED):
             out = self.reconstruct(data)
         for line in out.warnings:
             self.notes.warn_once(f"focal reconstruction: {line}")
@@ -186,7 +190,8 @@ class Calibration:
             self.recorder.frames("final", final, self.config.diversity)
             final_strehl = self.strehl(final)
         except BaseException as error:
-            self._restore(initial, error)
+            restored = self._restore(initial, error)
+            self._record_ending(error, initial, restored)
             raise
         result = CalibrationResult(
             initial_strehl=first.strehl,
@@ -214,10 +219,10 @@ class Calibration:
         self._phase = "start"
         acq = self.acquire(initial)
         self.recorder.frames("iteration_00", acq, c.diversity)
-        first = _Measured(self.strehl(acq), acq.true_strehl)
+        first = self._first = _Measured(self.strehl(acq), acq.true_strehl)
         state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl, 0, initial.copy()))
         self.check_diversity(acq, state.estimate)
-        results: list[IterationResult] = []
+        results = self._results
         for k in range(1, c.iterations + 1):
             self.acquisition.check_abort()
             item = self.iteration(k, state, initial)
@@ -279,15 +284,48 @@ class Calibration:
             reference[:3] = 0.0
         return reference
 
-    def _restore(self, initial: np.ndarray, error: BaseException) -> None:
+    def _restore(self, initial: np.ndarray, error: BaseException) -> bool:
         """Put the previous reference back after `error`; a failure here is logged and noted on `error`,
-        never raised in its place."""
+        never raised in its place.  True when it is back."""
         try:
             self.loop.set_reference(initial)
             self.loop.converge()
         except Exception as failure:  # noqa: BLE001 - the original error is the one to report
             log.error("after %s, restoring the previous reference failed too: %s", error, failure)
             error.add_note(f"restoring the previous reference failed too: {failure}")
+            return False
+        return True
+
+    def _record_ending(self, error: BaseException, initial: np.ndarray, restored: bool) -> None:
+        """ended.json: how the run ended and what it had done; a failure to write it is logged, not raised."""
+        if isinstance(error, Cancelled):
+            state = "cancelled"
+        elif isinstance(error, KeyboardInterrupt | SystemExit):
+            state = "interrupted"
+        else:
+            state = "failed"
+        message = str(error).splitlines()[0] if str(error) else type(error).__name__
+        done = None
+        if self._first is not None:
+            done = CalibrationResult(
+                initial_strehl=self._first.strehl,
+                initial_true_strehl=self._first.true_strehl,
+                iterations=list(self._results),
+                reference=initial.tolist(),
+                best_iteration=0,
+                run_dir=str(self.run_dir),
+                truth_available=self.truth is not None,
+                registration=self.registration,
+                diversity_check=self.diversity_check,
+                warnings=self.warnings,
+            )
+        ending = RunEnding(
+            state=state, message=message, phase=self._phase, time=time.time(), reference_restored=restored, done=done
+        )
+        try:
+            self.recorder.ending(ending)
+        except Exception as failure:  # noqa: BLE001 - the original error is the one to report
+            log.error("could not record how the run ended: %s", failure)
 
     def _fitting_limit(self, within_limits: bool) -> float | None:
         """The truth's best Strehl for this mirror (None on hardware): within the safety limits, or not;

@@ -1,9 +1,11 @@
 """What a calibration run gives and keeps: each diversity set acquired, each reconstruction's estimate,
-each iteration's numbers and the run's result (result.json), as typed values."""
+each iteration's numbers, the run's result (result.json) and, for a run that did not finish, how it
+ended (ended.json), as typed values."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -90,6 +92,26 @@ class CalibrationResult(BaseModel):
         if self.final_strehl is not None:
             return self.final_strehl, self.final_true_strehl
         return self.best_measured()
+
+
+class RunEnding(BaseModel):
+    """How a run that wrote no result.json ended (ended.json): cancelled, failed or interrupted, where, and
+    what it had done by then."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    state: Literal["cancelled", "failed", "interrupted"] = Field(
+        description="cancelled: a cancel asked of it; interrupted: Ctrl-C or a signal; failed: an error"
+    )
+    message: str = Field(description="the error or the reason, one line")
+    phase: str = Field(description="what the run was doing: start, iteration k, final measurement, ...")
+    time: float = Field(description="Unix time of the end")
+    reference_restored: bool = Field(description="whether the reference from before the run is back on the loop")
+    done: CalibrationResult | None = Field(
+        None,
+        description="what it had done, as a result whose reference is the restored one (iteration 0); "
+        "None when it ended before its first measurement",
+    )
 
 
 class Acquisition(BaseModel):

@@ -6,6 +6,8 @@
         frames/NAME.npz          each diversity set as the models saw it (and as the camera took it)
         iterations.jsonl         one IterationResult per line, written as each ends
         result.json              the CalibrationResult, written once at the end
+        ended.json               instead of result.json, for a run cancelled, failed or interrupted:
+                                 how it ended and what it had done (RunEnding)
 
 RUN_ROOT/registration.json keeps the last run's registration, so the next run can say what changed.
 """
@@ -22,7 +24,7 @@ import numpy as np
 
 from aoctl.core.files import atomic_write
 
-from .calibration_result import Acquisition, CalibrationResult, IterationResult
+from .calibration_result import Acquisition, CalibrationResult, IterationResult, RunEnding
 from .registration import FocalRegistration
 
 log = logging.getLogger("aoctl.calibration")
@@ -98,6 +100,9 @@ class RunRecorder:
 
     def result(self, result: CalibrationResult) -> None:
         atomic_write(self.run_dir / "result.json", lambda f: f.write(result.model_dump_json(indent=2).encode()))
+
+    def ending(self, ending: RunEnding) -> None:
+        atomic_write(self.run_dir / "ended.json", lambda f: f.write(ending.model_dump_json(indent=2).encode()))
 
     def previous_registration(self, notes: Notes) -> FocalRegistration | None:
         """The last run's registration (RUN_ROOT/registration.json), None if there is none or it is unreadable."""

@@ -1,9 +1,10 @@
-"""Small file helpers shared by every layer: atomic writes, TOML and image reading with one-line errors."""
+"""Small file helpers shared by every layer: atomic writes, .npz and image reading with one-line errors."""
 
 from __future__ import annotations
 
 import os
 import tempfile
+import zipfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
@@ -34,6 +35,29 @@ def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], object]) -
         Path(tmp).unlink(missing_ok=True)
         raise
     return p
+
+
+def read_npz(path: str | os.PathLike, what: str = "an .npz file") -> dict[str, np.ndarray]:
+    """Every array of a numpy .npz archive, never unpickling; a file that is not one is a one-line InputError
+    that says what it is instead (a .npy array, or not a numpy file at all), not numpy's pickle advice."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: no such file")
+    try:
+        with p.open("rb") as f:
+            head = f.read(6)
+    except OSError as e:
+        raise InputError(f"{p}: cannot read it ({e.strerror})") from None
+    if head.startswith(b"\x93NUMPY"):
+        raise InputError(f"{p}: a single .npy array, not {what} (numpy.savez writes an .npz archive of named arrays)")
+    if not head.startswith(b"PK"):
+        kind = "empty" if not head else "not a zip archive"
+        raise InputError(f"{p}: not {what} ({kind}; an .npz is the zip archive numpy.savez writes)")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {key: z[key] for key in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
+        raise InputError(f"{p}: not a readable .npz archive ({type(e).__name__}: {str(e).splitlines()[0]})") from None
 
 
 IMAGE_SUFFIXES = (".tif", ".tiff", ".png")

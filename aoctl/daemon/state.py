@@ -20,7 +20,7 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from aoctl.core.errors import InputError, describe_validation_error
-from aoctl.core.files import atomic_write
+from aoctl.core.files import atomic_write, read_npz
 
 from .messages import Coefficients
 
@@ -122,14 +122,16 @@ class StateStore:
     def _read_matrices(self) -> Matrices:
         p = self.matrices_file
         try:
-            with np.load(p, allow_pickle=False) as z:
-                m = Matrices(
-                    interaction=z["interaction"].astype(float),
-                    control=z["control"].astype(float),
-                    modes_kept=int(z["modes_kept"]),
-                    time=float(z["time"]),
-                    noise=z["noise"].astype(float) if "noise" in z.files else None,
-                )
+            z = read_npz(p, "a matrices file")
+            m = Matrices(
+                interaction=z["interaction"].astype(float),
+                control=z["control"].astype(float),
+                modes_kept=int(z["modes_kept"]),
+                time=float(z["time"]),
+                noise=z["noise"].astype(float) if "noise" in z else None,
+            )
+        except InputError as e:
+            raise InputError(f"{e}; move it away and measure again") from None
         except Exception as e:  # noqa: BLE001 - any decoding failure is an unreadable file
             raise InputError(f"{p}: unreadable matrices ({e}); move it away and measure again") from None
         if m.interaction.ndim != 2 or m.control.shape != m.interaction.shape[::-1]:

@@ -44,13 +44,19 @@ def _coefficient_rows(record: RunRecord) -> list[dict]:
 
 
 def render_html(record: RunRecord, figures: dict[str, bytes]) -> str:
-    """The report page: summary, figures (inlined PNG), the iteration and coefficient tables."""
+    """The report page: summary, figures (inlined PNG), the iteration and coefficient tables; for a run
+    that did not finish, how it ended first, then what it had done."""
     r = record.result
+    if r is None:
+        return _env.get_template("report.html.j2").render(
+            run=record.run_dir.name, r=None, s=record.settings, ending=record.ending, figures={}
+        )
     final, final_true = r.left_on_loop()
     return _env.get_template("report.html.j2").render(
         run=record.run_dir.name,
         r=r,
         s=record.settings,
+        ending=record.ending,
         final=final,
         final_true=final_true,
         reference_rms=float(wavefront_rms(np.asarray(r.reference))),
@@ -67,12 +73,14 @@ def render_html(record: RunRecord, figures: dict[str, bytes]) -> str:
 def write_report(run_dir: str | Path) -> list[Path]:
     """strehl_residual.png, focal_images.png, reference.png, estimates.png and report.html in `run_dir`."""
     record = read_run(run_dir)
-    made = {
-        "strehl_residual": plots.strehl_figure(record),
-        "focal_images": plots.focal_figure(record),
-        "reference": plots.reference_figure(record),
-        "estimates": plots.estimates_figure(record),
-    }
+    made = {}
+    if record.result is not None:
+        made = {
+            "strehl_residual": plots.strehl_figure(record),
+            "focal_images": plots.focal_figure(record),
+            "reference": plots.reference_figure(record),
+            "estimates": plots.estimates_figure(record),
+        }
     figures = {name: _png(fig) for name, fig in made.items() if fig is not None}
     out = []
     for name, png in figures.items():

@@ -82,7 +82,8 @@ def strehl_figure(record: RunRecord) -> Figure:
         zoom.set_xlim(0.5, max(i.iteration for i in r.iterations) + (1.5 if r.final_strehl is not None else 0.5))
     zoom.set_title("the same, iterations only")
     if r.iterations:
-        resid.semilogy([i.iteration for i in r.iterations], [i.residual_rms for i in r.iterations], "o-")
+        plot = resid.semilogy if any(i.residual_rms > 0 for i in r.iterations) else resid.plot  # all 0: exact
+        plot([i.iteration for i in r.iterations], [i.residual_rms for i in r.iterations], "o-")
         resid.set_xticks([i.iteration for i in r.iterations])
     resid.set(xlabel="iteration", ylabel="estimated residual RMS (waves)", title="focus wavefront left (estimate)")
     resid.grid(alpha=0.3, which="both")

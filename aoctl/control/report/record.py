@@ -10,10 +10,11 @@ import numpy as np
 from pydantic import ValidationError
 
 from aoctl.core.errors import InputError, describe_validation_error
+from aoctl.core.files import read_npz
 from aoctl.core.optics.imaging import PhaseDiversityModel
 from calibration.preprocess import background_level
 
-from ..calibration_result import CalibrationResult
+from ..calibration_result import CalibrationResult, RunEnding
 from ..calibration_settings import CalibrationSettings
 from ..frame_stack import BORDER_PX
 
@@ -30,11 +31,12 @@ class FocusPanel:
 @dataclass
 class RunRecord:
     run_dir: Path
-    result: CalibrationResult
+    result: CalibrationResult | None  # None: the run ended before its first measurement (see `ending`)
     settings: CalibrationSettings
     panels: list[FocusPanel]
     diffraction_limited: np.ndarray  # (H, W) at the models' pixel scale, sums to 1
     missing: list[str] = field(default_factory=list)  # frame files the run should have written and did not
+    ending: RunEnding | None = None  # a run that did not finish: how it ended (ended.json)
 
     @property
     def pixel_scale(self) -> float:
@@ -61,11 +63,10 @@ def _settings(run_dir: Path) -> CalibrationSettings:
 
 def focus_image(path: Path) -> np.ndarray:
     """The in-focus plane of one frames/*.npz, averaged, background off, unit flux."""
-    try:
-        with np.load(path) as f:
-            frames, diversity = f["frames"], f["diversity"]
-    except (OSError, KeyError, ValueError) as e:
-        raise InputError(f"{path}: not a frames file of a calibration run ({e})") from None
+    z = read_npz(path, "a frames file of a calibration run")
+    if "frames" not in z or "diversity" not in z:
+        raise InputError(f"{path}: not a frames file of a calibration run (no 'frames' and 'diversity' arrays)")
+    frames, diversity = z["frames"], z["diversity"]
     plane = frames[int(np.argmin(np.abs(diversity)))].astype(float)
     image = plane.mean(axis=0) - background_level(plane, BORDER_PX)
     total = image.sum()
@@ -79,13 +80,27 @@ def read_run(run_dir: str | Path) -> RunRecord:
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise InputError(f"{run_dir}: not a directory")
-    raw = _json(run_dir / "result.json")
-    try:
-        result = CalibrationResult.model_validate(raw)
-    except ValidationError as e:
-        raise InputError(f"{run_dir / 'result.json'}: {describe_validation_error(e)}") from None
+    ending = None
+    if not (run_dir / "result.json").exists() and (run_dir / "ended.json").exists():
+        try:
+            ending = RunEnding.model_validate(_json(run_dir / "ended.json"))
+        except ValidationError as e:
+            raise InputError(f"{run_dir / 'ended.json'}: {describe_validation_error(e)}") from None
+        result = ending.done
+    elif not (run_dir / "result.json").exists() and (run_dir / "config.json").exists():
+        raise InputError(
+            f"{run_dir}: the run wrote no result.json and no ended.json: it was killed (or is still running)"
+        )
+    else:
+        raw = _json(run_dir / "result.json")
+        try:
+            result = CalibrationResult.model_validate(raw)
+        except ValidationError as e:
+            raise InputError(f"{run_dir / 'result.json'}: {describe_validation_error(e)}") from None
     settings = _settings(run_dir)
     frames, panels, missing = run_dir / "frames", [], []
+    if result is None:
+        return RunRecord(run_dir, None, settings, [], _diffraction_limited((128, 128), settings), [], ending)
 
     def panel(name: str, label: str, strehl: float | None) -> None:
         path = frames / f"{name}.npz"
@@ -105,6 +120,11 @@ def read_run(run_dir: str | Path) -> RunRecord:
     if result.final_strehl is not None:
         panel("final", f"final: iteration {result.best_iteration}'s reference", result.final_strehl)
     shape = panels[0].image.shape if panels else (128, 128)
+    return RunRecord(run_dir, result, settings, panels, _diffraction_limited(shape, settings), missing, ending)
+
+
+def _diffraction_limited(shape: tuple[int, int], settings: CalibrationSettings) -> np.ndarray:
+    """(H, W) the unaberrated focus at the run's pixel scale, unit flux."""
     dl = PhaseDiversityModel(4, 128, shape, settings.pixel_scale).intensity(np.zeros((1, 4)), [0.0])[0, 0]
     dl = dl.double().numpy()
-    return RunRecord(run_dir, result, settings, panels, dl / dl.sum(), missing)
+    return dl / dl.sum()
