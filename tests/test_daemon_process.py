@@ -216,7 +216,11 @@ def test_two_daemons_with_different_endpoints_cannot_share_a_state_directory(tmp
 def test_client_verbs_and_a_missing_daemon(tmp_path):
     cfg = write_config(tmp_path)
     r = aoctl("status", "--config", str(cfg), "--timeout", "0.5")
-    assert r.returncode == 2 and "no answer from the daemon" in r.stderr
+    assert r.returncode == 2 and "aoctl serve" in r.stderr  # within the timeout: no daemon yet
+    r = aoctl("status", "--config", str(cfg), "--timeout", "600")  # a refused connection is not waited out
+    endpoint = load_config(cfg).daemon.command_endpoint
+    assert r.returncode == 2 and f"no daemon is listening at {endpoint} (connection refused)" in r.stderr
+    assert "start one with `aoctl serve`" in r.stderr
     p = start_process(cfg)
     try:
         wait_ready(cfg, p)
@@ -239,6 +243,8 @@ def test_client_verbs_and_a_missing_daemon(tmp_path):
         assert json.loads(r.stdout)["runs"][0]["run_dir"] == result["run_dir"]
         r = aoctl("history", "--config", str(cfg))  # a table with local times
         assert r.returncode == 0 and result["run_dir"] in r.stdout and r.stdout.startswith("time")
+        r = aoctl("history", "--reference", "--config", str(cfg))  # "back" numbers what reference.restore takes
+        assert r.returncode == 0 and r.stdout.startswith("back") and "calibration" in r.stdout
         assert time.strftime("%Y-%m-%d") in r.stdout
         r = aoctl("loop", "start", "--config", str(cfg))
         assert r.returncode == 0

@@ -14,6 +14,7 @@ import uuid
 from collections.abc import Callable, Iterable, Iterator
 
 import zmq
+from zmq.utils.monitor import recv_monitor_message
 
 from aoctl.core.errors import AoctlError
 
@@ -33,6 +34,13 @@ class DaemonUnavailable(AoctlError):
     """No answer within the timeout."""
 
 
+REFUSED_S = 1.0  # refused this long with no handshake: nobody listens (the daemon's own start takes longer)
+START_HINT = "start one with `aoctl serve` (on a lab PC: `systemctl start aoctl`)"
+_FAILED_HANDSHAKE = (
+    zmq.EVENT_HANDSHAKE_FAILED_AUTH | zmq.EVENT_HANDSHAKE_FAILED_PROTOCOL | zmq.EVENT_HANDSHAKE_FAILED_NO_DETAIL
+)
+
+
 class DaemonClient:
     def __init__(self, config: DaemonSettings, endpoint: str | None = None, timeout_s: float = 10.0) -> None:
         self.endpoint = endpoint or config.command_endpoint
@@ -40,8 +48,41 @@ class DaemonClient:
         self._context = zmq.Context.instance()
         self._socket = self._context.socket(zmq.DEALER)
         self._socket.setsockopt(zmq.LINGER, 0)
+        # queue nothing for a connection not yet made: a request refused now is never delivered later,
+        # when a daemon comes up (a stale loop.start must not run minutes after its client gave up)
+        self._socket.setsockopt(zmq.IMMEDIATE, 1)
         client_configure(config)(self._socket)
+        # the connection's fate (refused, handshake failed, up) tells a missing daemon from a slow one
+        self._monitor = self._socket.get_monitor_socket(
+            zmq.EVENT_CONNECT_RETRIED | zmq.EVENT_HANDSHAKE_SUCCEEDED | zmq.EVENT_DISCONNECTED | _FAILED_HANDSHAKE
+        )
+        self._link: str | None = None  # "refused", "handshake failed" or "up", from the monitor
         self._socket.connect(self.endpoint)
+
+    def _link_state(self) -> str | None:
+        while self._monitor.poll(0):
+            event = recv_monitor_message(self._monitor)["event"]
+            if event == zmq.EVENT_HANDSHAKE_SUCCEEDED:
+                self._link = "up"
+            elif event & _FAILED_HANDSHAKE:
+                self._link = "handshake failed"
+            elif event == zmq.EVENT_DISCONNECTED:
+                self._link = "down"
+            elif event == zmq.EVENT_CONNECT_RETRIED and self._link != "up":
+                self._link = "refused"
+        return self._link
+
+    def _unreachable(self, waited_s: float) -> DaemonUnavailable | None:
+        """Why no request can be sent yet, once the monitor has made it plain; None while it may still come."""
+        link = self._link_state()
+        if link == "handshake failed":
+            return DaemonUnavailable(
+                f"the daemon at {self.endpoint} refused this client's CURVE handshake: check client_secret_key, "
+                "server_public_key and that the key is in the daemon's authorized_clients"
+            )
+        if link == "refused" and waited_s >= REFUSED_S:
+            return DaemonUnavailable(f"no daemon is listening at {self.endpoint} (connection refused); {START_HINT}")
+        return None
 
     def request(self, cmd: str, timeout_s: float | None = None, **arguments) -> dict:
         """The result of one command; DaemonError for an error reply, DaemonUnavailable on timeout."""
@@ -57,18 +98,31 @@ class DaemonClient:
         deadline = time.monotonic() + wait_s
         # a DEALER with no connected peer (a refused CURVE handshake, a daemon not up) blocks in send:
         # wait for room as long as for an answer, then give up as on a missing answer
+        start = time.monotonic()
         try:
-            if not self._socket.poll(wait_s * 1e3, zmq.POLLOUT):
-                raise zmq.Again()
+            while not self._socket.poll(min(100.0, max(0.0, deadline - time.monotonic()) * 1e3), zmq.POLLOUT):
+                why = self._unreachable(time.monotonic() - start)
+                if why is not None:
+                    raise why
+                if time.monotonic() >= deadline:
+                    raise zmq.Again()
             self._socket.send_multipart([b"", json.dumps(doc).encode()], zmq.NOBLOCK)
         except zmq.Again:
-            raise DaemonUnavailable(f"cannot reach the daemon at {self.endpoint} within {wait_s:g} s") from None
+            raise DaemonUnavailable(
+                f"cannot reach the daemon at {self.endpoint} within {wait_s:g} s (no connection); {START_HINT}"
+            ) from None
         while True:
             left = deadline - time.monotonic()
-            if left <= 0 or not self._socket.poll(left * 1e3):
+            if left <= 0:
                 raise DaemonUnavailable(
-                    f"no answer from the daemon at {self.endpoint} within {timeout_s or self.timeout_s:g} s"
+                    f"no answer from the daemon at {self.endpoint} within {wait_s:g} s"
+                    + ("" if self._link == "up" else f" (no connection); {START_HINT}")
                 )
+            if not self._socket.poll(min(left, 0.1) * 1e3):
+                why = self._unreachable(time.monotonic() - start)
+                if why is not None:
+                    raise why
+                continue
             frames = self._socket.recv_multipart()
             reply = json.loads(frames[-1])
             if reply.get("id") == doc.get("id"):
@@ -88,6 +142,8 @@ class DaemonClient:
             time.sleep(poll_s)
 
     def close(self) -> None:
+        self._socket.disable_monitor()
+        self._monitor.close(linger=0)
         self._socket.close(linger=0)
 
     def __enter__(self) -> DaemonClient:
