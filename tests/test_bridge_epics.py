@@ -8,6 +8,7 @@ import signal
 import socket
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -62,8 +63,9 @@ def ioc_log(cfg) -> str:
 
 @pytest.mark.slow
 def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_access):
-    from caproto import AlarmSeverity
+    from caproto import AlarmSeverity, AlarmStatus
     from caproto.sync.client import read, write
+    from caproto.threading.client import Context
 
     def value(pv: str):
         data = read(PREFIX + pv, timeout=10.0, repeater=False).data
@@ -90,6 +92,11 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
 
         assert wait_until(connected, 60.0), ioc_log(cfg)
         assert value("LOOP:RUNNING") == 0 and value("MIRROR:STATE") == "known"
+        # not measured yet (the loop never ran, no calibration): INVALID with UDF, not a plain 0.0
+        for name in ("LOOP:RATE_HZ", "STREHL"):
+            undefined = read(PREFIX + name, data_type="time", timeout=10.0, repeater=False)
+            assert undefined.metadata.severity == AlarmSeverity.INVALID_ALARM, name
+            assert undefined.metadata.status == AlarmStatus.UDF, name
         assert wait_until(lambda: value("HEARTBEAT") > 0, 10.0)  # the heartbeat topic reaches the PV
 
         # a command the daemon refuses: the put fails and CMD:ERROR says why
@@ -102,12 +109,36 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
         assert wait_until(lambda: value("JOB:STATE") == "done", 120.0), ioc_log(cfg)
         assert value("JOB:KIND") == "interaction.measure"
 
+        # a fraction where a whole number is meant is refused, not truncated
+        with pytest.raises(caproto.ErrorResponseReceived):
+            write(PREFIX + "CALIBRATE", 2.5, notify=True, timeout=10.0, repeater=False)
+        assert "whole number" in text("CMD:ERROR") and value("JOB:KIND") == "interaction.measure"
+
         write(PREFIX + "LOOP:GAIN", 0.4, notify=True, timeout=10.0, repeater=False)
         assert wait_until(lambda: abs(value("LOOP:GAIN_RBV") - 0.4) < 1e-9, 10.0)
         write(PREFIX + "LOOP:START", 1, notify=True, timeout=10.0, repeater=False)
         assert wait_until(lambda: value("LOOP:RUNNING") == 1 and value("LOOP:STEPS") > 3, 30.0)
         rms = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=10.0, repeater=False)
         assert rms.metadata.severity == AlarmSeverity.NO_ALARM and rms.data[0] >= 0
+        # each PV is posted only when it changes: a status PV at most at the poll rate (2 Hz), a PV that
+        # does not change not at all (caproto's shared group alarm posted every PV on every alarm write)
+        counts = {"LOOP:RMS_PX": 0, "LOOP:GAIN_RBV": 0}
+        monitors = Context()
+        try:
+            subs, callbacks = [], []  # caproto holds callbacks weakly: keep them
+            for pv in monitors.get_pvs(*(PREFIX + name for name in counts), timeout=10.0):
+                pv.wait_for_connection(timeout=10.0)
+                name = pv.name[len(PREFIX) :]
+                callbacks.append(lambda sub, response, name=name: counts.__setitem__(name, counts[name] + 1))
+                subs.append(pv.subscribe(data_type="time"))
+                subs[-1].add_callback(callbacks[-1])
+            time.sleep(5.0)
+            for sub in subs:
+                sub.clear()
+        finally:
+            monitors.disconnect()
+        assert 1 <= counts["LOOP:RMS_PX"] <= 1 + 2 * 5.0 + 2, counts  # the first value, then <= 2 Hz
+        assert counts["LOOP:GAIN_RBV"] == 1, counts  # unchanged: the first value only
 
         write(PREFIX + "MIRROR:SAFE", 1, notify=True, timeout=10.0, repeater=False)
         assert wait_until(lambda: value("LOOP:RUNNING") == 0, 10.0)
@@ -120,6 +151,13 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
         gone = read(PREFIX + "LOOP:RMS_PX", data_type="time", timeout=10.0, repeater=False)
         assert gone.metadata.severity == AlarmSeverity.INVALID_ALARM
         assert ioc.poll() is None  # the IOC lives on, waiting for the daemon
+        # a new daemon on the same endpoint: the IOC follows it (it does not keep asking for the old job)
+        daemon = start_process(cfg)
+        wait_ready(cfg, daemon)
+        assert wait_until(connected, 60.0), ioc_log(cfg)
+        assert value("JOB:STATE") == "idle" and value("MIRROR:STATE") == "known"
+        write(PREFIX + "INTERACTION:MEASURE", 1, notify=True, timeout=10.0, repeater=False)
+        assert wait_until(lambda: value("JOB:STATE") == "done", 120.0), ioc_log(cfg)
     finally:
         for p in (ioc, daemon):
             if p is not None and p.poll() is None:
@@ -128,3 +166,15 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
                     p.wait(20)
                 except subprocess.TimeoutExpired:
                     p.kill()
+
+
+def test_the_ioc_serves_on_loopback_unless_an_interface_is_named(monkeypatch):
+    from aoctl.bridge.epics import choose_interfaces
+    from aoctl.daemon.settings import DaemonSettings
+
+    monkeypatch.delenv("EPICS_CAS_INTF_ADDR_LIST", raising=False)
+    default = DaemonSettings().epics.interfaces
+    assert choose_interfaces(None, default) == ["127.0.0.1"]
+    assert choose_interfaces(["0.0.0.0"], default) == ["0.0.0.0"]  # a flag is deliberate
+    monkeypatch.setenv("EPICS_CAS_INTF_ADDR_LIST", "10.1.2.3 127.0.0.1")  # so is the EPICS variable
+    assert choose_interfaces(None, default) == ["10.1.2.3", "127.0.0.1"]

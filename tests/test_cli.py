@@ -319,7 +319,7 @@ def test_client_verbs_import_nothing_heavy():
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0 and r.stdout.strip() == "[]", r.stdout + r.stderr
-    assert "no answer from the daemon" in r.stderr
+    assert "cannot reach the daemon at ipc:///nonexistent/aoctl" in r.stderr and "aoctl serve" in r.stderr
 
 
 def test_ci_runs_the_readme_test_command_and_then_the_slow_tests():

@@ -5,6 +5,7 @@ aoctl status | aoctl loop start|stop|gain G | aoctl watch [TOPIC ...]
 aoctl send CMD [KEY=VALUE ...] [--wait]      # any command of docs/daemon_protocol.md
 aoctl history [--reference] | aoctl keys generate DIR --name NAME
 aoctl bridge epics [--prefix AO:]            # an EPICS Channel Access IOC in front of the daemon
+aoctl bridge tango [--device D] [--nodb --port P] [--allow-writes]   # a Tango device server
 """
 
 from __future__ import annotations
@@ -67,9 +68,27 @@ def add_parsers(sub) -> None:
     _connection_flags(p)
 
     p = sub.add_parser("bridge", help="a facility control-system bridge to the running daemon (a process of its own)")
-    p.add_argument("system", choices=["epics"], help="epics: a Channel Access IOC (pip install 'aoctl[epics]')")
-    p.add_argument("--prefix", default="AO:", help="PV name prefix (default AO:)")
-    p.add_argument("--interface", action="append", help="address to serve on (default: EPICS_CAS_INTF_ADDR_LIST)")
+    p.add_argument(
+        "system",
+        choices=["epics", "tango"],
+        help="epics: a Channel Access IOC (pip install 'aoctl[epics]'); tango: a Tango device server "
+        "(pip install 'aoctl[tango]')",
+    )
+    p.add_argument("--prefix", help="epics: PV name prefix (default [daemon.epics] prefix, AO:)")
+    p.add_argument(
+        "--interface",
+        action="append",
+        help="epics: address to serve on, repeatable (default EPICS_CAS_INTF_ADDR_LIST, else [daemon.epics] "
+        "interfaces: loopback)",
+    )
+    p.add_argument("--device", help="tango: the device name (default [daemon.tango] device, aoctl/ao/1)")
+    p.add_argument(
+        "--allow-writes",
+        action="store_true",
+        help="tango: accept the commands and writes that move the mirror (off by default: Tango has no login)",
+    )
+    p.add_argument("--nodb", action="store_true", help="tango: run without a Tango database (needs --port)")
+    p.add_argument("--port", type=int, help="tango: the server's TCP port")
     _connection_flags(p)
 
     p = sub.add_parser("keys", help="CURVE key pairs for the daemon and its clients")
@@ -204,9 +223,33 @@ def calibrate_via_daemon(args: argparse.Namespace, config, settings) -> int:
 def cmd_bridge(args: argparse.Namespace, config) -> int:
     import logging
 
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    if args.system == "tango":
+        return _tango(args, config)
+    if args.device or args.allow_writes or args.nodb or args.port is not None:
+        raise InputError("--device, --allow-writes, --nodb and --port are for the Tango bridge")
     try:
         from aoctl.bridge.epics import serve_ioc
     except ImportError as e:
         raise InputError(f"the EPICS bridge needs caproto: pip install 'aoctl[epics]' ({e})") from None
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     return serve_ioc(config.daemon, args.prefix, args.interface)
+
+
+def _tango(args: argparse.Namespace, config) -> int:
+    if args.prefix or args.interface:
+        raise InputError("--prefix and --interface are for the EPICS bridge")
+    if args.nodb and args.port is None:
+        raise InputError("--nodb needs --port: without a database, clients find the device by host and port")
+    try:
+        from aoctl.bridge.tango import serve_tango
+    except ImportError as e:
+        raise InputError(f"the Tango bridge needs pytango: pip install 'aoctl[tango]' ({e})") from None
+    settings = config.daemon.tango
+    device = args.device or settings.device
+    from aoctl.daemon.settings import TangoSettings
+
+    try:
+        TangoSettings(device=device)
+    except ValueError:
+        raise InputError(f"--device {device!r}: a Tango device name is domain/family/member") from None
+    return serve_tango(config.daemon, device, args.allow_writes or settings.allow_writes, args.nodb, args.port)

@@ -1,4 +1,4 @@
-"""config.toml [daemon]: endpoints, state directory, limits, control and CURVE security."""
+"""config.toml [daemon]: endpoints, state directory, limits, control, CURVE security, the web view and bridges."""
 
 from __future__ import annotations
 
@@ -38,6 +38,35 @@ class WebSettings(BaseModel):
     )
 
 
+class EpicsSettings(BaseModel):
+    """`aoctl bridge epics`: a Channel Access IOC in front of the daemon (pip install 'aoctl[epics]')."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    prefix: str = Field("AO:", min_length=1, max_length=32, description="PV name prefix")
+    interfaces: list[str] = Field(
+        ["127.0.0.1"],
+        min_length=1,
+        description="addresses the IOC serves on; beyond loopback, every client on that network can move the "
+        "mirror through the command PVs (Channel Access has no login): name the interface deliberately",
+    )
+
+
+class TangoSettings(BaseModel):
+    """`aoctl bridge tango`: a Tango device server in front of the daemon (pip install 'aoctl[tango]')."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    device: str = Field(
+        "aoctl/ao/1", pattern=r"^[^/\s]+/[^/\s]+/[^/\s]+$", description="the device name, domain/family/member"
+    )
+    allow_writes: bool = Field(
+        False,
+        description="accept the commands and writes that move the mirror (Tango has no authentication of its own: "
+        "leave off unless the facility's Tango access control guards the device); MirrorSafe is always allowed",
+    )
+
+
 class DaemonSettings(BaseModel):
     """`aoctl serve` and the clients that talk to it."""
 
@@ -60,6 +89,8 @@ class DaemonSettings(BaseModel):
     )
     curve: CurveSettings = CurveSettings()
     web: WebSettings = WebSettings()
+    epics: EpicsSettings = EpicsSettings()
+    tango: TangoSettings = TangoSettings()
     client_secret_key: str | None = Field(None, description="clients: this client's NAME.key_secret (CURVE)")
     server_public_key: str | None = Field(None, description="clients: the daemon's NAME.key (CURVE)")
 
