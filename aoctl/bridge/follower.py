@@ -3,7 +3,9 @@ its events heard, its commands sent, and all of it surviving the daemon's restar
 
 A bridge (EPICS, Tango) is a client of `aoctl serve` in a process of its own. `DaemonFollower`
 runs two threads: one polls `status` every `period_s` (and `job.status` of the job in view),
-one subscribes to the `event` and `heartbeat` topics. Each result goes to `on_update(kind, doc)`:
+one subscribes to the `event` and `heartbeat` topics; an event (the loop started, a fault, a
+job ended) asks for a poll at once, no sooner than EARLIEST_POLL_S after the last, so that a
+change reaches the bridge in milliseconds rather than at the next period. Each result goes to `on_update(kind, doc)`:
 
     "status"    the status reply (the daemon answers)
     "job"       the job in view: the running one, else the last one this bridge started
@@ -30,6 +32,7 @@ from aoctl.daemon.settings import DaemonSettings
 log = logging.getLogger("aoctl.bridge")
 
 STATUS_PERIOD_S = 0.5  # how often status is polled: the rate of every status-fed PV or attribute
+EARLIEST_POLL_S = 0.1  # an event asks for a poll at once, but never sooner than this after the last
 
 
 class DaemonFollower:
@@ -50,6 +53,7 @@ class DaemonFollower:
         self._pid: int | None = None  # the daemon process answering, and its uptime: to see a restart
         self._uptime = 0.0
         self._stop = threading.Event()
+        self._wake = threading.Event()  # an event came: poll now (what changed is in status)
         self._threads: list[threading.Thread] = []
         self.up = False
         self.running: str | None = None  # the job the daemon runs now, as the last status said
@@ -67,6 +71,7 @@ class DaemonFollower:
 
     def stop(self) -> None:
         self._stop.set()
+        self._wake.set()
 
     def started_job(self, job: str) -> None:
         """A job this bridge started: followed after it ends, until another starts."""
@@ -104,7 +109,9 @@ class DaemonFollower:
                 client = None  # a fresh connection: the next daemon may come up on the same endpoint
             except Exception:  # noqa: BLE001 - one bad update must not end the bridge
                 log.exception("status poll failed")
-            self._stop.wait(max(0.0, self.period_s - (time.monotonic() - started)))
+            self._stop.wait(EARLIEST_POLL_S)
+            self._wake.wait(max(0.0, self.period_s - (time.monotonic() - started)))
+            self._wake.clear()
         if client is not None:
             client.close()
 
@@ -144,6 +151,8 @@ class DaemonFollower:
             try:
                 for topic, message in subscribe(self.daemon, ["event", "heartbeat"], timeout_s=1.0):
                     self.on_update(topic, message)
+                    if topic == "event":
+                        self._wake.set()
                     if self._stop.is_set():
                         return
             except Exception as e:  # noqa: BLE001 - subscribe again after any socket trouble
