@@ -100,7 +100,7 @@ def test_writes_are_refused_unless_allowed_and_bad_values_change_nothing(bench):
         with pytest.raises(tango.DevFailed) as refused:
             act()
         assert refused.value.args[0].reason == "AOCTL_WRITES_OFF"
-    assert holder["daemon"].service.devices.mirror.writes == writes and not reader.LoopRunning
+    assert holder["daemon"].service.devices.mirror.writes == writes and not holder["daemon"].service.runner.running
     assert "--allow-writes" in reader.LastError
     reader.MirrorSafe()  # always allowed
     ao.LoopGain = 0.4

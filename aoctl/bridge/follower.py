@@ -69,9 +69,13 @@ class DaemonFollower:
             t.start()
             self._threads.append(t)
 
-    def stop(self) -> None:
+    def stop(self, join_s: float = 6.0) -> None:
+        """Stop both threads and wait for them (a bridge tearing down must not be called back after)."""
         self._stop.set()
         self._wake.set()
+        for t in self._threads:
+            if t is not threading.current_thread():
+                t.join(join_s)
 
     def started_job(self, job: str) -> None:
         """A job this bridge started: followed after it ends, until another starts."""
@@ -99,6 +103,8 @@ class DaemonFollower:
                 if client is None:
                     client = DaemonClient(self.daemon, timeout_s=self.request_timeout_s)
                 self._poll_once(client)
+                if self._stop.is_set():
+                    break
             except (DaemonUnavailable, OSError) as e:
                 if self.up:
                     log.warning("the daemon stopped answering: %s", e)
@@ -149,7 +155,9 @@ class DaemonFollower:
     def _listen_forever(self) -> None:
         while not self._stop.is_set():
             try:
-                for topic, message in subscribe(self.daemon, ["event", "heartbeat"], timeout_s=1.0):
+                for topic, message in subscribe(self.daemon, ["event", "heartbeat"], timeout_s=5.0):
+                    if self._stop.is_set():
+                        return
                     self.on_update(topic, message)
                     if topic == "event":
                         self._wake.set()

@@ -123,6 +123,7 @@ class AdaptiveOptics(Device):
         self._error = ""
         self._focal: tuple[str, np.ndarray] | None = None  # (run_dir, image)
         self._pushed: dict[str, tuple] = {}
+        self._closing = False
         for name in self.EVENTS:
             self.set_change_event(name, True, False)
         self.set_state(DevState.INIT)
@@ -136,11 +137,14 @@ class AdaptiveOptics(Device):
                  "allowed" if self.allow_writes else "refused (MirrorSafe always allowed)")  # fmt: skip
 
     def delete_device(self) -> None:
-        self.follower.stop()
+        self._closing = True
+        self.follower.stop()  # joins its threads: nothing pushes an event on a deleted device
         self.commands.close()
 
     # --- following the daemon (the follower's threads) ---------------------------------
     def _on_update(self, kind: str, doc: Any) -> None:
+        if self._closing:
+            return
         with self._lock:
             if kind == "status":
                 self._status, self._down = doc, None
