@@ -241,14 +241,37 @@ def phase_sigterm(
         took = time.monotonic() - t
         commands = [json.loads(x) for x in (folder / f"sigterm-{k}" / "mirror-commands.jsonl").read_text().splitlines()]
         last = commands[-1]
+        marks = _log_marks(folder / f"sigterm-{k}" / "serve.log")
         outcomes.append({"exit": code, "stop_s": round(took, 3), "job_state": info["state"],
                          "job_message": info["message"], "safe": "safe" in last["reason"]
-                         and bool(np.allclose(last["volts"], 0.0))})  # fmt: skip
-    running = [o["stop_s"] for o in outcomes if o["job_state"] == "running"]
+                         and bool(np.allclose(last["volts"], 0.0)), **marks})  # fmt: skip
+    running = [o for o in outcomes if o["job_state"] == "running"]
+
+    def spread(key: str) -> dict | None:
+        values = [o[key] for o in running if o.get(key) is not None]
+        return {"median": round(float(np.median(values)), 3), "max": max(values)} if values else None
+
     return {"trials": trials, "clean_exits": sum(o["exit"] == 0 for o in outcomes),
             "ended_safe": sum(o["safe"] for o in outcomes), "during_a_job": len(running),
-            "stop_s_median": float(np.median(running)) if running else None,
-            "stop_s_max": max(running) if running else None, "outcomes": outcomes}  # fmt: skip
+            "to_exit_s": spread("stop_s"), "to_job_ended_s": spread("job_ended_s"),
+            "to_mirror_safe_s": spread("mirror_safe_s"), "outcomes": outcomes}  # fmt: skip
+
+
+def _log_marks(log: Path) -> dict:
+    """Seconds from the SIGTERM line of serve.log to the job's end and to "mirror safe, devices closed"."""
+    from datetime import datetime
+
+    def at(line: str) -> float:
+        return datetime.strptime(line[:23], "%Y-%m-%d %H:%M:%S,%f").timestamp()
+
+    lines = log.read_text().splitlines()
+    signal_at = next((at(x) for x in lines if "signal SIGTERM" in x), None)
+    ended = next((at(x) for x in lines if "calibrate job" in x and ("cancelled" in x or "done" in x)), None)
+    safe = next((at(x) for x in lines if "mirror safe, devices closed" in x), None)
+    if signal_at is None:
+        return {}
+    return {"job_ended_s": None if ended is None or ended < signal_at else round(ended - signal_at, 3),
+            "mirror_safe_s": None if safe is None else round(safe - signal_at, 3)}  # fmt: skip
 
 
 GOOD_STATE = '{"version": 1, "reference": {"time": 1, "coefficients": [0, 0, 0, 0.01], "source": "set"}}'

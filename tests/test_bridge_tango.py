@@ -25,6 +25,7 @@ from tests.daemon_rig import ThreadDaemon, write_config
 from tests.hv_rig import wait_until
 
 WRITER, READER = "aoctl/ao/1", "aoctl/ao/readonly"
+pytestmark = pytest.mark.slow  # a daemon and a device server for the module, and a calibration job
 
 
 @pytest.fixture(scope="module")

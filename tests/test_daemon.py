@@ -315,6 +315,26 @@ def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
         c.request("loop.stop")
 
 
+@pytest.mark.slow  # a fresh daemon, its interaction matrix and a one-iteration calibration
+def test_a_calibration_on_a_daemon_without_a_matrix_measures_one_first(tmp_path):
+    d = ThreadDaemon(write_config(tmp_path))
+    try:
+        with d.client() as c:
+            assert c.request("status")["loop"]["interaction_matrix"] is False
+            job = c.request("calibrate", iterations=1)  # no not_ready: the job measures the matrix first
+            messages = set()
+            while (info := c.request("job.status", job=job["job"]))["state"] == "running":
+                messages.add(info["message"])
+                time.sleep(0.05)
+            assert info["state"] == "done", info["error"]
+            assert any(m.startswith("interaction matrix first: push-pull") for m in messages), messages
+            assert len(info["events"]) == 1 and info["events"][0]["iteration"] == 1  # the iterations, as ever
+            assert c.request("status")["loop"]["interaction_matrix"] is True
+        assert d.service.state.matrices is not None  # saved, as interaction.measure saves it
+    finally:
+        d.stop()
+
+
 @pytest.mark.slow  # a whole calibration job (9 s on an idle 2-core machine)
 def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives(tmp_path):
     d = ThreadDaemon(write_config(tmp_path))

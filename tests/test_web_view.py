@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import time
@@ -71,8 +72,25 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _post(url: str, doc) -> tuple[int, dict]:
-    req = urllib.request.Request(url, data=json.dumps(doc).encode(), headers={"Content-Type": "application/json"})
+class Page:
+    """What a browser holds after loading the view: its session cookie and the token in the page."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        with urllib.request.urlopen(url, timeout=10) as r:
+            self.cookie = r.headers["Set-Cookie"].split(";")[0]
+            html = r.read().decode()
+        self.token = re.search(r'name="aoctl-token" content="([0-9a-f]+)"', html).group(1)
+
+    def post(self, path: str, doc, **headers) -> tuple[int, dict]:
+        sent = {"Content-Type": "application/json", "Cookie": self.cookie, "X-Aoctl-Token": self.token,
+                "Origin": self.url.rstrip("/"), **headers}  # fmt: skip
+        return _post(self.url + path, doc, {k: v for k, v in sent.items() if v is not None})
+
+
+def _post(url: str, doc, headers: dict | None = None) -> tuple[int, dict]:
+    body = doc if isinstance(doc, bytes) else json.dumps(doc).encode()
+    req = urllib.request.Request(url, data=body, headers=headers or {"Content-Type": "application/json"})
     try:
         with urllib.request.urlopen(req, timeout=10) as r:
             return r.status, json.loads(r.read())
@@ -138,12 +156,17 @@ def test_the_page_shows_the_loop_and_a_calibration_live_and_cancels_it(web_daemo
         first = int(text("seq"))
         _until(lambda: int(text("seq")) >= first + 2, what="live updates")
         with DaemonClient(config.daemon) as c:
-            c.wait_job(c.request("interaction.measure")["job"])
+            browser.find_element("id", "measure").click()  # from the page, confirmed in its dialog
+            browser.switch_to.alert.accept()
+            _until(lambda: "measure the interaction matrix: sent" in text("command-result"), what="the measure sent")
+            _until(lambda: c.request("status")["loop"]["interaction_matrix"], timeout_s=120, what="the matrix")
+            _until(lambda: text("job") == "none", what="the measurement ended")
             c.request("loop.start")
             _until(lambda: text("loop-state") == "running", what="the loop shown running")
             _until(lambda: drawn("spots-plot") and drawn("wavefront-plot") and drawn("mirror-plot"), what="plots")
             job = c.request("calibrate", iterations=6)["job"]
             _until(lambda: job in text("job"), what="the running calibration shown")
+            _until(lambda: text("loop-state") == "closed by the calibrate job", what="the loop shown as the job's")
             _until(lambda: drawn("focal-plot"), what="its focal spot")
             shot = tmp_path / "web_view.png"
             browser.save_screenshot(str(shot))
@@ -168,10 +191,53 @@ def test_a_cancel_from_the_page_is_refused_while_another_client_holds_control(we
     from aoctl.daemon.client import DaemonClient
 
     config, url, _ = web_daemon
-    assert _post(url + "api/cancel", {"nope": 1})[0] == 400
+    page = Page(url)
+    assert page.post("api/command", {"cmd": "job.cancel", "nope": 1})[0] == 400
     with DaemonClient(config.daemon) as holder:
         holder.request("control.take")
         job = holder.request("interaction.measure")["job"]
-        code, doc = _post(url + "api/cancel", {"job": job})
+        code, doc = page.post("api/command", {"cmd": "job.cancel", "job": job})
         assert code == 409 and "holds control" in doc["message"]
         assert holder.wait_job(job)["state"] == "done"
+
+
+@pytest.mark.slow
+def test_the_page_refuses_cross_site_requests_and_operates_under_the_ownership_rules(web_daemon):
+    from aoctl.daemon.client import DaemonClient
+
+    config, url, _ = web_daemon
+    a, b = Page(url), Page(url)
+    assert a.cookie != b.cookie and a.token != b.token
+    safe = {"cmd": "mirror.safe"}
+    # forged: a foreign page's POST (its Origin, a simple text/plain body), no token, another session's token
+    assert a.post("api/command", safe, Origin="http://evil.example")[0] == 403
+    code, doc = a.post("api/command", json.dumps(safe).encode(), **{"Content-Type": "text/plain"})
+    assert code == 403 and "application/json" in doc["message"]
+    assert a.post("api/command", safe, **{"X-Aoctl-Token": None})[0] == 403
+    assert a.post("api/command", safe, **{"X-Aoctl-Token": b.token})[0] == 403
+    assert a.post("api/command", safe, Origin=None, **{"Sec-Fetch-Site": "cross-site"})[0] == 403
+    assert _post(url + "api/command", safe)[0] == 403  # no session at all
+    # what moves the mirror needs its confirmation; bad arguments are refused before the daemon
+    code, doc = a.post("api/command", {"cmd": "loop.start"})
+    assert code == 400 and "confirm" in doc["message"]
+    for bad in ({"cmd": "calibrate", "iterations": 2.5, "confirmed": True},
+                {"cmd": "loop.gain", "gain": float("nan"), "confirmed": True},
+                {"cmd": "shutdown", "confirmed": True}):  # fmt: skip
+        assert a.post("api/command", bad)[0] == 400, bad
+    # a calibration asked of a daemon with no interaction matrix measures one first
+    code, doc = a.post("api/command", {"cmd": "calibrate", "iterations": 1, "confirmed": True})
+    assert code == 200, doc
+    with DaemonClient(config.daemon) as other:
+        assert other.wait_job(doc["result"]["job"])["state"] == "done"
+        assert other.request("status")["loop"]["interaction_matrix"] is True
+        # control: taken by page a, it is a's; page b and other clients are refused what moves the mirror
+        assert a.post("api/command", {"cmd": "control.take"})[0] == 200
+        code, doc = b.post("api/command", {"cmd": "loop.start", "confirmed": True})
+        assert code == 409 and "holds control" in doc["message"]
+        with pytest.raises(Exception, match="not_controller"):
+            other.request("loop.gain", gain=0.3)
+        assert a.post("api/command", {"cmd": "loop.gain", "gain": 0.45, "confirmed": True})[0] == 200
+        assert other.request("status")["loop"]["gain"] == 0.45
+        assert b.post("api/command", safe)[0] == 200  # the emergency stop: anyone, always
+        assert a.post("api/command", {"cmd": "control.release"})[0] == 200
+        assert b.post("api/command", {"cmd": "loop.gain", "gain": 0.6, "confirmed": True})[0] == 200

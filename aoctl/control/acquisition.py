@@ -184,7 +184,9 @@ class DiversityAcquisition:
         return reg
 
     def grab(self) -> np.ndarray:
-        """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle)."""
+        """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle); a cancel
+        is seen before every frame."""
+        self.check_abort()
         self.loop.channels.mirror.alive()
         return grab_settled(self.camera, self.loop.channels.mirror)[0].pixels
 

@@ -184,11 +184,13 @@ class Calibration:
         self.recorder.start()
         initial = self.loop.reference.copy()
         try:
-            first, state, results = self._iterate(initial, progress)
-            self._phase = f"final measurement (iteration {state.best.iteration}'s reference)"
-            final = self.acquire(state.best.reference)  # leaves the loop converged on it
-            self.recorder.frames("final", final, self.config.diversity)
-            final_strehl = self.strehl(final)
+            # a cancel is seen at every loop step and frame too; the restore below runs outside this scope
+            with abort_when(self.acquisition.should_abort, CANCELLED):
+                first, state, results = self._iterate(initial, progress)
+                self._phase = f"final measurement (iteration {state.best.iteration}'s reference)"
+                final = self.acquire(state.best.reference)  # leaves the loop converged on it
+                self.recorder.frames("final", final, self.config.diversity)
+                final_strehl = self.strehl(final)
         except BaseException as error:
             restored = self._restore(initial, error)
             self._record_ending(error, initial, restored)

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from aoctl.core.cancel import raise_if_cancelled
 from aoctl.core.optics.metrics import wavefront_rms
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
@@ -176,6 +177,7 @@ class ClosedLoop:
         """One iteration; returns the RMS slope error (px) over valid subapertures before the command."""
         if self.control is None:
             raise RuntimeError("measure the interaction matrix before closing the loop")
+        raise_if_cancelled()  # a job's cancel, within a calibration (aoctl.core.cancel); nothing elsewhere
         self.channels.mirror.alive()  # a pass of the control path: a hung one lets the watchdog take the mirror
         frame = self.camera.grab()
         t_frame = time.perf_counter()

@@ -2,7 +2,8 @@
 
 Whoever touches the hardware holds `hardware`.  The loop thread steps the loop while it is
 switched on and no job holds the devices; it publishes the loop's telemetry at a fixed rate
-and, when asked, WFS frames.  A driver error stops the loop: the safety layer has already
+(while a job steps the loop, the job's steps, with `driven_by` naming it) and, when asked, WFS
+frames.  A driver error stops the loop: the safety layer has already
 ramped the mirror to its safe state, the channels are re-synchronised, an event goes out.
 """
 
@@ -48,15 +49,22 @@ class LoopRunner:
     """Runs `loop` on a thread of its own while switched on; `held()` says a job has the devices."""
 
     def __init__(
-        self, loop: ClosedLoop, devices: Devices, telemetry: Telemetry, rate_hz: float, held: Callable[[], bool]
+        self,
+        loop: ClosedLoop,
+        devices: Devices,
+        telemetry: Telemetry,
+        rate_hz: float,
+        held: Callable[[], bool],
+        held_by: Callable[[], str | None] = lambda: None,
     ) -> None:
+        """`held`: a job has the devices; `held_by`: its kind (what drives the loop meanwhile)."""
         self.loop, self.devices, self.telemetry = loop, devices, telemetry
         self.hardware = threading.RLock()
         self.fault: str | None = None
         self.heartbeat = time.monotonic()  # the loop thread's; the watchdog checks it
         self.frames = (0, 4)  # WFS frames on telemetry: every N loop steps (0: off), binning
         self._period = 1.0 / rate_hz
-        self._held = held
+        self._held, self._held_by = held, held_by
         self._on = threading.Event()
         self._stop = threading.Event()
         self._resume = False  # the loop ran when a job took the devices: it runs again after
@@ -86,16 +94,22 @@ class LoopRunner:
     def _run(self) -> None:
         adopt_in_thread()
         next_publish = 0.0
+        published_steps = -1
         timeouts = 0
         while not self._stop.is_set():
             self.heartbeat = time.monotonic()
             if not self._held():  # a job that holds the devices vouches for the mirror itself
                 self.devices.mirror.alive()
-            if not self._on.is_set():
+            if not self._on.is_set() and not self._held():
                 self._on.wait(IDLE_POLL_S)
                 continue
             if self._held():
                 self._stop.wait(IDLE_POLL_S)
+                now = time.monotonic()
+                if now >= next_publish and self.loop.stats.steps != published_steps:  # the job steps the loop
+                    next_publish = next_slot(next_publish, now, self._period)
+                    published_steps = self.loop.stats.steps
+                    self.telemetry.publish("loop", self.stats())
                 continue
             if not self.hardware.acquire(timeout=0.1):
                 continue
@@ -229,8 +243,10 @@ class LoopRunner:
 
     def stats(self) -> dict[str, Any]:
         s = self.loop.stats
+        driven_by = self._held_by()
         return {
-            "running": self._on.is_set(),
+            "running": self._on.is_set() or driven_by is not None,
+            "driven_by": driven_by,
             "steps": s.steps,
             "residual_rms_px": s.residual_rms_px,
             "residual_rms_waves": s.residual_rms_waves,

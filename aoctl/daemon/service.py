@@ -31,6 +31,8 @@ from .loop_runner import LoopRunner
 from .state import StateStore
 from .telemetry import Telemetry
 
+LOOP_JOBS = ("calibrate", "diversity.acquire")  # jobs that step the loop themselves
+
 log = logging.getLogger("aoctl.service")
 
 
@@ -42,7 +44,12 @@ class AOService:
         self.loop = build_loop(devices, config)
         self.jobs = JobTable()
         self.runner = LoopRunner(
-            self.loop, devices, telemetry, config.daemon.telemetry_rate_hz, lambda: self.jobs.running() is not None
+            self.loop,
+            devices,
+            telemetry,
+            config.daemon.telemetry_rate_hz,
+            lambda: self.jobs.running() is not None,
+            self._loop_driven_by,
         )
         self.job_runner = JobRunner(self.jobs, self.runner, telemetry)
         parts = ServiceParts(config, devices, state, telemetry, self.loop, self.runner, self.job_runner, time.time())
@@ -83,6 +90,11 @@ class AOService:
         self.loop.interaction_noise = m.noise
         self.loop.update_control()
         log.info("restored the interaction matrix of %s", time.ctime(m.time))
+
+    def _loop_driven_by(self) -> str | None:
+        """The running job that closes the loop with steps of its own (an interaction matrix pokes instead)."""
+        job = self.jobs.running()
+        return job.kind if job is not None and job.kind in LOOP_JOBS else None
 
     def close(self) -> None:
         """Stop the loop and any job (cancelled), wait for them; the devices are closed by their owner."""

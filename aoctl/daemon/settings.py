@@ -34,7 +34,7 @@ class WebSettings(BaseModel):
     behind_proxy: bool = Field(
         False,
         description="allow a host beyond loopback: only behind a reverse proxy that authenticates (the page "
-        "can cancel jobs and has no login of its own)",
+        "can move the mirror and has no login of its own)",
     )
 
 

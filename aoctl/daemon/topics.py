@@ -24,7 +24,10 @@ class LoopStats(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    running: bool
+    running: bool = Field(description="the loop is closed: by the loop thread, or by a job's own steps")
+    driven_by: str | None = Field(
+        None, description="the job whose steps close the loop now (calibrate, diversity.acquire); null: the loop's own"
+    )
     steps: int
     residual_rms_px: float | None = Field(description="RMS slope error before the command, px; null before a step")
     residual_rms_waves: float | None = Field(description="RMS of that error's Noll j >= 4 fit, waves")

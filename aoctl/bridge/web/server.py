@@ -24,7 +24,7 @@ def check_host(host: str, behind_proxy: bool) -> None:
         raise InputError(f"daemon.web.host {host!r} is not an IP address (or localhost)") from None
     if not loopback and not behind_proxy:
         raise InputError(
-            f"daemon.web.host {host} is beyond loopback: the page can cancel jobs and has no login; serve it "
+            f"daemon.web.host {host} is beyond loopback: the page can move the mirror and has no login; serve it "
             "on 127.0.0.1 behind a reverse proxy that authenticates, and set daemon.web.behind_proxy = true"
         )
 
@@ -49,6 +49,7 @@ class WebView:
                          electrode_geometry(layout), limit_info)  # fmt: skip
         self.url: str | None = None
         self._server = None
+        self._app = None
         self._thread: threading.Thread | None = None
 
     def start(self, timeout_s: float = 10.0) -> str:
@@ -57,7 +58,8 @@ class WebView:
         from .app import make_app
 
         self.feed.start()
-        config = uvicorn.Config(make_app(self.feed, self.daemon), host=self.settings.host, port=self.settings.port,
+        self._app = make_app(self.feed, self.daemon)
+        config = uvicorn.Config(self._app, host=self.settings.host, port=self.settings.port,
                                 log_level="warning", lifespan="off")  # fmt: skip
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._server.run, name="aoctl-web", daemon=True)
@@ -78,3 +80,5 @@ class WebView:
             self._server.should_exit = True
         if self._thread is not None:
             self._thread.join(timeout=5.0)
+        if self._app is not None:
+            self._app.state.sessions.close()

@@ -21,6 +21,8 @@ from ..state import CalibrationRecord
 from . import ServiceParts, need_interaction
 from .reference import ReferenceCommands
 
+MEASURE_FIRST_SHARE = 0.2  # of a calibration's progress, when it measures the interaction matrix first
+
 
 class CalibrationCommands:
     def __init__(self, parts: ServiceParts, reference: ReferenceCommands) -> None:
@@ -29,29 +31,29 @@ class CalibrationCommands:
         self._reconstructors: dict[tuple, Callable] = {}  # built once per setting: the network loads once
 
     def interaction_measure(self) -> dict:
+        return self.p.jobs.start("interaction.measure", lambda job: self._measure_interaction(job))
+
+    def _measure_interaction(self, job: Job, share: float = 1.0, prefix: str = "") -> dict:
+        """Push-pull pokes into the interaction and control matrices, saved; the job's progress runs to `share`."""
         p = self.p
+        what = "each electrode, then each mirror mode" if p.loop.config.modal_pokes else "each electrode"
 
-        def work(job: Job) -> dict:
-            what = "each electrode, then each mirror mode" if p.loop.config.modal_pokes else "each electrode"
+        def progress(done: int, total: int) -> None:
+            job.check_cancel()
+            job.report(share * done / total, f"{prefix}push-pull {done}/{total} ({what})")
 
-            def progress(done: int, total: int) -> None:
-                job.check_cancel()
-                job.report(done / total, f"push-pull {done}/{total} ({what})")
-
-            p.loop.measure_interaction_matrix(progress=progress)
-            c = p.loop.control
-            p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept, p.loop.interaction_noise)
-            note = p.loop.noise_note()
-            if note:
-                p.telemetry.event("loop", note, "warning")
-            return {
-                "modes_kept": c.modes_kept,
-                "singular_values": c.singular_values.tolist(),
-                "noise_floor": c.noise_floor,
-                "dropped_for_noise": c.dropped_for_noise,
-            }
-
-        return p.jobs.start("interaction.measure", work)
+        p.loop.measure_interaction_matrix(progress=progress)
+        c = p.loop.control
+        p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept, p.loop.interaction_noise)
+        note = p.loop.noise_note()
+        if note:
+            p.telemetry.event("loop", note, "warning")
+        return {
+            "modes_kept": c.modes_kept,
+            "singular_values": c.singular_values.tolist(),
+            "noise_floor": c.noise_floor,
+            "dropped_for_noise": c.dropped_for_noise,
+        }
 
     def diversity_acquire(self, diversity: list[float] | None, frames_per_plane: int | None) -> dict:
         p = self.p
@@ -97,8 +99,11 @@ class CalibrationCommands:
     def calibrate(
         self, iterations: int | None, modes: int | None, gain: float | None, client: str | None = None
     ) -> dict:
+        """A calibration job; on a daemon with no interaction matrix the job measures one first (its
+        first fifth of the progress, and says so), for every client alike."""
         p = self.p
-        need_interaction(p)
+        p.jobs.refuse_while_running()
+        measure_first = p.loop.control is None
         update = {k: v for k, v in {"iterations": iterations, "modes": modes, "gain": gain}.items() if v is not None}
         try:
             settings = type(p.config.calibration).model_validate({**p.config.calibration.model_dump(), **update})
@@ -106,13 +111,20 @@ class CalibrationCommands:
         except (ValueError, InputError) as e:
             raise ProtocolError(msg.BAD_REQUEST, str(e).splitlines()[0]) from None
 
+        start = MEASURE_FIRST_SHARE if measure_first else 0.0
+
         def work(job: Job) -> dict:
+            if measure_first:
+                p.telemetry.event("job", f"calibration job {job.id}: no interaction matrix, measuring one first")
+                job.report(0.0, "no interaction matrix: measuring one first")
+                self._measure_interaction(job, MEASURE_FIRST_SHARE, "interaction matrix first: ")
             reconstruct = self._reconstructor(config)
             before = p.loop.reference.copy()
 
             def progress(item) -> None:
                 event = item.model_dump(exclude_none=True)
-                job.report(item.iteration / settings.iterations, f"iteration {item.iteration}", event)
+                done = start + (1 - start) * item.iteration / settings.iterations
+                job.report(done, f"iteration {item.iteration}", event)
                 p.telemetry.publish("calibration", {"job": job.id, "state": "iteration", **event})
 
             p.telemetry.publish("calibration", {"job": job.id, "state": "started", **update})

@@ -25,14 +25,14 @@ function mapPlot(id, title, m) {
 function header(s) {
   const st = s.status, loop = st.loop;
   $("connection").textContent = "connected"; $("connection").className = "state ok";
-  $("loop-state").textContent = loop.running ? "running" : "stopped";
+  $("loop-state").textContent = loop.driven_by ? `closed by the ${loop.driven_by} job` : loop.running ? "running" : "stopped";
   $("loop-state").className = "state " + (loop.running ? "ok" : "muted");
   $("loop-figures").textContent = loop.running
     ? `${fmt(loop.rate_hz, 0)} Hz, residual ${fmt(loop.residual_rms_px, 3)} px (${fmt(loop.residual_rms_waves, 4)} waves), gain ${loop.gain}`
     : "";
   $("strehl").textContent = st.strehl ? `${fmt(st.strehl.estimate, 3)} (${Math.round(st.strehl.age_s)} s ago)` : "-";
   $("mirror-state").textContent = `${st.mirror.state}, max |V| ${fmt(st.mirror.max_abs_v, 0)}`;
-  $("holder").textContent = st.control.holder || "nobody";
+  $("holder").textContent = st.control.holder ? (st.control.holder === you ? "this page" : st.control.holder) : "nobody";
   $("fault").textContent = st.fault ? "fault: " + st.fault : "";
   const job = st.job;
   runningJob = job ? job.job : null;
@@ -101,17 +101,55 @@ function update(s) {
     $("connection").className = "state bad";
     return;
   }
+  if (you === null && s.seq % 5 === 1) whoami();  // the daemon was not there when the page loaded
   header(s);
   plots(s);
 }
 
+// Commands go as this page's session (its token is in the page); what moves the mirror is confirmed first.
+const token = document.querySelector('meta[name="aoctl-token"]').content;
+let you = null;
+
+async function post(path, doc) {
+  const reply = await fetch(path, { method: "POST", credentials: "same-origin",
+                                    headers: { "Content-Type": "application/json", "X-Aoctl-Token": token },
+                                    body: JSON.stringify(doc) });
+  return reply.json();
+}
+
+async function whoami() {
+  const doc = await post("/api/whoami", {});
+  if (doc.ok) { you = doc.control.you; $("you").textContent = `this page is ${you}`; }
+}
+
+async function send(doc, moves, what) {
+  if (moves && !window.confirm(`${what}: this moves the mirror. Go on?`)) return null;
+  const reply = await post("/api/command", moves ? Object.assign({ confirmed: true }, doc) : doc);
+  $("command-result").textContent = reply.ok ? `${what}: sent` : `${what}: refused: ${reply.message}`;
+  $("command-result").className = reply.ok ? "ok" : "bad";
+  return reply;
+}
+
 $("cancel").addEventListener("click", async () => {
   if (!runningJob) return;
-  const reply = await fetch("/api/cancel", { method: "POST", headers: { "Content-Type": "application/json" },
-                                             body: JSON.stringify({ job: runningJob }) });
-  const doc = await reply.json();
+  const doc = await send({ cmd: "job.cancel", job: runningJob }, false, "cancel");
   $("cancel-result").textContent = doc.ok ? "cancel sent" : "refused: " + doc.message;
 });
+$("take").addEventListener("click", () => send({ cmd: "control.take" }, false, "take control"));
+$("release").addEventListener("click", () => send({ cmd: "control.release" }, false, "release control"));
+$("measure").addEventListener("click", () => send({ cmd: "interaction.measure" }, true, "measure the interaction matrix"));
+$("calibrate").addEventListener("click", () => {
+  const n = Number($("iterations").value);
+  send({ cmd: "calibrate", iterations: n }, true, `calibrate, ${n} iterations`);
+});
+$("loop-close").addEventListener("click", () => send({ cmd: "loop.start" }, true, "close the loop"));
+$("loop-open").addEventListener("click", () => send({ cmd: "loop.stop" }, true, "open the loop"));
+$("set-gain").addEventListener("click", () => {
+  const g = Number($("gain").value);
+  send({ cmd: "loop.gain", gain: g }, true, `gain ${g}`);
+});
+$("safe").addEventListener("click", () => send({ cmd: "mirror.safe" }, false, "mirror to safe"));
+whoami();
 
 const source = new EventSource("/api/stream");
 source.onmessage = (event) => update(JSON.parse(event.data));
