@@ -140,6 +140,13 @@ def test_the_ioc_shows_the_daemon_and_sends_its_commands(tmp_path, channel_acces
         assert 1 <= counts["LOOP:RMS_PX"] <= 1 + 2 * 5.0 + 2, counts  # the first value, then <= 2 Hz
         assert counts["LOOP:GAIN_RBV"] == 1, counts  # unchanged: the first value only
 
+        # a shot: the id, then the window; the loop pauses and resumes after
+        write(PREFIX + "SHOT:ID", "S-42", notify=True, timeout=10.0, repeater=False)
+        write(PREFIX + "SHOT:FREEZE", 1.5, notify=True, timeout=10.0, repeater=False)
+        assert wait_until(lambda: value("SHOT:ACTIVE") == 1, 10.0)
+        assert "shot S-42" in text("EVENT")
+        assert wait_until(lambda: value("SHOT:ACTIVE") == 0 and value("LOOP:RUNNING") == 1, 30.0)
+
         write(PREFIX + "MIRROR:SAFE", 1, notify=True, timeout=10.0, repeater=False)
         assert wait_until(lambda: value("LOOP:RUNNING") == 0, 10.0)
         assert wait_until(lambda: "safe" in text("EVENT"), 10.0)  # the event topic reaches the PV

@@ -104,6 +104,16 @@ def test_writes_are_refused_unless_allowed_and_bad_values_change_nothing(bench):
     assert holder["daemon"].service.devices.mirror.writes == writes and not holder["daemon"].service.runner.running
     assert "--allow-writes" in reader.LastError
     reader.MirrorSafe()  # always allowed
+    reader.FreezeForShot(([30.0], ["S-7"]))  # holds the mirror still: allowed like MirrorSafe
+    assert wait_until(lambda: reader.ShotActive and reader.ShotId == "S-7", 10)
+    assert state_is(reader, DevState.STANDBY) and "frozen for shot S-7" in reader.status()
+    with pytest.raises(tango.DevFailed):
+        ao.StartLoop()  # frozen: busy
+    with pytest.raises(tango.DevFailed) as refused:
+        reader.ReleaseShot()  # resumes the loop: a write
+    assert refused.value.args[0].reason == "AOCTL_WRITES_OFF"
+    ao.ReleaseShot()
+    assert wait_until(lambda: not ao.ShotActive, 10)
     ao.LoopGain = 0.4
     assert wait_until(lambda: abs(ao.LoopGain - 0.4) < 1e-12, 10)
     ao.LoopGain = gain

@@ -44,6 +44,7 @@ def daemon(running_daemon):
     f.saturate.clear()
     f.mirror_naks_after = f.mirror_disconnect_after = None
     d.server.holder = None
+    s.runner.thaw("test clean-up")
     s.runner.switch_off()
     s.loop_commands.frames(0, 4)
     s.loop.set_gain(d.config.loop.gain, d.config.loop.leak)
@@ -117,6 +118,58 @@ def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
             c.request("reference.restore", back=1000)
         with pytest.raises(DaemonError, match="bad_request"):
             c.request("reference.restore", back=0)
+
+
+def test_a_shot_freezes_the_mirror_for_its_window_then_the_loop_resumes(daemon):
+    mirror, runner = daemon.service.devices.mirror, daemon.service.runner
+    with daemon.client() as c:
+        c.request("loop.start")
+        assert wait_until(lambda: c.request("status")["loop"]["steps"] >= 3, 30.0)
+        record = c.request("shot.freeze", shot_id="S-0042", window_s=1.5)
+        assert record["loop_running"] and record["applied_v"] is not None and record["ended"] is None
+        writes, steps = mirror.writes, c.request("status")["loop"]["steps"]
+        status = c.request("status")
+        assert status["shot"]["id"] == "S-0042" and 0 < status["shot"]["remaining_s"] <= 1.5
+        for cmd, arguments in (
+            ("loop.start", {}),
+            ("calibrate", {"iterations": 1}),
+            ("mirror.flat", {}),
+            ("reference.set", {"coefficients": [0, 0, 0, 0.01]}),
+            ("loop.gain", {"gain": 0.3}),
+        ):
+            with pytest.raises(DaemonError, match="busy: the mirror is frozen for shot S-0042"):
+                c.request(cmd, **arguments)  # fmt: skip
+        with pytest.raises(DaemonError, match="already frozen"):
+            c.request("shot.freeze", shot_id="S-0043", window_s=1.0)
+        assert mirror.writes == writes  # nothing moved the mirror while frozen
+        assert wait_until(lambda: c.request("status")["shot"] is None, 30.0)  # the window ended
+        assert wait_until(lambda: c.request("status")["loop"]["steps"] > steps, 30.0)  # the loop runs again
+        assert steps <= c.request("status")["loop"]["steps"] and c.request("status")["loop"]["running"]
+        saved = json.loads(daemon.service.state.state_file.read_text())["shots"][0]
+        assert saved["id"] == "S-0042" and saved["ended_by"] == "its window ended"
+        assert saved["applied_v"] == record["applied_v"]
+        # released early; and the emergency stop ends a freeze too
+        c.request("shot.freeze", shot_id="S-0044", window_s=60.0)
+        assert c.request("shot.release")["shot"] == "S-0044"
+        assert wait_until(lambda: runner.running, 10.0)
+        with pytest.raises(DaemonError, match="not_found"):
+            c.request("shot.release")
+        c.request("shot.freeze", shot_id="S-0045", window_s=60.0)
+        c.request("mirror.safe")
+        assert c.request("status")["shot"] is None and not runner.running  # safe: the loop stays open
+        assert json.loads(daemon.service.state.state_file.read_text())["shots"][0]["ended_by"] == "mirror.safe"
+
+
+def test_a_shot_is_refused_while_a_job_would_be_corrupted_by_it(daemon):
+    with daemon.client() as c:
+        started = Listener(daemon.config, ["calibration"], timeout_s=30.0, until=lambda m: m["state"] == "started")
+        job = c.request("calibrate", iterations=3)
+        assert started.join(60)
+        with pytest.raises(DaemonError, match="a shot now would corrupt what it measures"):
+            c.request("shot.freeze", shot_id="S-1", window_s=1.0)
+        c.request("job.cancel", job=job["job"])
+        assert c.wait_job(job["job"])["state"] == "cancelled"
+    assert daemon.service.runner.shot is None
 
 
 def test_nan_in_a_request_is_refused(daemon):
@@ -549,7 +602,15 @@ def test_every_field_of_every_command_refuses_confused_and_non_finite_values(dae
     model = messages.COMMANDS[cmd]
     for name, info in model.model_fields.items():  # the other required fields get valid values
         if info.is_required() and name not in fields:
-            fields[name] = {"coefficients": "[0]", "wfs_every": "0", "job": '"none"', "gain": "0.5", "back": "1"}[name]
+            fields[name] = {
+                "coefficients": "[0]",
+                "wfs_every": "0",
+                "job": '"none"',
+                "gain": "0.5",
+                "back": "1",
+                "shot_id": '"s"',
+                "window_s": "1.0",
+            }[name]
     fields[field] = text
     payload = ("{" + ", ".join(f'"{k}": {v}' for k, v in fields.items()) + "}").encode()
     reply = json.loads(raw_exchange(daemon.config.daemon.command_endpoint, [b"", payload])[-1])

@@ -5,10 +5,11 @@ into PVs twice a second (with alarm severities: a value not measured yet is INVA
 mirror's state unknown or a fault is a MAJOR alarm, a daemon that does not answer makes every
 status PV INVALID with a COMM alarm), telemetry events update PVs as they come (EVENT,
 HEARTBEAT), and writes to the command PVs send the daemon's commands (LOOP:START, LOOP:STOP,
-LOOP:GAIN, MIRROR:SAFE, INTERACTION:MEASURE, CALIBRATE, JOB:CANCEL).  A refused command answers
-the put with an error and leaves its reason in CMD:ERROR.  A PV is posted to its monitors only
-when its value or alarm changes, so no PV updates faster than its source: status PVs at most
-at the poll rate, EVENT and HEARTBEAT once per message.  The IOC serves on loopback unless an
+LOOP:GAIN, MIRROR:SAFE, INTERACTION:MEASURE, CALIBRATE, JOB:CANCEL, SHOT:FREEZE with SHOT:ID,
+SHOT:RELEASE).  A refused command answers the put with an error and leaves its reason in
+CMD:ERROR.  A PV is posted to its monitors only when its value or alarm changes, so no PV
+updates faster than its source: status PVs at most at the poll rate (and at once after a
+daemon event), EVENT and HEARTBEAT once per message.  The IOC serves on loopback unless an
 interface is named ([daemon.epics] interfaces, --interface or EPICS_CAS_INTF_ADDR_LIST).
 
 Optional: pip install 'aoctl[epics]'.
@@ -82,6 +83,8 @@ class DaemonIOC(PVGroup):
     JOB_STATE = pv("JOB:STATE", read_only=True, value="idle", dtype=ChannelType.STRING)
     JOB_PROGRESS = pv("JOB:PROGRESS", value=0.0, read_only=True, precision=2)
     CMD_ERROR = pv("CMD:ERROR", read_only=True, **TEXT)
+    SHOT_ACTIVE = pv("SHOT:ACTIVE", value=0, read_only=True, doc="1 while the mirror is frozen for a shot")
+    SHOT_REMAINING_S = pv("SHOT:REMAINING_S", value=0.0, read_only=True, units="s", precision=1)
 
     LOOP_START = command("LOOP:START", "write 1: loop.start")
     LOOP_STOP = command("LOOP:STOP", "write 1: loop.stop")
@@ -90,6 +93,9 @@ class DaemonIOC(PVGroup):
     INTERACTION_MEASURE = command("INTERACTION:MEASURE", "write 1: interaction.measure")
     CALIBRATE = command("CALIBRATE", "write N > 0: calibrate with N iterations")
     JOB_CANCEL = command("JOB:CANCEL", "write 1: cancel the running job")
+    SHOT_ID = pv("SHOT:ID", doc="the next shot's id (letters, digits, _ . : / -)", **STRING)
+    SHOT_FREEZE = pv("SHOT:FREEZE", value=0.0, precision=1, units="s", doc="write W > 0: shot.freeze SHOT:ID for W s")
+    SHOT_RELEASE = command("SHOT:RELEASE", "write 1: shot.release")
 
     def __init__(self, *args, daemon: DaemonSettings, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -101,7 +107,7 @@ class DaemonIOC(PVGroup):
     def _status_pvs(self) -> tuple:
         return (self.LOOP_RUNNING, self.LOOP_STEPS, self.LOOP_RMS_PX, self.LOOP_RMS_WAVES, self.LOOP_RATE_HZ,
                 self.LOOP_SATURATIONS, self.LOOP_GAIN_RBV, self.STREHL, self.STREHL_AGE_S, self.MIRROR_STATE,
-                self.MIRROR_MAX_V, self.FAULT)  # fmt: skip
+                self.MIRROR_MAX_V, self.FAULT, self.SHOT_ACTIVE, self.SHOT_REMAINING_S)  # fmt: skip
 
     def _queue(self, kind: str, doc: Any) -> None:
         if self._updates is not None:
@@ -175,6 +181,16 @@ class DaemonIOC(PVGroup):
             await self._send("job.cancel", job=job)
         return 0.0
 
+    @SHOT_FREEZE.putter
+    async def SHOT_FREEZE(self, instance, value):
+        if value > 0:
+            await self._send("shot.freeze", shot_id=self.SHOT_ID.value or "unnamed", window_s=float(value))
+        return 0.0
+
+    @SHOT_RELEASE.putter
+    async def SHOT_RELEASE(self, instance, value):
+        return await self._trigger("SHOT:RELEASE", value, "shot.release")
+
     # --- status and telemetry ------------------------------------------------------------
     @CONNECTED.startup
     async def CONNECTED(self, instance, async_lib):
@@ -232,6 +248,9 @@ class DaemonIOC(PVGroup):
         await self._number(self.MIRROR_MAX_V, mirror["max_abs_v"])
         fault = (s.get("fault") or "")[:255]
         await self._set(self.FAULT, fault, MAJOR if fault else OK)
+        shot = s.get("shot")
+        await self._set(self.SHOT_ACTIVE, int(shot is not None), OK)
+        await self._set(self.SHOT_REMAINING_S, 0.0 if shot is None else round(shot["remaining_s"], 1), OK)
         job = s.get("job")
         if job is not None:
             await self._show_job({**job, "state": "running"})

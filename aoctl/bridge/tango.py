@@ -102,13 +102,15 @@ class AdaptiveOptics(Device):
     JobState = attribute(dtype=str, doc="running, done, failed or cancelled")
     JobProgress = attribute(dtype=float, min_value=0.0, max_value=1.0, format="%.2f")
     LastError = attribute(dtype=str, doc="the last refusal or fault, one line (empty: none)")
+    ShotActive = attribute(dtype=bool, doc="the mirror is frozen for a shot")
+    ShotId = attribute(dtype=str, doc="the shot it is frozen for (empty: none)")
     FocalImage = attribute(
         dtype=((float,),), max_dim_x=FOCAL_MAX_PX, max_dim_y=FOCAL_MAX_PX,
         doc="the latest calibration's in-focus image, unit flux, background off (INVALID before any)",
     )  # fmt: skip
 
     EVENTS = ("LoopRunning", "LoopGain", "LoopResidualWaves", "LoopRateHz", "StrehlEstimate", "MirrorMaxVoltage",
-              "JobId", "JobState", "JobProgress", "LastError", "State", "Status")  # fmt: skip
+              "JobId", "JobState", "JobProgress", "LastError", "ShotActive", "State", "Status")  # fmt: skip
 
     def init_device(self) -> None:
         super().init_device()
@@ -176,6 +178,9 @@ class AdaptiveOptics(Device):
         job = s.get("job")
         if job is not None:
             return DevState.RUNNING, f"job {job['job']} ({job['kind']}) running, {100 * job['progress']:.0f} %"
+        shot = s.get("shot")
+        if shot is not None:
+            return DevState.STANDBY, f"mirror frozen for shot {shot['id']}, {shot['remaining_s']:.1f} s more"
         if s["loop"]["running"]:
             return DevState.RUNNING, f"loop closed at {s['loop']['rate_hz'] or 0:.1f} Hz"
         applied = _value(self._mirror, "applied_v")
@@ -212,6 +217,8 @@ class AdaptiveOptics(Device):
             "JobState": (_value(j, "state") or "idle", VALID),
             "JobProgress": number(_value(j, "progress"), 0.0) if j is not None else (0.0, VALID),
             "LastError": (self._error or (_value(s, "fault") or ""), VALID),
+            "ShotActive": number(None if s is None else s.get("shot") is not None, False),
+            "ShotId": (_value(s, "shot", "id") or "", VALID),
         }
         return out
 
@@ -291,6 +298,12 @@ class AdaptiveOptics(Device):
 
     def read_LastError(self):
         return self._read("LastError")
+
+    def read_ShotActive(self):
+        return self._read("ShotActive")
+
+    def read_ShotId(self):
+        return self._read("ShotId")
 
     def read_FocalImage(self):
         image = self._focal_image()
@@ -373,6 +386,19 @@ class AdaptiveOptics(Device):
             self._refuse("CancelJob", "no job to cancel")
         self._send("job.cancel", "CancelJob", moves=True, job=job)
         return job
+
+    @command(dtype_in=tango.DevVarDoubleStringArray, doc_in="([window_s], [shot_id])")
+    def FreezeForShot(self, argument) -> None:
+        """Hold the mirror at its voltages for a shot (shot.freeze): it moves nothing, so it is allowed like
+        MirrorSafe; refused while a job runs."""
+        (window,), (shot_id,) = argument if len(argument[0]) == 1 and len(argument[1]) == 1 else ((0.0,), ("",))
+        if not shot_id or not math.isfinite(window) or not 0 < window <= 600:
+            self._refuse("FreezeForShot", "give ([window_s in (0, 600]], [shot_id])")
+        self._send("shot.freeze", "FreezeForShot", moves=False, shot_id=shot_id, window_s=float(window))
+
+    @command
+    def ReleaseShot(self) -> None:
+        self._send("shot.release", "ReleaseShot", moves=True)
 
     @command
     def MirrorSafe(self) -> None:

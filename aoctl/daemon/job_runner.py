@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 
 from aoctl.core.errors import InputError
@@ -33,12 +34,22 @@ class JobRunner:
         return self.jobs.running()
 
     def refuse_while_running(self) -> None:
-        """`busy` while a job holds the devices."""
+        """`busy` while a job holds the devices, or the mirror is frozen for a shot."""
         job = self.jobs.running()
         if job is not None:
             raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) holds the devices; wait or cancel it")
+        self.refuse_while_frozen()
+
+    def refuse_while_frozen(self) -> None:
+        shot = self.runner.shot
+        if shot is not None:
+            left = max(0.0, shot["until"] - time.time())
+            raise ProtocolError(
+                msg.BUSY, f"the mirror is frozen for shot {shot['id']} for {left:.1f} s more (shot.release ends it)"
+            )
 
     def start(self, kind: str, work: Callable[[Job], dict]) -> dict:
+        self.refuse_while_frozen()
         running = self.jobs.running()
         if running is not None:
             raise ProtocolError(msg.BUSY, f"job {running.id} ({running.kind}) is running")

@@ -68,6 +68,11 @@ class LoopRunner:
         self._on = threading.Event()
         self._stop = threading.Event()
         self._resume = False  # the loop ran when a job took the devices: it runs again after
+        self.shot: dict | None = None  # while the mirror is frozen for a shot: {"id", "until" (Unix s)}
+        self._thaw_at = 0.0  # monotonic time the shot's window ends
+        self._shot_resume = False  # the loop ran when the shot froze it: it runs again after
+        self._shot_lock = threading.Lock()
+        self.on_thaw: Callable[[dict, str], None] = lambda shot, why: None
         self._saturated = False
         self._parked = False
         self._thread = threading.Thread(target=self._run, name="aoctl-loop", daemon=True)
@@ -100,6 +105,12 @@ class LoopRunner:
             self.heartbeat = time.monotonic()
             if not self._held():  # a job that holds the devices vouches for the mirror itself
                 self.devices.mirror.alive()
+            if self.shot is not None:  # frozen: the mirror keeps its voltages, vouched for above
+                if time.monotonic() >= self._thaw_at:
+                    self.thaw("its window ended")
+                else:
+                    self._stop.wait(IDLE_POLL_S)
+                continue
             if not self._on.is_set() and not self._held():
                 self._on.wait(IDLE_POLL_S)
                 continue
@@ -185,14 +196,39 @@ class LoopRunner:
         Without a job, waits until the loop thread is out of its step; with one, the loop is not
         stepping anyway and waiting would block the command thread for the job's length.
         """
-        was = self._on.is_set() or self._resume
+        was = self._on.is_set() or self._resume or self._shot_resume
         self._on.clear()
-        self._resume = False
+        self._resume = self._shot_resume = False
         if not self._held() and self.hardware.acquire(timeout=2.0):
             self.hardware.release()
         if was:
             self.telemetry.event("loop", "stopped", running=False)
         return was
+
+    def freeze(self, shot_id: str, window_s: float) -> dict:
+        """Hold the mirror at its present voltages for `window_s`: the loop pauses (to resume after) and no
+        job starts; the loop thread ends it when the window is over."""
+        with self._shot_lock:
+            self._shot_resume = self._on.is_set()
+            self._on.clear()
+            if not self._held() and self.hardware.acquire(timeout=2.0):  # out of the step under way
+                self.hardware.release()
+            self._thaw_at = time.monotonic() + window_s
+            self.shot = {"id": shot_id, "until": time.time() + window_s}
+            return dict(self.shot)
+
+    def thaw(self, why: str) -> dict | None:
+        """End the freeze (its window over, released, or the mirror sent to safe); the loop runs again if it
+        ran before and nothing stopped it since.  The shot that ended, or None."""
+        with self._shot_lock:
+            shot, self.shot = self.shot, None
+            if shot is None:
+                return None
+            if self._shot_resume and self.loop.control is not None and not self._stop.is_set():
+                self._on.set()
+            self._shot_resume = False
+        self.on_thaw(shot, why)
+        return shot
 
     def suspend(self) -> None:
         """A job takes the devices (holding `hardware`): the loop pauses, to resume after it."""

@@ -143,6 +143,21 @@ class ReferenceRestore(_Request):
     back: int = Field(ge=1, le=1000)
 
 
+class ShotFreeze(_Request):
+    """Freeze the mirror at its present voltages for a shot: the loop pauses, no job starts, for `window_s`;
+    the shot and the state it froze are recorded. Refused while a job runs (the shot would corrupt it)."""
+
+    cmd: Literal["shot.freeze"]
+    shot_id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:/-]+$")
+    window_s: float = Field(gt=0, le=600, description="seconds the mirror stays frozen")
+
+
+class ShotRelease(_Request):
+    """End the freeze before its window is over (the loop resumes if it ran before)."""
+
+    cmd: Literal["shot.release"]
+
+
 class InteractionMeasure(_Request):
     """Job: push-pull interaction matrix; the control matrix follows; both saved."""
 
@@ -225,6 +240,8 @@ REQUESTS = (
     ReferenceReset,
     ReferenceHistory,
     ReferenceRestore,
+    ShotFreeze,
+    ShotRelease,
     InteractionMeasure,
     DiversityAcquire,
     Calibrate,
@@ -238,7 +255,8 @@ REQUESTS = (
 )
 COMMANDS: dict[str, type[_Request]] = {r.model_fields["cmd"].annotation.__args__[0]: r for r in REQUESTS}
 # commands that move the mirror or change what it will do: refused while another client holds control
-# (mirror.safe is not among them: any client may bring the mirror to safe, and is logged doing so)
+# (mirror.safe is not among them: any client may bring the mirror to safe, and is logged doing so; nor is
+# shot.freeze, which only holds the mirror still: a facility's timing system freezes it without control)
 CONTROLLING = frozenset(
     {
         "loop.start",
@@ -248,6 +266,7 @@ CONTROLLING = frozenset(
         "reference.set",
         "reference.reset",
         "reference.restore",
+        "shot.release",
         "interaction.measure",
         "diversity.acquire",
         "calibrate",

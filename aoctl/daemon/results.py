@@ -14,7 +14,7 @@ from pydantic import BaseModel, ConfigDict, Field, TypeAdapter
 from aoctl.control.calibration_result import CalibrationResult
 
 from .jobs import JobInfo
-from .state import CalibrationRecord, ReferenceRecord
+from .state import CalibrationRecord, ReferenceRecord, ShotRecord
 from .topics import LoopStats
 
 
@@ -63,6 +63,16 @@ class RunningJob(_Result):
     progress: float
 
 
+class ShotStatus(_Result):
+    id: str
+    remaining_s: float
+
+
+class ShotReleased(_Result):
+    shot: str
+    running: bool = Field(description="the loop runs again")
+
+
 class TelemetryCounts(_Result):
     sent: int
     dropped: int
@@ -84,6 +94,7 @@ class StatusResult(_Result):
     strehl: StrehlEstimate | None
     job: RunningJob | None
     fault: str | None
+    shot: ShotStatus | None = Field(description="while the mirror is frozen for a shot")
     telemetry: TelemetryCounts
     control: ControlInfo
 
@@ -183,6 +194,8 @@ RESULTS: dict[str, Any] = {
     "reference.reset": ReferenceRecord,
     "reference.history": ReferenceHistoryResult,
     "reference.restore": ReferenceRecord,
+    "shot.freeze": ShotRecord,
+    "shot.release": ShotReleased,
     "interaction.measure": JobInfo,
     "diversity.acquire": JobInfo,
     "calibrate": JobInfo,

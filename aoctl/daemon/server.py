@@ -243,6 +243,8 @@ class CommandServer:
             "reference.reset": lambda r, c: s.reference.set([], "reset", client=self.shown(c)),
             "reference.history": lambda r, c: s.reference.history(r.limit),
             "reference.restore": lambda r, c: s.reference.restore(r.back, client=self.shown(c)),
+            "shot.freeze": lambda r, c: s.shot.freeze(r.shot_id, r.window_s, client=self.shown(c)),
+            "shot.release": lambda r, c: s.shot.release(),
             "interaction.measure": lambda r, c: s.calibration.interaction_measure(),
             "diversity.acquire": lambda r, c: s.calibration.diversity_acquire(r.diversity, r.frames_per_plane),
             "calibrate": lambda r, c: s.calibration.calibrate(r.iterations, r.modes, r.gain, client=self.shown(c)),

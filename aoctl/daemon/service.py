@@ -23,6 +23,7 @@ from .commands.calibration import CalibrationCommands
 from .commands.loop import LoopCommands
 from .commands.mirror import MirrorCommands
 from .commands.reference import ReferenceCommands
+from .commands.shot import ShotCommands
 from .commands.status import StatusCommands
 from .commands.wfs import WfsCommands
 from .job_runner import JobRunner
@@ -59,6 +60,7 @@ class AOService:
         self.wfs = WfsCommands(parts)
         self.reference = ReferenceCommands(parts)
         self.calibration = CalibrationCommands(parts, self.reference)
+        self.shot = ShotCommands(parts)
         self._restore()
         self.runner.start_thread()
 

@@ -1,8 +1,8 @@
 """The daemon's persistent state in its state directory, written atomically.
 
 state.json: the current reference (Noll coefficients, waves), the history of reference
-changes and of calibration runs.  matrices.npz: the interaction matrix (slopes px per
-volt) and the control matrix (volts per px) with the SVD modes kept.  Each file is
+changes, of calibration runs and of the shots the mirror was frozen for.  matrices.npz: the
+interaction matrix (slopes px per volt) and the control matrix (volts per px) with the SVD modes kept.  Each file is
 replaced by temporary file + fsync + rename, so a kill -9 at any moment leaves the old
 or the new version.  A file that exists but cannot be read is an error at start: the
 daemon never runs on a guessed reference, and never overwrites what it could not read.
@@ -58,6 +58,22 @@ class CalibrationRecord(BaseModel):
     coefficients: list[list[float]] = Field(description="the estimate of each iteration, Noll, waves")
 
 
+class ShotRecord(BaseModel):
+    """A shot the mirror was frozen for: when, for how long, who asked, the state it froze, how it ended."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, strict=True)
+
+    id: str = Field(description="the facility's shot id")
+    time: float = Field(description="Unix time of the freeze")
+    window_s: float
+    client: str | None = None
+    loop_running: bool = Field(description="the loop was closed when the shot froze it (it resumes after)")
+    applied_v: list[float] | None = Field(description="the voltages held, V; null if the mirror's state was unknown")
+    reference: list[float] = Field(description="the WFS reference then, Noll, waves")
+    ended: float | None = Field(None, description="Unix time the freeze ended; null while it lasts")
+    ended_by: str | None = Field(None, description="its window ended, shot.release, or mirror.safe")
+
+
 class DaemonState(BaseModel):
     model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
@@ -65,6 +81,7 @@ class DaemonState(BaseModel):
     reference: ReferenceRecord = ReferenceRecord(time=0.0, coefficients=[], source="start")
     reference_history: list[ReferenceRecord] = []
     calibrations: list[CalibrationRecord] = []
+    shots: list[ShotRecord] = []
 
 
 class Matrices(BaseModel):
@@ -163,6 +180,23 @@ class StateStore:
         with self._lock:
             runs = [record, *self.state.calibrations][: self.history_limit]
             self.state = self.state.model_copy(update={"calibrations": runs})
+            self._save_state()
+
+    def add_shot(self, record: ShotRecord) -> None:
+        with self._lock:
+            shots = [record, *self.state.shots][: self.history_limit]
+            self.state = self.state.model_copy(update={"shots": shots})
+            self._save_state()
+
+    def end_shot(self, shot_id: str, ended: float, by: str) -> None:
+        """Mark the newest open record of `shot_id` ended."""
+        with self._lock:
+            shots = list(self.state.shots)
+            for i, r in enumerate(shots):
+                if r.id == shot_id and r.ended is None:
+                    shots[i] = r.model_copy(update={"ended": ended, "ended_by": by})
+                    break
+            self.state = self.state.model_copy(update={"shots": shots})
             self._save_state()
 
     def set_matrices(

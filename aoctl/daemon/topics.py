@@ -52,7 +52,9 @@ class EventMessage(_Message):
     model_config = ConfigDict(extra="allow")
 
     topic: Literal["event"]
-    kind: Literal["loop", "fault", "limits", "control", "security", "reference", "mirror", "job", "state", "daemon"]
+    kind: Literal[
+        "loop", "fault", "limits", "control", "security", "reference", "mirror", "shot", "job", "state", "daemon"
+    ]
     level: Literal["info", "warning", "error"]
     message: str
 

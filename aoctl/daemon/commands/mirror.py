@@ -34,6 +34,7 @@ class MirrorCommands:
             return {"pending": True, "job": job.id}
         p.telemetry.event("mirror", f"safe state requested{who}", by=by)
         p.runner.switch_off()
+        p.runner.thaw("mirror.safe")  # the emergency stop ends a shot's freeze too
         p.runner.with_devices(p.runner.go_safe)
         return {"pending": False} | self.get()
 

@@ -31,6 +31,8 @@ class ReferenceCommands:
         job = p.jobs.running()
         if job is not None and source != "calibration":
             raise ProtocolError(msg.BUSY, f"job {job.id} ({job.kind}) is using the reference")
+        if source != "calibration":
+            p.jobs.refuse_while_frozen()
         c = np.zeros(n)
         c[: len(coefficients)] = coefficients
         beyond = p.loop.out_of_range(c)

@@ -21,6 +21,7 @@ class StatusCommands:
     def status(self) -> dict[str, Any]:
         p = self.p
         job = p.jobs.running()
+        shot = p.runner.shot
         mirror = p.devices.mirror
         applied = mirror.last_applied
         return {
@@ -53,6 +54,7 @@ class StatusCommands:
             "strehl": self._strehl(),
             "job": None if job is None else {"job": job.id, "kind": job.kind, "progress": job.progress},
             "fault": p.runner.fault,
+            "shot": None if shot is None else {"id": shot["id"], "remaining_s": max(0.0, shot["until"] - time.time())},
             "telemetry": {"sent": p.telemetry.sent, "dropped": p.telemetry.dropped},
         }
 
