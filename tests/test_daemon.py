@@ -237,7 +237,9 @@ def test_calibration_job_keeps_the_best_reference_and_its_history(daemon):
         ref = c.request("reference.get")
         runs = c.request("calibration.history", limit=1)["runs"]
         strehl = c.request("status")["strehl"]
-    assert strehl["estimate"] == max(runs[0]["strehl"]) and strehl["job"] == job["job"] and strehl["age_s"] >= 0
+    # the one number: the reference left on the loop, measured afresh at the end (not the best of the noisy)
+    assert strehl["estimate"] == result["final_strehl"]
+    assert strehl["job"] == job["job"] and strehl["age_s"] >= 0 and strehl["run_dir"] == result["run_dir"]
     assert ref["source"] == "calibration" and np.allclose(ref["coefficients"], result["reference"])
     assert runs[0]["job"] == job["job"] and runs[0]["strehl"] == [r["strehl"] for r in result["iterations"]]
     published = listener.join(30)

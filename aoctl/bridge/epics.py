@@ -73,7 +73,7 @@ class DaemonIOC(PVGroup):
     LOOP_RATE_HZ = pv("LOOP:RATE_HZ", value=0.0, read_only=True, units="Hz", precision=1)
     LOOP_SATURATIONS = pv("LOOP:SATURATIONS", value=0, read_only=True)
     LOOP_GAIN_RBV = pv("LOOP:GAIN_RBV", value=0.0, read_only=True, precision=3)
-    STREHL = pv("STREHL", value=0.0, read_only=True, precision=3, doc="latest calibration's best estimate")
+    STREHL = pv("STREHL", value=0.0, read_only=True, precision=3, doc="the reference left on the loop's")
     STREHL_AGE_S = pv("STREHL:AGE_S", value=0.0, read_only=True, units="s", precision=0)
     MIRROR_STATE = pv("MIRROR:STATE", read_only=True, **STRING)
     MIRROR_MAX_V = pv("MIRROR:MAX_V", value=0.0, read_only=True, units="V", precision=1)

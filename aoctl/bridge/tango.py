@@ -87,7 +87,7 @@ class AdaptiveOptics(Device):
     LoopSteps = attribute(dtype=int, doc="steps since the loop was started")
     StrehlEstimate = attribute(
         dtype=float, format="%.3f", min_value=0.0, polling_period=PERIODIC_MS,
-        doc="the latest calibration's best estimated Strehl ratio (INVALID before any)",
+        doc="the latest calibration's estimated Strehl ratio of the reference it left on the loop (INVALID before any)",
     )  # fmt: skip
     StrehlAgeS = attribute(dtype=float, unit="s", format="%.0f", doc="how long ago that calibration ran")
     ReferenceRmsWaves = attribute(dtype=float, unit="waves", format="%.4f", doc="RMS of the WFS reference")

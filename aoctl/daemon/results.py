@@ -51,10 +51,13 @@ class ReferenceSummary(_Result):
 
 
 class StrehlEstimate(_Result):
-    estimate: float = Field(description="the latest calibration's best estimated Strehl ratio")
+    estimate: float = Field(
+        description="the latest calibration's estimated Strehl ratio of the reference it left on the loop"
+    )
     time: float
     age_s: float
     job: str
+    run_dir: str
 
 
 class RunningJob(_Result):

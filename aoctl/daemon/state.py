@@ -56,6 +56,9 @@ class CalibrationRecord(BaseModel):
     best_iteration: int
     reference: list[float]
     coefficients: list[list[float]] = Field(description="the estimate of each iteration, Noll, waves")
+    final_strehl: float | None = Field(
+        None, description="the reference left on the loop, measured afresh at the end (older records: absent)"
+    )
 
 
 class ShotRecord(BaseModel):

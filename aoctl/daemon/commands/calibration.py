@@ -155,6 +155,7 @@ class CalibrationCommands:
                     best_iteration=result.best_iteration,
                     reference=result.reference,
                     coefficients=[r.coefficients for r in result.iterations],
+                    final_strehl=result.final_strehl,
                 )
             )
             doc = result.model_dump(exclude_none=True) | {"plots": [str(path) for path in plots]}

@@ -82,9 +82,17 @@ class StatusCommands:
         }
 
     def _strehl(self) -> dict | None:
-        """The latest calibration's Strehl estimate (its best iteration), with its age."""
+        """The latest calibration's Strehl estimate of the reference it left on the loop (measured afresh at its
+        end; older records: its best iteration's), with its age: the number every client shows."""
         runs = self.p.state.state.calibrations
         if not runs or not runs[0].strehl:
             return None
         run = runs[0]
-        return {"estimate": max(run.strehl), "time": run.time, "age_s": time.time() - run.time, "job": run.job}
+        fresh = run.final_strehl is not None
+        return {
+            "estimate": run.final_strehl if fresh else max(run.strehl),
+            "time": run.time,
+            "age_s": time.time() - run.time,
+            "job": run.job,
+            "run_dir": run.run_dir,
+        }

@@ -6,6 +6,9 @@ const config = { displaylogo: false, responsive: true, displayModeBar: false };
 let runningJob = null;
 
 function fmt(x, digits) { return x === null || x === undefined ? "-" : Number(x).toFixed(digits); }
+// One Strehl for one state: the daemon's estimate of the reference left on the loop (status.strehl);
+// an estimate above 1 is said to be one, never shown as a ratio.
+function strehlText(x) { return x > 1 ? `${fmt(x, 3)} (an estimate: above 1 within its noise)` : fmt(x, 3); }
 function localTime(t) { return new Date(t * 1000).toLocaleTimeString(); }
 
 function draw(id, traces, layout) {
@@ -22,6 +25,12 @@ function mapPlot(id, title, m) {
          xaxis: { title: { text: "x (pupil radii)" }, scaleanchor: "y" }, yaxis: { title: { text: "y (pupil radii)" } } });
 }
 
+function focalStrehl(s, f) {
+  const st = s.status.strehl;  // the same number as the header's when this is the run's final measurement
+  if (st && f.acquisition === "final" && st.run_dir.split("/").pop() === f.run) return `Strehl ${strehlText(st.estimate)}`;
+  return `this frame's Strehl estimate ${strehlText(f.strehl)}`;
+}
+
 function header(s) {
   const st = s.status, loop = st.loop;
   $("connection").textContent = "connected"; $("connection").className = "state ok";
@@ -30,7 +39,7 @@ function header(s) {
   $("loop-figures").textContent = loop.running
     ? `${fmt(loop.rate_hz, 0)} Hz, residual ${fmt(loop.residual_rms_px, 3)} px (${fmt(loop.residual_rms_waves, 4)} waves), gain ${loop.gain}`
     : "";
-  $("strehl").textContent = st.strehl ? `${fmt(st.strehl.estimate, 3)} (${Math.round(st.strehl.age_s)} s ago)` : "-";
+  $("strehl").textContent = st.strehl ? `${strehlText(st.strehl.estimate)} (${Math.round(st.strehl.age_s)} s ago)` : "-";
   $("mirror-state").textContent = `${st.mirror.state}, max |V| ${fmt(st.mirror.max_abs_v, 0)}`;
   $("holder").textContent = st.control.holder ? (st.control.holder === you ? "this page" : st.control.holder) : "nobody";
   $("fault").textContent = st.fault ? "fault: " + st.fault : "";
@@ -61,7 +70,7 @@ function plots(s) {
     const n = f.log_image.length, axis = Array.from({ length: n }, (_, i) => (i - n / 2) * 2 * f.half_width_lambda_d / n);
     draw("focal-plot", [{ z: f.log_image, x: axis, y: axis, type: "heatmap", colorscale: "Inferno", zmin: -f.decades, zmax: 0,
                           colorbar: { title: { text: "log10 (peak)" } } }],
-         { title: { text: `focal spot, ${f.acquisition} of run ${f.run}: Strehl ${fmt(f.strehl, 3)}`, font: { size: 13 } },
+         { title: { text: `focal spot, ${f.acquisition} of run ${f.run}: ${focalStrehl(s, f)}`, font: { size: 13 } },
            xaxis: { title: { text: "x (λF/D)" }, scaleanchor: "y" }, yaxis: { title: { text: "y (λF/D)" } } });
   }
   if (s.spots) {
