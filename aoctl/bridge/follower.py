@@ -26,13 +26,23 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from typing import Any
 
-from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable, subscribe
+from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable, ReconnectingClient, subscribe
 from aoctl.daemon.settings import DaemonSettings
 
 log = logging.getLogger("aoctl.bridge")
 
 STATUS_PERIOD_S = 0.5  # how often status is polled: the rate of every status-fed PV or attribute
 EARLIEST_POLL_S = 0.1  # an event asks for a poll at once, but never sooner than this after the last
+
+
+def unanswered(daemon: DaemonSettings, timeout_s: float = 2.0) -> str | None:
+    """None if the daemon answers status now, else why not (one line): for a bridge's first words."""
+    try:
+        with DaemonClient(daemon, timeout_s=timeout_s) as c:
+            c.request("status")
+    except (DaemonUnavailable, DaemonError) as e:
+        return str(e)
+    return None
 
 
 class DaemonFollower:
@@ -80,15 +90,6 @@ class DaemonFollower:
     def started_job(self, job: str) -> None:
         """A job this bridge started: followed after it ends, until another starts."""
         self._job = job
-
-    def probe(self) -> str | None:
-        """None if the daemon answers status now, else why not (one line): for a bridge's first words."""
-        try:
-            with DaemonClient(self.daemon, timeout_s=self.request_timeout_s) as c:
-                c.request("status")
-        except (DaemonUnavailable, DaemonError) as e:
-            return str(e)
-        return None
 
     # --- threads -----------------------------------------------------------------------
     def _poll(self) -> None:
@@ -161,8 +162,6 @@ class DaemonFollower:
                     self.on_update(topic, message)
                     if topic == "event":
                         self._wake.set()
-                    if self._stop.is_set():
-                        return
             except Exception as e:  # noqa: BLE001 - subscribe again after any socket trouble
                 log.warning("telemetry subscription lost (%s); subscribing again", e)
                 self._stop.wait(1.0)
@@ -172,27 +171,15 @@ class DaemonCommands:
     """The bridge's command connection: one request at a time, the jobs it starts handed to the follower."""
 
     def __init__(self, daemon: DaemonSettings, follower: DaemonFollower, timeout_s: float = 5.0) -> None:
-        self.daemon, self.follower, self.timeout_s = daemon, follower, timeout_s
-        self._lock = threading.Lock()
-        self._client: DaemonClient | None = None
+        self.follower = follower
+        self._client = ReconnectingClient(daemon, timeout_s)
 
     def send(self, cmd: str, **arguments) -> dict:
         """The daemon's result; DaemonError (its refusal) or DaemonUnavailable otherwise."""
-        with self._lock:
-            if self._client is None:
-                self._client = DaemonClient(self.daemon, timeout_s=self.timeout_s)
-            try:
-                result = self._client.request(cmd, **arguments)
-            except DaemonUnavailable:
-                self._client.close()
-                self._client = None  # the next command connects afresh (a restarted daemon)
-                raise
+        result = self._client.request(cmd, **arguments)
         if isinstance(result, dict) and "job" in result and result.get("state") == "running":
             self.follower.started_job(result["job"])
         return result
 
     def close(self) -> None:
-        with self._lock:
-            if self._client is not None:
-                self._client.close()
-                self._client = None
+        self._client.close()

@@ -9,6 +9,7 @@ with DaemonClient(config.daemon) as c:
 from __future__ import annotations
 
 import json
+import threading
 import time
 import uuid
 from collections.abc import Callable, Iterable, Iterator
@@ -151,6 +152,39 @@ class DaemonClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+class ReconnectingClient:
+    """One client connection kept open for many requests from several threads (one at a time), connected
+    afresh after the daemon stopped answering (a restarted daemon on the same endpoint)."""
+
+    def __init__(self, config: DaemonSettings, timeout_s: float = 5.0) -> None:
+        self.config, self.timeout_s = config, timeout_s
+        self._lock = threading.Lock()
+        self._client: DaemonClient | None = None
+
+    def request(self, cmd: str, timeout_s: float | None = None, **arguments) -> dict:
+        """As DaemonClient.request, on the kept connection."""
+        with self._lock:
+            if self._client is None:
+                self._client = DaemonClient(self.config, timeout_s=self.timeout_s)
+            try:
+                return self._client.request(cmd, timeout_s, **arguments)
+            except DaemonUnavailable:
+                self._client.close()
+                self._client = None
+                raise
+
+    @property
+    def connected(self) -> bool:
+        """Whether a connection is open (a request on a fresh one would come from a new client)."""
+        return self._client is not None
+
+    def close(self) -> None:
+        with self._lock:
+            if self._client is not None:
+                self._client.close()
+                self._client = None
 
 
 def subscribe(

@@ -15,12 +15,12 @@ import hmac
 import secrets
 import threading
 from collections import OrderedDict
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from urllib.parse import urlsplit
 
 from starlette.requests import Request
 
-from aoctl.daemon.client import DaemonClient, DaemonUnavailable
+from aoctl.daemon.client import ReconnectingClient
 from aoctl.daemon.settings import DaemonSettings
 
 COOKIE = "aoctl_session"
@@ -32,32 +32,21 @@ MAX_SESSIONS = 64  # pages open at once; the oldest session beyond is closed (it
 class Session:
     id: str
     token: str
-    daemon: DaemonSettings
-    client: DaemonClient | None = None
-    lock: threading.Lock = field(default_factory=threading.Lock)
+    client: ReconnectingClient  # this session's own connection: control taken here stays with it
 
     def send(self, cmd: str, arguments: dict) -> dict:
-        """The daemon's result on this session's own connection (control taken here stays with it)."""
-        with self.lock:
-            if self.client is None:
-                self.client = DaemonClient(self.daemon, timeout_s=5.0)
-            try:
-                return self.client.request(cmd, **arguments)
-            except DaemonUnavailable:
-                self.client.close()
-                self.client = None
-                raise
+        """The daemon's result on this session's own connection."""
+        return self.client.request(cmd, **arguments)
 
     def close(self) -> None:
-        with self.lock:
-            if self.client is not None:
-                try:
-                    if self.client.request("status", timeout_s=1.0)["control"]["you_hold"]:
-                        self.client.request("control.release", timeout_s=1.0)
-                except Exception:  # noqa: BLE001 - closing anyway; the daemon's lease ends a held control
-                    pass
-                self.client.close()
-                self.client = None
+        """Release control if this session holds it, then close its connection."""
+        if self.client.connected:
+            try:
+                if self.client.request("status", timeout_s=1.0)["control"]["you_hold"]:
+                    self.client.request("control.release", timeout_s=1.0)
+            except Exception:  # noqa: BLE001 - closing anyway; the daemon's lease ends a held control
+                pass
+        self.client.close()
 
 
 class Sessions:
@@ -77,7 +66,7 @@ class Sessions:
                 self._sessions.move_to_end(sid)
                 return self._sessions[sid]
             sid = secrets.token_urlsafe(24)
-            session = self._sessions[sid] = Session(sid, self._token(sid), self.daemon)
+            session = self._sessions[sid] = Session(sid, self._token(sid), ReconnectingClient(self.daemon))
             evicted = self._sessions.popitem(last=False)[1] if len(self._sessions) > MAX_SESSIONS else None
         if evicted is not None:
             evicted.close()

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable, subscribe
+from aoctl.daemon.client import DaemonError, DaemonUnavailable, ReconnectingClient, subscribe
 from aoctl.daemon.settings import DaemonSettings
 
 log = logging.getLogger("aoctl.web")
@@ -167,7 +167,7 @@ class Feed:
 
     # --- polling -----------------------------------------------------------------------
     def _poll(self) -> None:
-        client = DaemonClient(self.daemon, timeout_s=2.0)
+        client = ReconnectingClient(self.daemon, timeout_s=2.0)  # connects afresh after a timeout
         try:
             while not self._stop.is_set():
                 t0 = time.monotonic()
@@ -175,8 +175,6 @@ class Feed:
                     fresh = self._read(client)
                 except (DaemonUnavailable, DaemonError) as e:
                     fresh = {"connected": False, "error": str(e)}
-                    client.close()
-                    client = DaemonClient(self.daemon, timeout_s=2.0)  # a REQ socket that timed out is stuck
                 fresh["seq"] = self._encoded[0] + 1
                 with self._lock:
                     fresh["residual"] = [list(r) for r in self._residual]
@@ -187,7 +185,7 @@ class Feed:
         finally:
             client.close()
 
-    def _read(self, client: DaemonClient) -> dict:
+    def _read(self, client: ReconnectingClient) -> dict:
         status = client.request("status")
         out = {"connected": True, "time": time.time(), "status": status, **self.static}
         out["mirror"] = client.request("mirror.get")
