@@ -29,7 +29,7 @@ from caproto.server import PVGroup, pvproperty
 from aoctl.daemon.client import DaemonError, DaemonUnavailable
 from aoctl.daemon.settings import DaemonSettings
 
-from .follower import STATUS_PERIOD_S, DaemonCommands, DaemonFollower
+from .follower import STATUS_PERIOD_S, DaemonCommands, DaemonFollower, unanswered
 
 log = logging.getLogger("aoctl.bridge")
 
@@ -126,16 +126,16 @@ class DaemonIOC(PVGroup):
         await self.CMD_ERROR.write("")
         return result
 
-    async def _refuse(self, error: ValueError) -> None:
-        await self.CMD_ERROR.write(str(error)[:255])
-        raise error
+    async def _whole(self, name: str, value: float) -> int:
+        """`value` as a whole number; a fraction fails the put, with its reason in CMD:ERROR."""
+        try:
+            return whole(name, value)
+        except ValueError as e:
+            await self.CMD_ERROR.write(str(e)[:255])
+            raise
 
     async def _trigger(self, name: str, value: float, cmd: str, **arguments) -> float:
-        try:
-            n = whole(name, value)
-        except ValueError as e:
-            await self._refuse(e)
-        if n:
+        if await self._whole(name, value):
             await self._send(cmd, **arguments)
         return 0.0
 
@@ -162,20 +162,14 @@ class DaemonIOC(PVGroup):
 
     @CALIBRATE.putter
     async def CALIBRATE(self, instance, value):
-        try:
-            n = whole("CALIBRATE", value)
-        except ValueError as e:
-            await self._refuse(e)
+        n = await self._whole("CALIBRATE", value)
         if n > 0:
             await self._send("calibrate", iterations=n)
         return 0.0
 
     @JOB_CANCEL.putter
     async def JOB_CANCEL(self, instance, value):
-        try:
-            n = whole("JOB:CANCEL", value)
-        except ValueError as e:
-            await self._refuse(e)
+        n = await self._whole("JOB:CANCEL", value)
         job = self.follower.job_in_view
         if n and job is not None:
             await self._send("job.cancel", job=job)
@@ -295,7 +289,7 @@ def serve_ioc(daemon: DaemonSettings, prefix: str | None = None, interfaces: lis
     beyond = [a for a in chosen if not _loopback(a)]
     if beyond:
         log.warning("serving on %s: every Channel Access client there can move the mirror", ", ".join(beyond))
-    why = ioc.follower.probe()
+    why = unanswered(daemon)
     if why is not None:
         log.warning("%s; the IOC serves with CONNECTED = 0 and follows the daemon when it answers", why)
     try:

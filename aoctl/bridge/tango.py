@@ -40,7 +40,7 @@ from tango.server import Device, attribute, command, device_property
 from aoctl.daemon.client import DaemonError, DaemonUnavailable
 from aoctl.daemon.settings import DaemonSettings, load_client_config
 
-from .follower import STATUS_PERIOD_S, DaemonCommands, DaemonFollower
+from .follower import STATUS_PERIOD_S, DaemonCommands, DaemonFollower, unanswered
 
 log = logging.getLogger("aoctl.bridge")
 
@@ -125,6 +125,7 @@ class AdaptiveOptics(Device):
         self._error = ""
         self._focal: tuple[str, np.ndarray] | None = None  # (run_dir, image)
         self._pushed: dict[str, tuple] = {}
+        self._latest = self._readings()  # made once per update (_push_changes); every read returns from it
         self._closing = False
         for name in self.EVENTS:
             self.set_change_event(name, True, False)
@@ -223,8 +224,9 @@ class AdaptiveOptics(Device):
         return out
 
     def _push_changes(self) -> None:
+        """The readings made again from what the daemon last said, and a change event for each that changed."""
         with self._lock:
-            readings = self._readings()
+            readings = self._latest = self._readings()
         now = time.time()
         for name in self.EVENTS:
             if name in ("State", "Status"):
@@ -241,8 +243,7 @@ class AdaptiveOptics(Device):
             self.push_change_event(name, value, now, quality)
 
     def _read(self, name: str):
-        with self._lock:
-            value, quality = self._readings()[name]
+        value, quality = self._latest[name]
         return value, time.time(), quality
 
     # --- attribute reads -------------------------------------------------------------
@@ -419,8 +420,7 @@ def serve_tango(daemon: DaemonSettings, device: str, allow_writes: bool, nodb: b
                  port if port is not None else "PORT", device)  # fmt: skip
     elif port is not None:
         args += ["-ORBendPoint", f"giop:tcp::{port}"]
-    follower = DaemonFollower(daemon, lambda kind, doc: None)
-    why = follower.probe()
+    why = unanswered(daemon)
     if why is not None:
         log.warning("%s; the device is in FAULT and follows the daemon when it answers", why)
     AdaptiveOptics.run_server(args=args)

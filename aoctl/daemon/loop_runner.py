@@ -67,10 +67,11 @@ class LoopRunner:
         self._held, self._held_by = held, held_by
         self._on = threading.Event()
         self._stop = threading.Event()
-        self._resume = False  # the loop ran when a job took the devices: it runs again after
+        # the loop ran when a job took the devices, or a shot froze the mirror: it runs again after (a shot
+        # is refused during a job and a job during a shot, so one flag serves both)
+        self._resume = False
         self.shot: dict | None = None  # while the mirror is frozen for a shot: {"id", "until" (Unix s)}
         self._thaw_at = 0.0  # monotonic time the shot's window ends
-        self._shot_resume = False  # the loop ran when the shot froze it: it runs again after
         self._shot_lock = threading.Lock()
         self.on_thaw: Callable[[dict, str], None] = lambda shot, why: None
         self._saturated = False
@@ -196,9 +197,9 @@ class LoopRunner:
         Without a job, waits until the loop thread is out of its step; with one, the loop is not
         stepping anyway and waiting would block the command thread for the job's length.
         """
-        was = self._on.is_set() or self._resume or self._shot_resume
+        was = self._on.is_set() or self._resume
         self._on.clear()
-        self._resume = self._shot_resume = False
+        self._resume = False
         if not self._held() and self.hardware.acquire(timeout=2.0):
             self.hardware.release()
         if was:
@@ -209,8 +210,7 @@ class LoopRunner:
         """Hold the mirror at its present voltages for `window_s`: the loop pauses (to resume after) and no
         job starts; the loop thread ends it when the window is over."""
         with self._shot_lock:
-            self._shot_resume = self._on.is_set()
-            self._on.clear()
+            self.suspend()
             if not self._held() and self.hardware.acquire(timeout=2.0):  # out of the step under way
                 self.hardware.release()
             self._thaw_at = time.monotonic() + window_s
@@ -224,19 +224,18 @@ class LoopRunner:
             shot, self.shot = self.shot, None
             if shot is None:
                 return None
-            if self._shot_resume and self.loop.control is not None and not self._stop.is_set():
-                self._on.set()
-            self._shot_resume = False
+            self.resume()
         self.on_thaw(shot, why)
         return shot
 
     def suspend(self) -> None:
-        """A job takes the devices (holding `hardware`): the loop pauses, to resume after it."""
+        """A job takes the devices (holding `hardware`), or a shot freezes the mirror: the loop pauses, to
+        resume after."""
         self._resume = self._on.is_set()
         self._on.clear()
 
     def resume(self) -> None:
-        """The job has ended: the loop runs again if it ran before and nothing stopped it since."""
+        """The job or the freeze has ended: the loop runs again if it ran before and nothing stopped it since."""
         if self._resume and self.loop.control is not None and not self._stop.is_set():
             self._on.set()
         self._resume = False

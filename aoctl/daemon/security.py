@@ -95,7 +95,8 @@ class ServerSecurity:
 
     def _list(self) -> tuple:
         try:
-            return tuple(sorted((p.name, p.stat().st_mtime_ns, p.stat().st_size) for p in self._clients.glob("*.key")))
+            stats = ((p.name, p.stat()) for p in self._clients.glob("*.key"))
+            return tuple(sorted((name, st.st_mtime_ns, st.st_size) for name, st in stats))
         except OSError:  # the folder went away: nobody is authorised
             return ()
 
