@@ -68,28 +68,26 @@ def add_parsers(sub) -> None:
     _connection_flags(p)
 
     p = sub.add_parser("bridge", help="a facility control-system bridge to the running daemon (a process of its own)")
-    p.add_argument(
-        "system",
-        choices=["epics", "tango"],
-        help="epics: a Channel Access IOC (pip install 'aoctl[epics]'); tango: a Tango device server "
-        "(pip install 'aoctl[tango]')",
-    )
-    p.add_argument("--prefix", help="epics: PV name prefix (default [daemon.epics] prefix, AO:)")
-    p.add_argument(
+    systems = p.add_subparsers(dest="system", required=True, metavar="SYSTEM")
+    e = systems.add_parser("epics", help="a Channel Access IOC (pip install 'aoctl[epics]')")
+    e.add_argument("--prefix", help="PV name prefix (default [daemon.epics] prefix, AO:)")
+    e.add_argument(
         "--interface",
         action="append",
-        help="epics: address to serve on, repeatable (default EPICS_CAS_INTF_ADDR_LIST, else [daemon.epics] "
+        help="address to serve on, repeatable (default EPICS_CAS_INTF_ADDR_LIST, else [daemon.epics] "
         "interfaces: loopback)",
     )
-    p.add_argument("--device", help="tango: the device name (default [daemon.tango] device, aoctl/ao/1)")
-    p.add_argument(
+    _connection_flags(e)
+    t = systems.add_parser("tango", help="a Tango device server (pip install 'aoctl[tango]')")
+    t.add_argument("--device", help="the device name (default [daemon.tango] device, aoctl/ao/1)")
+    t.add_argument(
         "--allow-writes",
         action="store_true",
-        help="tango: accept the commands and writes that move the mirror (off by default: Tango has no login)",
+        help="accept the commands and writes that move the mirror (off by default: Tango has no login)",
     )
-    p.add_argument("--nodb", action="store_true", help="tango: run without a Tango database (needs --port)")
-    p.add_argument("--port", type=int, help="tango: the server's TCP port")
-    _connection_flags(p)
+    t.add_argument("--nodb", action="store_true", help="run without a Tango database (needs --port)")
+    t.add_argument("--port", type=int, help="the server's TCP port")
+    _connection_flags(t)
 
     p = sub.add_parser("keys", help="CURVE key pairs for the daemon and its clients")
     p.add_argument("action", choices=["generate"])
@@ -226,8 +224,6 @@ def cmd_bridge(args: argparse.Namespace, config) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if args.system == "tango":
         return _tango(args, config)
-    if args.device or args.allow_writes or args.nodb or args.port is not None:
-        raise InputError("--device, --allow-writes, --nodb and --port are for the Tango bridge")
     try:
         from aoctl.bridge.epics import serve_ioc
     except ImportError as e:
@@ -236,8 +232,6 @@ def cmd_bridge(args: argparse.Namespace, config) -> int:
 
 
 def _tango(args: argparse.Namespace, config) -> int:
-    if args.prefix or args.interface:
-        raise InputError("--prefix and --interface are for the EPICS bridge")
     if args.nodb and args.port is None:
         raise InputError("--nodb needs --port: without a database, clients find the device by host and port")
     try:
