@@ -162,8 +162,8 @@ class Calibration:
             kind="intensity",
             saturation=self.acquisition.full_scale,
         )
-        # the mirror keeps the last command meanwhile; a cancel stops the search within one evaluation
-        with self.loop.holding(RECONSTRUCTION_LEASE_S), abort_when(self.acquisition.should_abort, CANCELLED):
+        # the mirror keeps the last command meanwhile; run's cancel scope stops the search within one evaluation
+        with self.loop.holding(RECONSTRUCTION_LEASE_S):
             out = self.reconstruct(data)
         for line in out.warnings:
             self.notes.warn_once(f"focal reconstruction: {line}")
@@ -195,24 +195,36 @@ class Calibration:
             restored = self._restore(initial, error)
             self._record_ending(error, initial, restored)
             raise
-        result = CalibrationResult(
-            initial_strehl=first.strehl,
-            initial_true_strehl=first.true_strehl,
-            iterations=results,
-            reference=state.best.reference.tolist(),
-            best_iteration=state.best.iteration,
+        result = self._result(
+            first,
+            results,
+            state.best.reference,
+            state.best.iteration,
             final_strehl=final_strehl,
             final_true_strehl=final.true_strehl,
-            run_dir=str(self.run_dir),
             fitting_limit_strehl=self._fitting_limit(within_limits=True),
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
+        )
+        self.recorder.result(result)
+        return result
+
+    def _result(
+        self, first: _Measured, iterations: list[IterationResult], reference: np.ndarray, best: int, **more
+    ) -> CalibrationResult:
+        """The run's result from what it measured; `more`: the final measurement and the fitting limits."""
+        return CalibrationResult(
+            initial_strehl=first.strehl,
+            initial_true_strehl=first.true_strehl,
+            iterations=list(iterations),
+            reference=reference.tolist(),
+            best_iteration=best,
+            run_dir=str(self.run_dir),
             truth_available=self.truth is not None,
             registration=self.registration,
             diversity_check=self.diversity_check,
             warnings=self.warnings,
+            **more,
         )
-        self.recorder.result(result)
-        return result
 
     def _iterate(
         self, initial: np.ndarray, progress: Callable[[IterationResult], None] | None
@@ -307,20 +319,8 @@ class Calibration:
         else:
             state = "failed"
         message = str(error).splitlines()[0] if str(error) else type(error).__name__
-        done = None
-        if self._first is not None:
-            done = CalibrationResult(
-                initial_strehl=self._first.strehl,
-                initial_true_strehl=self._first.true_strehl,
-                iterations=list(self._results),
-                reference=initial.tolist(),
-                best_iteration=0,
-                run_dir=str(self.run_dir),
-                truth_available=self.truth is not None,
-                registration=self.registration,
-                diversity_check=self.diversity_check,
-                warnings=self.warnings,
-            )
+        # what it had done, its reference the one restored (iteration 0's)
+        done = None if self._first is None else self._result(self._first, self._results, initial, 0)
         ending = RunEnding(
             state=state, message=message, phase=self._phase, time=time.time(), reference_restored=restored, done=done
         )

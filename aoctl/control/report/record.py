@@ -81,13 +81,14 @@ def read_run(run_dir: str | Path) -> RunRecord:
     if not run_dir.is_dir():
         raise InputError(f"{run_dir}: not a directory")
     ending = None
-    if not (run_dir / "result.json").exists() and (run_dir / "ended.json").exists():
+    finished = (run_dir / "result.json").exists()
+    if not finished and (run_dir / "ended.json").exists():
         try:
             ending = RunEnding.model_validate(_json(run_dir / "ended.json"))
         except ValidationError as e:
             raise InputError(f"{run_dir / 'ended.json'}: {describe_validation_error(e)}") from None
         result = ending.done
-    elif not (run_dir / "result.json").exists() and (run_dir / "config.json").exists():
+    elif not finished and (run_dir / "config.json").exists():
         raise InputError(
             f"{run_dir}: the run wrote no result.json and no ended.json: it was killed (or is still running)"
         )
