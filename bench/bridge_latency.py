@@ -21,7 +21,6 @@ import json
 import os
 import platform
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -36,25 +35,35 @@ sys.path.insert(0, str(ROOT))
 
 from aoctl.config import load_config  # noqa: E402
 from aoctl.daemon.client import DaemonClient  # noqa: E402
-from tests.daemon_rig import start_process, wait_ready, write_config  # noqa: E402
-
-
-def free_port() -> int:
-    while True:
-        with socket.socket() as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-            try:
-                u.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        return port
+from tests.daemon_rig import (  # noqa: E402
+    channel_access_env,
+    free_udp_tcp_port,
+    start_process,
+    wait_ready,
+    write_config,
+)
 
 
 def cpu_s(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def read_latency(read, n: int) -> list[float]:
+    """Seconds each of `n` calls of read() took."""
+    out = []
+    for _ in range(n):
+        t = time.perf_counter()
+        read()
+        out.append(time.perf_counter() - t)
+    return out
+
+
+def cpu_share(pid: int, window_s: float) -> float:
+    """The share of a core process `pid` used over the next `window_s`."""
+    c0, t0 = cpu_s(pid), time.monotonic()
+    time.sleep(window_s)
+    return (cpu_s(pid) - c0) / (time.monotonic() - t0)
 
 
 def percentiles(seconds: list[float]) -> dict:
@@ -83,10 +92,7 @@ def toggle_latency(daemon: DaemonClient, seen: threading.Event, last: list, togg
 def bench_epics(cfg: Path, daemon: DaemonClient, args) -> dict:
     from caproto.threading.client import Context
 
-    port = free_port()
-    env = {"EPICS_CA_SERVER_PORT": str(port), "EPICS_CAS_INTF_ADDR_LIST": "127.0.0.1",
-           "EPICS_CAS_BEACON_ADDR_LIST": "127.0.0.1", "EPICS_CAS_AUTO_BEACON_ADDR_LIST": "NO",
-           "EPICS_CA_ADDR_LIST": "127.0.0.1", "EPICS_CA_AUTO_ADDR_LIST": "NO"}  # fmt: skip
+    env = channel_access_env(free_udp_tcp_port())
     os.environ.update(env)
     log = (cfg.parent / "epics.log").open("ab")
     p = subprocess.Popen([sys.executable, "-m", "aoctl", "bridge", "epics", "--config", str(cfg), "--prefix", "B:"],
@@ -113,15 +119,9 @@ def bench_epics(cfg: Path, daemon: DaemonClient, args) -> dict:
         time.sleep(2.0)
         events = toggle_latency(daemon, seen, last, args.toggles)
         daemon.request("loop.start")
-        reads = []
-        for _ in range(args.reads):
-            t = time.perf_counter()
-            rms.read(timeout=5.0)
-            reads.append(time.perf_counter() - t)
+        reads = read_latency(lambda: rms.read(timeout=5.0), args.reads)
         sub.clear()
-        c0, t0 = cpu_s(p.pid), time.monotonic()
-        time.sleep(args.window)
-        cpu = (cpu_s(p.pid) - c0) / (time.monotonic() - t0)
+        cpu = cpu_share(p.pid, args.window)
     finally:
         ctx.disconnect()
         p.send_signal(signal.SIGINT)
@@ -132,7 +132,7 @@ def bench_epics(cfg: Path, daemon: DaemonClient, args) -> dict:
 def bench_tango(cfg: Path, daemon: DaemonClient, args) -> dict:
     import tango
 
-    port = free_port()
+    port = free_udp_tcp_port()
     log = (cfg.parent / "tango.log").open("ab")
     p = subprocess.Popen([sys.executable, "-m", "aoctl", "bridge", "tango", "--config", str(cfg), "--nodb",
                           "--port", str(port), "--allow-writes"], stdout=log, stderr=log)  # fmt: skip
@@ -157,15 +157,9 @@ def bench_tango(cfg: Path, daemon: DaemonClient, args) -> dict:
         time.sleep(2.0)
         events = toggle_latency(daemon, seen, last, args.toggles)
         daemon.request("loop.start")
-        reads = []
-        for _ in range(args.reads):
-            t = time.perf_counter()
-            proxy.read_attribute("LoopResidualWaves")
-            reads.append(time.perf_counter() - t)
+        reads = read_latency(lambda: proxy.read_attribute("LoopResidualWaves"), args.reads)
         proxy.unsubscribe_event(eid)
-        c0, t0 = cpu_s(p.pid), time.monotonic()
-        time.sleep(args.window)
-        cpu = (cpu_s(p.pid) - c0) / (time.monotonic() - t0)
+        cpu = cpu_share(p.pid, args.window)
     finally:
         p.send_signal(signal.SIGINT)
         try:
@@ -194,11 +188,7 @@ def main() -> None:
                 assert daemon.wait_job(daemon.request("interaction.measure")["job"])["state"] == "done"
                 daemon.request("loop.start")
                 for bridge in args.bridges:
-                    status = []
-                    for _ in range(args.reads):
-                        t = time.perf_counter()
-                        daemon.request("status")
-                        status.append(time.perf_counter() - t)
+                    status = read_latency(lambda: daemon.request("status"), args.reads)
                     run = {"epics": bench_epics, "tango": bench_tango}[bridge]
                     results[bridge] = run(cfg, daemon, args) | {"daemon_status": percentiles(status)}
                     print(bridge, json.dumps(results[bridge]), flush=True)

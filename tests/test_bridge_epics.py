@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 
 import pytest
 
-from tests.daemon_rig import start_process, wait_ready, write_config
+from tests.daemon_rig import channel_access_env, free_udp_tcp_port, start_process, wait_ready, write_config
 from tests.hv_rig import wait_until
 
 caproto = pytest.importorskip("caproto", reason="the EPICS bridge is an extra: pip install 'aoctl[epics]'")
@@ -20,31 +19,10 @@ caproto = pytest.importorskip("caproto", reason="the EPICS bridge is an extra: p
 PREFIX = "TST:"
 
 
-def free_udp_tcp_port() -> int:
-    while True:
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as t:
-            t.bind(("127.0.0.1", 0))
-            port = t.getsockname()[1]
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as u:
-            try:
-                u.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-        return port
-
-
 @pytest.fixture
 def channel_access(monkeypatch):
     """EPICS variables for a server and client on loopback and a port of their own."""
-    port = free_udp_tcp_port()
-    env = {
-        "EPICS_CA_SERVER_PORT": str(port),
-        "EPICS_CAS_INTF_ADDR_LIST": "127.0.0.1",
-        "EPICS_CAS_BEACON_ADDR_LIST": "127.0.0.1",
-        "EPICS_CAS_AUTO_BEACON_ADDR_LIST": "NO",
-        "EPICS_CA_ADDR_LIST": "127.0.0.1",
-        "EPICS_CA_AUTO_ADDR_LIST": "NO",
-    }
+    env = channel_access_env(free_udp_tcp_port())
     for k, v in env.items():
         monkeypatch.setenv(k, v)
     return env
