@@ -17,6 +17,7 @@ from pydantic import BaseModel, ConfigDict
 
 from aoctl.core.optics.metrics import efficiency, residual_rms, wavefront_rms
 from aoctl.core.optics.torch_device import resolve_device
+from aoctl.core.progress import StepCallback, silent
 
 from .batched_lbfgs import LbfgsOptions
 from .dataset import PhaseDiversitySet
@@ -176,7 +177,7 @@ def prepared_input(
 def reconstruct_set(
     data: PhaseDiversitySet,
     settings: ReconstructionOptions,
-    progress: Callable[[int, int], None] | None = None,
+    step_progress: StepCallback = silent,
     batch_size: int = 16,
     saturation: float | None = None,
     camera: CameraNoise | None = None,
@@ -197,8 +198,7 @@ def reconstruct_set(
         for i, r in zip(range(lo, hi), batch, strict=True):
             truth = None if data.coefficients is None else data.coefficients[i]
             results.append(_result(r, truth, notes[i], data.diversity))
-        if progress is not None:
-            progress(hi, data.n_samples)
+        step_progress(f"reconstructing ({settings.resolved_method()})", hi, data.n_samples)
     return ReconstructionReport(
         method=settings.resolved_method(),
         stages=method_stages(settings),

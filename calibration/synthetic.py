@@ -8,8 +8,6 @@ augmented (Rodimkov et al. sec. 3.2.1).  With a camera model the output is inten
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
@@ -17,6 +15,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from aoctl.core.optics.camera import CameraModel
 from aoctl.core.optics.imaging import PhaseDiversityModel
 from aoctl.core.optics.pupil import PupilSpec
+from aoctl.core.progress import StepCallback, silent
 
 from .augment import augment
 from .dataset import PhaseDiversitySet
@@ -92,9 +91,7 @@ def render(spec: SyntheticSpec, coefficients: np.ndarray, chunk: int = 8) -> np.
     return Renderer(spec)(coefficients, chunk)
 
 
-def generate(
-    spec: SyntheticSpec, chunk: int = 8, progress: Callable[[int, int], None] | None = None
-) -> PhaseDiversitySet:
+def generate(spec: SyntheticSpec, chunk: int = 8, step_progress: StepCallback = silent) -> PhaseDiversitySet:
     """Make the set; the result does not depend on `chunk` (per-sample noise streams)."""
     coeff_rng, noise_seq = _streams(spec.seed)
     coefficients = sample_coefficients(spec.n_modes, spec.count, coeff_rng)
@@ -114,8 +111,7 @@ def generate(
                 g = torch.Generator().manual_seed(int(rng.integers(2**63)))
                 a = augment(a[None], spec.augment_strength, g)[0]
             images[i] = a.numpy()
-        if progress is not None:
-            progress(start + len(amp), spec.count)
+        step_progress("generating samples", start + len(amp), spec.count)
     return PhaseDiversitySet(
         images=images,
         diversity=np.asarray(spec.diversity),

@@ -10,9 +10,9 @@ def test_without_a_terminal_each_step_prints_its_start_and_its_end_with_the_time
     with StepProgress(out, every_s=3600) as steps:
         for done in range(5):
             steps("interaction matrix", done, 4) if done <= 4 else None
-        count = steps.counter("iteration 1: diversity planes")
+        planes = steps.under("iteration 1: diversity planes")  # the caller's label for a procedure's own steps
         for done in range(4):
-            count(done, 3)
+            planes("acquiring", done, 3)
     lines = out.getvalue().splitlines()
     assert lines[0] == "interaction matrix: 0/4"
     assert lines[1].startswith("interaction matrix: 4/4 (") and lines[1].endswith(" s)")

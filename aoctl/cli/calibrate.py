@@ -85,7 +85,7 @@ def cmd_calibrate(args: argparse.Namespace, config) -> int:
         n = devices.mirror.n_electrodes
         modes = f", then {n} mirror modes" if config.loop.modal_pokes else ""
         label = f"interaction matrix: {n} electrodes{modes}, push-pull twice"
-        loop.measure_interaction_matrix(progress=steps.counter(label))
+        loop.measure_interaction_matrix(step_progress=steps.under(label))
         say("closing the loop")
         loop.converge()
         c = loop.control

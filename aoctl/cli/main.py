@@ -180,7 +180,7 @@ def cmd_reconstruct(args: argparse.Namespace, config: Config) -> int:
         report = reconstruct_set(
             data,
             settings,
-            progress=steps.counter(f"reconstructing ({settings.resolved_method()})"),
+            step_progress=steps,
             saturation=args.saturation,
             camera=camera,
         )
@@ -252,7 +252,12 @@ def cmd_dataset_generate(args: argparse.Namespace, config: Config) -> int:
     if camera is not None and args.augment is not None:
         raise InputError("--augment applies to amplitude data; it cannot be combined with a camera model")
     t0 = time.perf_counter()
-    data = generate(spec, progress=lambda i, n: say(f"generated {i}/{n}") if i == n or i % 64 == 0 else None)
+
+    def generated(_step: str, i: int, n: int) -> None:
+        if i == n or i % 64 == 0:
+            say(f"generated {i}/{n}")
+
+    data = generate(spec, step_progress=generated)
     path = save_npz(args.out, data)
     say(
         f"wrote {path}: {data.n_samples} samples x {len(spec.diversity)} planes of {spec.size}^2 "

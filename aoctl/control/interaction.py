@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from aoctl.core.progress import StepCallback, silent
 from drivers.channels import MirrorChannels
 
 from .wfs import Measurement
@@ -24,6 +25,7 @@ if TYPE_CHECKING:
 # mode, the weak ones (the most volts per slope) far harder than one electrode at a time can.  Zonally a free
 # plate's tilt-like modes measured at 1.0-1.3x their noise (dropped), a 4x dimmer WFS lost 12 modes
 # (docs/decisions.md, "The interaction matrix's weak modes")
+PUSH_PULL = "interaction matrix: push-pull"  # the step the measurement reports
 MODAL_POKE_SPOT_SHARE = 1.0  # no spot moved farther than this share of the farthest a zonal poke moved one
 MODAL_POKE_FACTOR = 5.0  # no electrode moved farther than this many times poke_v
 
@@ -44,14 +46,14 @@ class InteractionMeasurement:
     ) -> None:
         self.channels, self.measure, self.n_subapertures, self.config = channels, measure, n_subapertures, config
 
-    def run(self, progress=None) -> Interaction:
+    def run(self, step_progress: StepCallback = silent) -> Interaction:
         """Push-pull pokes of each electrode on top of the current command: (2S, E) px per volt.
 
         Each electrode is poked push-pull twice in a row: the matrix is the mean of the two passes,
         and half their difference (`noise`, the same noise statistics as the mean, but
         no signal) tells which measured modes are real (control_matrix).  With `modal_pokes` the
         mirror modes of that matrix are then poked the same way (_modal_pass), and the matrix and its
-        noise are what they measured.  `progress(done, total)` after each electrode or mode."""
+        noise are what they measured.  `step_progress` (PUSH_PULL, done, total) after each electrode or mode."""
         c = self.config
         n = self.channels.mirror.n_electrodes
         total = 2 * n if c.modal_pokes else n
@@ -62,11 +64,10 @@ class InteractionMeasurement:
             poke[e] = c.poke_v
             for columns, column in zip(passes, self._push_pull(poke, always_valid), strict=True):
                 columns.append(column / c.poke_v)
-            if progress is not None:
-                progress(e + 1, total)
+            step_progress(PUSH_PULL, e + 1, total)
         first, second = (np.stack(columns, axis=1) for columns in passes)
         if c.modal_pokes:
-            first, second = self._modal_pass(first, second, always_valid, progress)
+            first, second = self._modal_pass(first, second, always_valid, step_progress)
         # a subaperture dark or saturated in any poke's frame (a dim edge lenslet near min_flux_fraction
         # flickers) has zeros mixed into its rows: it is left out of the matrix, not half measured
         first[~always_valid], second[~always_valid] = 0.0, 0.0
@@ -96,7 +97,7 @@ class InteractionMeasurement:
         return out[0], out[1]
 
     def _modal_pass(
-        self, first: np.ndarray, second: np.ndarray, always_valid: np.ndarray, progress=None
+        self, first: np.ndarray, second: np.ndarray, always_valid: np.ndarray, step_progress: StepCallback = silent
     ) -> tuple[np.ndarray, np.ndarray]:
         """The two passes (2S, E) with every mirror mode measured again as a mode: each mode of their mean's SVD
         (volts v_i, unit norm) is poked at the largest amplitude that moves no spot farther than
@@ -126,8 +127,7 @@ class InteractionMeasurement:
                 # v_i orthonormal: replacing the response along v_i leaves every other mode's as it was
                 first += np.outer(w * (one - zonal_one), v)
                 second += np.outer(w * (two - zonal_two), v)
-            if progress is not None:
-                progress(n + i + 1, 2 * n)
+            step_progress(PUSH_PULL, n + i + 1, 2 * n)
         return first, second
 
     def _beyond_limits(self, now: np.ndarray, poke: np.ndarray) -> bool:

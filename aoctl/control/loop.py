@@ -17,6 +17,7 @@ import numpy as np
 
 from aoctl.core.cancel import raise_if_cancelled
 from aoctl.core.optics.metrics import wavefront_rms
+from aoctl.core.progress import StepCallback, silent
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
 from drivers.projection import project
@@ -95,10 +96,11 @@ class ClosedLoop:
     def measure(self) -> Measurement:
         return self.wfs.measure(grab_settled(self.camera, self.channels.mirror)[0].pixels)
 
-    def measure_interaction_matrix(self, progress=None) -> np.ndarray:
+    def measure_interaction_matrix(self, step_progress: StepCallback = silent) -> np.ndarray:
         """Push-pull pokes of each electrode (and then each mirror mode) on top of the current command
         (aoctl/control/interaction.py): (2S, E) px per volt, with its noise; the control matrix follows."""
-        measured = InteractionMeasurement(self.channels, self.measure, self.wfs.sub.count, self.config).run(progress)
+        measurement = InteractionMeasurement(self.channels, self.measure, self.wfs.sub.count, self.config)
+        measured = measurement.run(step_progress)
         self.interaction, self.interaction_noise = measured.matrix, measured.noise
         self.update_control()
         return self.interaction

@@ -51,9 +51,10 @@ class StepProgress:
         if done >= total:
             self.close()
 
-    def counter(self, label: str) -> Callable[[int, int], None]:
-        """A `(done, total)` callback for code that reports counts only."""
-        return lambda done, total: self(label, done, total)
+    def under(self, label: str) -> StepCallback:
+        """A StepCallback that shows every step reported to it under `label`: the caller's name for a
+        procedure's steps (with counts the caller knows, such as how many electrodes)."""
+        return lambda _step, done, total: self(label, done, total)
 
     def close(self) -> None:
         if self._bar is not None:

@@ -22,6 +22,9 @@ import torch.multiprocessing as tmp
 
 from aoctl.core.errors import AoctlError
 from aoctl.core.optics.allocator import keep_freed_memory
+from aoctl.core.progress import StepCallback, silent
+
+FILLING = "filling the training buffer"  # the step wait_for reports
 
 
 class GeneratorDiedError(AoctlError):
@@ -112,16 +115,15 @@ class CircularBuffer:
         chunks: int,
         check: Callable[[], None],
         poll_s: float = 0.5,
-        progress: Callable[[int, int], None] | None = None,
+        step_progress: StepCallback = silent,
     ) -> None:
         """Block until `chunks` chunks are in; `check` runs between polls and raises on a dead generator;
-        `progress(chunks in, chunks)` is told at each poll and at the end."""
+        `step_progress(FILLING, chunks in, chunks)` is told at each poll and at the end."""
         while True:
             with self._cond:
                 done = self._cond.wait_for(lambda: self._next.value >= chunks, poll_s)
                 have = self._next.value
-            if progress is not None:
-                progress(min(have, chunks), chunks)
+            step_progress(FILLING, min(have, chunks), chunks)
             if done:
                 return
             check()

@@ -295,7 +295,7 @@ class Trainer:
                 if stop.asked:
                     raise TrainingInterrupted(self.step, saved=False)
 
-            def filled(have: int, need: int) -> None:
+            def filled(_step: str, have: int, need: int) -> None:
                 if fill is not None:
                     fill(
                         f"filling the training buffer ({s.buffer.capacity} samples, in chunks)",
@@ -305,7 +305,7 @@ class Trainer:
 
             generators.start(first)
             buffer.allow(chunks_before(self.step, s))
-            buffer.wait_for(chunks_before(self.step, s), check, progress=filled)
+            buffer.wait_for(chunks_before(self.step, s), check, step_progress=filled)
             progress = Progress(end, self.step, enabled=self.show_progress)  # from here: the training's own rate
             self.net.train()
             losses: list[float] = []

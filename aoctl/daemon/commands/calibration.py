@@ -38,11 +38,11 @@ class CalibrationCommands:
         p = self.p
         what = "each electrode, then each mirror mode" if p.loop.config.modal_pokes else "each electrode"
 
-        def progress(done: int, total: int) -> None:
+        def progress(_step: str, done: int, total: int) -> None:
             job.check_cancel()
             job.report(share * done / total, f"{prefix}push-pull {done}/{total} ({what})")
 
-        p.loop.measure_interaction_matrix(progress=progress)
+        p.loop.measure_interaction_matrix(step_progress=progress)
         c = p.loop.control
         p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept, p.loop.interaction_noise)
         note = p.loop.noise_note()
