@@ -19,7 +19,8 @@ if TYPE_CHECKING:
 @runtime_checkable
 class BenchTruth(Protocol):
     def true_strehl(self) -> float:
-        """The Strehl ratio of the focus path now, tip/tilt removed."""
+        """The Strehl ratio of the focus path now: its focal spot's peak, wherever it lands, against the
+        unaberrated peak (what a focal camera's peak measures)."""
         ...
 
     def fitting_limit_strehl(

@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from aoctl.control.constrained_fit import constrained_lstsq
-from aoctl.core.optics.metrics import strehl_from_field
+from aoctl.core.optics.metrics import interpolated_peak
 from aoctl.core.optics.propagation import Propagator
 from aoctl.core.optics.pupil import Pupil, PupilSpec
 from aoctl.core.optics.zernike import fit_zernike, zernike_basis
@@ -33,6 +33,8 @@ from .settings import BenchSettings
 from .shack_hartmann import ShackHartmannRenderer
 
 DRIFT_MODES = range(3, 10)  # Noll 4..10, 0-based
+TRUTH_PIXEL_SCALE = 0.25  # lambda F/D per pixel of the truth's focal plane: band-limited, its peak interpolates
+TRUTH_FIELD_PX = 64  # pixels across it: +- 8 lambda F/D about the axis
 
 
 def _protocol_like(n_modes: int, rms: float, rng: np.random.Generator) -> np.ndarray:
@@ -133,6 +135,12 @@ class SimulatedBench:
         self.propagator = Propagator(f.pupil_pixels, (f.size, f.size), f.pixel_scale)
         self._amp = torch.as_tensor(self.pupil.amplitude, dtype=torch.float32)
         self._energy = float(np.sum(self.pupil.amplitude**2))
+        # the truth's own focal plane, sampled finely enough (TRUTH_PIXEL_SCALE) for its peak to be found between
+        # pixels whatever the camera's sampling; tip/tilt are fitted out first, so the peak lies near the axis
+        self._truth_propagator = Propagator(f.pupil_pixels, (TRUTH_FIELD_PX, TRUTH_FIELD_PX), TRUTH_PIXEL_SCALE,
+                                            dtype=torch.float64)  # fmt: skip
+        self._truth_amp = torch.as_tensor(self.pupil.amplitude, dtype=torch.float64)
+        self._unaberrated_peak = self._peak(np.zeros_like(self.pupil.amplitude))
 
     # --- time --------------------------------------------------------------------------
     def now(self) -> float:
@@ -199,13 +207,20 @@ class SimulatedBench:
         c = fit_zernike(w, self.pupil.mask, 3, self.pupil.x, self.pupil.y)
         return w - np.tensordot(c, self._pupil_tilt, 1)
 
+    def _peak(self, w: np.ndarray) -> float:
+        """The highest focal intensity of wavefront map w (waves), wherever it lies (arbitrary units)."""
+        field = self._truth_propagator(torch.polar(self._truth_amp, 2 * math.pi * torch.as_tensor(w)))
+        return interpolated_peak((field.real**2 + field.imag**2).numpy())[0]
+
     def _strehl(self, w: np.ndarray) -> float:
-        """Strehl of wavefront map w (waves) on the focal pupil, tip/tilt removed."""
-        a = self.pupil.amplitude
-        return float(strehl_from_field(a * np.exp(2j * np.pi * self._without_tilt(w)), a))
+        """Strehl ratio of wavefront map w (waves) on the focal pupil: its focal spot's peak, wherever it lies,
+        against the unaberrated peak.  Not the on-axis intensity with the Zernike tilt removed, which an
+        aberrated spot's peak exceeds (by 2 % at a Strehl of 0.4 on this bench, 39 % at 0.16)."""
+        return self._peak(self._without_tilt(w)) / self._unaberrated_peak
 
     def true_strehl(self) -> float:
-        """Strehl of the focus path, tip/tilt removed (the camera's peak wherever it lands)."""
+        """Strehl ratio of the focus path: the peak of its focal spot wherever it lands, against the unaberrated
+        peak (what a camera's peak measures; the beam's wander left out)."""
         return self._strehl(self.focus_wavefront())
 
     # --- rendering ---------------------------------------------------------------------

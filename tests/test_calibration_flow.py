@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from aoctl.control.calibrate import Acquisition, Calibration, CalibrationSettings, Cancelled, FocalEstimate
+from aoctl.core.estimate import StrehlEstimate
 from drivers.errors import DeviceError
 
 N = 45
@@ -62,8 +63,8 @@ class ScriptedCalibration(Calibration):
         acq.true_strehl = strehl_of(reference)
         return acq
 
-    def strehl(self, acq: Acquisition) -> float:
-        return acq.true_strehl
+    def strehl(self, acq: Acquisition) -> StrehlEstimate:
+        return StrehlEstimate(value=acq.true_strehl, uncertainty=0.001)
 
 
 def calibration(tmp_path, estimates, should_abort=None, **settings) -> tuple[ScriptedCalibration, StubLoop]:

@@ -6,70 +6,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from aoctl.cli.main import main
-from aoctl.config import Config
-from aoctl.control.calibrate import CalibrationResult, IterationResult, write_config
 from aoctl.control.report import plots, read_run, write_report
 from aoctl.core.errors import InputError
-from aoctl.core.optics.imaging import PhaseDiversityModel
-
-DIVERSITY = (-0.5, 0.0, 0.5)
-
-
-def _frames(model, coefficients: np.ndarray, rng) -> np.ndarray:
-    """(3, 2, 128, 128) camera-like frames: the planes' intensities in ADU, a bias and read noise."""
-    c = torch.as_tensor(coefficients[None, :4], dtype=torch.float64)
-    planes = model.intensity(c, list(DIVERSITY))[0].numpy()
-    planes = 3000 * planes / planes[1].max() + 100.0
-    return np.stack([planes + rng.normal(0, 2, planes.shape) for _ in range(2)], axis=1).astype(np.float32)
-
-
-def _run_dir(tmp_path, rejected: bool = True, with_final: bool = True):
-    """A run directory as a calibration writes it: config.json, result.json, frames/ (3 iterations)."""
-    rng = np.random.default_rng(0)
-    model = PhaseDiversityModel(4, 128, (128, 128), 0.25)
-    run = tmp_path / "run"
-    (run / "frames").mkdir(parents=True)
-    write_config(run, Config())
-    start = np.zeros(45)
-    start[3] = 0.15
-
-    def save(name: str, defocus: float) -> None:
-        c = np.zeros(4)
-        c[3] = defocus
-        np.savez(run / "frames" / f"{name}.npz", frames=_frames(model, c, rng), diversity=np.array(DIVERSITY))
-
-    save("iteration_00", 0.15)
-    items = []
-    for k, (strehl, defocus) in enumerate([(0.95, 0.03), (0.90, 0.05), (0.99, 0.01)], start=1):
-        bad = rejected and k == 2
-        ref = (start * (1 - 0.3 * k)).tolist()
-        save(f"iteration_{k:02d}", defocus)
-        if bad:
-            save(f"iteration_{k:02d}_rejected_retry", 0.03)
-        coeffs = np.zeros(25)
-        coeffs[[3, 6]] = [defocus, -0.5 * defocus]
-        items.append(IterationResult(
-            iteration=k, strehl=0.95 if bad else strehl, residual_rms=defocus, coefficients=coeffs.tolist(),
-            reference=ref, seconds=4.0, true_strehl=strehl - 0.003, rejected=bad,
-            rejected_strehl=strehl if bad else None,
-            plane_shift_px=[[0.5 * k, -1.25], [0.0, 0.0], [-0.5, 1.25 * k]], wander_px=0.8,
-        ))  # fmt: skip
-    if with_final:
-        save("final", 0.012)
-    result = CalibrationResult(
-        initial_strehl=0.5, initial_true_strehl=0.48, iterations=items, reference=items[2].reference,
-        best_iteration=3, final_strehl=0.985 if with_final else None, final_true_strehl=0.984 if with_final else None,
-        run_dir=str(run), fitting_limit_strehl=0.992, fitting_limit_unlimited_strehl=0.994, truth_available=True,
-    )  # fmt: skip
-    (run / "result.json").write_text(result.model_dump_json())
-    return run
+from tests.run_rig import run_dir
 
 
 def test_the_record_names_every_panel_and_its_strehl(tmp_path):
-    record = read_run(_run_dir(tmp_path))
+    record = read_run(run_dir(tmp_path))
     assert [(p.label, p.strehl) for p in record.panels] == [
         ("start", 0.5), ("iteration 1", 0.95), ("iteration 2, rejected", 0.90), ("iteration 2, best again", 0.95),
         ("iteration 3", 0.99), ("final: iteration 3's reference", 0.985),
@@ -78,12 +23,13 @@ def test_the_record_names_every_panel_and_its_strehl(tmp_path):
         assert p.image.sum() == pytest.approx(1.0)
         assert np.unravel_index(np.argmax(p.image), p.image.shape) in [(64, 64), (63, 64), (64, 63), (63, 63)]
         assert abs(np.median(p.image[:8])) < 1e-5
-    assert record.result.left_on_loop() == (0.985, 0.984)
+    estimate, true = record.result.left_on_loop()
+    assert (estimate.value, true) == (0.985, 0.984)
     assert record.missing == []
 
 
 def test_the_strehl_plot_zooms_on_the_iterations_and_marks_best_and_rejected(tmp_path):
-    fig = plots.strehl_figure(read_run(_run_dir(tmp_path)))
+    fig = plots.strehl_figure(read_run(run_dir(tmp_path)))
     full, zoom, residual = fig.axes
     assert full.get_ylim() == (0, 1.05)
     low, high = zoom.get_ylim()
@@ -95,7 +41,7 @@ def test_the_strehl_plot_zooms_on_the_iterations_and_marks_best_and_rejected(tmp
 
 
 def test_focal_panels_share_one_scale_and_maps_are_centred_on_zero(tmp_path):
-    record = read_run(_run_dir(tmp_path))
+    record = read_run(run_dir(tmp_path))
     fig = plots.focal_figure(record)
     images = [im for a in fig.axes for im in a.get_images()]
     assert len(images) == 1 + len(record.panels)
@@ -111,7 +57,7 @@ def test_focal_panels_share_one_scale_and_maps_are_centred_on_zero(tmp_path):
 
 
 def test_aoctl_report_makes_one_self_contained_page(tmp_path, capsys):
-    run = _run_dir(tmp_path)
+    run = run_dir(tmp_path)
     assert main(["report", str(run)]) == 0
     paths = capsys.readouterr().out.split()
     assert {Path(p).name for p in paths} == {
@@ -121,17 +67,18 @@ def test_aoctl_report_makes_one_self_contained_page(tmp_path, capsys):
     assert len(re.findall(r'src="data:image/png;base64,[A-Za-z0-9+/=]{100,}"', html)) == 4
     assert "http" not in html.replace("arxiv", "")  # nothing fetched from elsewhere
     assert "vertical coma" in html and "primary spherical" in html  # the coefficient table, named
-    assert "0.985 estimated, 0.984 true" in html  # the final measurement, not the best estimate
+    assert "0.985 +- 0.004 estimated, 0.984 true" in html  # the final measurement, not the best estimate
     assert "update rejected (it gave 0.9000)" in html
     assert "(+1.50, -1.25)" in html and "(-0.50, +3.75)" in html  # each plane's position, iteration 3
 
 
 def test_a_run_without_the_final_measurement_or_a_frames_file_still_reports(tmp_path):
-    run = _run_dir(tmp_path, rejected=False, with_final=False)
+    run = run_dir(tmp_path, rejected=False, with_final=False)
     (run / "frames" / "iteration_02.npz").unlink()
     record = read_run(run)
     assert record.missing == ["iteration_02.npz"]
-    assert record.result.left_on_loop() == (0.99, 0.987)  # what the best iteration measured
+    estimate, true = record.result.left_on_loop()
+    assert (estimate.value, true) == (0.99, 0.987)  # what the best iteration measured
     write_report(run)
     assert "iteration_02.npz" in (run / "report.html").read_text()
 
@@ -148,7 +95,7 @@ def test_a_run_without_the_final_measurement_or_a_frames_file_still_reports(tmp_
     ],
 )
 def test_aoctl_report_refuses_what_a_run_does_not_write_in_one_line(tmp_path, capsys, spoil, says):
-    run = _run_dir(tmp_path)
+    run = run_dir(tmp_path)
     spoil(run)
     with pytest.raises(InputError, match=says):
         read_run(run)

@@ -84,8 +84,10 @@ def test_a_poke_moves_the_spots_by_the_gradient_of_its_influence_function():
 
 
 def test_ncpa_changes_the_focus_but_not_the_wfs():
-    with_ncpa = bench(aberrations=AberrationSettings(ncpa_rms_waves=0.2))
-    without = bench(aberrations=AberrationSettings(ncpa_rms_waves=0.0))
+    # no common-path aberration: with 0.3 waves of it on a flat mirror the spot is so spread that more NCPA
+    # can raise its peak
+    with_ncpa = bench(aberrations=AberrationSettings(ncpa_rms_waves=0.2, common_rms_waves=0.0))
+    without = bench(aberrations=AberrationSettings(ncpa_rms_waves=0.0, common_rms_waves=0.0))
     assert np.array_equal(with_ncpa.common_static, without.common_static)
     frames = []
     for b in (with_ncpa, without):

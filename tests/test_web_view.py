@@ -21,6 +21,7 @@ from aoctl.core.errors import InputError
 from drivers.mirror import ElectrodeLayout
 
 from .daemon_rig import start_process, wait_ready, write_config
+from .run_rig import run_dir
 
 CHROMIUM, CHROMEDRIVER = "/usr/bin/chromium", "/usr/bin/chromedriver"
 
@@ -53,14 +54,12 @@ def test_maps_and_snapshots_carry_no_nan_the_browser_cannot_parse():
 
 
 def test_the_focal_spot_is_the_newest_frames_file_of_the_newest_run(tmp_path):
-    from .test_report import _run_dir
-
-    run = _run_dir(tmp_path)  # tmp_path/run with frames/, the last written "final"
+    run = run_dir(tmp_path)  # tmp_path/run with frames/, the last written "final"
     assert latest_focal(tmp_path / "missing", 0.25, {}) is None
     cache: dict = {}
     f = latest_focal(tmp_path, 0.25, cache)
     assert f["run"] == run.name and f["acquisition"] == "final"
-    assert 0.9 < f["strehl"] <= 1.05  # 0.012 waves of defocus
+    assert (f["strehl"], f["strehl_uncertainty"]) == (0.985, 0.004)  # the calibration's own number, recorded
     top = max(v for row in f["log_image"] for v in row)
     assert top == 0.0 and min(v for row in f["log_image"] for v in row) >= -f["decades"]
     assert latest_focal(tmp_path, 0.25, cache) is f  # unchanged file: not read again

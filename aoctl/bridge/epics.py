@@ -74,6 +74,8 @@ class DaemonIOC(PVGroup):
     LOOP_SATURATIONS = pv("LOOP:SATURATIONS", value=0, read_only=True)
     LOOP_GAIN_RBV = pv("LOOP:GAIN_RBV", value=0.0, read_only=True, precision=3)
     STREHL = pv("STREHL", value=0.0, read_only=True, precision=3, doc="the reference left on the loop's")
+    STREHL_UNC = pv("STREHL:UNC", value=0.0, read_only=True, precision=4,
+                    doc="one standard deviation of STREHL (INVALID: unknown)")  # fmt: skip
     STREHL_AGE_S = pv("STREHL:AGE_S", value=0.0, read_only=True, units="s", precision=0)
     MIRROR_STATE = pv("MIRROR:STATE", read_only=True, **STRING)
     MIRROR_MAX_V = pv("MIRROR:MAX_V", value=0.0, read_only=True, units="V", precision=1)
@@ -106,8 +108,8 @@ class DaemonIOC(PVGroup):
 
     def _status_pvs(self) -> tuple:
         return (self.LOOP_RUNNING, self.LOOP_STEPS, self.LOOP_RMS_PX, self.LOOP_RMS_WAVES, self.LOOP_RATE_HZ,
-                self.LOOP_SATURATIONS, self.LOOP_GAIN_RBV, self.STREHL, self.STREHL_AGE_S, self.MIRROR_STATE,
-                self.MIRROR_MAX_V, self.FAULT, self.SHOT_ACTIVE, self.SHOT_REMAINING_S)  # fmt: skip
+                self.LOOP_SATURATIONS, self.LOOP_GAIN_RBV, self.STREHL, self.STREHL_UNC, self.STREHL_AGE_S,
+                self.MIRROR_STATE, self.MIRROR_MAX_V, self.FAULT, self.SHOT_ACTIVE, self.SHOT_REMAINING_S)  # fmt: skip
 
     def _queue(self, kind: str, doc: Any) -> None:
         if self._updates is not None:
@@ -236,6 +238,7 @@ class DaemonIOC(PVGroup):
         await self._set(self.LOOP_GAIN_RBV, float(loop["gain"]), OK)
         strehl = s.get("strehl")
         await self._number(self.STREHL, None if strehl is None else strehl["estimate"])
+        await self._number(self.STREHL_UNC, None if strehl is None else strehl.get("uncertainty"))
         await self._number(self.STREHL_AGE_S, None if strehl is None else round(strehl["age_s"]))
         unknown = mirror["state"] != "known"
         await self._set(self.MIRROR_STATE, mirror["state"], MAJOR if unknown else OK)

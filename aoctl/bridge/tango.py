@@ -89,6 +89,10 @@ class AdaptiveOptics(Device):
         dtype=float, format="%.3f", min_value=0.0, polling_period=PERIODIC_MS,
         doc="the latest calibration's estimated Strehl ratio of the reference it left on the loop (INVALID before any)",
     )  # fmt: skip
+    StrehlUncertainty = attribute(
+        dtype=float, format="%.4f", min_value=0.0,
+        doc="one standard deviation of StrehlEstimate (INVALID before any calibration, or where it is unknown)",
+    )  # fmt: skip
     StrehlAgeS = attribute(dtype=float, unit="s", format="%.0f", doc="how long ago that calibration ran")
     ReferenceRmsWaves = attribute(dtype=float, unit="waves", format="%.4f", doc="RMS of the WFS reference")
     MirrorVoltages = attribute(
@@ -109,8 +113,9 @@ class AdaptiveOptics(Device):
         doc="the latest calibration's in-focus image, unit flux, background off (INVALID before any)",
     )  # fmt: skip
 
-    EVENTS = ("LoopRunning", "LoopGain", "LoopResidualWaves", "LoopRateHz", "StrehlEstimate", "MirrorMaxVoltage",
-              "JobId", "JobState", "JobProgress", "LastError", "ShotActive", "State", "Status")  # fmt: skip
+    EVENTS = ("LoopRunning", "LoopGain", "LoopResidualWaves", "LoopRateHz", "StrehlEstimate", "StrehlUncertainty",
+              "MirrorMaxVoltage", "JobId", "JobState", "JobProgress", "LastError", "ShotActive", "State",
+              "Status")  # fmt: skip
 
     def init_device(self) -> None:
         super().init_device()
@@ -209,6 +214,7 @@ class AdaptiveOptics(Device):
             "LoopRateHz": number(_value(loop, "rate_hz")),
             "LoopSteps": number(_value(loop, "steps"), 0),
             "StrehlEstimate": number(_value(strehl, "estimate")),
+            "StrehlUncertainty": number(_value(strehl, "uncertainty")),
             "StrehlAgeS": number(_value(strehl, "age_s")),
             "ReferenceRmsWaves": number(_value(s, "reference", "rms_waves")),
             "MirrorVoltages": number(None if applied is None else [float(v) for v in applied], []),
@@ -272,6 +278,9 @@ class AdaptiveOptics(Device):
 
     def read_StrehlEstimate(self):
         return self._read("StrehlEstimate")
+
+    def read_StrehlUncertainty(self):
+        return self._read("StrehlUncertainty")
 
     def read_StrehlAgeS(self):
         return self._read("StrehlAgeS")

@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from aoctl.core.estimate import format_strehl
+
 from .common import say
 
-ITERATION_HEADER = f"{'iter':>4} {'Strehl':>7} {'true':>7} {'residual (waves)':>16} {'s':>6}"
+ITERATION_HEADER = f"{'iter':>4} {'Strehl (+- 1 sigma)':>19} {'true':>7} {'residual (waves)':>16} {'s':>6}"
 
 
 def show_iteration(item) -> None:
@@ -15,23 +17,20 @@ def show_iteration(item) -> None:
     if item.iteration == 1:
         say(ITERATION_HEADER)
     true = f"{item.true_strehl:7.3f}" if item.true_strehl is not None else "      -"
-    say(f"{item.iteration:>4} {item.strehl:7.3f} {true} {item.residual_rms:16.4f} {item.seconds:6.1f}")
+    strehl = format_strehl(item.strehl, item.strehl_uncertainty)
+    say(f"{item.iteration:>4} {strehl:>19} {true} {item.residual_rms:16.4f} {item.seconds:6.1f}")
 
 
 def headline(result) -> str:
     """Start -> final Strehl: the final one measured afresh on the reference left on the loop, not the best
     of the noisy estimates that chose it; the truth and fitting limit where the drivers offer them."""
     final, final_true = result.left_on_loop()
+    start = format_strehl(result.initial_strehl, result.initial_strehl_uncertainty)
     where = f"estimated on the reference left on the loop, iteration {result.best_iteration}'s"
     if not result.truth_available:
-        return (
-            f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; no true Strehl: these drivers offer no truth)"
-        )
+        return f"Strehl {start} -> {final} ({where}; no true Strehl: these drivers offer no truth)"
     true = "" if final_true is None else f"true {result.initial_true_strehl:.3f} -> {final_true:.3f}, "
-    return (
-        f"Strehl {result.initial_strehl:.3f} -> {final:.3f} ({where}; {true}"
-        f"mirror fitting limit {result.fitting_limit_strehl:.3f})"
-    )
+    return f"Strehl {start} -> {final} ({where}; {true}mirror fitting limit {result.fitting_limit_strehl:.3f})"
 
 
 def print_result(result, plots, as_json: bool, seconds: float) -> None:

@@ -7,6 +7,7 @@ from typing import Any
 
 import numpy as np
 
+from aoctl.core.estimate import format_strehl
 from aoctl.core.optics.metrics import wavefront_rms
 
 
@@ -39,7 +40,8 @@ def telemetry_line(topic: str, m: dict) -> str:
         )
     if topic == "calibration":
         if m.get("state") == "iteration":
-            return (f"{head} job {m.get('job')} iteration: Strehl {_num(m.get('strehl'))} residual "
+            strehl = format_strehl(m.get("strehl"), m.get("strehl_uncertainty"))
+            return (f"{head} job {m.get('job')} iteration {m.get('iteration')}: Strehl {strehl}, residual "
                     f"{_num(m.get('residual_rms'))} waves" + (" (rejected)" if m.get("rejected") else ""))  # fmt: skip
         return f"{head} job {m.get('job')} {m.get('state', '')}"
     rest = {k: v for k, v in m.items() if k not in ("topic", "time")}
@@ -68,10 +70,15 @@ def history_table(result: dict, reference: bool) -> str:
             lines.append(f"{back:4d}  {local_time(r.get('time')):19s}  {r.get('source', ''):11s}  {rms:9.4f}  "
                          f"{by:18s}  {r.get('note', '')}")  # fmt: skip
         return "\n".join(lines)
-    lines = [f"{'time':19s}  {'job':12s}  {'Strehl':>13s}  {'best':>4s}  run"]
+    # the Strehl a run left on the loop: its final measurement (records from before it: the best iteration's)
+    lines = [f"{'time':19s}  {'job':12s}  {'Strehl start -> left on the loop':>34s}  {'best':>4s}  run"]
     for r in rows:
         strehl = r.get("strehl") or []
-        change = f"{_num(r.get('initial_strehl'))} -> {_num(max(strehl) if strehl else None)}"
-        lines.append(f"{local_time(r.get('time')):19s}  {r.get('job', ''):12s}  {change:>13s}  "
+        final = r.get("final_strehl")
+        left = format_strehl(final, r.get("final_strehl_uncertainty")) if final is not None else (
+            f"{_num(max(strehl))} (best iteration)" if strehl else "-"
+        )
+        change = f"{_num(r.get('initial_strehl'))} -> {left}"
+        lines.append(f"{local_time(r.get('time')):19s}  {r.get('job', ''):12s}  {change:>34s}  "
                      f"{_num(r.get('best_iteration')):>4s}  {r.get('run_dir', '')}")  # fmt: skip
     return "\n".join(lines)

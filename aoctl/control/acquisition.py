@@ -15,8 +15,8 @@ from collections.abc import Callable
 import numpy as np
 
 from aoctl.core.errors import Cancelled, InputError
+from aoctl.core.estimate import StrehlEstimate
 from aoctl.core.optics.imaging import PhaseDiversityModel
-from aoctl.core.optics.metrics import strehl_from_image
 from aoctl.core.progress import StepCallback, silent
 from calibration.preprocess import background_level
 from drivers.truth import BenchTruth
@@ -24,11 +24,12 @@ from drivers.truth import BenchTruth
 from .calibration_policy import exposure_factor, exposure_found
 from .calibration_result import Acquisition
 from .calibration_settings import CalibrationSettings
-from .frame_stack import BORDER_PX, aligned_mean, aligned_saturated_mean, centroid_px
+from .frame_stack import BORDER_PX, aligned_mean
 from .loop import ClosedLoop
 from .registration import PROBES, CanonicalFrames, FocalRegistration, measure
 from .run_record import Notes, RunRecorder
 from .settle import grab_settled
+from .strehl import estimate_strehl
 
 log = logging.getLogger("aoctl.calibration")
 LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exposure: the halo counts (seeds 0-9)
@@ -85,9 +86,10 @@ class DiversityAcquisition:
         self._exposures: dict[int, float] = {}  # plane -> last exposure found (the next search starts there)
         self._strehl_model = PhaseDiversityModel(4, 128, self.shape, config.pixel_scale)
 
-    def strehl(self, acq: Acquisition) -> float:
-        """The Strehl ratio of `acq`'s in-focus image (focus_image), against the diffraction-limited model."""
-        return strehl_from_image(focus_image(acq, self.focus, self.full_scale), self._strehl_model)
+    def strehl(self, acq: Acquisition) -> StrehlEstimate:
+        """The Strehl ratio of `acq`'s in-focus plane and its uncertainty (aoctl/control/strehl.py)."""
+        resampled = self.canonical is not None and not self.canonical.exact
+        return estimate_strehl(acq, self.focus, self.full_scale, self._strehl_model, self.registration, resampled)
 
     @property
     def full_scale(self) -> float:
@@ -229,21 +231,3 @@ class DiversityAcquisition:
             return np.stack([self.grab() for _ in range(c.frames_per_plane)]), long_exposure
         finally:
             self.camera.configure(exposure_s=short)
-
-
-def focus_image(acq: Acquisition, focus: int, full_adu: float) -> np.ndarray:
-    """The in-focus plane of `acq`, background off, in ADU at its exposure: where a long exposure was taken,
-    its unsaturated pixels (scaled), so the faint halo is measured; the short frames elsewhere."""
-    short = acq.averaged[focus] - acq.backgrounds[focus]
-    if acq.long_frames is None:
-        return short
-    long = acq.long_frames.astype(float)
-    ratio = acq.long_exposure_s / acq.exposures_s[focus]
-    background = background_level(long, BORDER_PX)
-    # moved onto the short frames' position (theirs clipped as a long exposure clips, so the centroids
-    # compare like with like): a halo blurred or moved by the beam's wander would count the core's
-    # light again beside the short frames' core, or miss it
-    target = centroid_px(np.clip(short * ratio + background, None, full_adu))
-    mean, saturated = aligned_saturated_mean(long, full_adu, target)
-    scaled = (mean - background) / ratio
-    return np.where(saturated, short, scaled)

@@ -29,15 +29,23 @@ from aoctl.core.progress import StepCallback, silent
 from calibration.dataset import PhaseDiversitySet
 from drivers.truth import BenchTruth
 
-from .acquisition import CANCELLED, DiversityAcquisition, focus_image, model_shape
+from .acquisition import CANCELLED, DiversityAcquisition, model_shape
 from .calibration_policy import BestSoFar, converged, damping_after, update_gain
-from .calibration_result import Acquisition, CalibrationResult, FocalEstimate, IterationResult, RunEnding
+from .calibration_result import (
+    Acquisition,
+    CalibrationResult,
+    FocalEstimate,
+    IterationResult,
+    RunEnding,
+    StrehlEstimate,
+)
 from .calibration_settings import CalibrationSettings
 from .diversity_check import DiversityCheck, measure_diversity
 from .loop import ClosedLoop
 from .planning import realisable
 from .registration import FocalRegistration, RegistrationError
 from .run_record import Notes, RunRecorder, new_run_dir, write_config
+from .strehl import focus_image
 
 log = logging.getLogger("aoctl.calibration")
 
@@ -62,7 +70,7 @@ POINTING_TESTED_LD = 1.0  # planes this far (lambda F/D) from their mean positio
 
 @dataclass
 class _Measured:
-    strehl: float
+    strehl: StrehlEstimate
     true_strehl: float | None
 
 
@@ -126,7 +134,7 @@ class Calibration:
     def focus_image(self, acq: Acquisition) -> np.ndarray:
         return focus_image(acq, self.focus, self.acquisition.full_scale)
 
-    def strehl(self, acq: Acquisition) -> float:
+    def strehl(self, acq: Acquisition) -> StrehlEstimate:
         return self.acquisition.strehl(acq)
 
     def check_diversity(self, acq: Acquisition, estimate: np.ndarray) -> DiversityCheck | None:
@@ -189,8 +197,8 @@ class Calibration:
                 first, state, results = self._iterate(initial, progress)
                 self._phase = f"final measurement (iteration {state.best.iteration}'s reference)"
                 final = self.acquire(state.best.reference)  # leaves the loop converged on it
-                self.recorder.frames("final", final, self.config.diversity)
                 final_strehl = self.strehl(final)
+                self.recorder.frames("final", final, self.config.diversity, final_strehl)
         except BaseException as error:
             restored = self._restore(initial, error)
             self._record_ending(error, initial, restored)
@@ -200,7 +208,8 @@ class Calibration:
             results,
             state.best.reference,
             state.best.iteration,
-            final_strehl=final_strehl,
+            final_strehl=final_strehl.value,
+            final_strehl_uncertainty=final_strehl.uncertainty,
             final_true_strehl=final.true_strehl,
             fitting_limit_strehl=self._fitting_limit(within_limits=True),
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
@@ -213,7 +222,8 @@ class Calibration:
     ) -> CalibrationResult:
         """The run's result from what it measured; `more`: the final measurement and the fitting limits."""
         return CalibrationResult(
-            initial_strehl=first.strehl,
+            initial_strehl=first.strehl.value,
+            initial_strehl_uncertainty=first.strehl.uncertainty,
             initial_true_strehl=first.true_strehl,
             iterations=list(iterations),
             reference=reference.tolist(),
@@ -232,9 +242,9 @@ class Calibration:
         c = self.config
         self._phase = "start"
         acq = self.acquire(initial)
-        self.recorder.frames("iteration_00", acq, c.diversity)
         first = self._first = _Measured(self.strehl(acq), acq.true_strehl)
-        state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl, 0, initial.copy()))
+        self.recorder.frames("iteration_00", acq, c.diversity, first.strehl)
+        state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl.value, 0, initial.copy()))
         self.check_diversity(acq, state.estimate)
         results = self._results
         for k in range(1, c.iterations + 1):
@@ -254,24 +264,25 @@ class Calibration:
         reference = self.next_reference(k, state, initial)
         self._phase = f"iteration {k}"
         acq = self.acquire(reference)
-        self.recorder.frames(f"iteration_{k:02d}", acq, self.config.diversity)
         strehl = self.strehl(acq)
-        rejected = not state.best.accepts(strehl, self.config.reject_worse)
-        rejected_strehl = strehl if rejected else None
+        self.recorder.frames(f"iteration_{k:02d}", acq, self.config.diversity, strehl)
+        rejected = not state.best.accepts(strehl.value, self.config.reject_worse)
+        rejected_strehl = strehl.value if rejected else None
         if rejected:  # a failed estimate made it worse: back to the best reference, measured afresh
             reference = state.best.reference.copy()
             self._phase = f"iteration {k}: rejected, the best reference again"
             acq = self.acquire(reference)
-            self.recorder.frames(f"iteration_{k:02d}_rejected_retry", acq, self.config.diversity)
             strehl = self.strehl(acq)
+            self.recorder.frames(f"iteration_{k:02d}_rejected_retry", acq, self.config.diversity, strehl)
         state.damping = damping_after(rejected, state.damping)
         self.loop.set_reference(reference)
         state.reference = reference
         state.estimate = self.estimate(acq)
-        state.best.offer(strehl, k, reference)
+        state.best.offer(strehl.value, k, reference)
         return IterationResult(
             iteration=k,
-            strehl=strehl,
+            strehl=strehl.value,
+            strehl_uncertainty=strehl.uncertainty,
             residual_rms=float(wavefront_rms(state.estimate)),
             coefficients=state.estimate.tolist(),
             reference=reference.tolist(),

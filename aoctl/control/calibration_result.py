@@ -10,6 +10,8 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from aoctl.core.estimate import StrehlEstimate
+
 from .diversity_check import DiversityCheck
 from .registration import FocalRegistration
 
@@ -28,6 +30,7 @@ class IterationResult(BaseModel):
 
     iteration: int
     strehl: float = Field(description="estimated from the in-focus image, after this iteration's update")
+    strehl_uncertainty: float | None = Field(None, description="one standard deviation of strehl (None: unknown)")
     residual_rms: float = Field(description="RMS (waves) of the focus wavefront estimated after the update")
     coefficients: list[float] = Field(description="that estimate, Noll, waves")
     reference: list[float] = Field(description="the reference after this iteration, Noll, waves")
@@ -49,6 +52,7 @@ class CalibrationResult(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     initial_strehl: float
+    initial_strehl_uncertainty: float | None = Field(None, description="one standard deviation (None: unknown)")
     initial_true_strehl: float | None = None
     iterations: list[IterationResult]
     reference: list[float]
@@ -58,6 +62,7 @@ class CalibrationResult(BaseModel):
         description="the reference left on the loop (best_iteration's) measured once more after the last "
         "iteration: a fresh measurement, not the best of the noisy estimates that chose it",
     )
+    final_strehl_uncertainty: float | None = Field(None, description="one standard deviation (None: unknown)")
     final_true_strehl: float | None = Field(None, description="simulated bench only: the true Strehl then")
     run_dir: str
     fitting_limit_strehl: float | None = Field(
@@ -79,18 +84,22 @@ class CalibrationResult(BaseModel):
     )
     warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
 
-    def best_measured(self) -> tuple[float, float | None]:
+    def best_measured(self) -> tuple[StrehlEstimate, float | None]:
         """The Strehl, estimated and true, that best_iteration measured (what chose it)."""
         if self.best_iteration == 0:
-            return self.initial_strehl, self.initial_true_strehl
+            return StrehlEstimate(value=self.initial_strehl, uncertainty=self.initial_strehl_uncertainty), (
+                self.initial_true_strehl
+            )
         best = next(i for i in self.iterations if i.iteration == self.best_iteration)
-        return best.strehl, best.true_strehl
+        return StrehlEstimate(value=best.strehl, uncertainty=best.strehl_uncertainty), best.true_strehl
 
-    def left_on_loop(self) -> tuple[float, float | None]:
+    def left_on_loop(self) -> tuple[StrehlEstimate, float | None]:
         """The Strehl, estimated and true, of the reference the run left on the loop: its final measurement
         (a run made before there was one: what its best iteration measured)."""
         if self.final_strehl is not None:
-            return self.final_strehl, self.final_true_strehl
+            return StrehlEstimate(value=self.final_strehl, uncertainty=self.final_strehl_uncertainty), (
+                self.final_true_strehl
+            )
         return self.best_measured()
 
 

@@ -55,6 +55,13 @@ def aligned_mean(frames: np.ndarray, full_scale: float | None = None) -> tuple[n
     return np.mean([fourier_shift(x, -d) for x, d in zip(f, offsets, strict=True)], axis=0), offsets
 
 
+def moved_onto(frames: np.ndarray, target_px: np.ndarray | None = None) -> np.ndarray:
+    """The frames (M, H, W) each moved (Fourier shift) so that its centroid lies on `target_px` (row, col),
+    by default on their mean centroid."""
+    f = np.asarray(frames, float)
+    return np.stack([fourier_shift(x, -d) for x, d in zip(f, offsets_px(f, target_px), strict=True)])
+
+
 def aligned_saturated_mean(
     frames: np.ndarray, full_scale: float, target_px: np.ndarray | None = None, margin_px: int = 2
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -65,9 +72,7 @@ def aligned_saturated_mean(
 
     Clipping does not move a centroid differently from frame to frame, so their differences are the
     pointing's as for unsaturated frames."""
-    f = np.asarray(frames, float)
-    offsets = offsets_px(f, target_px)
-    moved = np.stack([fourier_shift(x, -d) for x, d in zip(f, offsets, strict=True)])
+    moved = moved_onto(frames, target_px)
     near = (moved >= 0.95 * full_scale).any(axis=0)
     kernel = np.ones((2 * margin_px + 1, 2 * margin_px + 1), np.uint8)
     return moved.mean(axis=0), cv2.dilate(near.astype(np.uint8), kernel).astype(bool)

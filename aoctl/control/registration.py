@@ -50,6 +50,11 @@ class FocalRegistration(BaseModel):
     centre_px: tuple[float, float] = Field(description="(row, col) of the spot at the base reference, camera px")
     frame_shape: tuple[int, int] = Field(description="the camera frame it was measured on, (rows, cols)")
     asymmetry: float = Field(description="the largest misfit of a probe's move / the largest move: 0 for a rigid one")
+    scale_uncertainty: float | None = Field(
+        None,
+        description="the standard error of pixel_scale from the probes' misfit, as a share of it (None: measured "
+        "before it was kept)",
+    )
     time: float = Field(0.0, description="when it was measured, s since the epoch")
 
     @property
@@ -124,6 +129,34 @@ def spot_centre(image: np.ndarray, radius_px: float = SPOT_RADIUS_PX) -> np.ndar
     return np.array([f.sum(axis=1) @ rows, f.sum(axis=0) @ cols]) / total
 
 
+def _pixel_scale(a: np.ndarray) -> float:
+    """lambda F/D per camera pixel of a fitted map a (tilts @ a = moves, px per wave)."""
+    return 1.0 / math.sqrt(abs(np.linalg.det(a / 4.0)))
+
+
+def _scale_uncertainty(tilts: np.ndarray, moves: np.ndarray, a: np.ndarray) -> float:
+    """The standard error of the fitted map's pixel scale, as a share of it: the least-squares covariance of
+    `a` from the residuals of moves = tilts @ a (4 probes x 2 axes, 4 parameters), carried through the
+    scale to first order.  The misfit counts noise and whatever makes the spot's move not rigid alike; with
+    4 probes it is a rough standard error (2 degrees of freedom), right on average."""
+    residual = moves - tilts @ a
+    # every move is a probe's position less the base's: the base's error is common to all four, and with
+    # probes of both signs it leaves `a` alone, so it is taken out of the misfit (one more parameter per axis)
+    residual -= residual.mean(axis=0)
+    variance = float(np.sum(residual**2)) / (residual.size - a.size - residual.shape[1])
+    inverse = np.linalg.inv(tilts.T @ tilts)  # the covariance of each column of a, per unit variance
+    scale = _pixel_scale(a)
+    total = 0.0
+    for column in range(a.shape[1]):
+        gradient = np.zeros(a.shape[0])
+        for row in range(a.shape[0]):
+            step = np.zeros_like(a)
+            step[row, column] = 1e-6 * max(float(np.abs(a).max()), 1.0)
+            gradient[row] = (_pixel_scale(a + step) - _pixel_scale(a - step)) / (2 * step[row, column])
+        total += variance * float(gradient @ inverse @ gradient)
+    return math.sqrt(total) / scale
+
+
 def measure(
     image_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], frame_shape: tuple[int, int], now: float
 ) -> FocalRegistration:
@@ -160,6 +193,7 @@ def measure(
         centre_px=(float(base[0]), float(base[1])),
         frame_shape=(int(frame_shape[0]), int(frame_shape[1])),
         asymmetry=asymmetry,
+        scale_uncertainty=_scale_uncertainty(tilts, moves, a),
         time=now,
     )
     if reg.asymmetry > MAX_ASYMMETRY:
@@ -201,7 +235,9 @@ class CanonicalFrames:
         camera pixel at `saturation` is set to `saturation`, so that it is still seen as saturated."""
         f = np.asarray(frames)
         flat = f.reshape(-1, *f.shape[-2:]).astype(np.float32)
-        interp = cv2.INTER_NEAREST if self.exact else cv2.INTER_CUBIC
+        # Lanczos, not cubic: OpenCV's cubic kernel (a = -0.75) sharpens, which raised a near-perfect spot's Strehl
+        # estimate by 2-3 % at 0.25 lambda F/D per pixel; Lanczos left it within 0.5 % (docs/decisions.md)
+        interp = cv2.INTER_NEAREST if self.exact else cv2.INTER_LANCZOS4
         flags = interp | cv2.WARP_INVERSE_MAP
         out = np.empty((len(flat), *self.shape), np.float32)
         dsize = self.shape[::-1]

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from aoctl.core.estimate import StrehlEstimate
 from aoctl.core.files import atomic_write
 
 from .calibration_result import Acquisition, CalibrationResult, IterationResult, RunEnding
@@ -79,8 +80,14 @@ class RunRecorder:
     def start(self) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
 
-    def frames(self, name: str, acq: Acquisition, diversity) -> None:
+    def frames(self, name: str, acq: Acquisition, diversity, strehl: StrehlEstimate | None = None) -> None:
+        """frames/<name>.npz: the set's frames as the models saw them (and the camera's own, where mapped), the
+        diversity, the exposures, the long exposure, and the in-focus plane's Strehl estimate and uncertainty
+        (NaN: not measured or unknown), so that every client shows the calibration's own number for them."""
         path = self.run_dir / "frames" / f"{name}.npz"
+        nan = float("nan")
+        value = nan if strehl is None else strehl.value
+        uncertainty = nan if strehl is None or strehl.uncertainty is None else strehl.uncertainty
         atomic_write(
             path,
             lambda f: np.savez_compressed(
@@ -91,6 +98,8 @@ class RunRecorder:
                 exposures_s=acq.exposures_s,
                 **({} if acq.long_frames is None else {"long_frames": acq.long_frames}),
                 long_exposure_s=np.nan if acq.long_exposure_s is None else acq.long_exposure_s,
+                strehl=value,
+                strehl_uncertainty=uncertainty,
             ),
         )
 

@@ -50,9 +50,13 @@ class ReferenceSummary(_Result):
     time: float
 
 
-class StrehlEstimate(_Result):
+class StrehlStatus(_Result):
     estimate: float = Field(
         description="the latest calibration's estimated Strehl ratio of the reference it left on the loop"
+    )
+    uncertainty: float | None = Field(
+        description="one standard deviation of the estimate (aoctl/control/strehl.py); null: not known (one frame "
+        "per plane, or a record older than the uncertainty)"
     )
     time: float
     age_s: float
@@ -94,7 +98,7 @@ class StatusResult(_Result):
     mirror: MirrorStatus
     simulated: list[str]
     reference: ReferenceSummary
-    strehl: StrehlEstimate | None
+    strehl: StrehlStatus | None
     job: RunningJob | None
     fault: str | None
     shot: ShotStatus | None = Field(description="while the mirror is frozen for a shot")
@@ -230,6 +234,7 @@ class DiversityResult(_Result):
     background_adu: list[float]
     exposures_s: list[float]
     strehl: float
+    strehl_uncertainty: float | None = Field(description="one standard deviation of strehl; null: not known")
     true_strehl: float | None
 
 

@@ -59,6 +59,9 @@ class CalibrationRecord(BaseModel):
     final_strehl: float | None = Field(
         None, description="the reference left on the loop, measured afresh at the end (older records: absent)"
     )
+    final_strehl_uncertainty: float | None = Field(
+        None, ge=0, description="one standard deviation of final_strehl (older records, or unknown: absent)"
+    )
 
 
 class ShotRecord(BaseModel):

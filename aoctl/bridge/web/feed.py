@@ -62,9 +62,15 @@ def wavefront_map(coefficients: list[float]) -> dict:
     return {"map": _finite(w), "rms": float(wavefront_rms(c)), "pv": float(np.nanmax(w) - np.nanmin(w))}
 
 
+def _strehl_history(job: str | None) -> dict:
+    """A calibration job's Strehl per iteration as the page plots it: estimated, its uncertainty, true."""
+    return {"job": job, "iteration": [], "estimated": [], "uncertainty": [], "true": []}
+
+
 def latest_focal(run_root: Path, pixel_scale: float, seen: dict) -> dict | None:
     """The newest in-focus image any calibration wrote under run_root: log10 of its peak fraction in a crop,
-    its Strehl estimate (this frame alone), and which run and acquisition it is. `seen` caches by file."""
+    the Strehl estimate and uncertainty the calibration recorded with it, and which run and acquisition it is.
+    `seen` caches by file."""
     if not run_root.is_dir():
         return None
     runs = sorted((d for d in run_root.iterdir() if (d / "frames").is_dir()), key=lambda d: d.name)
@@ -77,18 +83,15 @@ def latest_focal(run_root: Path, pixel_scale: float, seen: dict) -> dict | None:
     key = (str(path), path.stat().st_mtime_ns)
     if seen.get("key") == key:
         return seen["value"]
-    from aoctl.control.report.record import focus_image
+    from aoctl.control.report.record import focus_image, recorded_strehl
     from aoctl.core.errors import InputError
-    from aoctl.core.optics.imaging import PhaseDiversityModel
-    from aoctl.core.optics.metrics import strehl_from_image
 
     try:
         image = focus_image(path)
+        strehl, uncertainty = recorded_strehl(path)
     except InputError as e:  # being written, or not ours: say so, keep the last one
         log.debug("focal image not read: %s", e)
         return seen.get("value")
-    model = PhaseDiversityModel(4, 128, image.shape, pixel_scale)
-    strehl = float(strehl_from_image(image, model))
     r, c = np.unravel_index(np.argmax(image), image.shape)
     r = int(np.clip(r, FOCAL_CROP_PX, image.shape[0] - FOCAL_CROP_PX))
     c = int(np.clip(c, FOCAL_CROP_PX, image.shape[1] - FOCAL_CROP_PX))
@@ -97,6 +100,7 @@ def latest_focal(run_root: Path, pixel_scale: float, seen: dict) -> dict | None:
     value = {
         "log_image": _finite(log_image),
         "strehl": strehl,
+        "strehl_uncertainty": uncertainty,
         "run": runs[-1].name,
         "acquisition": path.stem,
         "half_width_lambda_d": FOCAL_CROP_PX * pixel_scale,
@@ -118,7 +122,7 @@ class Feed:
         self._encoded = (0, to_json({"connected": False, "seq": 0}))  # (seq, JSON): made once per refresh
         self._residual: deque = deque(maxlen=HISTORY)
         self._events: deque = deque(maxlen=EVENTS)
-        self._strehl: dict = {"job": None, "iteration": [], "estimated": [], "true": []}
+        self._strehl: dict = _strehl_history(None)
         self._focal_cache: dict = {}
         self._stop = threading.Event()
         self._threads = [
@@ -159,10 +163,11 @@ class Feed:
             elif topic == "calibration":
                 s = self._strehl
                 if m["state"] == "started" or m["job"] != s["job"]:
-                    self._strehl = s = {"job": m["job"], "iteration": [], "estimated": [], "true": []}
+                    self._strehl = s = _strehl_history(m["job"])
                 if m["state"] == "iteration":
                     s["iteration"].append(m["iteration"])
                     s["estimated"].append(m["strehl"])
+                    s["uncertainty"].append(m.get("strehl_uncertainty"))
                     s["true"].append(m.get("true_strehl"))
 
     # --- polling -----------------------------------------------------------------------

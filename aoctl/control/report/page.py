@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 from jinja2 import Environment, PackageLoader, select_autoescape
 
+from aoctl.core.estimate import format_strehl
 from aoctl.core.files import atomic_write
 from aoctl.core.optics.metrics import wavefront_rms
 from aoctl.core.optics.zernike import noll_name
@@ -19,6 +20,7 @@ from .record import RunRecord, read_run
 DPI = 110
 
 _env = Environment(loader=PackageLoader("aoctl.control.report", "templates"), autoescape=select_autoescape())
+_env.filters["strehl"] = format_strehl  # value|strehl(uncertainty): '0.987 +- 0.004'
 
 
 def _png(fig) -> bytes:

@@ -34,14 +34,16 @@ def _mark_iterations(a, record: RunRecord) -> None:
     the final measurement (at x = last iteration + 1)."""
     r = record.result
     its = [0] + [i.iteration for i in r.iterations]
-    a.plot(its, [r.initial_strehl] + [i.strehl for i in r.iterations], "o-", label="estimated (focal image)")
+    sigma = [r.initial_strehl_uncertainty] + [i.strehl_uncertainty for i in r.iterations]
+    a.errorbar(its, [r.initial_strehl] + [i.strehl for i in r.iterations], yerr=[s or 0.0 for s in sigma], fmt="o-",
+               capsize=3, label="estimated (focal image), +- 1 sigma")  # fmt: skip
     true = [r.initial_true_strehl] + [i.true_strehl for i in r.iterations]
     has_truth = all(t is not None for t in true)
     if has_truth:
         a.plot(its, true, "s--", ms=4, label="true (simulator)")
     if r.fitting_limit_strehl is not None:
         a.axhline(r.fitting_limit_strehl, color="grey", ls=":", label="mirror fitting limit")
-    a.plot([r.best_iteration], [r.best_measured()[0]], "*", ms=14, color="gold", mec="k", zorder=5,
+    a.plot([r.best_iteration], [r.best_measured()[0].value], "*", ms=14, color="gold", mec="k", zorder=5,
            label="best: its reference left on the loop")  # fmt: skip
     rejected = [(i.iteration, i.rejected_strehl) for i in r.iterations if i.rejected and i.rejected_strehl is not None]
     if rejected:
@@ -50,7 +52,8 @@ def _mark_iterations(a, record: RunRecord) -> None:
     ticks, labels = its, [str(i) for i in its]
     if r.final_strehl is not None:
         end = its[-1] + 1
-        a.plot([end], [r.final_strehl], "D", color="C0", mec="k", label="final: that reference measured again")
+        a.errorbar([end], [r.final_strehl], yerr=[r.final_strehl_uncertainty or 0.0], fmt="D", color="C0", mec="k",
+                   capsize=3, label="final: that reference measured again")  # fmt: skip
         if r.final_true_strehl is not None and has_truth:
             a.plot([end], [r.final_true_strehl], "s", color="C1", mec="k")
         ticks, labels = [*its, end], [*labels, "final"]

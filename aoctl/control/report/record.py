@@ -61,6 +61,20 @@ def _settings(run_dir: Path) -> CalibrationSettings:
         raise InputError(f"{run_dir / 'config.json'}: calibration.{describe_validation_error(e)}") from None
 
 
+def recorded_strehl(path: Path) -> tuple[float | None, float | None]:
+    """The Strehl estimate and uncertainty the calibration recorded with one frames/*.npz (None: not recorded,
+    or unknown)."""
+    z = read_npz(path, "a frames file of a calibration run")
+
+    def number(key: str) -> float | None:
+        if key not in z or z[key].shape != ():
+            return None
+        x = float(z[key])
+        return x if np.isfinite(x) else None
+
+    return number("strehl"), number("strehl_uncertainty")
+
+
 def focus_image(path: Path) -> np.ndarray:
     """The in-focus plane of one frames/*.npz, averaged, background off, unit flux."""
     z = read_npz(path, "a frames file of a calibration run")

@@ -67,6 +67,32 @@ def strehl_from_field(pupil_field: np.ndarray, amplitude: np.ndarray) -> np.ndar
     return np.abs(u.sum(axis=(-2, -1))) ** 2 / a.sum() ** 2 * energy_ratio
 
 
+NYQUIST_PIXEL_SCALE = 0.5  # lambda F/D per pixel: finer than this, a focal intensity is band-limited
+
+
+def interpolated_peak(image: np.ndarray, steps: tuple[float, ...] = (1 / 8, 1 / 64)) -> tuple[float, float, float]:
+    """The continuous maximum of a band-limited image (H, W), by its Fourier series evaluated on finer
+    and finer grids about the brightest pixel: (value, row, col), rows and cols in pixels.
+
+    A focal intensity sampled finer than NYQUIST_PIXEL_SCALE is band-limited, so this is its peak
+    wherever the spot falls between pixels (the brightest pixel alone varies by about 8 % with that
+    at 0.25 lambda F/D per pixel)."""
+    f = np.fft.fft2(np.asarray(image, float))
+    h, w = f.shape
+    ky, kx = np.fft.fftfreq(h), np.fft.fftfreq(w)
+    row, col = (float(v) for v in np.unravel_index(int(np.argmax(image)), image.shape))
+    half = 1.0
+    for step in steps:
+        offsets = np.arange(-half, half + step / 2, step)
+        ey = np.exp(2j * np.pi * np.outer(row + offsets, ky))  # (n, H)
+        ex = np.exp(2j * np.pi * np.outer(kx, col + offsets))  # (W, n)
+        values = (ey @ f @ ex).real / (h * w)
+        i, j = np.unravel_index(int(np.argmax(values)), values.shape)
+        row, col, peak = row + offsets[i], col + offsets[j], float(values[i, j])
+        half = step
+    return peak, row, col
+
+
 def _subpixel_peak(image: np.ndarray) -> tuple[float, float]:
     """Peak position (row, col) of an image by a separable parabola through the 3 x 3 maximum."""
     r, c = np.unravel_index(int(np.argmax(image)), image.shape)
@@ -97,12 +123,14 @@ def _diffraction_limited(model: PhaseDiversityModel, rows: np.ndarray, cols: np.
 
 
 def strehl_from_image(image: np.ndarray, model: PhaseDiversityModel, background: float = 0.0) -> float:
-    """Strehl ratio of a focal intensity image: its peak against the diffraction-limited peak.
+    """Strehl ratio of a focal intensity image: its peak against the diffraction-limited peak, both
+    per unit of the flux in the frame (light outside the frame is not counted in either).
 
-    The reference is the model's unaberrated image, placed (by a tilt, to a fiftieth of a
-    pixel) where it best matches the image and scaled to the same flux in the frame, so
-    that sampling, sub-pixel centring and flux are the same for both peaks.  `image` is
-    (H, W) intensity at the model's pixel scale; light outside the frame is not counted.
+    `image` is (H, W) intensity at the model's pixel scale.  Sampled finer than NYQUIST_PIXEL_SCALE,
+    the image's peak is its continuous maximum (interpolated_peak) and the reference's the model's
+    unaberrated spot centred on a pixel, so neither depends on where the spot falls between pixels.
+    Coarser, the reference is the unaberrated image placed (by a tilt, to a fiftieth of a pixel) where
+    it best matches the image, and the brightest pixels are compared.
     """
     img = np.asarray(image, float) - background
     if img.shape != model.shape:
@@ -114,6 +142,10 @@ def strehl_from_image(image: np.ndarray, model: PhaseDiversityModel, background:
         raise ValueError("image has no light above the background")
     if model.n_modes < 3:
         raise ValueError("the Strehl reference model needs at least 3 modes (tip/tilt)")
+    h, w = model.shape
+    if model.pixel_scale <= NYQUIST_PIXEL_SCALE:
+        ref = _diffraction_limited(model, np.array([h // 2]), np.array([w // 2]))[0]
+        return float(interpolated_peak(img)[0] / flux / (ref[h // 2, w // 2] / ref.sum()))
     row, col = _subpixel_peak(img)
     for half, step in ((0.6, 0.1), (0.1, 0.02)):
         offsets = np.arange(-half, half + step / 2, step)

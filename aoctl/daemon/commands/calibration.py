@@ -85,12 +85,14 @@ class CalibrationCommands:
                     diversity=np.asarray(settings.diversity),
                 ),
             )
+            strehl = planes.strehl(acq)
             return {
                 "path": str(path),
                 "diversity": list(settings.diversity),
                 "background_adu": acq.backgrounds.tolist(),
                 "exposures_s": acq.exposures_s.tolist(),
-                "strehl": planes.strehl(acq),
+                "strehl": strehl.value,
+                "strehl_uncertainty": strehl.uncertainty,
                 "true_strehl": acq.true_strehl,
             }
 
@@ -156,6 +158,7 @@ class CalibrationCommands:
                     reference=result.reference,
                     coefficients=[r.coefficients for r in result.iterations],
                     final_strehl=result.final_strehl,
+                    final_strehl_uncertainty=result.final_strehl_uncertainty,
                 )
             )
             doc = result.model_dump(exclude_none=True) | {"plots": [str(path) for path in plots]}

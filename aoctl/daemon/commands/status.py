@@ -91,6 +91,7 @@ class StatusCommands:
         fresh = run.final_strehl is not None
         return {
             "estimate": run.final_strehl if fresh else max(run.strehl),
+            "uncertainty": run.final_strehl_uncertainty if fresh else None,
             "time": run.time,
             "age_s": time.time() - run.time,
             "job": run.job,

@@ -6,9 +6,14 @@ const config = { displaylogo: false, responsive: true, displayModeBar: false };
 let runningJob = null;
 
 function fmt(x, digits) { return x === null || x === undefined ? "-" : Number(x).toFixed(digits); }
-// One Strehl for one state: the daemon's estimate of the reference left on the loop (status.strehl);
-// an estimate above 1 is said to be one, never shown as a ratio.
-function strehlText(x) { return x > 1 ? `${fmt(x, 3)} (an estimate: above 1 within its noise)` : fmt(x, 3); }
+// One Strehl for one state: the calibration's estimate with its uncertainty (one standard deviation),
+// as the CLI and the report print it (aoctl.control.calibration_result.format_strehl).
+function strehlText(x, u) {
+  if (x === null || x === undefined) return "not recorded";
+  if (u === null || u === undefined) return `${fmt(x, 3)} (uncertainty unknown)`;
+  const digits = u >= 0.001 || u === 0 ? 3 : Math.min(6, -Math.floor(Math.log10(u)));
+  return `${fmt(x, digits)} ± ${fmt(u, digits)}`;
+}
 function localTime(t) { return new Date(t * 1000).toLocaleTimeString(); }
 
 function draw(id, traces, layout) {
@@ -27,8 +32,10 @@ function mapPlot(id, title, m) {
 
 function focalStrehl(s, f) {
   const st = s.status.strehl;  // the same number as the header's when this is the run's final measurement
-  if (st && f.acquisition === "final" && st.run_dir.split("/").pop() === f.run) return `Strehl ${strehlText(st.estimate)}`;
-  return `this frame's Strehl estimate ${strehlText(f.strehl)}`;
+  if (st && f.acquisition === "final" && st.run_dir.split("/").pop() === f.run) {
+    return `Strehl ${strehlText(st.estimate, st.uncertainty)}`;
+  }
+  return `Strehl ${strehlText(f.strehl, f.strehl_uncertainty)}`;
 }
 
 function header(s) {
@@ -39,7 +46,7 @@ function header(s) {
   $("loop-figures").textContent = loop.running
     ? `${fmt(loop.rate_hz, 0)} Hz, residual ${fmt(loop.residual_rms_px, 3)} px (${fmt(loop.residual_rms_waves, 4)} waves), gain ${loop.gain}`
     : "";
-  $("strehl").textContent = st.strehl ? `${strehlText(st.strehl.estimate)} (${Math.round(st.strehl.age_s)} s ago)` : "-";
+  $("strehl").textContent = st.strehl ? `${strehlText(st.strehl.estimate, st.strehl.uncertainty)} (${Math.round(st.strehl.age_s)} s ago)` : "-";
   $("mirror-state").textContent = `${st.mirror.state}, max |V| ${fmt(st.mirror.max_abs_v, 0)}`;
   $("holder").textContent = st.control.holder ? (st.control.holder === you ? "this page" : st.control.holder) : "nobody";
   $("fault").textContent = st.fault ? "fault: " + st.fault : "";
@@ -61,7 +68,8 @@ function plots(s) {
        legend: { orientation: "h", y: -0.25 } });
   const h = s.strehl_history;
   draw("strehl-plot", [
-    { x: h.iteration, y: h.estimated, name: "estimated", mode: "lines+markers" },
+    { x: h.iteration, y: h.estimated, name: "estimated, ± 1 σ", mode: "lines+markers",
+      error_y: { type: "data", array: h.uncertainty.map((u) => u ?? 0), visible: true } },
     { x: h.iteration, y: h.true, name: "true (simulator)", mode: "lines+markers" },
   ], { title: { text: `Strehl per calibration iteration${h.job ? " (job " + h.job + ")" : ""}`, font: { size: 13 } },
        xaxis: { title: { text: "iteration" }, dtick: 1 }, yaxis: { title: { text: "Strehl ratio" } } });
