@@ -11,7 +11,7 @@ import torch
 from aoctl.control.calibration_result import Acquisition
 from aoctl.control.frame_stack import aligned_mean
 from aoctl.control.registration import CanonicalFrames, measure
-from aoctl.control.strehl import estimate_strehl, noise_share
+from aoctl.control.strehl import SYSTEMATIC_SHARE, estimate_strehl, noise_share
 from aoctl.core.estimate import StrehlEstimate, format_strehl
 from aoctl.core.optics.imaging import PhaseDiversityModel
 from aoctl.core.optics.metrics import interpolated_peak, strehl_from_image
@@ -91,9 +91,11 @@ def test_the_uncertainty_matches_the_scatter_of_repeated_measurements(model):
     sets = acquisitions(model, 24, 6, 2e5, seed=3)
     estimates = [estimate_strehl(a, 0, 65535.0, strehl4) for a in sets]
     values = np.array([e.value for e in estimates])
-    sigma = np.array([e.uncertainty for e in estimates])
+    noise = values * np.array([noise_share(a, 0, 65535.0) for a in sets])  # the frames' part of the uncertainty
     spread = float(values.std(ddof=1))
-    assert 0.7 < float(np.sqrt(np.mean(sigma**2))) / spread < 1.4
+    assert 0.7 < float(np.sqrt(np.mean(noise**2))) / spread < 1.4
+    floor = values * SYSTEMATIC_SHARE  # and the estimator's own systematic part beside it
+    assert [e.uncertainty for e in estimates] == pytest.approx(np.hypot(noise, floor).tolist())
     truth = strehl_from_image(spot(model, ABERRATION, 0.0, 0.0), strehl4)
     assert abs(values.mean() - truth) < 3 * spread / math.sqrt(len(values)) + 0.002
 

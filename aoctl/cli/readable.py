@@ -75,8 +75,10 @@ def history_table(result: dict, reference: bool) -> str:
     for r in rows:
         strehl = r.get("strehl") or []
         final = r.get("final_strehl")
-        left = format_strehl(final, r.get("final_strehl_uncertainty")) if final is not None else (
-            f"{_num(max(strehl))} (best iteration)" if strehl else "-"
+        left = (
+            format_strehl(final, r.get("final_strehl_uncertainty"))
+            if final is not None
+            else (f"{_num(max(strehl))} (best iteration)" if strehl else "-")
         )
         change = f"{_num(r.get('initial_strehl'))} -> {left}"
         lines.append(f"{local_time(r.get('time')):19s}  {r.get('job', ''):12s}  {change:>34s}  "

@@ -7,6 +7,7 @@ frames, the flux with the long exposure's halo.  Its uncertainty adds, in quadra
 - the frames' noise: the spread of each short frame's peak and of each long frame's flux, over
   sqrt(M) (photon and read noise, the beam's wander, the halo's quantisation; what M frames of
   one plane disagree on);
+- the estimator's own systematic error, SYSTEMATIC_SHARE of the estimate;
 - where the frames were resampled into the models' frame (a camera turned or at another scale):
   the registration's pixel scale, at which they were mapped (the estimate goes as its square, so
   twice its standard error, FocalRegistration.scale_uncertainty), and the interpolation's own
@@ -36,6 +37,10 @@ from .calibration_result import Acquisition
 from .frame_stack import BORDER_PX, aligned_saturated_mean, centroid_px, moved_onto
 from .registration import FocalRegistration
 
+# the estimator's own systematic error, as a share of the estimate: what the frames' noise leaves unexplained
+# against the simulated bench's truth (shift-and-add of noisy centroids, the halo's quantisation): chosen on
+# seeds 11-12 of bench/strehl_uncertainty.py, where 0.002 brought the RMS of error / uncertainty to 0.84-1.06
+SYSTEMATIC_SHARE = 0.002
 # the share of the estimate that Lanczos resampling into the models' frame moved it by, at most, on the
 # simulated bench's near-perfect spot at 0.25 lambda F/D per pixel (turned 1.5 deg, shifted 0.25-0.5 px)
 RESAMPLED_SHARE = 0.005
@@ -111,5 +116,5 @@ def estimate_strehl(
     scale = 0.0  # mapped pixel for pixel, the frames keep the configured scale, which the registration confirmed
     if resampled and registration is not None and registration.scale_uncertainty is not None:
         scale = registration.scale_uncertainty  # resampled at the scale the registration measured
-    share = math.sqrt(noise**2 + (2 * scale) ** 2 + (RESAMPLED_SHARE if resampled else 0.0) ** 2)
+    share = math.sqrt(noise**2 + SYSTEMATIC_SHARE**2 + (2 * scale) ** 2 + (RESAMPLED_SHARE if resampled else 0.0) ** 2)
     return StrehlEstimate(value=value, uncertainty=abs(value) * share)
