@@ -94,12 +94,12 @@ class ThreadDaemon:
             raise RuntimeError(f"daemon did not start: {self.error!r}")
 
     @property
-    def service(self):
-        return self.server.service
+    def system(self):
+        return self.server.system
 
     @property
     def bench(self):
-        return self.server.service.devices.bench
+        return self.server.system.devices.bench
 
     def client(self, timeout_s: float = 10.0) -> DaemonClient:
         return CheckedClient(self.config.daemon, timeout_s=timeout_s)

@@ -70,7 +70,7 @@ def test_state_attributes_and_events_follow_the_daemon(bench):
         assert running.wait(30), "no change event for LoopRunning"
         assert state_is(ao, DevState.RUNNING) and "loop closed" in ao.status()
         assert wait_until(lambda: ao.read_attribute("LoopResidualWaves").quality == AttrQuality.ATTR_VALID, 30)
-        electrodes = holder["daemon"].service.devices.mirror.n_electrodes
+        electrodes = holder["daemon"].system.devices.mirror.n_electrodes
         assert ao.LoopResidualWaves >= 0 and ao.LoopRateHz > 0 and len(ao.MirrorVoltages) == electrodes
         assert ao.MirrorMaxVoltage > 0
     finally:
@@ -93,15 +93,15 @@ def test_writes_are_refused_unless_allowed_and_bad_values_change_nothing(bench):
         ao.Calibrate(2.5)  # not a whole number of iterations
     with pytest.raises(tango.DevFailed, match="1..100"):
         ao.Calibrate(0)
-    assert ao.LoopGain == gain and holder["daemon"].service.loop.config.gain == gain
-    assert holder["daemon"].service.jobs.running() is None
+    assert ao.LoopGain == gain and holder["daemon"].system.loop.config.gain == gain
+    assert holder["daemon"].system.jobs.running() is None
 
-    writes = holder["daemon"].service.devices.mirror.writes
+    writes = holder["daemon"].system.devices.mirror.writes
     for act in (reader.StartLoop, reader.MeasureInteraction, lambda: setattr(reader, "LoopGain", 0.3)):
         with pytest.raises(tango.DevFailed) as refused:
             act()
         assert refused.value.args[0].reason == "AOCTL_WRITES_OFF"
-    assert holder["daemon"].service.devices.mirror.writes == writes and not holder["daemon"].service.runner.running
+    assert holder["daemon"].system.devices.mirror.writes == writes and not holder["daemon"].system.runner.running
     assert "--allow-writes" in reader.LastError
     reader.MirrorSafe()  # always allowed
     reader.FreezeForShot(([30.0], ["S-7"]))  # holds the mirror still: allowed like MirrorSafe

@@ -34,7 +34,7 @@ def daemon(running_daemon):
     control held, the loop stopped at the configured gain, the reference reset, no frames published."""
     d = running_daemon
     yield d
-    s = d.service
+    s = d.system
     job = s.jobs.running()
     if job is not None:
         job.cancel_requested.set()
@@ -90,12 +90,12 @@ def test_loop_closes_and_publishes_statistics(daemon):
 
 
 def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
-    state_file = daemon.service.state.state_file
+    state_file = daemon.system.state.state_file
     with daemon.client() as c:
         c.request("reference.set", coefficients=[0, 0, 0, 0.02, 0.01], note="test")
         saved = json.loads(state_file.read_text())["reference"]
         assert saved["coefficients"][3:5] == [0.02, 0.01] and saved["note"] == "test"
-        assert np.allclose(daemon.service.loop.reference[3:5], [0.02, 0.01])
+        assert np.allclose(daemon.system.loop.reference[3:5], [0.02, 0.01])
         with pytest.raises(DaemonError, match="out_of_range"):
             c.request("reference.set", coefficients=[0.0] * 100)  # more than this daemon's 45 modes
         with pytest.raises(DaemonError, match="bad_request"):
@@ -109,10 +109,10 @@ def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
         history = c.request("reference.history", limit=5)["history"]
         you = c.request("status")["control"]["you"]
         assert [h["source"] for h in history[:2]] == ["reset", "set"] and history[0]["client"] == you
-        assert np.allclose(daemon.service.loop.reference, 0.0)
+        assert np.allclose(daemon.system.loop.reference, 0.0)
         restored = c.request("reference.restore", back=1)  # the "set" above, back on the loop
         assert restored["source"] == "restore" and restored["restored_from"] == history[1]["time"]
-        assert np.allclose(daemon.service.loop.reference[3:5], [0.02, 0.01])
+        assert np.allclose(daemon.system.loop.reference[3:5], [0.02, 0.01])
         assert json.loads(state_file.read_text())["reference"]["restored_from"] == history[1]["time"]
         with pytest.raises(DaemonError, match="not_found"):
             c.request("reference.restore", back=1000)
@@ -121,7 +121,7 @@ def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
 
 
 def test_a_shot_freezes_the_mirror_for_its_window_then_the_loop_resumes(daemon):
-    mirror, runner = daemon.service.devices.mirror, daemon.service.runner
+    mirror, runner = daemon.system.devices.mirror, daemon.system.runner
     with daemon.client() as c:
         c.request("loop.start")
         assert wait_until(lambda: c.request("status")["loop"]["steps"] >= 3, 30.0)
@@ -145,7 +145,7 @@ def test_a_shot_freezes_the_mirror_for_its_window_then_the_loop_resumes(daemon):
         assert wait_until(lambda: c.request("status")["shot"] is None, 30.0)  # the window ended
         assert wait_until(lambda: c.request("status")["loop"]["steps"] > steps, 30.0)  # the loop runs again
         assert steps <= c.request("status")["loop"]["steps"] and c.request("status")["loop"]["running"]
-        saved = json.loads(daemon.service.state.state_file.read_text())["shots"][0]
+        saved = json.loads(daemon.system.state.state_file.read_text())["shots"][0]
         assert saved["id"] == "S-0042" and saved["ended_by"] == "its window ended"
         assert saved["applied_v"] == record["applied_v"]
         # released early; and the emergency stop ends a freeze too
@@ -157,7 +157,7 @@ def test_a_shot_freezes_the_mirror_for_its_window_then_the_loop_resumes(daemon):
         c.request("shot.freeze", shot_id="S-0045", window_s=60.0)
         c.request("mirror.safe")
         assert c.request("status")["shot"] is None and not runner.running  # safe: the loop stays open
-        assert json.loads(daemon.service.state.state_file.read_text())["shots"][0]["ended_by"] == "mirror.safe"
+        assert json.loads(daemon.system.state.state_file.read_text())["shots"][0]["ended_by"] == "mirror.safe"
 
 
 def test_a_shot_is_refused_while_a_job_would_be_corrupted_by_it(daemon):
@@ -169,7 +169,7 @@ def test_a_shot_is_refused_while_a_job_would_be_corrupted_by_it(daemon):
             c.request("shot.freeze", shot_id="S-1", window_s=1.0)
         c.request("job.cancel", job=job["job"])
         assert c.wait_job(job["job"])["state"] == "cancelled"
-    assert daemon.service.runner.shot is None
+    assert daemon.system.runner.shot is None
 
 
 def test_nan_in_a_request_is_refused(daemon):
@@ -179,7 +179,7 @@ def test_nan_in_a_request_is_refused(daemon):
         daemon.config.daemon.command_endpoint, [b"", b'{"id":"n","cmd":"reference.set","coefficients":[Infinity]}']
     )
     assert json.loads(reply[-1])["error"]["code"] == "bad_request"
-    assert daemon.service.loop.config.gain == 0.6
+    assert daemon.system.loop.config.gain == 0.6
 
 
 def test_one_client_controls_others_read(daemon):
@@ -201,7 +201,7 @@ def test_one_client_controls_others_read(daemon):
 
 def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
     with daemon.client() as c:
-        before = daemon.service.loop.reference.copy()
+        before = daemon.system.loop.reference.copy()
         started = Listener(daemon.config, ["calibration"], timeout_s=30.0, until=lambda m: m["state"] == "started")
         job = c.request("calibrate", iterations=3)
         assert started.join(60) and started.messages[-1]["job"] == job["job"]  # the job holds the devices
@@ -214,7 +214,7 @@ def test_status_never_waits_for_a_job_and_device_commands_are_busy(daemon):
         c.request("job.cancel", job=job["job"])
         info = c.wait_job(job["job"])
     assert info["state"] == "cancelled"
-    assert np.allclose(daemon.service.loop.reference, before)
+    assert np.allclose(daemon.system.loop.reference, before)
 
 
 @pytest.mark.slow
@@ -258,7 +258,7 @@ def test_the_published_schema_is_generated_from_the_models():
 
 def test_fuzzed_command_socket_leaves_the_daemon_alive_and_the_mirror_untouched(daemon):
     endpoint = daemon.config.daemon.command_endpoint
-    mirror = daemon.service.devices.mirror
+    mirror = daemon.system.devices.mirror
     writes = mirror.writes
     rng = np.random.default_rng(7)
     good = json.loads(request_doc("loop.gain", gain=0.5))
@@ -337,17 +337,17 @@ def test_concurrent_clients_each_get_their_own_replies(daemon):
 def test_camera_timeout_mid_calibration_restores_the_reference(daemon):
     with daemon.client() as c:
         c.request("reference.set", coefficients=[0, 0, 0, 0.01])
-        before = daemon.service.loop.reference.copy()
+        before = daemon.system.loop.reference.copy()
         daemon.bench.faults.camera_timeout("focal", frames=50)  # only the calibration grabs focal frames
         job = c.request("calibrate", iterations=2)
         info = c.wait_job(job["job"])
         daemon.bench.faults.camera_timeouts.clear()
         assert info["state"] == "failed" and info["error"]["code"] == "device_error"
-        assert np.allclose(daemon.service.loop.reference, before)
+        assert np.allclose(daemon.system.loop.reference, before)
         assert c.request("reference.get")["coefficients"][3] == 0.01
         status = c.request("status")
         applied = np.array(c.request("mirror.get")["applied_v"])
-        limits = daemon.service.devices.mirror.limits
+        limits = daemon.system.devices.mirror.limits
         assert status["daemon"]["pid"] > 0
         assert applied.min() >= limits.min_v and applied.max() <= limits.max_v
 
@@ -355,7 +355,7 @@ def test_camera_timeout_mid_calibration_restores_the_reference(daemon):
 def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
     faults = daemon.bench.faults
     with daemon.client() as c:
-        faults.mirror_naks_after = daemon.service.devices.mirror.driver.commands + 3  # the loop's 3rd step on
+        faults.mirror_naks_after = daemon.system.devices.mirror.driver.commands + 3  # the loop's 3rd step on
         c.request("loop.start")
         assert wait_until(lambda: not c.request("status")["loop"]["running"], 30.0)  # stopped by the fault
         status = c.request("status")
@@ -385,7 +385,7 @@ def test_a_calibration_on_a_daemon_without_a_matrix_measures_one_first(tmp_path)
             assert any(m.startswith("interaction matrix first: push-pull") for m in messages), messages
             assert len(info["events"]) == 1 and info["events"][0]["iteration"] == 1  # the iterations, as ever
             assert c.request("status")["loop"]["interaction_matrix"] is True
-        assert d.service.state.matrices is not None  # saved, as interaction.measure saves it
+        assert d.system.state.matrices is not None  # saved, as interaction.measure saves it
     finally:
         d.stop()
 
@@ -397,10 +397,10 @@ def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives
         with d.client() as c:
             assert c.wait_job(c.request("interaction.measure")["job"])["state"] == "done"
             c.request("reference.set", coefficients=[0, 0, 0, 0.01])
-            before = d.service.loop.reference.copy()
+            before = d.system.loop.reference.copy()
             unknown = Listener(d.config, ["event"], timeout_s=20.0, until=lambda m: "state unknown" in m["message"])
             # the daemon is idle (loop off): only the calibration's loop steps command the mirror
-            d.bench.faults.mirror_disconnect_after = d.service.devices.mirror.driver.commands + 10
+            d.bench.faults.mirror_disconnect_after = d.system.devices.mirror.driver.commands + 10
             job = c.request("calibrate", iterations=2)
             info = c.wait_job(job["job"])
             assert info["state"] == "failed" and "DeviceDisconnected" in info["error"]["message"]
@@ -411,7 +411,7 @@ def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives
             assert status["mirror"]["max_abs_v"] is None and c.request("mirror.get")["applied_v"] is None
             events = unknown.join()
             assert events and events[-1]["level"] == "error" and events[-1]["kind"] == "mirror"
-            assert np.allclose(d.service.loop.reference, before)
+            assert np.allclose(d.system.loop.reference, before)
             assert c.request("reference.get")["coefficients"][3] == 0.01  # the saved one is untouched
             with pytest.raises(DaemonError, match="device_error"):
                 c.request("mirror.flat")
@@ -422,7 +422,7 @@ def test_controller_disconnect_mid_calibration_ends_the_job_and_the_daemon_lives
 
 
 def test_wfs_frames_on_request_on_the_telemetry_socket(daemon):
-    shape = daemon.service.devices.wfs_camera.sensor_shape
+    shape = daemon.system.devices.wfs_camera.sensor_shape
     listener = Listener(daemon.config, ["frame"], count=2, timeout_s=5.0)
     with daemon.client() as c:
         assert c.request("telemetry.frames", wfs_every=2, binning=8) == {"wfs_every": 2, "binning": 8}
@@ -453,12 +453,12 @@ def test_wfs_frames_on_request_on_the_telemetry_socket(daemon):
     ],
 )
 def test_arguments_are_strictly_typed_finite_and_bounded(daemon, payload, where):
-    gain, writes = daemon.service.loop.config.gain, daemon.service.devices.mirror.writes
+    gain, writes = daemon.system.loop.config.gain, daemon.system.devices.mirror.writes
     reply = json.loads(raw_exchange(daemon.config.daemon.command_endpoint, [b"", payload])[-1])
     assert reply["ok"] is False and reply["error"]["code"] == "bad_request"
     assert reply["id"] == json.loads(payload.replace(b"NaN", b"0"))["id"] and where in reply["error"]["message"]
-    assert daemon.service.loop.config.gain == gain and daemon.service.devices.mirror.writes == writes
-    assert daemon.service.jobs.running() is None
+    assert daemon.system.loop.config.gain == gain and daemon.system.devices.mirror.writes == writes
+    assert daemon.system.jobs.running() is None
 
 
 def test_schema_null_is_no_schema_and_true_is_not_one(daemon):
@@ -475,7 +475,7 @@ def test_schema_null_is_no_schema_and_true_is_not_one(daemon):
 def test_during_a_job_read_only_commands_answer_and_loop_settings_are_busy(daemon):
     with daemon.client() as c:
         c.request("wfs.slopes")  # a measurement exists
-        gain = daemon.service.loop.config.gain
+        gain = daemon.system.loop.config.gain
         job = c.request("calibrate", iterations=3)  # running (holding the devices) from this reply on
         for cmd, args in (("loop.gain", {"gain": 0.2}), ("loop.stop", {}), ("loop.start", {})):
             with pytest.raises(DaemonError, match="busy"):
@@ -484,12 +484,12 @@ def test_during_a_job_read_only_commands_answer_and_loop_settings_are_busy(daemo
         assert "coefficients" in c.request("wfs.wavefront")
         c.request("job.cancel", job=job["job"])
         assert c.wait_job(job["job"])["state"] == "cancelled"
-    assert daemon.service.loop.config.gain == gain  # nothing sent mid-job persisted
+    assert daemon.system.loop.config.gain == gain  # nothing sent mid-job persisted
 
 
 def test_reference_get_always_has_the_loops_length(daemon):
     with daemon.client() as c:
-        n = daemon.service.loop.modal.n_modes
+        n = daemon.system.loop.modal.n_modes
         assert len(c.request("reference.get")["coefficients"]) == n
         c.request("reference.set", coefficients=[0, 0, 0, 0.01])
         assert len(c.request("reference.get")["coefficients"]) == n
@@ -536,7 +536,7 @@ def test_without_curve_no_client_can_learn_the_holders_routing_id_and_become_it(
             b.request("control.take", force=True)
             b.request("control.release")
         assert reply["ok"] is False and reply["error"]["code"] == "not_controller"
-        assert daemon.service.loop.config.gain != 0.1
+        assert daemon.system.loop.config.gain != 0.1
 
 
 def test_an_idle_daemon_sends_heartbeats_and_describes_itself(daemon):
@@ -599,7 +599,7 @@ FIELD_CASES = [
 
 @pytest.mark.parametrize("cmd, field, label, text", FIELD_CASES, ids=[f"{c}.{f}={lab}" for c, f, lab, _ in FIELD_CASES])
 def test_every_field_of_every_command_refuses_confused_and_non_finite_values(daemon, cmd, field, label, text):
-    writes = daemon.service.devices.mirror.writes
+    writes = daemon.system.devices.mirror.writes
     fields = {"id": '"fz"', "cmd": json.dumps(cmd)}
     model = messages.COMMANDS[cmd]
     for name, info in model.model_fields.items():  # the other required fields get valid values
@@ -618,13 +618,13 @@ def test_every_field_of_every_command_refuses_confused_and_non_finite_values(dae
     reply = json.loads(raw_exchange(daemon.config.daemon.command_endpoint, [b"", payload])[-1])
     assert reply["ok"] is False and reply["error"]["code"] == "bad_request", reply
     assert reply["id"] == (None if field == "id" else "fz")
-    assert daemon.service.devices.mirror.writes == writes and daemon.service.jobs.running() is None
+    assert daemon.system.devices.mirror.writes == writes and daemon.system.jobs.running() is None
 
 
 def test_the_loop_thread_vouches_for_the_mirror_only_while_no_job_holds_the_devices(daemon):
     """The heartbeat's lease (drivers/heartbeat.py) is renewed by the thread that commands the mirror: the
     loop thread when idle or stepping, not while a job holds the devices (the job vouches itself)."""
-    lease, runner = daemon.service.devices.mirror.lease, daemon.service.runner
+    lease, runner = daemon.system.devices.mirror.lease, daemon.system.runner
     held = runner._held
     try:
         runner._held = lambda: True

@@ -22,7 +22,7 @@ from .loop_runner import LoopRunner
 from .messages import ProtocolError
 from .telemetry import Telemetry
 
-log = logging.getLogger("aoctl.service")
+log = logging.getLogger("aoctl.daemon")
 
 
 class JobRunner:

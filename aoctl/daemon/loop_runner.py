@@ -26,7 +26,7 @@ from . import messages as msg
 from .messages import ProtocolError
 from .telemetry import Telemetry
 
-log = logging.getLogger("aoctl.service")
+log = logging.getLogger("aoctl.daemon")
 
 CAMERA_TIMEOUTS_TO_STOP = 5  # consecutive WFS frame timeouts that stop the loop
 IDLE_POLL_S = 0.05  # how often a stopped or held loop thread looks again

@@ -1,4 +1,4 @@
-"""`aoctl serve`: assemble the state lock, state, devices, telemetry, service and command socket; run; shut down.
+"""`aoctl serve`: the state lock, state, devices, telemetry, AO system and command socket; run; shut down.
 
 Shutdown (SIGTERM, SIGINT or the "shutdown" command): the loop and any job stop, the
 mirror ramps to its safe state as the devices close, the sockets close, the lock goes.
@@ -22,8 +22,8 @@ from aoctl.lock import FileLock
 
 from .security import ServerSecurity
 from .server import CommandServer
-from .service import AOService
 from .state import StateStore
+from .system import AOSystem
 from .systemd import notify, under_journal
 from .telemetry import Telemetry
 
@@ -81,10 +81,10 @@ def serve(config: Config, on_ready=None) -> int:
             telemetry = Telemetry(context, d.telemetry_endpoint, security.configure, frame_endpoint=d.frame_endpoint)
             try:
                 with open_devices(config) as devices:
-                    service = AOService(config, devices, state, telemetry)
+                    system = AOSystem(config, devices, state, telemetry)
                     try:
                         server = _bind(
-                            lambda: CommandServer(context, d.command_endpoint, service, d, security),
+                            lambda: CommandServer(context, d.command_endpoint, system, d, security),
                             d.command_endpoint,
                         )
 
@@ -114,7 +114,7 @@ def serve(config: Config, on_ready=None) -> int:
                         log.info("stopping: loop and jobs first, then the mirror to its safe state")
                         telemetry.event("daemon", "stopping")
                     finally:
-                        service.close()
+                        system.close()
                         if server is not None:
                             server.close()
                 log.info("mirror safe, devices closed")

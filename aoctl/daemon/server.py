@@ -23,8 +23,8 @@ from aoctl.core.errors import AoctlError
 from . import messages as msg
 from .messages import ProtocolError
 from .security import ServerSecurity
-from .service import AOService
 from .settings import DaemonSettings
+from .system import AOSystem
 from .systemd import notify, watchdog_interval_s
 
 log = logging.getLogger("aoctl.server")
@@ -46,11 +46,11 @@ class CommandServer:
         self,
         context: zmq.Context,
         endpoint: str,
-        service: AOService,
+        system: AOSystem,
         config: DaemonSettings,
         security: ServerSecurity | None = None,
     ) -> None:
-        self.service, self.config, self.security = service, config, security
+        self.system, self.config, self.security = system, config, security
         self.socket = context.socket(zmq.ROUTER)
         self.socket.setsockopt(zmq.LINGER, 0)
         self.socket.setsockopt(zmq.MAXMSGSIZE, 4 * config.max_message_bytes)
@@ -90,12 +90,12 @@ class CommandServer:
                 next_refresh = time.monotonic() + AUTHORIZED_REFRESH_S
                 if self.security.refresh():
                     keys = len(self.security.authorized)
-                    self.service.telemetry.event("security", f"authorized_clients read again: {keys} keys", keys=keys)
+                    self.system.telemetry.event("security", f"authorized_clients read again: {keys} keys", keys=keys)
             if time.monotonic() >= next_heartbeat:
                 next_heartbeat = time.monotonic() + HEARTBEAT_S
-                self.service.publish_heartbeat()
+                self.system.publish_heartbeat()
             if watchdog is not None and time.monotonic() >= next_ping:
-                if self.service.alive():
+                if self.system.alive():
                     notify("WATCHDOG=1")
                 else:
                     log.error("loop thread not responding: watchdog pings withheld")
@@ -174,7 +174,7 @@ class CommandServer:
         if h is not None and time.monotonic() - h.last_seen > self.config.control_lease_s:
             who = self.shown(h.key)
             log.warning("control of %s lapsed after %.0f s without a request", who, self.config.control_lease_s)
-            self.service.telemetry.event("control", f"control of {who} lapsed", "warning")
+            self.system.telemetry.event("control", f"control of {who} lapsed", "warning")
             self.holder = h = None
         return h
 
@@ -196,7 +196,7 @@ class CommandServer:
         if h is None or h.key != client:
             now = time.monotonic()
             self.holder = Holder(client, now, now)
-            self.service.telemetry.event("control", f"control taken by {self.shown(client)}", forced=h is not None)
+            self.system.telemetry.event("control", f"control taken by {self.shown(client)}", forced=h is not None)
         return {"holder": self.shown(client)}
 
     def _release(self, request: msg.ControlRelease, client: str) -> dict:
@@ -205,7 +205,7 @@ class CommandServer:
             raise ProtocolError(msg.NOT_CONTROLLER, f"control is held by {self.shown(h.key)}, not by this client")
         if h is not None:
             self.holder = None
-            self.service.telemetry.event("control", f"control released by {self.shown(client)}")
+            self.system.telemetry.event("control", f"control released by {self.shown(client)}")
         return {"holder": None}
 
     def _shutdown(self, request: msg.Shutdown, client: str) -> dict:
@@ -214,7 +214,7 @@ class CommandServer:
 
     def _status(self, request: msg.Status, client: str) -> dict:
         h = self._current_holder()
-        return self.service.status.status() | {
+        return self.system.status.status() | {
             "control": {
                 "holder": None if h is None else self.shown(h.key),
                 "you": self.shown(client),
@@ -226,7 +226,7 @@ class CommandServer:
         }
 
     def _make_handlers(self) -> dict[str, Callable]:
-        s = self.service
+        s = self.system
         return {
             "status": self._status,
             "describe": lambda r, c: s.status.describe(),

@@ -1,4 +1,4 @@
-"""The daemon's command handlers, by domain; each takes the service's parts and returns a result dict.
+"""The daemon's command handlers, by domain; each takes the AO system's parts and returns a result dict.
 
 Handlers are thin: they check what the daemon's state allows (busy, not ready), then call the
 loop, the devices, the state store or a job; protocol errors go back as ProtocolError.
@@ -21,7 +21,7 @@ from ..telemetry import Telemetry
 
 
 @dataclass
-class ServiceParts:
+class SystemParts:
     """What every handler may use: the configuration, devices, loop and its runner, jobs, state."""
 
     config: Config
@@ -31,10 +31,10 @@ class ServiceParts:
     loop: ClosedLoop
     runner: LoopRunner
     jobs: JobRunner
-    started: float  # Unix time the service started
+    started: float  # Unix time the daemon started
 
 
-def need_interaction(parts: ServiceParts) -> None:
+def need_interaction(parts: SystemParts) -> None:
     """`busy` while a job runs (it may be the first matrix), else `not_ready` without an interaction matrix."""
     parts.jobs.refuse_while_running()
     if parts.loop.control is None:

@@ -18,14 +18,14 @@ from .. import messages as msg
 from ..jobs import Job
 from ..messages import ProtocolError
 from ..state import CalibrationRecord
-from . import ServiceParts, need_interaction
+from . import SystemParts, need_interaction
 from .reference import ReferenceCommands
 
 MEASURE_FIRST_SHARE = 0.2  # of a calibration's progress, when it measures the interaction matrix first
 
 
 class CalibrationCommands:
-    def __init__(self, parts: ServiceParts, reference: ReferenceCommands) -> None:
+    def __init__(self, parts: SystemParts, reference: ReferenceCommands) -> None:
         self.p = parts
         self.reference = reference
         self._reconstructors: dict[tuple, Callable] = {}  # built once per setting: the network loads once

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from .. import messages as msg
 from ..messages import ProtocolError
-from . import ServiceParts, need_interaction
+from . import SystemParts, need_interaction
 
 
 class LoopCommands:
-    def __init__(self, parts: ServiceParts) -> None:
+    def __init__(self, parts: SystemParts) -> None:
         self.p = parts
 
     def start(self) -> dict:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import ServiceParts
+from . import SystemParts
 
 
 class MirrorCommands:
-    def __init__(self, parts: ServiceParts) -> None:
+    def __init__(self, parts: SystemParts) -> None:
         self.p = parts
 
     def flat(self) -> dict:

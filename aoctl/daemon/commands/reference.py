@@ -8,11 +8,11 @@ import numpy as np
 
 from .. import messages as msg
 from ..messages import ProtocolError
-from . import ServiceParts
+from . import SystemParts
 
 
 class ReferenceCommands:
-    def __init__(self, parts: ServiceParts) -> None:
+    def __init__(self, parts: SystemParts) -> None:
         self.p = parts
 
     def get(self) -> dict:

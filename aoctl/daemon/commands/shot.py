@@ -16,11 +16,11 @@ import time
 from .. import messages as msg
 from ..messages import ProtocolError
 from ..state import ShotRecord
-from . import ServiceParts
+from . import SystemParts
 
 
 class ShotCommands:
-    def __init__(self, parts: ServiceParts) -> None:
+    def __init__(self, parts: SystemParts) -> None:
         self.p = parts
         parts.runner.on_thaw = self._thawed
 

@@ -11,11 +11,11 @@ from aoctl.core.optics.metrics import wavefront_rms
 
 from .. import messages as msg
 from ..topics import TOPIC_MODELS
-from . import ServiceParts
+from . import SystemParts
 
 
 class StatusCommands:
-    def __init__(self, parts: ServiceParts) -> None:
+    def __init__(self, parts: SystemParts) -> None:
         self.p = parts
 
     def status(self) -> dict[str, Any]:

@@ -5,11 +5,11 @@ from __future__ import annotations
 from aoctl.control.wfs import Measurement
 from aoctl.core.optics.metrics import wavefront_rms
 
-from . import ServiceParts
+from . import SystemParts
 
 
 class WfsCommands:
-    def __init__(self, parts: ServiceParts) -> None:
+    def __init__(self, parts: SystemParts) -> None:
         self.p = parts
         self._measured: Measurement | None = None  # the latest measurement these commands took themselves
 

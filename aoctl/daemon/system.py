@@ -1,4 +1,4 @@
-"""The AO service: devices, loop, jobs and state behind the daemon's commands, from any thread.
+"""The AO system: devices, loop, jobs and state behind the daemon's commands, from any thread.
 
 Threads: the loop runner's thread steps the closed loop while it runs (loop_runner.py); a
 job thread runs one long operation at a time (job_runner.py); the command thread calls the
@@ -18,7 +18,7 @@ from aoctl.core.errors import InputError
 from aoctl.devices import Devices
 from aoctl.session import build_loop
 
-from .commands import ServiceParts
+from .commands import SystemParts
 from .commands.calibration import CalibrationCommands
 from .commands.loop import LoopCommands
 from .commands.mirror import MirrorCommands
@@ -34,10 +34,10 @@ from .telemetry import Telemetry
 
 LOOP_JOBS = ("calibrate", "diversity.acquire")  # jobs that step the loop themselves
 
-log = logging.getLogger("aoctl.service")
+log = logging.getLogger("aoctl.daemon")
 
 
-class AOService:
+class AOSystem:
     """Builds the loop from the devices, restores the saved state onto it, and starts the loop thread."""
 
     def __init__(self, config: Config, devices: Devices, state: StateStore, telemetry: Telemetry) -> None:
@@ -53,7 +53,7 @@ class AOService:
             self._loop_driven_by,
         )
         self.job_runner = JobRunner(self.jobs, self.runner, telemetry)
-        parts = ServiceParts(config, devices, state, telemetry, self.loop, self.runner, self.job_runner, time.time())
+        parts = SystemParts(config, devices, state, telemetry, self.loop, self.runner, self.job_runner, time.time())
         self.status = StatusCommands(parts)
         self.loop_commands = LoopCommands(parts)
         self.mirror = MirrorCommands(parts)
