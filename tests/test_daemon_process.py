@@ -19,7 +19,7 @@ from aoctl.core.errors import InputError
 from aoctl.daemon.client import DaemonClient, DaemonError, DaemonUnavailable
 from aoctl.daemon.security import ServerSecurity, generate_keys, is_local
 from aoctl.daemon.settings import DaemonSettings
-from aoctl.daemon.state import StateStore
+from aoctl.daemon.state import STATE_VERSION, StateStore
 
 from .daemon_rig import log_of, start_process, wait_ready, write_config
 from .hv_rig import wait_until
@@ -184,6 +184,34 @@ def test_a_saved_calibration_record_is_validated_like_a_request(tmp_path, change
     assert (tmp_path / "state.json").read_text() == text
     (tmp_path / "state.json").write_text('{"version": 1, "calibrations": [' + json.dumps(_calibration_record()) + "]}")
     assert StateStore(tmp_path).load().state.calibrations[0].strehl == [0.8, 0.9]  # a good one is read
+
+
+def test_a_state_file_of_the_previous_version_is_migrated_and_kept(tmp_path, caplog):
+    """Version 1 (before calibration records kept the final Strehl's uncertainty) loads, says what changed,
+    keeps the old file beside, and is written as the current version at the next change."""
+    record = _calibration_record()
+    record.pop("final_strehl_uncertainty", None)
+    text = json.dumps({"version": 1, "calibrations": [record]})
+    (tmp_path / "state.json").write_text(text)
+    with caplog.at_level("WARNING", logger="aoctl.state"):
+        store = StateStore(tmp_path).load()
+    assert store.state.version == STATE_VERSION == 2 and store.state.calibrations[0].final_strehl_uncertainty is None
+    assert "version 1 -> 2" in caplog.text and "final_strehl_uncertainty" in caplog.text
+    assert (tmp_path / "state.json.v1").read_text() == text  # nothing the older aoctl saved is lost
+    store.set_reference([0.0, 0.0, 0.0, 0.01], "set")
+    saved = json.loads((tmp_path / "state.json").read_text())
+    assert saved["version"] == 2 and saved["calibrations"][0]["final_strehl_uncertainty"] is None
+
+
+@pytest.mark.parametrize(
+    "version, says", [(3, "written by a newer aoctl"), ('"2"', "not a version"), (0, "not a version")]
+)
+def test_a_state_file_of_an_unknown_version_is_refused_and_left_alone(tmp_path, version, says):
+    text = '{"version": ' + str(version) + ', "calibrations": []}'
+    (tmp_path / "state.json").write_text(text)
+    with pytest.raises(InputError, match=says):
+        StateStore(tmp_path).load()
+    assert (tmp_path / "state.json").read_text() == text and not list(tmp_path.glob("state.json.v*"))
 
 
 @pytest.mark.parametrize("which", ["interaction", "noise"])

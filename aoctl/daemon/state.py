@@ -6,12 +6,18 @@ interaction matrix (slopes px per volt) and the control matrix (volts per px) wi
 replaced by temporary file + fsync + rename, so a kill -9 at any moment leaves the old
 or the new version.  A file that exists but cannot be read is an error at start: the
 daemon never runs on a guessed reference, and never overwrites what it could not read.
+
+state.json carries its schema's version.  A file of an older version is migrated on load, step
+by step (MIGRATIONS, each with a note of what changed, logged), after a copy of it is kept as
+state.json.v<N>; one of a newer version (written by a newer aoctl) is refused, never guessed at.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import logging
+import shutil
 import threading
 import time
 from pathlib import Path
@@ -24,7 +30,40 @@ from aoctl.core.files import atomic_write, read_npz
 
 from .messages import Coefficients
 
-STATE_VERSION = 1
+STATE_VERSION = 2
+log = logging.getLogger("aoctl.state")
+
+
+def _v1_to_v2(doc: dict) -> dict:
+    for record in doc.get("calibrations", []):
+        if isinstance(record, dict):
+            record.setdefault("final_strehl_uncertainty", None)
+    return doc
+
+
+# version N -> N + 1: the change, and what it says of the old file's contents
+MIGRATIONS = {
+    1: (_v1_to_v2, "calibration records carry final_strehl_uncertainty, the final Strehl's standard uncertainty "
+                   "(null in records from version 1: not measured then)"),
+}  # fmt: skip
+
+
+def migrate(doc: dict) -> tuple[dict, list[str]]:
+    """A state document of any version this aoctl knows, brought to STATE_VERSION, and a note per step;
+    InputError for a version that is not a whole number, or newer than this aoctl's."""
+    version = doc.get("version", 1)
+    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+        raise InputError(f"state version {version!r} is not a version this aoctl wrote")
+    if version > STATE_VERSION:
+        raise InputError(f"state version {version} was written by a newer aoctl; this one reads up to {STATE_VERSION}")
+    notes = []
+    while version < STATE_VERSION:
+        step, note = MIGRATIONS[version]
+        doc = step(doc)
+        notes.append(f"version {version} -> {version + 1}: {note}")
+        version += 1
+        doc["version"] = version
+    return doc, notes
 
 
 class ReferenceRecord(BaseModel):
@@ -133,13 +172,25 @@ class StateStore:
         p = self.state_file
         try:
             doc = json.loads(p.read_text())
-            state = DaemonState.model_validate(doc)
         except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
             raise InputError(f"{p}: unreadable state ({e}); move it away to start without it") from None
+        if not isinstance(doc, dict):
+            raise InputError(f"{p}: invalid state (a JSON object expected); move it away")
+        old = doc.get("version", 1)
+        try:
+            doc, notes = migrate(doc)
+        except InputError as e:
+            raise InputError(f"{p}: {e}; move it away to start without it") from None
+        try:
+            state = DaemonState.model_validate(doc)
         except ValidationError as e:
             raise InputError(f"{p}: invalid state ({describe_validation_error(e)}); move it away") from None
-        if state.version != STATE_VERSION:
-            raise InputError(f"{p}: state version {state.version}, this aoctl reads {STATE_VERSION}")
+        if notes:
+            kept = p.with_name(f"{p.name}.v{old}")
+            if not kept.exists():
+                shutil.copy2(p, kept)  # the file as the older aoctl wrote it, for going back to that version
+            for note in notes:
+                log.warning("%s: migrated, %s (the old file kept as %s)", p, note, kept.name)
         return state
 
     def _read_matrices(self) -> Matrices:
