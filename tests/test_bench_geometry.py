@@ -24,7 +24,7 @@ from drivers.wfs_geometry import WfsGeometry
 from sim.bench import SimulatedBench
 from sim.devices import SimMirror, SimShackHartmannCamera
 from sim.settings import BenchSettings, WfsSettings
-from tests.test_loop_calibration import config
+from tests.bench_rig import config
 
 
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (13.3, -20.7), pytest.param((-31.0, 8.4), marks=pytest.mark.slow)])

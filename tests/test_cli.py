@@ -44,10 +44,12 @@ def test_generate_and_reconstruct_json(dataset, capsys):
     assert len(doc["results"]) == 2
     for r, truth in zip(doc["results"], d.coefficients, strict=True):
         assert len(r["coefficients"]) == 10 and r["coefficients"][:3] == [0.0, 0.0, 0.0]
-        assert r["seconds"] > 0 and r["rms"] >= 0
-        assert r["rms"] == pytest.approx(np.sqrt(np.sum(np.asarray(r["coefficients"])[3:] ** 2)))
-        found = np.asarray(r["coefficients"])
-        assert r["residual_rms"] == pytest.approx(np.sqrt(np.sum((found - truth)[3:] ** 2)))
+        assert r["seconds"] > 0
+        # what the command printed is the truth it was given back: the wavefront found, its RMS and its error
+        truth_rms = float(np.sqrt(np.sum(truth[3:] ** 2)))
+        assert r["residual_rms"] < 0.05 * truth_rms and r["efficiency"] > 0.95
+        assert r["rms"] == pytest.approx(truth_rms, abs=r["residual_rms"] + 1e-6)
+        assert np.abs(np.asarray(r["coefficients"]) - truth).max() < 0.05 * truth_rms
 
 
 def test_without_method_or_modes_the_config_chooses_the_hybrid(tmp_path, capsys):

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from aoctl.config import Config
-from aoctl.control.calibrate import Calibration, CalibrationSettings, write_config
+from aoctl.control.calibrate import Calibration, write_config
 from aoctl.control.constrained_fit import constrained_lstsq
-from aoctl.control.loop import ClosedLoop, LoopSettings
+from aoctl.control.loop import ClosedLoop
 from aoctl.control.planning import realisable
 from aoctl.control.report import read_run
 from aoctl.core.errors import InputError
@@ -18,29 +18,8 @@ from aoctl.devices import open_devices
 from aoctl.lock import FileLock
 from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
-from drivers.safety_limits import SafetyLimits
-from drivers.wfs_geometry import WfsGeometry
-from sim.settings import AberrationSettings, BenchSettings, FocalSettings, WfsSettings
-
-PITCH = 272.0  # um: 18 lenslets across instead of 37
-
-
-def config(seed=0, ncpa=0.15, **cal) -> Config:
-    base = Config()
-    return base.model_copy(
-        update={
-            "sim": BenchSettings(
-                seed=seed,
-                # 4x the light in 1/4 the spot area; 16 samples across the lenslet put its ghosts off the sensor
-                wfs=WfsSettings(photons=1.2e6, samples_per_lenslet=16),
-                aberrations=AberrationSettings(ncpa_rms_waves=ncpa, drift_rms_waves=0.0),
-            ),
-            "wfs": WfsGeometry(pitch_um=PITCH),
-            "loop": LoopSettings(gain=0.6, max_steps=15),
-            "mirror": base.mirror.model_copy(update={"safety": SafetyLimits(step_interval_s=0)}),
-            "calibration": CalibrationSettings(**{"iterations": 2, "frames_per_plane": 1, **cal}),
-        }
-    )
+from sim.settings import FocalSettings
+from tests.bench_rig import config
 
 
 def seen_at_wfs(bench, n_modes: int) -> np.ndarray:

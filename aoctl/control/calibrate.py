@@ -9,6 +9,11 @@ reference is restored and measured again, and the next step's gain is halved
 (aoctl/control/calibration_policy.py).  The best reference is kept; on any failure or abort the
 reference that was there before is restored (and the loop converged on it) before the error goes
 up.  Every file of the run is written by aoctl/control/run_record.py.
+
+About 350 lines on purpose: the run is one procedure (acquire, estimate, update, measure, keep or
+undo, restore on failure) that a reviewer reads in order; what it decides from numbers is in
+calibration_policy.py, what it measures in acquisition.py and strehl.py, what it writes in
+run_record.py.
 """
 
 from __future__ import annotations

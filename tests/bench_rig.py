@@ -1,0 +1,29 @@
+"""The coarse simulated bench the loop and calibration tests run on (a coarser lenslet array, more light,
+no drift, two iterations of one frame per plane), for speed."""
+
+from aoctl.config import Config
+from aoctl.control.calibrate import CalibrationSettings
+from aoctl.control.loop import LoopSettings
+from drivers.safety_limits import SafetyLimits
+from drivers.wfs_geometry import WfsGeometry
+from sim.settings import AberrationSettings, BenchSettings, WfsSettings
+
+PITCH = 272.0  # um: 18 lenslets across instead of 37
+
+
+def config(seed=0, ncpa=0.15, **cal) -> Config:
+    base = Config()
+    return base.model_copy(
+        update={
+            "sim": BenchSettings(
+                seed=seed,
+                # 4x the light in 1/4 the spot area; 16 samples across the lenslet put its ghosts off the sensor
+                wfs=WfsSettings(photons=1.2e6, samples_per_lenslet=16),
+                aberrations=AberrationSettings(ncpa_rms_waves=ncpa, drift_rms_waves=0.0),
+            ),
+            "wfs": WfsGeometry(pitch_um=PITCH),
+            "loop": LoopSettings(gain=0.6, max_steps=15),
+            "mirror": base.mirror.model_copy(update={"safety": SafetyLimits(step_interval_s=0)}),
+            "calibration": CalibrationSettings(**{"iterations": 2, "frames_per_plane": 1, **cal}),
+        }
+    )
