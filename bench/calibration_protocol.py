@@ -67,14 +67,25 @@ def run_seed(seed: int, iterations: int, later_gain: float | None = None, object
         "fitting_limit_unlimited": result.fitting_limit_unlimited_strehl,
         "true": [r.true_strehl for r in result.iterations],
         "estimated": [r.strehl for r in result.iterations],
+        "uncertainty": [r.strehl_uncertainty for r in result.iterations],
         "seconds": [r.seconds for r in result.iterations],
     }
 
 
+def _within(row: dict) -> str:
+    """How many iterations' estimates lie within 1 and 2 of their uncertainties of the truth ('-': not recorded)."""
+    u = row.get("uncertainty")
+    if not u or any(x is None for x in u):
+        return "-"
+    z = np.abs(np.array(row["estimated"]) - np.array(row["true"])) / np.array(u)
+    return f"{int(np.sum(z < 1))} / {int(np.sum(z < 2))} of {len(z)}"
+
+
 def summary(path: Path) -> None:
     rows = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
-    print("| seed | NCPA RMS | fitting limit | true Strehl per iteration 1..N | max |est - true| | s/iteration |")
-    print("|---|---|---|---|---|---|")
+    print("| seed | NCPA RMS | fitting limit | true Strehl per iteration 1..N | max \\|est - true\\| "
+          "| within 1 / 2 sigma | s/iteration |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|")
     ok2 = ok4 = mono = 0
     for r in sorted(rows, key=lambda r: r["seed"]):
         t, e = np.array(r["true"]), np.array(r["estimated"])
@@ -84,7 +95,7 @@ def summary(path: Path) -> None:
         mono += bool(np.all(t[3:] >= t[3] - 0.01)) if len(t) > 3 else 0
         print(
             f"| {r['seed']} | {r['ncpa_rms']:.2f} | {fit:.3f} | {' '.join(f'{x:.3f}' for x in t)} "
-            f"| {np.abs(e - t).max():.3f} | {np.mean(r['seconds']):.1f} |"
+            f"| {np.abs(e - t).max():.3f} | {_within(r)} | {np.mean(r['seconds']):.1f} |"
         )
     n = len(rows)
     print(
