@@ -121,7 +121,11 @@ class Camera(Device):
 
     def _do_open(self) -> None:
         self._open_device()
-        self._configure(self._settings)
+        try:
+            self._configure(self._settings)
+        except BaseException:  # settings the device refuses: closed again, its claim let go
+            self._do_close()
+            raise
 
     @abstractmethod
     def _open_device(self) -> None: ...

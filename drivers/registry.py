@@ -103,13 +103,14 @@ def _hv(transport: str) -> Callable[[dict, ElectrodeLayout], MirrorDriver]:
 
 def _camera(kind: str) -> Callable[[dict], Camera]:
     def make(options: dict) -> Camera:
-        from . import cameras, pylon_camera
+        from . import aravis_camera, cameras, pylon_camera
 
         model, cls = {
             "opencv": (cameras.OpenCVCameraOptions, cameras.OpenCVCamera),
             "replay": (cameras.ReplayCameraOptions, cameras.ReplayCamera),
             "genicam": (cameras.GenICamCameraOptions, cameras.GenICamCamera),
             "pylon": (pylon_camera.PylonCameraOptions, pylon_camera.PylonCamera),
+            "aravis": (aravis_camera.AravisCameraOptions, aravis_camera.AravisCamera),
         }[kind]
         return cls(_options(model, options, f"camera {kind}"))
 
@@ -117,7 +118,7 @@ def _camera(kind: str) -> Callable[[dict], Camera]:
 
 
 BUILTIN_MIRRORS = {"hv-serial": _hv("serial"), "hv-usb": _hv("usb")}
-BUILTIN_CAMERAS = {name: _camera(name) for name in ("opencv", "replay", "genicam", "pylon")}
+BUILTIN_CAMERAS = {name: _camera(name) for name in ("opencv", "replay", "genicam", "pylon", "aravis")}
 
 
 def _lookup(name: str, builtin: dict, group: str):

@@ -86,6 +86,7 @@ def acquisitions(model, count: int, frames: int, photons: float, seed: int) -> l
     return out
 
 
+@pytest.mark.slow  # 24 noisy sets of 6 frames: seconds
 def test_the_uncertainty_matches_the_scatter_of_repeated_measurements(model):
     strehl4 = PhaseDiversityModel(4, 128, SHAPE, SCALE)
     sets = acquisitions(model, 24, 6, 2e5, seed=3)

@@ -11,6 +11,10 @@ from .common import add_config_flag
 # stack -> (the module it needs, how to install it)
 STACKS = {
     "pylon": ("pypylon", "pip install 'aoctl[pylon]'"),
+    "aravis": (
+        "aravis",
+        "pip install 'aoctl[aravis]' (on Debian first: apt install libgirepository1.0-dev libcairo2-dev pkg-config)",
+    ),
     "genicam": ("harvesters", "pip install 'aoctl[genicam]' (and the camera vendor's GenTL producer, .cti)"),
 }
 COLUMNS = ("stack", "vendor", "model", "serial", "user_id", "interface")
@@ -20,7 +24,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "cameras",
         help="list the cameras every installed camera stack sees (serial numbers for [*_camera] options)",
-        description="Asks each camera stack aoctl has a driver for: pylon (Basler), and GenICam through harvesters "
+        description="Asks each camera stack aoctl has a driver for: pylon (Basler), Aravis (GigE Vision and USB3 "
+        "Vision), and GenICam through harvesters "
         "with the GenTL producers given by --cti. A stack that is not installed is named with the command that "
         "installs it.",
     )
@@ -56,6 +61,10 @@ def find(producers: list[str]) -> tuple[list[dict[str, str]], list[dict[str, str
             from drivers.pylon_camera import list_cameras
 
             cameras += list_cameras()
+        elif stack == "aravis":
+            from drivers.aravis_camera import list_cameras as aravis_cameras
+
+            cameras += aravis_cameras()
         elif not producers:
             missing.append({"stack": stack, "why": "no GenTL producer given", "install": "aoctl cameras --cti FILE"})
         else:
