@@ -92,6 +92,19 @@ class ControlInfo(_Result):
     lease_left_s: float | None
 
 
+class CameraCounts(_Result):
+    open: bool
+    frames: int = Field(description="frames this daemon's process grabbed from it")
+    dropped: int | None = Field(description="frames the camera sent that never arrived (gaps in its frame ids)")
+    incomplete: int | None = Field(description="frames that arrived incomplete and were not passed on")
+    reopened: int | None = Field(description="times the driver opened it again after it was lost")
+
+
+class CameraStatus(_Result):
+    wfs: CameraCounts
+    focal: CameraCounts
+
+
 class StatusResult(_Result):
     daemon: DaemonInfo
     loop: LoopStatus
@@ -103,6 +116,7 @@ class StatusResult(_Result):
     fault: str | None
     shot: ShotStatus | None = Field(description="while the mirror is frozen for a shot")
     telemetry: TelemetryCounts
+    cameras: CameraStatus = Field(description="each camera's frame counts, as its driver reports them")
     control: ControlInfo
 
 

@@ -14,6 +14,13 @@ from ..topics import TOPIC_MODELS
 from . import SystemParts
 
 
+def _camera(camera) -> dict[str, Any]:
+    """A camera's frame counts as its driver reports them (None: the driver does not count that)."""
+    s = camera.status()
+    return {"open": bool(s.get("open")), "frames": int(s.get("frames", 0)), "dropped": s.get("dropped"),
+            "incomplete": s.get("incomplete"), "reopened": s.get("reopened")}  # fmt: skip
+
+
 class StatusCommands:
     def __init__(self, parts: SystemParts) -> None:
         self.p = parts
@@ -56,6 +63,7 @@ class StatusCommands:
             "fault": p.runner.fault,
             "shot": None if shot is None else {"id": shot["id"], "remaining_s": max(0.0, shot["until"] - time.time())},
             "telemetry": {"sent": p.telemetry.sent, "dropped": p.telemetry.dropped},
+            "cameras": {"wfs": _camera(p.devices.wfs_camera), "focal": _camera(p.devices.focal_camera)},
         }
 
     def heartbeat(self) -> dict[str, Any]:
