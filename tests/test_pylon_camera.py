@@ -98,3 +98,24 @@ def test_aoctl_cameras_lists_the_emulated_cameras_and_says_how_to_get_the_other_
     table = capsys.readouterr().out.splitlines()
     assert table[0].split()[:4] == ["stack", "vendor", "model", "serial"]
     assert any("0815-0001" in line for line in table[1:])
+
+
+def test_aoctl_grab_writes_frames_at_the_cameras_bit_depth_with_what_it_reported(tmp_path, capsys):
+    from aoctl.cli.main import main
+    from calibration.dataset import from_image_files
+
+    out = tmp_path / "frames"
+    args = ["grab", "--camera", SERIAL, "--count", "3", "--roi", "16,8,64,48", "--pixel-format", "Mono12",
+            "--exposure-us", "2000", "-o", str(out)]  # fmt: skip
+    assert main(args) == 0
+    record = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    assert [r["file"] for r in record] == ["frame_0000.tiff", "frame_0001.tiff", "frame_0002.tiff"]
+    assert [r["frame_id"] - record[0]["frame_id"] for r in record] == [0, 1, 2]  # the camera's own ids
+    assert all(
+        r["roi"] == [16, 8, 64, 48] and r["pixel_format"] == "Mono12" and r["exposure_us"] == 2000 for r in record
+    )
+    assert all(r["dropped_before"] == 0 for r in record)
+    data = from_image_files([out / r["file"] for r in record], [-0.5, 0.0, 0.5], 0.25, "intensity")
+    assert data.images.shape == (1, 3, 48, 64) and 0 < data.images.max() <= 4095  # 12 bits, not rescaled
+    assert main(args) == 2 and "not an empty directory" in capsys.readouterr().err  # nothing overwritten
+    assert main(["grab", "--camera", "nope", "--count", "1", "-o", str(tmp_path / "x")]) == 2

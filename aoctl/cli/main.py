@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from aoctl import __version__
 from aoctl.core.errors import AoctlError, InputError, describe_validation_error
 
-from . import calibrate, cameras, daemon, train
+from . import calibrate, cameras, daemon, grab, train
 from .common import say, with_flags
 
 if TYPE_CHECKING:
@@ -128,6 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_parser(sub)
     calibrate.add_report_parser(sub)
     cameras.add_parser(sub)
+    grab.add_parser(sub)
     daemon.add_parsers(sub)
     return parser
 
@@ -331,6 +332,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace, object], int]] = {
     "report": lambda args, config: calibrate.cmd_report(args),
     "serve": daemon.cmd_serve,
     "cameras": cameras.cmd_cameras,
+    "grab": grab.cmd_grab,
 }
 
 
