@@ -322,13 +322,13 @@ class AravisCamera(Camera):
                 raise DeviceDisconnected(f"camera {self.serial} is gone; the next grab opens it again")
             raise DeviceTimeout(f"camera {self.serial}: no frame within {timeout_s:g} s")
         try:
-            if buffer.get_status() != ar.BufferStatus.SUCCESS:
-                self.incomplete += 1
-                raise DeviceFault(f"camera {self.serial}: incomplete frame ({buffer.get_status().value_nick})")
-            frame_id = int(buffer.get_frame_id())
+            frame_id = int(buffer.get_frame_id())  # an incomplete frame has its id too: it is not also a dropped one
             if self._last_id is not None and frame_id > self._last_id + 1:
                 self.dropped += frame_id - self._last_id - 1
             self._last_id = frame_id
+            if buffer.get_status() != ar.BufferStatus.SUCCESS:
+                self.incomplete += 1
+                raise DeviceFault(f"camera {self.serial}: incomplete frame ({buffer.get_status().value_nick})")
             shape = (int(buffer.get_image_height()), int(buffer.get_image_width()))
             pixels = unpack(buffer.get_data(), self.pixel_format, shape)
             return RawFrame(pixels, self._exposure_s, float(buffer.get_timestamp()) * 1e-9, frame_id)

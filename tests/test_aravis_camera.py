@@ -19,7 +19,7 @@ import pytest
 
 from drivers.aravis_camera import AravisCamera, AravisCameraOptions, list_cameras, unpack
 from drivers.camera import CameraSettings, Roi
-from drivers.errors import DeviceDisconnected, DeviceError, OutOfRange
+from drivers.errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, OutOfRange
 from drivers.ownership import DeviceBusy
 from drivers.registry import make_camera
 
@@ -166,6 +166,38 @@ def test_a_camera_that_drops_off_the_network_is_said_and_opened_again_when_back(
         finally:
             back.kill()
             back.wait()
+
+
+@needs_stack
+@pytest.mark.slow  # its own fake camera, after the module's
+def test_lost_packets_make_incomplete_frames_that_are_counted_never_passed_on():
+    """The fake camera loses 1 % of its stream packets: a frame missing any is counted and refused, every frame
+    passed on is whole, and an incomplete frame is not also counted dropped."""
+    fake = subprocess.Popen([FAKE, "-i", "127.0.0.1", "-s", "AOLOSS", "-r", "10"], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        time.sleep(1.0)
+        whole = incomplete = late = 0
+        settings = CameraSettings(roi=Roi(x=0, y=0, width=256, height=192))
+        with AravisCamera(AravisCameraOptions(serial_number="AOLOSS"), settings) as cam:
+            for _ in range(40):
+                try:
+                    frame = cam.grab(timeout_s=3.0)
+                except DeviceTimeout:  # its leader or trailer lost: the frame never completed
+                    late += 1
+                    continue
+                except DeviceFault as e:
+                    assert "incomplete frame" in str(e)
+                    incomplete += 1
+                    continue
+                assert frame.pixels.shape == (192, 256)
+                whole += 1
+            s = cam.status()
+        assert whole > 0 and incomplete > 0 and s["incomplete"] == incomplete and whole + incomplete + late == 40
+        assert s["dropped"] <= late  # only a frame that never arrived leaves a gap in the ids
+    finally:
+        fake.kill()
+        fake.wait()
 
 
 def _bits(values, width: int) -> bytes:
