@@ -2,8 +2,10 @@
 
 pylon's camera emulation (`PYLON_CAMEMU=1`) and Aravis's fake GigE Vision camera
 (`arv-fake-gv-camera-0.8` on 127.0.0.1), each opened by its aoctl driver with a focal-camera ROI,
-software triggered, as a calibration grabs: the time of one `grab()` (trigger to pixels in numpy)
-and the frames per second, with the driver's dropped and incomplete counts.
+software triggered, as a calibration grabs: the time of one `grab()` (trigger to pixels in numpy),
+the frames per second and the CPU per frame, against the stack's own trigger-retrieve-copy loop
+on the same open camera (the driver's overhead as a ratio), with the driver's dropped and
+incomplete counts.
 
     python bench/camera_stacks.py --frames 300 --roi 128
 """
@@ -23,21 +25,56 @@ import numpy as np
 OUT = Path(__file__).resolve().parents[1] / "out" / "bench" / "camera_stacks.jsonl"
 
 
-def measure(camera, frames: int) -> dict:
-    with camera as cam:
-        for _ in range(5):  # the stream started, the first buffers through
-            cam.grab()
-        times = []
-        t0 = time.perf_counter()
-        for _ in range(frames):
-            t = time.perf_counter()
-            cam.grab()
-            times.append(time.perf_counter() - t)
-        wall = time.perf_counter() - t0
-        s = cam.status()
+def _loop(grab, frames: int) -> dict:
+    """Time `frames` calls of grab(): wall ms each (median, p99), frames/s and CPU ms per frame."""
+    for _ in range(5):  # the stream started, the first buffers through
+        grab()
+    times = []
+    t0, c0 = time.perf_counter(), time.process_time()
+    for _ in range(frames):
+        t = time.perf_counter()
+        grab()
+        times.append(time.perf_counter() - t)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     ms = np.array(times) * 1e3
-    return {"grab_ms_median": float(np.median(ms)), "grab_ms_p99": float(np.percentile(ms, 99)),
-            "fps": frames / wall, "dropped": s.get("dropped"), "incomplete": s.get("incomplete"),
+    return {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)), "fps": frames / wall,
+            "cpu_ms": 1e3 * cpu / frames}  # fmt: skip
+
+
+def _pylon_raw(cam):
+    """One frame by pylon's own calls on the driver's open camera: trigger, retrieve, copy, release."""
+    from pypylon import pylon
+
+    def grab():
+        cam._cam.WaitForFrameTriggerReady(1000, 0)
+        cam._cam.ExecuteSoftwareTrigger()
+        result = cam._cam.RetrieveResult(2000, pylon.TimeoutHandling_ThrowException)
+        np.array(result.GetArray(), copy=True)
+        result.Release()
+
+    return grab
+
+
+def _aravis_raw(cam):
+    """One frame by Aravis's own calls on the driver's open stream: trigger, pop, copy, push back."""
+
+    def grab():
+        cam._cam.software_trigger()
+        buffer = cam._stream.timeout_pop_buffer(2_000_000)
+        np.frombuffer(buffer.get_data(), np.uint16).copy()
+        cam._stream.push_buffer(buffer)
+
+    return grab
+
+
+def measure(camera, frames: int, raw) -> dict:
+    """The driver's grab() and, on the same open camera, the stack's own loop."""
+    with camera as cam:
+        driver = _loop(cam.grab, frames)
+        cam.grab()  # the stream running for the raw loop
+        own = _loop(raw(cam), frames)
+        s = cam.status()
+    return {"driver": driver, "own": own, "dropped": s.get("dropped"), "incomplete": s.get("incomplete"),
             "pixel_format": s.get("pixel_format")}  # fmt: skip
 
 
@@ -55,7 +92,8 @@ def main() -> None:
     try:
         from drivers.pylon_camera import PylonCamera, PylonCameraOptions
 
-        rows.append({"stack": "pylon emulation", **measure(PylonCamera(PylonCameraOptions(), settings), args.frames)})
+        camera = PylonCamera(PylonCameraOptions(), settings)
+        rows.append({"stack": "pylon emulation", **measure(camera, args.frames, _pylon_raw)})
     except Exception as e:  # noqa: BLE001 - a stack that is not here is said, the other measured
         print(f"pylon: {e}")
     if shutil.which("arv-fake-gv-camera-0.8"):
@@ -66,7 +104,7 @@ def main() -> None:
         try:
             time.sleep(1.0)
             camera = AravisCamera(AravisCameraOptions(serial_number="BENCH1"), settings)
-            rows.append({"stack": "Aravis, fake GigE Vision camera", **measure(camera, args.frames)})
+            rows.append({"stack": "Aravis, fake GigE Vision camera", **measure(camera, args.frames, _aravis_raw)})
         except Exception as e:  # noqa: BLE001
             print(f"aravis: {e}")
         finally:
@@ -75,11 +113,15 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with args.out.open("a") as f:
         f.writelines(json.dumps({**r, "roi": args.roi, "frames": args.frames}) + "\n" for r in rows)
-    print("| stack | pixel format | grab median / p99 | frames/s | dropped, incomplete |")
-    print("|---|---|---|---|---|")
+    print("| stack | ROI | driver: grab median / p99, frames/s, CPU per frame | the stack's own loop | "
+          "driver / own (median) | dropped, incomplete |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
     for r in rows:
-        print(f"| {r['stack']} | {r['pixel_format']} | {r['grab_ms_median']:.2f} / {r['grab_ms_p99']:.2f} ms | "
-              f"{r['fps']:.0f} | {r['dropped']}, {r['incomplete']} |")  # fmt: skip
+        d, o = r["driver"], r["own"]
+        print(f"| {r['stack']} ({r['pixel_format']}) | {args.roi} px | {d['median']:.2f} / {d['p99']:.2f} ms, "
+              f"{d['fps']:.0f}/s, {d['cpu_ms']:.2f} ms | {o['median']:.2f} / {o['p99']:.2f} ms, {o['fps']:.0f}/s, "
+              f"{o['cpu_ms']:.2f} ms | {d['median'] / o['median']:.2f} | "
+              f"{r['dropped']}, {r['incomplete']} |")  # fmt: skip
 
 
 if __name__ == "__main__":
