@@ -37,6 +37,7 @@ def _stack_missing() -> str | None:
     return None
 
 
+# with the slow tests: each open asks Aravis's discovery, a second each (the README's command stays under 3 min)
 needs_stack = pytest.mark.skipif(
     _stack_missing() is not None and os.environ.get("AOCTL_REQUIRE_ARAVIS") != "1",
     reason=str(_stack_missing()),
@@ -72,6 +73,7 @@ def camera(**options) -> AravisCamera:
 
 
 @needs_stack
+@pytest.mark.slow
 def test_the_fake_camera_is_listed_with_its_serial(fake_camera):
     found = [c for c in list_cameras() if c["serial"] == SERIAL]
     assert found and found[0]["stack"] == "aravis" and found[0]["vendor"] == "Aravis"
@@ -79,6 +81,7 @@ def test_the_fake_camera_is_listed_with_its_serial(fake_camera):
 
 
 @needs_stack
+@pytest.mark.slow
 def test_frames_come_in_the_cameras_deepest_mono_format_with_its_stamps(fake_camera):
     with camera() as cam:
         assert cam.bit_depth == 16 and cam.status()["pixel_format"] == "Mono16"  # the fake has Mono8 and Mono16
@@ -91,6 +94,7 @@ def test_frames_come_in_the_cameras_deepest_mono_format_with_its_stamps(fake_cam
 
 
 @needs_stack
+@pytest.mark.slow
 def test_pixel_format_exposure_gain_and_roi_reach_the_camera(fake_camera):
     with camera(pixel_format="Mono8") as cam:
         cam.configure(exposure_s=0.005, gain=2.0, roi=Roi(x=16, y=8, width=320, height=240))
@@ -103,7 +107,7 @@ def test_pixel_format_exposure_gain_and_roi_reach_the_camera(fake_camera):
 
 
 @needs_stack
-@pytest.mark.slow  # a few Aravis discoveries of 1 s each: the README's command stays under 3 min
+@pytest.mark.slow
 def test_a_request_the_camera_cannot_meet_is_refused_with_its_limits(fake_camera):
     with camera() as cam:
         with pytest.raises(OutOfRange, match=r"exposure \(us\) 2e\+07 is outside its \[10, 1e\+07\]"):
@@ -119,7 +123,7 @@ def test_a_request_the_camera_cannot_meet_is_refused_with_its_limits(fake_camera
 
 
 @needs_stack
-@pytest.mark.slow  # a few Aravis discoveries of 1 s each: the README's command stays under 3 min
+@pytest.mark.slow
 def test_a_camera_is_one_processs_and_an_absent_one_is_said(fake_camera):
     with camera():
         with pytest.raises(DeviceBusy, match=f"camera {SERIAL} is held by another process"):
@@ -129,7 +133,7 @@ def test_a_camera_is_one_processs_and_an_absent_one_is_said(fake_camera):
 
 
 @needs_stack
-@pytest.mark.slow  # a few Aravis discoveries of 1 s each: the README's command stays under 3 min
+@pytest.mark.slow
 def test_the_config_and_aoctl_cameras_name_it_like_any_driver(fake_camera, capsys):
     from aoctl.cli.main import main
 

@@ -86,6 +86,7 @@ def test_the_config_names_it_like_any_driver():
         assert cam.grab().pixels.dtype == np.uint8 and cam.bit_depth == 8
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_aoctl_cameras_lists_the_emulated_cameras_and_says_how_to_get_the_other_stacks(capsys):
     from aoctl.cli.main import main
 
@@ -100,6 +101,7 @@ def test_aoctl_cameras_lists_the_emulated_cameras_and_says_how_to_get_the_other_
     assert any("0815-0001" in line for line in table[1:])
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_aoctl_grab_writes_frames_at_the_cameras_bit_depth_with_what_it_reported(tmp_path, capsys):
     from aoctl.cli.main import main
     from calibration.dataset import from_image_files

@@ -109,6 +109,7 @@ def test_one_frame_per_plane_has_no_uncertainty_and_says_so(model):
     assert estimate.uncertainty is None and "uncertainty unknown" in str(estimate)
 
 
+@pytest.mark.slow  # 300 registrations: seconds
 def test_the_registrations_scale_uncertainty_matches_its_scatter():
     """Probes with noisy spot positions: the reported standard error of the pixel scale against the scatter
     of the scale over many registrations."""
