@@ -6,7 +6,7 @@ typelib; PyGObject builds against the system's gobject-introspection: on Debian
 number, by user-defined name (DeviceUserID) or by Aravis's device id or address, and claimed by
 its serial number (drivers/ownership.py).  Its own limits and increments are read, never assumed:
 ExposureTime (us), Gain (the settings' gain is linear, 1 = the camera's 0 dB), PixelFormat
-(Mono8/10/12/16 and the packed Mono10p, Mono12p and Mono12Packed, unpacked here), the ROI
+(Mono8/10/12/16 and the packed Mono10p, Mono12p and Mono12Packed, unpacked here), binning, the ROI
 (Width/Height/OffsetX/OffsetY; a request off the increments is refused with them), TriggerSource
 (Software, or a hardware line).  Every frame carries the camera's time stamp and frame id; a gap
 in the ids counts as dropped frames, a buffer that did not complete as an incomplete one (never
@@ -48,6 +48,8 @@ class AravisCameraOptions(BaseModel):
     )
     trigger_line: str = Field("Line0", description="the input line of trigger = 'hardware'")
     black_level: float | None = Field(None, description="BlackLevel in the camera's units (None: as it is)")
+    binning: int = Field(1, ge=1, le=16, description="BinningHorizontal and BinningVertical (1: none): the sensor "
+                         "and its frames shrink by it")  # fmt: skip
     buffers: int = Field(8, ge=2, le=256, description="frames the stream may hold before one is dropped")
 
 
@@ -171,8 +173,15 @@ class AravisCamera(Camera):
         try:
             cam.get_device().connect("control-lost", lambda *_: self._lost.set())
             self._select_format()
+            b = self.options.binning
+            if b != 1:
+                if not cam.is_binning_available():
+                    raise OutOfRange(f"camera {self.serial} has no binning")
+                self._check_int(b, cam.get_x_binning_bounds(), 1, "binning")
+                self._check_int(b, cam.get_y_binning_bounds(), 1, "binning")
+                cam.set_binning(b, b)
             width, height = cam.get_sensor_size()
-            self.sensor_shape = (int(height), int(width))
+            self.sensor_shape = (int(height) // b, int(width) // b)
             if self.options.black_level is not None and cam.is_feature_available("BlackLevel"):
                 self._set_float("BlackLevel", self.options.black_level, "black level")
         except BaseException:
@@ -338,7 +347,7 @@ class AravisCamera(Camera):
     def status(self) -> dict[str, Any]:
         return {**super().status(), "stack": "aravis", "serial": self.serial, "dropped": self.dropped,
                 "incomplete": self.incomplete, "reopened": self.reopened,
-                "pixel_format": self.pixel_format}  # fmt: skip
+                "pixel_format": self.pixel_format, "binning": self.options.binning}  # fmt: skip
 
 
 def _line(e: Exception) -> str:

@@ -44,6 +44,8 @@ class PylonCameraOptions(BaseModel):
     )
     trigger_line: str = Field("Line1", description="the input line of trigger = 'hardware'")
     black_level: float | None = Field(None, description="BlackLevel in the camera's units (None: as it is)")
+    binning: int = Field(1, ge=1, le=16, description="BinningHorizontal and BinningVertical (1: none): the sensor "
+                         "and its frames shrink by it")  # fmt: skip
 
 
 def _pylon():
@@ -108,8 +110,12 @@ class PylonCamera(Camera):
             self._cam = pylon.InstantCamera(pylon.TlFactory.GetInstance().CreateDevice(info))
             self._cam.Open()
             self._select_format()
-            self.sensor_shape = (int(self._node("SensorHeight", "HeightMax").GetValue()),
-                                 int(self._node("SensorWidth", "WidthMax").GetValue()))  # fmt: skip
+            b = self.options.binning
+            if b != 1:
+                self._set_int("BinningHorizontal", b, "binning")
+                self._set_int("BinningVertical", b, "binning")
+            self.sensor_shape = (int(self._node("SensorHeight", "HeightMax").GetValue()) // b,
+                                 int(self._node("SensorWidth", "WidthMax").GetValue()) // b)  # fmt: skip
             if self.options.black_level is not None:
                 self._set_float("BlackLevel", self.options.black_level, "black level")
         except genicam.GenericException as e:
@@ -242,4 +248,5 @@ class PylonCamera(Camera):
 
     def status(self) -> dict[str, Any]:
         return {**super().status(), "stack": "pylon", "serial": self.serial, "dropped": self.dropped,
-                "incomplete": self.incomplete, "pixel_format": getattr(self, "pixel_format", None)}  # fmt: skip
+                "incomplete": self.incomplete, "pixel_format": getattr(self, "pixel_format", None),
+                "binning": self.options.binning}  # fmt: skip

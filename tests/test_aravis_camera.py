@@ -124,6 +124,15 @@ def test_a_request_the_camera_cannot_meet_is_refused_with_its_limits(fake_camera
 
 @needs_stack
 @pytest.mark.slow
+def test_binning_shrinks_the_sensor_within_the_cameras_range(fake_camera):
+    with AravisCamera(AravisCameraOptions(serial_number=SERIAL, binning=2), CameraSettings(exposure_s=0.002)) as cam:
+        assert cam.sensor_shape == (1024, 1024) and tuple(cam._cam.get_binning()) == (2, 2)
+        cam.configure(roi=Roi(x=0, y=0, width=128, height=96))
+        assert cam.grab().pixels.shape == (96, 128)
+
+
+@needs_stack
+@pytest.mark.slow
 def test_a_camera_is_one_processs_and_an_absent_one_is_said(fake_camera):
     with camera():
         with pytest.raises(DeviceBusy, match=f"camera {SERIAL} is held by another process"):

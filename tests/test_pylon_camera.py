@@ -58,6 +58,16 @@ def test_pixel_format_exposure_gain_and_roi_reach_the_camera():
         assert cam._node("OffsetX").GetValue() == 16 and cam._node("Height").GetValue() == 240
 
 
+def test_binning_shrinks_the_sensor_and_its_frames_within_the_cameras_range():
+    with camera() as whole:
+        rows, cols = whole.sensor_shape
+    with camera(binning=2) as binned:
+        assert binned.sensor_shape == (rows // 2, cols // 2) and binned.grab().pixels.shape == (rows // 2, cols // 2)
+        assert binned._node("BinningHorizontal").GetValue() == 2 and binned._node("BinningVertical").GetValue() == 2
+    with pytest.raises(OutOfRange, match=r"binning 8 must lie in \[1, 4\]"):
+        camera(binning=8).open()
+
+
 def test_a_request_the_camera_cannot_meet_is_refused_with_its_limits():
     with camera() as cam:
         with pytest.raises(OutOfRange, match=r"exposure \(us\) .* outside its \[1, 1e\+07\]"):
