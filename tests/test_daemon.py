@@ -89,6 +89,30 @@ def test_loop_closes_and_publishes_statistics(daemon):
     assert steps == sorted(steps) and steps[-1] > steps[0]
 
 
+def test_frames_a_camera_driver_lost_are_a_warning_event_and_in_status(daemon):
+    """The simulated camera never loses a frame; here its driver reports what a GigE Vision driver counts
+    (dropped: gaps in the camera's frame ids, incomplete: frames refused)."""
+    camera = daemon.system.devices.wfs_camera
+    counts = {"dropped": 0, "incomplete": 0}
+    own_status = camera.status
+    camera.status = lambda: {**own_status(), **counts}
+    try:
+        with daemon.client() as c:
+            lost = Listener(daemon.config, ["event"], timeout_s=20.0, until=lambda m: "frames dropped" in m["message"])
+            c.request("loop.start")
+            assert wait_until(lambda: c.request("status")["loop"]["steps"] > 5, 20)
+            counts.update(dropped=3, incomplete=1)
+            event = lost.join(20)[-1]
+            status = c.request("status")
+            c.request("loop.stop")
+        assert event["level"] == "warning" and event["camera"] == "wfs"
+        assert "3 frames dropped, 1 incomplete" in event["message"]
+        assert status["cameras"]["wfs"]["dropped"] == 3 and status["cameras"]["wfs"]["incomplete"] == 1
+        assert status["cameras"]["focal"]["dropped"] is None  # the simulated camera does not count them
+    finally:
+        del camera.status
+
+
 def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
     state_file = daemon.system.state.state_file
     with daemon.client() as c:

@@ -61,6 +61,7 @@ class LoopRunner:
         self.loop, self.devices, self.telemetry = loop, devices, telemetry
         self.hardware = threading.RLock()
         self.fault: str | None = None
+        self._lost_frames: dict[str, tuple[int, int]] = {}  # camera role -> (dropped, incomplete) last reported
         self.heartbeat = time.monotonic()  # the loop thread's; the watchdog checks it
         self.frames = (0, 4)  # WFS frames on telemetry: every N loop steps (0: off), binning
         self._period = 1.0 / rate_hz
@@ -149,6 +150,7 @@ class LoopRunner:
             if now >= next_publish:
                 next_publish = next_slot(next_publish, now, self._period)
                 self.telemetry.publish("loop", self.stats())
+                self._note_lost_frames()
 
     def _publish_frame(self) -> None:
         every, binning = self.frames
@@ -275,6 +277,23 @@ class LoopRunner:
         self.devices.mirror.go_safe()
         self.devices.channels.resync()
         self.telemetry.event("mirror", "ramped to the safe state")
+
+    def _note_lost_frames(self) -> None:
+        """A warning event when a camera's driver counted frames dropped (gaps in its frame ids) or incomplete
+        since the last one: at most once per telemetry period, with the counts so far."""
+        for role, camera in (("wfs", self.devices.wfs_camera), ("focal", self.devices.focal_camera)):
+            s = camera.status()
+            counts = (s.get("dropped") or 0, s.get("incomplete") or 0)
+            before = self._lost_frames.get(role, (0, 0))
+            if counts != before and (counts[0] > before[0] or counts[1] > before[1]):
+                self.telemetry.event(
+                    "fault",
+                    f"{role} camera: {counts[0] - before[0]} frames dropped, {counts[1] - before[1]} incomplete "
+                    f"(since it was opened: {counts[0]} and {counts[1]})",
+                    "warning",
+                    camera=role, dropped=counts[0], incomplete=counts[1],
+                )
+            self._lost_frames[role] = counts
 
     def stats(self) -> dict[str, Any]:
         s = self.loop.stats
