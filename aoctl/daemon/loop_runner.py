@@ -291,7 +291,9 @@ class LoopRunner:
                     f"{role} camera: {counts[0] - before[0]} frames dropped, {counts[1] - before[1]} incomplete "
                     f"(since it was opened: {counts[0]} and {counts[1]})",
                     "warning",
-                    camera=role, dropped=counts[0], incomplete=counts[1],
+                    camera=role,
+                    dropped=counts[0],
+                    incomplete=counts[1],
                 )
             self._lost_frames[role] = counts
 
