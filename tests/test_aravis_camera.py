@@ -184,8 +184,9 @@ def test_a_camera_that_drops_off_the_network_is_said_and_opened_again_when_back(
 @needs_stack
 @pytest.mark.slow  # its own fake camera, after the module's
 def test_lost_packets_make_incomplete_frames_that_are_counted_never_passed_on():
-    """The fake camera loses 1 % of its stream packets: a frame missing any is counted and refused, every frame
-    passed on is whole, and an incomplete frame is not also counted dropped."""
+    """The fake camera loses 1 % of its stream packets: a frame missing any is counted and refused, and every frame
+    passed on is whole.  (A frame whose leader was lost never arrives: the fake streams on, so that shows as a gap
+    in the frame ids, counted dropped, not as a timeout.)"""
     fake = subprocess.Popen([FAKE, "-i", "127.0.0.1", "-s", "AOLOSS", "-r", "10"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)  # fmt: skip
     try:
@@ -207,7 +208,6 @@ def test_lost_packets_make_incomplete_frames_that_are_counted_never_passed_on():
                 whole += 1
             s = cam.status()
         assert whole > 0 and incomplete > 0 and s["incomplete"] == incomplete and whole + incomplete + late == 40
-        assert s["dropped"] <= late  # only a frame that never arrived leaves a gap in the ids
     finally:
         fake.kill()
         fake.wait()
