@@ -56,6 +56,7 @@ def test_focal_panels_share_one_scale_and_maps_are_centred_on_zero(tmp_path):
         assert "RMS" in titles and "PV" in titles
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_aoctl_report_makes_one_self_contained_page(tmp_path, capsys):
     run = run_dir(tmp_path)
     assert main(["report", str(run)]) == 0
@@ -72,6 +73,7 @@ def test_aoctl_report_makes_one_self_contained_page(tmp_path, capsys):
     assert "(+1.50, -1.25)" in html and "(-0.50, +3.75)" in html  # each plane's position, iteration 3
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_a_run_without_the_final_measurement_or_a_frames_file_still_reports(tmp_path):
     run = run_dir(tmp_path, rejected=False, with_final=False)
     (run / "frames" / "iteration_02.npz").unlink()

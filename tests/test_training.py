@@ -67,6 +67,7 @@ def test_concurrent_producers_never_tear_a_sample():
     assert np.array_equal(stamps, expected) and draws > 0
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_generators_never_run_ahead_of_what_the_trainer_allowed():
     buf = CircularBuffer(capacity=2 * CHUNK, chunk=CHUNK, image_shape=(2, SIDE, SIDE), n_coefficients=3)
     with Generators(buf, StampedChunks(), n=2) as gens:
