@@ -25,13 +25,13 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .camera import Camera, CameraSettings, RawFrame
+from .camera import MONO_BITS, Camera, CameraSettings, RawFrame, mono_format
 from .errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, OutOfRange
 from .ownership import DeviceClaim
 
 log = logging.getLogger("aoctl.drivers.aravis")
 
-BITS = {"Mono8": 8, "Mono10": 10, "Mono10p": 10, "Mono12": 12, "Mono12p": 12, "Mono12Packed": 12, "Mono16": 16}
+BITS = MONO_BITS
 INSTALL = "pip install 'aoctl[aravis]' (on Debian first: apt install libgirepository1.0-dev libcairo2-dev pkg-config)"
 
 
@@ -206,14 +206,7 @@ class AravisCamera(Camera):
     # --- features ----------------------------------------------------------------------
     def _select_format(self) -> None:
         have = list(self._cam.dup_available_pixel_formats_as_strings())
-        wanted = self.options.pixel_format
-        if wanted is None:
-            wanted = max((f for f in have if f in BITS), key=lambda f: BITS[f], default=None)
-            if wanted is None:
-                raise DeviceFault(f"camera {self.serial} has no mono pixel format (it has {', '.join(have)})")
-        elif wanted not in have:
-            raise OutOfRange(f"camera {self.serial} has no pixel format {wanted}: "
-                             f"{', '.join(f for f in have if f in BITS)}")  # fmt: skip
+        wanted = mono_format(have, self.options.pixel_format, f"camera {self.serial}")
         self._cam.set_pixel_format_from_string(wanted)
         self.pixel_format, self.bit_depth = wanted, BITS[wanted]
 

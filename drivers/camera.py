@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from aoctl.core.errors import describe_validation_error
 
 from .base import Device
-from .errors import OutOfRange
+from .errors import DeviceFault, OutOfRange
 
 Trigger = Literal["software", "hardware"]
 
@@ -178,3 +178,20 @@ class Camera(Device):
             "frames": self._frame_number,
             **self._settings.model_dump(),
         }
+
+
+# GenICam (PFNC) mono pixel formats the machine-vision drivers read, and their bits per pixel
+MONO_BITS = {"Mono8": 8, "Mono10": 10, "Mono10p": 10, "Mono12": 12, "Mono12p": 12, "Mono12Packed": 12, "Mono16": 16}
+
+
+def mono_format(have: list[str], wanted: str | None, who: str) -> str:
+    """The pixel format to set: `wanted` if the camera `who` has it, else (None) its deepest mono one;
+    OutOfRange or DeviceFault saying what it has."""
+    if wanted is None:
+        deepest = max((f for f in have if f in MONO_BITS), key=lambda f: MONO_BITS[f], default=None)
+        if deepest is None:
+            raise DeviceFault(f"{who} has no mono pixel format (it has {', '.join(have)})")
+        return deepest
+    if wanted not in have:
+        raise OutOfRange(f"{who} has no pixel format {wanted}: {', '.join(f for f in have if f in MONO_BITS)}")
+    return wanted

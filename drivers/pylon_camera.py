@@ -23,13 +23,13 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .camera import Camera, CameraSettings, RawFrame
+from .camera import MONO_BITS, Camera, CameraSettings, RawFrame, mono_format
 from .errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, OutOfRange
 from .ownership import DeviceClaim
 
 log = logging.getLogger("aoctl.drivers.pylon")
 
-BITS = {"Mono8": 8, "Mono10": 10, "Mono10p": 10, "Mono12": 12, "Mono12p": 12, "Mono12Packed": 12, "Mono16": 16}
+BITS = MONO_BITS
 
 
 class PylonCameraOptions(BaseModel):
@@ -151,15 +151,7 @@ class PylonCamera(Camera):
 
     def _select_format(self) -> None:
         node = self._node("PixelFormat")
-        have = list(node.Symbolics)
-        wanted = self.options.pixel_format
-        if wanted is None:
-            wanted = max((f for f in have if f in BITS), key=lambda f: BITS[f], default=None)
-            if wanted is None:
-                raise DeviceFault(f"Basler camera {self.serial} has no mono pixel format (it has {', '.join(have)})")
-        elif wanted not in have:
-            raise OutOfRange(f"Basler camera {self.serial} has no pixel format {wanted}: "
-                             f"{', '.join(f for f in have if f in BITS)}")  # fmt: skip
+        wanted = mono_format(list(node.Symbolics), self.options.pixel_format, f"Basler camera {self.serial}")
         node.SetValue(wanted)
         self.pixel_format, self.bit_depth = wanted, BITS[wanted]
 
