@@ -115,6 +115,7 @@ def run(args: argparse.Namespace) -> None:
 
     from aoctl.core.optics.metrics import efficiency, residual_rms, wavefront_rms
     from calibration.dataset import load_npz
+    from calibration.quality import matched
 
     torch.set_num_threads(args.threads)
     out = Path(args.out)
@@ -151,6 +152,8 @@ def run(args: argparse.Namespace) -> None:
                             "seconds": r.seconds,
                             "evaluations": r.evaluations,
                             "start": r.start,
+                            "stage": r.stage if np.isfinite(r.objective) else None,
+                            "matched": matched(r, len(data.diversity)),
                         }
                         f.write(json.dumps(row) + "\n")
                     f.flush()
@@ -182,6 +185,33 @@ def _figure(groups: dict, variant: str, modes: int, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _detector(groups: dict, key) -> None:
+    """How well `matched` (quality.matched) tells a failure (efficiency <= 0.99) from a success, and which
+    search stage gave the answers, where the rows record them."""
+    lines = []
+    for (variant, modes, method, seed), rs in sorted(groups.items(), key=key):
+        rs = [r for r in rs if r.get("matched") is not None]
+        if not rs:
+            continue
+        failed = [r for r in rs if r["efficiency"] <= 0.99]
+        good = [r for r in rs if r["efficiency"] > 0.99]
+        caught = sum(not r["matched"] for r in failed)
+        alarms = sum(not r["matched"] for r in good)
+        stages = {}
+        for r in rs:
+            stages[r.get("stage")] = stages.get(r.get("stage"), 0) + 1
+        won = ", ".join(f"{k} {v}" for k, v in sorted(stages.items(), key=lambda kv: str(kv[0])))
+        lines.append(
+            f"| {variant} | {seed} | {modes} | {NAMES[method]} | {len(rs)} | {caught} of {len(failed)} "
+            f"| {alarms} of {len(good)} | {won} |"
+        )
+    if lines:
+        print()
+        print("| data | seed | modes | method | n | failures not matched | successes not matched | answer's stage |")
+        print("|---|---|---|---|---|---|---|---|")
+        print("\n".join(lines))
 
 
 def summary(args: argparse.Namespace) -> None:
@@ -217,6 +247,7 @@ def summary(args: argparse.Namespace) -> None:
             f"| {np.median(res):.2e} ({dlo:.1e}-{dhi:.1e}) | {sec.mean():.3f} ({np.median(sec):.3f}) "
             f"| {frac:.2f} +- {half:.2f} | {bad:.3f} ({len(low)}) | {np.median(eff):.4f} | {ref} |"
         )
+    _detector(groups, key)
     prefix = "" if Path(args.out).resolve() == DEFAULT_OUT else f"{Path(args.out).stem}_"
     for variant, modes, seed in sorted({(v, m, sd) for v, m, _, sd in groups}):
         path = RESULTS / f"fig5_{prefix}{variant}_m{modes}_s{seed}.png"

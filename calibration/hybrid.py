@@ -27,17 +27,18 @@ from .lbfgs import FIRST_FREE, LbfgsReconstructor, Reconstruction, RecordedFrame
 from .misell import MisellOptions, MisellStart
 from .network import TrainedNetwork
 from .protocol import radial_orders
-from .quality import matches
+from .quality import CHI2_SEARCH, EXCESS_SEARCH, NCC_ACCEPT, matches
 
 
 @dataclass(frozen=True)
 class HybridOptions:
     """The escalation stages of the hybrid method (see module docstring)."""
 
-    accept_ncc: float = 0.995
+    accept_ncc: float = NCC_ACCEPT
     # frames: escalate where a plane leaves more than this share of its signal unexplained
-    # (quality.excess); stricter than the 0.2 that makes a warning, since a retry costs only time
-    escalate_excess: float = 0.02
+    # (quality.excess, quality.EXCESS_SEARCH: docs/decisions.md); a retry costs only time
+    escalate_excess: float = EXCESS_SEARCH
+    escalate_chi2: float = CHI2_SEARCH  # ... unless its chi2 per pixel is under this
     misell_iterations: int = 100  # 0: no Misell stage
     misell_starts: int = 4  # seeds of the retrieval: the guess, then the guess plus scatter
     misell_spread_waves: float = 0.5  # RMS per mode of that scatter, times 1/n_j
@@ -175,14 +176,17 @@ class HybridReconstructor:
 
     def _poor(self, results: list[Reconstruction], n_planes: int) -> list[int]:
         o = self.options
-        return [i for i, r in enumerate(results) if not matches(r, n_planes, o.accept_ncc, o.escalate_excess)]
+        lines = (o.accept_ncc, o.escalate_excess, o.escalate_chi2)
+        return [i for i, r in enumerate(results) if not matches(r, n_planes, *lines)]
 
     @staticmethod
-    def _keep_best(results: list[Reconstruction], which: list[int], retried: list[Reconstruction]) -> None:
-        """Sample which[n] keeps the lower objective of results[which[n]] and retried[n]; efforts add up."""
+    def _keep_best(results: list[Reconstruction], which: list[int], retried: list[Reconstruction], stage: str) -> None:
+        """Sample which[n] keeps the lower objective of results[which[n]] and retried[n] (from `stage`);
+        efforts add up."""
         for i, r in zip(which, retried, strict=True):
             first = results[i]
             if r.objective < first.objective:
+                r.stage = stage
                 r.start = len(first.all_objectives) + r.start
                 r.all_objectives = [*first.all_objectives, *r.all_objectives]
                 r.evaluations += first.evaluations
@@ -208,7 +212,7 @@ class HybridReconstructor:
             if not poor:
                 break
             run = self._misell_stage if stage == "misell" else self._fallback_stage
-            self._keep_best(results, poor, run(a, view, diversity, guess, poor, seed_offset))
+            self._keep_best(results, poor, run(a, view, diversity, guess, poor, seed_offset), stage)
         seconds = (time.perf_counter() - t0) / len(a)
         for r in results:
             r.seconds = seconds

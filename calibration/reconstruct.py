@@ -25,7 +25,7 @@ from .frames import CameraNoise, prepare_set
 from .hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
 from .lbfgs import LbfgsReconstructor, Reconstruction, RecordedFrames
 from .network import TrainedNetwork, resolve_model_path
-from .quality import plane_quality, warnings
+from .quality import matched, plane_quality, warnings
 from .settings import ReconstructionOptions
 
 ObjectiveKind = Literal["frames", "ncc"]
@@ -58,6 +58,10 @@ class SampleResult(BaseModel):
     shift_px: list[list[float]] | None = None
     pointing_spread_px: float | None = None
     planes: list[PlaneQuality] | None = None
+    # whether the search ended on a fit that explains its data (quality.matched): False is a
+    # possible local minimum, said in warnings; None for the network alone
+    matched: bool | None = None
+    stage: str | None = None  # the search stage whose start gave the answer (lbfgs, misell, fallback)
     warnings: list[str] = []
 
 
@@ -90,6 +94,8 @@ def _result(r, truth: np.ndarray | None, notes: list[str], diversity) -> SampleR
         shift_px=None if r.shift_px is None else np.asarray(r.shift_px, float).tolist(),
         pointing_spread_px=None if r.shift_px is None else pointing_spread(r.shift_px),
         planes=None if planes is None else [PlaneQuality(**p) for p in planes],
+        matched=matched(r, len(diversity)),
+        stage=r.stage if np.isfinite(r.objective) else None,
         warnings=[*notes, *warnings(r, diversity)],
     )
     if truth is not None:

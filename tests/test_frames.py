@@ -16,7 +16,7 @@ from calibration.frame_noise import estimate_noise
 from calibration.frame_objective import FrameObjective, tilt_per_pixel
 from calibration.frames import CameraNoise, prepare_frames, prepare_set
 from calibration.lbfgs import LbfgsReconstructor
-from calibration.quality import warnings
+from calibration.quality import matched, warnings
 
 DIV = (-0.5, 0.0, 0.5)
 
@@ -205,6 +205,27 @@ def test_a_poor_match_carries_its_warning():
     poor = reconstruct(prep.frames, 10, init=wrong[None], settings=LbfgsOptions(max_iter=2))[0]
     lines = [line for line in warnings(poor, DIV) if "poor match" in line]
     assert len(lines) == 3
+
+
+def test_a_fit_short_of_its_noise_is_not_matched_and_says_so():
+    """1 % of a plane's signal unexplained is far under the 20 % of a poor match, yet it is what the search's
+    wrong minima leave on clean frames (issue 35): the fit is not `matched` and the user reads why."""
+    truth, frames = noisy_frames(9)
+    prep = prepare_frames(frames, 0.25)
+    rec = LbfgsReconstructor(10, shape=(64, 64), pupil_pixels=64, dtype=torch.float64)
+    good = rec.reconstruct_starts(prep.frames, DIV, truth[None, None])[0]
+    assert matched(good, 3) is True
+    assert not any("local minimum" in line for line in warnings(good, DIV))
+    near = good.coefficients.copy()
+    near[5] += 0.02  # waves of one mode, every other parameter at the converged fit
+    from calibration.batched_lbfgs import LbfgsOptions
+
+    off = rec.reconstruct_starts(
+        prep.frames, DIV, near[None, None], settings=LbfgsOptions(max_iter=0), pointing=good.pointing[None]
+    )[0]
+    assert matched(off, 3) is False
+    lines = [line for line in warnings(off, DIV) if "possibly a local minimum" in line]
+    assert lines and not any("poor match" in line for line in warnings(off, DIV))
 
 
 @pytest.mark.slow  # seconds of work: the README's command stays under 3 min
