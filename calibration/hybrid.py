@@ -47,9 +47,6 @@ class HybridOptions:
     misell_first: bool = True  # the Misell stage before the scattered starts (False: after them)
     screen_iterations: int = 0  # > 0: several starts run this many iterations, only the best goes on
     search_pupil_pixels: int | None = 128  # model sampling every L-BFGS start runs on (None: the full one)
-    # the answers still matched poorly after every stage are refined on a model this many times finer
-    # than the full one (1: not): strong inputs that the full sampling cannot fit (docs/decisions.md)
-    refine_factor: float = 1.5
     seed: int = 0
 
     def stages(self, network: bool) -> list[str]:
@@ -61,8 +58,7 @@ class HybridOptions:
             later.append("misell")
         if self.fallback_starts > 0:
             later.append("fallback")
-        refine = ["refine"] if self.refine_factor > 1 else []
-        return out + (later if self.misell_first else later[::-1]) + refine
+        return out + (later if self.misell_first else later[::-1])
 
 
 def network_view(data: np.ndarray | RecordedFrames) -> np.ndarray:
@@ -103,8 +99,6 @@ class HybridReconstructor:
         self.stages = self.options.stages(network is not None)
         coarse = self.options.search_pupil_pixels
         self.search = lbfgs.resampled(coarse) if coarse and coarse < lbfgs.pupil_pixels else lbfgs
-        fine = int(round(lbfgs.pupil_pixels * self.options.refine_factor / 2)) * 2
-        self.fine = lbfgs.resampled(fine) if fine > lbfgs.pupil_pixels else None
         self.misell = None
         if self.options.misell_iterations > 0:
             model = lbfgs.model
@@ -180,14 +174,6 @@ class HybridReconstructor:
         starts = np.stack([self.fallback_starts(guess[i], rng) for i, rng in zip(poor, rngs, strict=True)])
         return self._screened(a[poor], diversity, starts)
 
-    def _refine(self, a, diversity, results: list[Reconstruction], poor: list[int]) -> None:
-        """The answers of samples `poor` run on by the finer model; its objective is not comparable with the
-        full model's, so its answer replaces theirs (started at theirs, it is the finer model's nearest)."""
-        for i, r in zip(poor, self._finished(a[poor], diversity, [results[i] for i in poor], self.fine), strict=True):
-            r.stage = results[i].stage
-            r.all_objectives = results[i].all_objectives
-            results[i] = r
-
     def _poor(self, results: list[Reconstruction], n_planes: int) -> list[int]:
         o = self.options
         lines = (o.accept_ncc, o.escalate_excess, o.escalate_chi2)
@@ -221,15 +207,12 @@ class HybridReconstructor:
         else:
             guess = np.zeros((len(view), self.n_modes))
         results = self._screened(a, diversity, guess[:, None])
-        for stage in [s for s in self.stages[self.stages.index("lbfgs") + 1 :] if s != "refine"]:
+        for stage in self.stages[self.stages.index("lbfgs") + 1 :]:
             poor = self._poor(results, n_planes)
             if not poor:
                 break
             run = self._misell_stage if stage == "misell" else self._fallback_stage
             self._keep_best(results, poor, run(a, view, diversity, guess, poor, seed_offset), stage)
-        poor = self._poor(results, n_planes)
-        if poor and self.fine is not None:
-            self._refine(a, diversity, results, poor)
         seconds = (time.perf_counter() - t0) / len(a)
         for r in results:
             r.seconds = seconds

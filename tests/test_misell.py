@@ -98,8 +98,8 @@ def test_misell_refuses_planes_and_diversity_that_do_not_match():
 
 
 def test_stages_are_named_in_the_order_they_run():
-    assert HybridOptions().stages(network=True) == ["network", "lbfgs", "misell", "fallback", "refine"]
-    assert HybridOptions(misell_iterations=0, fallback_starts=0, refine_factor=1).stages(network=False) == ["lbfgs"]
+    assert HybridOptions().stages(network=True) == ["network", "lbfgs", "misell", "fallback"]
+    assert HybridOptions(misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs"]
 
 
 def test_the_stages_search_on_a_coarse_model_and_end_on_the_full_one():
@@ -109,7 +109,7 @@ def test_the_stages_search_on_a_coarse_model_and_end_on_the_full_one():
     amps = make_amplitudes(truth)
     lbfgs = LbfgsReconstructor(30)
     # accept_ncc above 1: every stage runs
-    options = HybridOptions(accept_ncc=1.1, misell_iterations=10, misell_starts=1, fallback_starts=1, refine_factor=1)
+    options = HybridOptions(accept_ncc=1.1, misell_iterations=10, misell_starts=1, fallback_starts=1)
     hybrid = HybridReconstructor(None, lbfgs, 0.25, options)
     assert (lbfgs.pupil_pixels, hybrid.search.pupil_pixels) == (256, 128)
     results = hybrid.reconstruct_batch(amps, DIV)
@@ -119,23 +119,6 @@ def test_the_stages_search_on_a_coarse_model_and_end_on_the_full_one():
         assert r.objective == pytest.approx(f, abs=1e-5)
     same = HybridReconstructor(None, lbfgs, 0.25, HybridOptions(search_pupil_pixels=None))
     assert same.search is lbfgs
-
-
-def test_answers_still_poor_after_the_stages_end_on_the_finer_model():
-    """Where no stage matched the data, the answer is run on by the finer model (1.5 x the full sampling)."""
-    truth = _scaled(12, 2, 0.3, seed=8)
-    amps = make_amplitudes(truth)
-    lbfgs = LbfgsReconstructor(12)  # 128 px
-    plain = HybridReconstructor(None, lbfgs, 0.25, HybridOptions(search_pupil_pixels=None))
-    first = plain.reconstruct_batch(amps, DIV)  # matched at the first L-BFGS: nothing refined
-    options = HybridOptions(accept_ncc=1.1, misell_iterations=0, fallback_starts=0, search_pupil_pixels=None)
-    hybrid = HybridReconstructor(None, lbfgs, 0.25, options)  # accept_ncc above 1: nothing is matched
-    assert hybrid.fine.pupil_pixels == 192
-    refined = hybrid.reconstruct_batch(amps, DIV)
-    for p, r, t in zip(first, refined, truth, strict=True):
-        assert r.evaluations > p.evaluations  # the finer model ran on from the first answer
-        assert residual_rms(r.coefficients, t) < 1e-3
-    assert HybridReconstructor(None, lbfgs, 0.25, HybridOptions(refine_factor=1)).fine is None
 
 
 @pytest.mark.slow
@@ -169,6 +152,6 @@ def test_a_03_wave_aberration_is_recovered_from_noiseless_intensities_at_high_mo
     data = PhaseDiversitySet(images=images, diversity=np.array(DIV), pixel_scale=0.25, coefficients=truth)
     method = "hybrid" if shipped_model(modes) else "misell"
     report = reconstruct_set(data, ReconstructionOptions(modes=modes, method=method))
-    assert report.stages[-3:] == ["misell", "fallback", "refine"]
+    assert report.stages[-2:] == ["misell", "fallback"]
     for r in report.results:
         assert r.residual_rms < 1e-2, (method, r.residual_rms)
