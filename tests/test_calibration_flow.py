@@ -52,6 +52,7 @@ class ScriptedCalibration(Calibration):
 
     def acquire(self, reference: np.ndarray, label: str | None = None) -> Acquisition:
         self.acquired.append(reference.copy())
+        self.loop.set_reference(reference)  # as the real acquisition leaves the loop: on the reference
         k = len(self.config.diversity)
         acq = Acquisition(
             frames=np.ones((k, 1, 8, 8), np.uint16),
@@ -198,3 +199,18 @@ def test_an_interrupt_or_a_failure_before_the_first_measurement_is_recorded_too(
 def test_stop_when_converged_ends_early(tmp_path):
     cal, _ = calibration(tmp_path, perfect, iterations=9, stop_when_converged=True)
     assert len(cal.run().iterations) == 2  # the second changes nothing
+
+
+def test_a_calibration_through_a_mirrored_camera_says_so(tmp_path):
+    """The scripted calibration, its reconstruction seen through a mirrored camera:
+    the first update makes the focus worse, is undone, and the run says why."""
+    from aoctl.control.orientation import coefficient_map
+
+    mirror = coefficient_map(len(NCPA), True, 0.0)
+    cal, _ = calibration(tmp_path, lambda k, reference: mirror @ (NCPA + reference), iterations=2)
+    result = cal.run()
+    assert result.iterations[0].rejected
+    assert result.orientation_check.suspected and result.orientation_check.flip_x
+    assert any("looks mirrored or turned" in w and "register_focal = true" in w for w in result.warnings)
+    plain, _ = calibration(tmp_path / "plain", lambda k, reference: NCPA + reference, iterations=2)
+    assert not plain.run().orientation_check.suspected

@@ -47,6 +47,7 @@ from .calibration_result import (
 from .calibration_settings import CalibrationSettings
 from .diversity_check import DiversityCheck, measure_diversity
 from .loop import ClosedLoop
+from .orientation import OrientationCheck, check_orientation
 from .planning import realisable
 from .registration import FocalRegistration, RegistrationError
 from .run_record import Notes, RunRecorder, new_run_dir, write_config
@@ -115,6 +116,8 @@ class Calibration:
         self.shape = self.acquisition.shape
         self.focus = self.acquisition.focus
         self.diversity_check: DiversityCheck | None = None
+        self.orientation_check: OrientationCheck | None = None
+        self._updates: list[tuple[np.ndarray, np.ndarray]] = []  # (reference change, reconstruction's change)
         self._phase = "start"  # what the acquisition under way is for, as progress names it
         self.plane_shift_px: np.ndarray | None = None
         self._first: _Measured | None = None  # the start's measurement, once made
@@ -163,6 +166,20 @@ class Calibration:
                     "reconstruction assumes the configured diversity: check the focal path's relay optics"
                 )
         return check
+
+    def check_orientation(self, update: np.ndarray, change: np.ndarray) -> None:
+        """Add one update of the reference and the change of the focal reconstruction it made (Noll, waves) to
+        the orientation check; a camera that looks mirrored or turned is said once."""
+        n = min(len(change), len(update), self.config.modes)
+        self._updates.append((np.asarray(update[:n], float), np.asarray(change[:n], float)))
+        u, d = (np.stack(x) for x in zip(*self._updates, strict=True))
+        self.orientation_check = check = check_orientation(u, d)
+        if check is not None and check.suspected:
+            fix = "check register_focal's result" if self.registration is not None else "set register_focal = true"
+            self.notes.warn_once(
+                f"{check.summary()}: the focal camera looks mirrored or turned against the WFS, and the updates "
+                f"then make the focus worse; {fix}"
+            )
 
     def estimate(self, acq: Acquisition) -> np.ndarray:
         """The focus wavefront's Noll coefficients (waves) from `acq`; the reconstruction's warnings and
@@ -237,6 +254,7 @@ class Calibration:
             truth_available=self.truth is not None,
             registration=self.registration,
             diversity_check=self.diversity_check,
+            orientation_check=self.orientation_check,
             warnings=self.warnings,
             **more,
         )
@@ -266,6 +284,7 @@ class Calibration:
     def iteration(self, k: int, state: _RunState, initial: np.ndarray) -> IterationResult:
         """Move the reference against the estimate, measure, keep or undo (`accepts`), estimate again."""
         t0 = time.perf_counter()
+        before, before_reference = state.estimate, state.reference
         reference = self.next_reference(k, state, initial)
         self._phase = f"iteration {k}"
         acq = self.acquire(reference)
@@ -274,6 +293,7 @@ class Calibration:
         rejected = not state.best.accepts(strehl.value, self.config.reject_worse)
         rejected_strehl = strehl.value if rejected else None
         if rejected:  # a failed estimate made it worse: back to the best reference, measured afresh
+            self.check_orientation(reference - before_reference, self.estimate(acq) - before)
             reference = state.best.reference.copy()
             self._phase = f"iteration {k}: rejected, the best reference again"
             acq = self.acquire(reference)
@@ -283,6 +303,8 @@ class Calibration:
         self.loop.set_reference(reference)
         state.reference = reference
         state.estimate = self.estimate(acq)
+        if not rejected:
+            self.check_orientation(reference - before_reference, state.estimate - before)
         state.best.offer(strehl.value, k, reference)
         return IterationResult(
             iteration=k,

@@ -13,6 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from aoctl.core.estimate import StrehlEstimate
 
 from .diversity_check import DiversityCheck
+from .orientation import OrientationCheck
 from .registration import FocalRegistration
 
 
@@ -81,6 +82,11 @@ class CalibrationResult(BaseModel):
     )
     diversity_check: DiversityCheck | None = Field(
         None, description="the diversity the focal camera saw at the start, measured from its planes"
+    )
+    orientation_check: OrientationCheck | None = Field(
+        None,
+        description="how the focal reconstruction's changes mapped onto the updates that made them: a camera "
+        "mirrored or turned against the WFS shows there (orientation.check_orientation)",
     )
     warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
 
