@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from aoctl.control.orientation import check_orientation, coefficient_map
-from aoctl.core.optics.zernike import noll_to_nm
+from aoctl.core.optics.zernike import noll_to_nm, zernike_basis
 
 M = 28  # whole radial orders (up to 6): a turned mode stays within its order
 
@@ -24,6 +24,23 @@ def test_the_maps_are_the_symmetries_of_the_zernike_modes():
     assert np.allclose(coefficient_map(M, False, 30.0) @ coefficient_map(M, False, 60.0), quarter, atol=1e-5)
     # astigmatism turned by 45 degrees: Z_6 (0/90) becomes +-Z_5 (45 deg), an m = 2 rotation by 90 degrees
     assert abs(coefficient_map(M, False, 45.0)[4, 5]) == pytest.approx(1.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("flip, angle", [(False, 20.0), (True, -45.0), (True, 135.0)])
+def test_the_map_is_the_zernike_fit_of_the_modes_as_the_camera_sees_them(flip, angle):
+    """Independently of the map's formulas: each Z_j sampled at M^-1 r (as sim/bench.py's camera sees the
+    pupil), fitted on the modes by least squares."""
+    n = 64
+    y, x = (np.mgrid[0:n, 0:n] + 0.5 - n / 2) / (n / 2)
+    inside = x * x + y * y <= 1.0
+    t = np.deg2rad(angle)
+    m_inv = np.linalg.inv(
+        np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]) @ np.diag([-1.0 if flip else 1.0, 1])
+    )
+    xs, ys = m_inv[0, 0] * x + m_inv[0, 1] * y, m_inv[1, 0] * x + m_inv[1, 1] * y
+    basis = zernike_basis(M, x[inside], y[inside]).T
+    seen = zernike_basis(M, xs[inside], ys[inside]).T
+    assert np.allclose(coefficient_map(M, flip, angle), np.linalg.lstsq(basis, seen, rcond=None)[0], atol=1e-9)
 
 
 def updates(seed: int, count: int = 2) -> np.ndarray:

@@ -3,7 +3,7 @@
 Each update moves the WFS reference by u (Noll coefficients, waves) and the focal reconstruction then
 changes by d.  A camera that sees the pupil as the WFS does gives d = u; one that sees it through an
 orthogonal map M (mirrored, turned) gives d = T(M) u, with T(M) the map of the coefficients
-(`coefficient_map`).  So the map is estimated as the T of the mirrored and the turned cameras (every
+(`coefficient_map`, exact).  So the map is estimated as the T of the mirrored and the turned cameras (every
 5 degrees, flipped or not) that explains the updates' changes best, and a camera is suspected when
 that map is far from the identity and explains the changes much better than the identity does.
 Chosen on the simulated bench (docs/decisions.md); the registration (register_focal) measures the
@@ -17,7 +17,7 @@ from functools import cache
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from aoctl.core.optics.zernike import zernike_basis
+from aoctl.core.optics.zernike import nm_to_noll, noll_to_nm
 
 FIRST_MODE = 3  # Noll j = 4: tip and tilt say where the spot is, not how the camera sees it
 STEP_DEG = 5.0
@@ -29,18 +29,33 @@ BETTER_FACTOR = 3.0
 
 @cache
 def coefficient_map(n_modes: int, flip_x: bool, rotation_deg: float) -> np.ndarray:
-    """(n_modes, n_modes) T with c_camera = T c_pupil for a camera mirrored left-right (first) and turned
-    by `rotation_deg`: the Zernike fit of Z_j(M^-1 r) on a 64 x 64 pupil grid."""
-    n = 64
-    y, x = (np.mgrid[0:n, 0:n] + 0.5 - n / 2) / (n / 2)
-    inside = x * x + y * y <= 1.0
+    """(n_modes, n_modes) T with c_camera = T c_pupil for a camera mirrored left-right (first) and turned by
+    `rotation_deg`, as the simulated bench's camera sees the pupil (W(M^-1 r)).
+
+    Each order's cos(m theta) and sin(m theta) pair turns by m times the angle, and mirroring sends theta
+    to pi - theta: cos(m theta) takes (-1)^m, sin(m theta) -(-1)^m.  A pair cut by n_modes keeps its
+    own diagonal term (the projection onto the modes there are)."""
     t = np.deg2rad(rotation_deg)
-    flip = np.diag([-1.0, 1.0]) if flip_x else np.eye(2)
-    m_inv = np.linalg.inv(np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]) @ flip)
-    xs, ys = m_inv[0, 0] * x + m_inv[0, 1] * y, m_inv[1, 0] * x + m_inv[1, 1] * y
-    basis = zernike_basis(n_modes, x[inside], y[inside]).T  # (P, M)
-    moved = zernike_basis(n_modes, xs[inside], ys[inside]).T  # (P, M): Z_j seen by the camera
-    return np.linalg.lstsq(basis, moved, rcond=None)[0]  # column j: the camera's coefficients of Z_j
+    out = np.zeros((n_modes, n_modes))
+    for j in range(1, n_modes + 1):
+        n, m = noll_to_nm(j)
+        k = abs(m)
+        sign = (1.0 if k % 2 == 0 else -1.0) if flip_x else 1.0
+        c, s = np.cos(k * t), np.sin(k * t)
+        if k == 0:
+            out[j - 1, j - 1] = 1.0
+            continue
+        partner = nm_to_noll(n, -m)  # the same order's other angular mode
+        if m > 0:  # cos(k theta) -> cos(k t) cos + sin(k t) sin, then mirrored
+            diagonal, cross = sign * c, sign * s
+        elif flip_x:  # sin(k theta) -> cos(k t) sin - sin(k t) cos, then mirrored
+            diagonal, cross = -sign * c, sign * s
+        else:
+            diagonal, cross = c, -s
+        out[j - 1, j - 1] = diagonal
+        if partner <= n_modes:
+            out[partner - 1, j - 1] = cross
+    return out
 
 
 class OrientationCheck(BaseModel):
