@@ -72,9 +72,14 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
 
 
 def calibration_config(config: Config) -> Config:
-    """`config` checked for a calibration: without register_focal the simulated camera must have the
-    calibration's pixel scale (with it, the scale is measured)."""
+    """`config` checked for a calibration: at most the reference's modes; without register_focal the simulated
+    camera must have the calibration's pixel scale (with it, the scale is measured)."""
     c = config.calibration
+    if c.modes > REFERENCE_MODES:
+        raise InputError(
+            f"calibration.modes {c.modes} is more than the loop's reference holds ({REFERENCE_MODES} Noll modes, "
+            "aoctl.control.loop.REFERENCE_MODES): a calibration corrects at most those"
+        )
     if not c.register_focal and config.focal_camera.driver == "sim" and config.sim.focal.pixel_scale != c.pixel_scale:
         raise InputError(
             f"calibration.pixel_scale {c.pixel_scale} differs from the simulated camera's "

@@ -264,6 +264,12 @@ def test_bad_config_file(tmp_path, dataset, capsys):
     assert code == 2 and "TOML" in err
 
 
+def test_a_calibration_of_more_modes_than_the_reference_holds_is_refused_before_any_device(capsys):
+    code, out, err = run(["calibrate", "--modes", "100", "--iterations", "1"], capsys)
+    assert code == 2 and "more than the loop's reference holds (45" in err
+    assert "opening the devices" not in out + err
+
+
 def test_shipped_config_is_the_default():
     from pathlib import Path
 
