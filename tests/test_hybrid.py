@@ -120,6 +120,7 @@ def test_files_that_could_run_code_or_do_not_match_are_refused(tmp_path, capsys)
         TrainedNetwork(path)
 
 
+@pytest.mark.slow  # seconds of work: the README's command stays under 3 min
 def test_hybrid_on_camera_frames_matches_its_amplitude_accuracy(shipped, fixed_set):
     """The same 12 samples as 12-bit camera frames (1e6 photons, read noise, background)."""
     from aoctl.core.optics.camera import CameraModel

@@ -68,6 +68,7 @@ def test_reconstruction_survives_a_shifted_frame(small_aberrations):
     assert residual_rms(r.coefficients, truth[0]) < 2e-3
 
 
+@pytest.mark.slow  # seconds of work: the README's command stays under 3 min
 def test_best_of_k_random_starts_is_reproducible_and_picks_the_lowest(small_aberrations):
     _, amps = small_aberrations
     rec = LbfgsReconstructor(25, settings=None, shared_shift=True)  # the starts' bookkeeping, not the pointing
@@ -171,6 +172,7 @@ def test_batched_lbfgs_follows_torch_lbfgs_problem_by_problem():
         assert np.allclose(sol.x, 1.0, atol=1e-4)
 
 
+@pytest.mark.slow  # seconds of work: the README's command stays under 3 min
 def test_a_batch_of_samples_gives_what_each_gives_alone(small_aberrations):
     truth, amps = small_aberrations
     rec = LbfgsReconstructor(25, shared_shift=True)  # batching, not the pointing: the cheaper model
