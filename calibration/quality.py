@@ -14,9 +14,8 @@ but not down to its noise: the optics differ from the model (the diversity the m
 really makes, modes beyond the model's, the camera's pixels), worth knowing but no wrong
 answer.  Between them, over 0.3 % (`EXCESS_SEARCH`) at a chi2 over 1.2 per pixel
 (`CHI2_SEARCH`), the hybrid searches on, and a fit still there after its stages is not
-`matched`: on clean frames at 100 modes the wrong
-minima of the search leave 0.8-7 % unexplained, under the 20 % line, and the user is told
-it may be one.
+`matched`: on clean frames at 100 modes the wrong minima of the search leave 0.8-7 %
+unexplained, under the 20 % line, and the user is told it may be one.
 
 Chosen on protocol draws at 25 modes in 12-bit frames (seed 11, not a benchmark set; the
 spots moved by up to 7 px): with 1e5 and 1e6 photons per plane converged fits had an

@@ -31,7 +31,6 @@ from .ownership import DeviceClaim
 
 log = logging.getLogger("aoctl.drivers.aravis")
 
-BITS = MONO_BITS
 INSTALL = "pip install 'aoctl[aravis]' (on Debian first: apt install libgirepository1.0-dev libcairo2-dev pkg-config)"
 
 
@@ -114,7 +113,7 @@ class AravisCamera(Camera):
     def __init__(self, options: AravisCameraOptions, settings: CameraSettings | None = None) -> None:
         super().__init__(settings)
         self.options = options
-        self.bit_depth = BITS.get(options.pixel_format or "Mono12", 12)
+        self.bit_depth = MONO_BITS.get(options.pixel_format or "Mono12", 12)
         self.pixel_format = options.pixel_format
         self.sensor_shape = (0, 0)
         self.serial: str | None = None
@@ -208,7 +207,7 @@ class AravisCamera(Camera):
         have = list(self._cam.dup_available_pixel_formats_as_strings())
         wanted = mono_format(have, self.options.pixel_format, f"camera {self.serial}")
         self._cam.set_pixel_format_from_string(wanted)
-        self.pixel_format, self.bit_depth = wanted, BITS[wanted]
+        self.pixel_format, self.bit_depth = wanted, MONO_BITS[wanted]
 
     def _set_float(self, name: str, value: float, what: str) -> float:
         lo, hi = self._cam.get_float_bounds(name)

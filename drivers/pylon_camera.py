@@ -29,8 +29,6 @@ from .ownership import DeviceClaim
 
 log = logging.getLogger("aoctl.drivers.pylon")
 
-BITS = MONO_BITS
-
 
 class PylonCameraOptions(BaseModel):
     """[*_camera] options of `driver = "pylon"`."""
@@ -74,7 +72,7 @@ class PylonCamera(Camera):
     def __init__(self, options: PylonCameraOptions, settings: CameraSettings | None = None) -> None:
         super().__init__(settings)
         self.options = options
-        self.bit_depth = BITS.get(options.pixel_format or "Mono12", 12)
+        self.bit_depth = MONO_BITS.get(options.pixel_format or "Mono12", 12)
         self.sensor_shape = (0, 0)
         self._cam = None
         self._claim: DeviceClaim | None = None
@@ -153,7 +151,7 @@ class PylonCamera(Camera):
         node = self._node("PixelFormat")
         wanted = mono_format(list(node.Symbolics), self.options.pixel_format, f"Basler camera {self.serial}")
         node.SetValue(wanted)
-        self.pixel_format, self.bit_depth = wanted, BITS[wanted]
+        self.pixel_format, self.bit_depth = wanted, MONO_BITS[wanted]
 
     def _set_float(self, name: str, value: float, what: str) -> float:
         node = self._node(name)

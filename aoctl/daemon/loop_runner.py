@@ -285,7 +285,7 @@ class LoopRunner:
             s = camera.status()
             counts = (s.get("dropped") or 0, s.get("incomplete") or 0)
             before = self._lost_frames.get(role, (0, 0))
-            if counts != before and (counts[0] > before[0] or counts[1] > before[1]):
+            if counts[0] > before[0] or counts[1] > before[1]:
                 self.telemetry.event(
                     "fault",
                     f"{role} camera: {counts[0] - before[0]} frames dropped, {counts[1] - before[1]} incomplete "
