@@ -69,6 +69,10 @@ def run_seed(seed: int, iterations: int, later_gain: float | None = None, object
         "estimated": [r.strehl for r in result.iterations],
         "uncertainty": [r.strehl_uncertainty for r in result.iterations],
         "seconds": [r.seconds for r in result.iterations],
+        "unseen_rms_v": [None if r.unseen is None else r.unseen.rms_v for r in result.iterations],
+        "unseen_peak_v": [None if r.unseen is None else r.unseen.peak_v for r in result.iterations],
+        "unseen_room_strehl": [r.unseen_room_strehl for r in result.iterations],
+        "command_peak_v": [None if r.unseen is None else r.unseen.command_peak_v for r in result.iterations],
     }
 
 

@@ -6,6 +6,7 @@ import torch
 
 from aoctl.config import Config
 from aoctl.control.calibrate import CalibrationResult, IterationResult, write_config
+from aoctl.control.unseen import UnseenVolts
 from aoctl.core.optics.imaging import PhaseDiversityModel
 
 DIVERSITY = (-0.5, 0.0, 0.5)
@@ -50,6 +51,8 @@ def run_dir(tmp_path, rejected: bool = True, with_final: bool = True):
             reference=ref, seconds=4.0, true_strehl=strehl - 0.003, rejected=bad,
             rejected_strehl=strehl if bad else None,
             plane_shift_px=[[0.5 * k, -1.25], [0.0, 0.0], [-0.5, 1.25 * k]], wander_px=0.8,
+            unseen=UnseenVolts(modes=2, rms_v=0.5 * k, peak_v=k, command_peak_v=100.0 + k),
+            unseen_room_strehl=0.012 if k == 3 else None,
         ))  # fmt: skip
     if with_final:
         save("final", 0.012, 0.985, 0.004)
@@ -58,6 +61,7 @@ def run_dir(tmp_path, rejected: bool = True, with_final: bool = True):
         best_iteration=3, final_strehl=0.985 if with_final else None, final_true_strehl=0.984 if with_final else None,
         final_strehl_uncertainty=0.004 if with_final else None,
         run_dir=str(run), fitting_limit_strehl=0.992, fitting_limit_unlimited_strehl=0.994, truth_available=True,
+        unseen_initial=UnseenVolts(modes=2, rms_v=80.0, peak_v=150.0, command_peak_v=180.0),
     )  # fmt: skip
     (run / "result.json").write_text(result.model_dump_json())
     return run

@@ -28,6 +28,7 @@ class StubLoop:
         self.reference = np.zeros(N)
         self.converges = 0
         self.fail_converge = False
+        self.control = None  # no interaction matrix: nothing to say about unseen modes
 
     def set_reference(self, coefficients) -> None:
         self.reference = np.array(coefficients, float)

@@ -12,6 +12,7 @@ from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop
 from aoctl.control.planning import realisable
 from aoctl.control.report import read_run
+from aoctl.control.unseen import measure_unseen
 from aoctl.core.errors import InputError
 from aoctl.core.optics.zernike import fit_zernike
 from aoctl.devices import open_devices
@@ -163,6 +164,29 @@ def test_no_mode_within_the_matrix_noise_is_integrated(rig):
     finally:
         loop.config, loop.interaction_noise = settings, noise
         loop.update_control()
+
+
+def test_volts_another_channel_puts_on_the_unseen_modes_go_back_to_rest(rig):
+    """150 V of the plate's null pattern on the flat channel (a flat file made elsewhere) is stroke the
+    sensors never see: the running loop takes it back to rest, and the focus does not change."""
+    cfg, dev, loop = rig
+    null = plate_null(dev.bench)
+    loop.converge(20)
+    before = dev.bench.true_strehl()
+    limits = dev.channels.mirror.command_limits
+    assert measure_unseen(loop.control.dropped, dev.channels.total(), limits).peak_v < 5.0
+    try:
+        dev.channels.set("flat", 150.0 * null)
+        for _ in range(40):  # the loop running on (converge may stop sooner: nothing it sees has changed)
+            loop.step()
+        total = dev.channels.total()
+        share = float(np.sum((loop.control.dropped @ null) ** 2))  # of the null in the modes the loop knows unseen
+        assert share > 0.5 and abs(float(null @ total)) < 150.0 * (1 - share) + 5.0, (share, float(null @ total))
+        seen = measure_unseen(loop.control.dropped, total, limits)
+        assert seen.modes == len(loop.control.dropped) and seen.peak_v < 3.0, seen
+        assert abs(dev.bench.true_strehl() - before) < 0.01
+    finally:
+        dev.channels.set("flat", np.zeros(len(null)))
 
 
 @pytest.mark.slow  # a loop run to the limits on the bench: the README's command stays under 3 min

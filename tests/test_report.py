@@ -71,6 +71,9 @@ def test_aoctl_report_makes_one_self_contained_page(tmp_path, capsys):
     assert "0.985 +- 0.004 estimated, 0.984 true" in html  # the final measurement, not the best estimate
     assert "update rejected (it gave 0.9000)" in html
     assert "(+1.50, -1.25)" in html and "(-0.50, +3.75)" in html  # each plane's position, iteration 3
+    unseen = re.search(r"volts on the modes the sensors do not see</h2>.*?</table>", html, re.S).group(0)
+    rows = [re.findall(r"<td>([^<]*)</td>", row) for row in re.findall(r"<tr>(<td>.*?)</tr>", unseen)]
+    assert rows[0] == ["0", "80.0", "150.0", "180", "-"] and rows[1][-1] == "held at rest" and rows[3][-1] == "0.012"
 
 
 @pytest.mark.slow  # seconds: the README's command stays under 3 min

@@ -45,5 +45,26 @@ def print_result(result, plots, as_json: bool, seconds: float) -> None:
         print(result.registration.summary())
     if result.diversity_check is not None:
         print(result.diversity_check.summary())
+    last = next((i.unseen for i in reversed(result.iterations) if i.unseen is not None), None)
+    if last is not None:
+        print(f"mirror at the end: {last.summary()}")
+    pointing = pointing_line(result)
+    if pointing is not None:
+        print(pointing)
     names = ", ".join(Path(p).name for p in plots)
     print(f"report: {result.run_dir}/report.html ({names}, result.json, iterations.jsonl, frames/)")
+
+
+def pointing_line(result) -> str | None:
+    """What the pointing rule cost: the fitting limit with the spot held and free (a simulator's truth), and
+    the last update's plan's own figure (any bench); None when there is neither."""
+    cost = next((i.pointing_cost_strehl for i in reversed(result.iterations) if not i.rejected), None)
+    parts = []
+    if result.fitting_limit_held_strehl is not None:
+        parts.append(
+            f"fitting limit {result.fitting_limit_held_strehl:.3f} with the focal spot held, "
+            f"{result.fitting_limit_free_strehl:.3f} free to move"
+        )
+    if cost is not None:
+        parts.append(f"holding it cost the last update {cost:.3f} of the Strehl (its plan)")
+    return f"pointing: {'; '.join(parts)}" if parts else None

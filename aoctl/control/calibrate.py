@@ -48,10 +48,11 @@ from .calibration_settings import CalibrationSettings
 from .diversity_check import DiversityCheck, measure_diversity
 from .loop import ClosedLoop
 from .orientation import OrientationCheck, check_orientation
-from .planning import realisable
+from .planning import plan_change
 from .registration import FocalRegistration, RegistrationError
 from .run_record import Notes, RunRecorder, new_run_dir, write_config
 from .strehl import focus_image
+from .unseen import UnseenVolts, measure_unseen
 
 log = logging.getLogger("aoctl.calibration")
 
@@ -122,6 +123,9 @@ class Calibration:
         self.plane_shift_px: np.ndarray | None = None
         self._first: _Measured | None = None  # the start's measurement, once made
         self._results: list[IterationResult] = []  # the iterations done so far
+        self._room_strehl: float | None = None  # what the last plan's use of the unseen modes bought
+        self._unseen_initial: UnseenVolts | None = None
+        self._pointing_cost: float | None = None  # what holding the pointing cost the last plan
 
     @property
     def registration(self) -> FocalRegistration | None:
@@ -166,6 +170,14 @@ class Calibration:
                     "reconstruction assumes the configured diversity: check the focal path's relay optics"
                 )
         return check
+
+    def unseen(self) -> UnseenVolts | None:
+        """The mirror's command now against the modes the loop does not see (unseen.py)."""
+        control = self.loop.control
+        if control is None:
+            return None
+        channels = self.loop.channels
+        return measure_unseen(control.dropped, channels.total(), channels.mirror.command_limits)
 
     def check_orientation(self, update: np.ndarray, change: np.ndarray) -> None:
         """Add one update of the reference and the change of the focal reconstruction it made (Noll, waves) to
@@ -235,6 +247,8 @@ class Calibration:
             final_true_strehl=final.true_strehl,
             fitting_limit_strehl=self._fitting_limit(within_limits=True),
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
+            fitting_limit_held_strehl=self._fitting_limit(within_limits=True, hold_pointing=True),
+            fitting_limit_free_strehl=self._fitting_limit(within_limits=True, hold_pointing=False),
         )
         self.recorder.result(result)
         return result
@@ -255,6 +269,7 @@ class Calibration:
             registration=self.registration,
             diversity_check=self.diversity_check,
             orientation_check=self.orientation_check,
+            unseen_initial=self._unseen_initial,
             warnings=self.warnings,
             **more,
         )
@@ -267,6 +282,7 @@ class Calibration:
         acq = self.acquire(initial)
         first = self._first = _Measured(self.strehl(acq), acq.true_strehl)
         self.recorder.frames("iteration_00", acq, c.diversity, first.strehl)
+        self._unseen_initial = self.unseen()
         state = _RunState(initial.copy(), self.estimate(acq), BestSoFar(first.strehl.value, 0, initial.copy()))
         self.check_diversity(acq, state.estimate)
         results = self._results
@@ -319,6 +335,9 @@ class Calibration:
             rejected_strehl=rejected_strehl,
             plane_shift_px=None if self.plane_shift_px is None else self.plane_shift_px.tolist(),
             wander_px=float(np.sqrt(np.mean(np.sum(acq.wander_px**2, axis=-1)))),
+            unseen=self.unseen(),
+            unseen_room_strehl=None if rejected else self._room_strehl,
+            pointing_cost_strehl=self._pointing_cost,
         )
 
     def next_reference(self, k: int, state: _RunState, initial: np.ndarray) -> np.ndarray:
@@ -330,7 +349,9 @@ class Calibration:
         change[: c.modes] = -g * state.estimate[: c.modes]
         if c.realisable_update:
             pointing = initial[1:3] if c.hold_pointing else None
-            change = realisable(self.loop, change, c.modes, fine=initial[c.modes :], pointing=pointing)
+            planned = plan_change(self.loop, change, c.modes, fine=initial[c.modes :], pointing=pointing)
+            change, self._room_strehl = planned.change, planned.room_strehl
+            self._pointing_cost = planned.pointing_cost_strehl
         reference = state.reference + change
         if not c.realisable_update:
             reference[:3] = 0.0
@@ -367,13 +388,13 @@ class Calibration:
         except Exception as failure:  # noqa: BLE001 - the original error is the one to report
             log.error("could not record how the run ended: %s", failure)
 
-    def _fitting_limit(self, within_limits: bool) -> float | None:
+    def _fitting_limit(self, within_limits: bool, hold_pointing: bool | None = None) -> float | None:
         """The truth's best Strehl for this mirror (None on hardware): within the safety limits, or not;
-        with the focal spot held where it is when hold_pointing is set, as the calibration holds it."""
+        with the focal spot held where it is when `hold_pointing` (by default: as the calibration holds it)."""
         if self.truth is None:
             return None
         mirror = self.loop.channels.mirror
-        hold = self.config.hold_pointing
+        hold = self.config.hold_pointing if hold_pointing is None else hold_pointing
         if within_limits:
             return self.truth.fitting_limit_strehl(mirror.limits, mirror.neighbours, hold_pointing=hold)
         return self.truth.fitting_limit_strehl(None, None, hold_pointing=hold)

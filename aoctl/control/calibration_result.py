@@ -15,6 +15,7 @@ from aoctl.core.estimate import StrehlEstimate
 from .diversity_check import DiversityCheck
 from .orientation import OrientationCheck
 from .registration import FocalRegistration
+from .unseen import UnseenVolts
 
 
 @dataclass(frozen=True)
@@ -47,6 +48,19 @@ class IterationResult(BaseModel):
     wander_px: float | None = Field(
         None, description="RMS distance (pixels) of single frames from their plane's mean position (beam wander)"
     )
+    unseen: UnseenVolts | None = Field(
+        None, description="the mirror's command on the modes the sensors do not see, with this iteration's reference"
+    )
+    unseen_room_strehl: float | None = Field(
+        None,
+        description="the Strehl share the update's plan bought by moving those modes at the safety limits "
+        "(None: it held them at rest)",
+    )
+    pointing_cost_strehl: float | None = Field(
+        None,
+        description="the Strehl share holding the focal spot cost this update, as its plan predicts it: the plan "
+        "with tip/tilt held against the same plan with them free (None: the pointing was not held)",
+    )
 
 
 class CalibrationResult(BaseModel):
@@ -72,6 +86,12 @@ class CalibrationResult(BaseModel):
         "(holding the focal spot where it is when hold_pointing is set)",
     )
     fitting_limit_unlimited_strehl: float | None = Field(None, description="the same fit without the limits")
+    fitting_limit_held_strehl: float | None = Field(
+        None, description="simulated bench only: the fit within the safety limits with the focal spot held"
+    )
+    fitting_limit_free_strehl: float | None = Field(
+        None, description="simulated bench only: the fit within the safety limits with the focal spot free to move"
+    )
     truth_available: bool = Field(
         False,
         description="whether the devices offered a truth (drivers.truth: a simulator): without it, true_strehl "
@@ -87,6 +107,9 @@ class CalibrationResult(BaseModel):
         None,
         description="how the focal reconstruction's changes mapped onto the updates that made them: a camera "
         "mirrored or turned against the WFS shows there (orientation.check_orientation)",
+    )
+    unseen_initial: UnseenVolts | None = Field(
+        None, description="the mirror's command on the modes the sensors do not see, at the start (unseen.py)"
     )
     warnings: list[str] = Field(default_factory=list, description="what the run noticed and a person should know")
 

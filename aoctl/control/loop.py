@@ -28,6 +28,7 @@ from .interaction import InteractionMeasurement
 from .loop_policy import parked, settled
 from .loop_settings import LoopSettings
 from .settle import grab_settled
+from .unseen import rest_volts, unseen_part
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
 
 log = logging.getLogger("aoctl.loop")
@@ -36,8 +37,8 @@ log = logging.getLogger("aoctl.loop")
 # docs/decisions.md); constants, not settings, since nothing about a lab changes them.
 DM_FIT_MODES = 105  # Noll modes fitted to the slopes: a fit to 25 aliases the mirror's finer shapes
 DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may make room at this cost
-# Per step, the share of the loop's volts in the dropped modes that bleeds back towards the other channels'
-# command: the saturated step may move them to make room, nothing else ever moves them back
+# Per step, the share of the command's part in the dropped modes that bleeds back to rest (aoctl/control/unseen.py):
+# the saturated step may move them to make room, nothing else ever moves them back
 DROPPED_LEAK = 0.1
 # Noll modes of the reference: more than the calibration corrects, so that a reference moved by what the
 # mirror makes (its finer shapes included) is one the loop can reach
@@ -193,14 +194,16 @@ class ClosedLoop:
         others = self.channels.total() - held
         dropped = self.control.dropped
         limits = mirror.command_limits  # the safety limits less a DAC step: allowed after rounding
-        # what a saturated step parked in the dropped modes bleeds back (a saturated step may push it again)
-        held = held - DROPPED_LEAK * (dropped.T @ (dropped @ held))
+        # the command's part in the dropped modes bleeds back to rest: a saturated step may have parked volts
+        # there (and may push them again), another channel may have brought some; they are seen by nothing
+        rest = rest_volts(limits, len(held))
+        held = held - DROPPED_LEAK * unseen_part(dropped, held + others, rest)
         now = others + held * (1 - self.config.leak)
         wanted = now - self.config.gain * (self.control.matrix @ error)
         if limits.violations(wanted, mirror.neighbours) is None:
             self.stats.saturated_run = 0
         else:  # saturated: step towards the best command within the limits, not to a clipped one
-            wanted = now + self.config.gain * (self._best_within_limits(now, others, error) - now)
+            wanted = now + self.config.gain * (self._best_within_limits(now, rest, error) - now)
             self.stats.saturations += 1
             self.stats.saturated_run += 1
         allowed = project(limits, wanted, mirror.neighbours)  # a no-op but for rounding
@@ -218,12 +221,12 @@ class ClosedLoop:
         s.history.append(rms)
         return rms
 
-    def _best_within_limits(self, now: np.ndarray, others: np.ndarray, error: np.ndarray) -> np.ndarray:
+    def _best_within_limits(self, now: np.ndarray, rest: np.ndarray, error: np.ndarray) -> np.ndarray:
         """Volts within the safety limits that minimise the predicted error |W (D (v - now) + error)|^2 of
         what the loop controls (W: all slopes, or the modes of modal control).  The mirror modes the
         loop's SVD drops may move to make room within the limits, at DROPPED_MODE_WEIGHT of the
-        strongest mode's cost away from where the other channels put them (the unsaturated loop
-        never moves them).
+        strongest mode's cost away from `rest` (unseen.rest_volts, where the unsaturated loop's leak
+        takes them).
 
         The fixed point of a loop stepping towards this is the constrained least-squares command:
         unique, whatever path led to the limits, where clipping would let the command wander along them.
@@ -238,8 +241,8 @@ class ClosedLoop:
             self._saturated_fit = SaturatedFit(qt if w is None else qt @ w, q[d.shape[0] :].T @ dropped, r, fit)
         f = self._saturated_fit
         start = now - self.control.matrix @ error
-        # rows of d: D (v - now) = -error; rows of dropped: their modes at those of the other channels
-        target = (f.r @ now) - f.q_dropped @ now + f.q_dropped @ others - f.q_slopes @ error
+        # rows of d: D (v - now) = -error; rows of dropped: their modes at rest
+        target = (f.r @ now) - f.q_dropped @ now + f.q_dropped @ rest - f.q_slopes @ error
         return f.fit.solve(target, start)
 
     def kept_interaction(self) -> np.ndarray:

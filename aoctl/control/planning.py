@@ -7,12 +7,19 @@ what was asked) keeps the loop unsaturated and lands it where the plan did.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from .constrained_fit import constrained_lstsq
 from .loop import DROPPED_MODE_WEIGHT, ClosedLoop
+from .unseen import rest_volts, unseen_part
 
 REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use (docs/decisions.md)
+# Volts a plan may move the unseen modes (unseen.py) at the limits only where the room they make buys this
+# much Strehl (Marechal, of the planned change's shortfall); and it counts as moving them above this many volts
+UNSEEN_WORTH_STREHL = 0.001
+UNSEEN_SLACK_V = 1.0
 
 
 def dm_to_zernike(loop: ClosedLoop) -> np.ndarray:
@@ -27,6 +34,15 @@ def dm_to_zernike(loop: ClosedLoop) -> np.ndarray:
     return d
 
 
+@dataclass(frozen=True)
+class PlannedChange:
+    """What plan_change gives: the change the mirror makes, and what the unseen modes did for it."""
+
+    change: np.ndarray  # Noll j = 1..N, waves
+    room_strehl: float | None  # the Strehl share (Marechal) the unseen modes' room bought; None: held at rest
+    pointing_cost_strehl: float | None = None  # the Strehl share holding the pointing cost; None: not held
+
+
 def realisable(
     loop: ClosedLoop,
     change: np.ndarray,
@@ -34,15 +50,29 @@ def realisable(
     fine: np.ndarray | None = None,
     pointing: np.ndarray | None = None,
 ) -> np.ndarray:
+    """The part of a wavefront change (Noll, waves) the mirror can make from where the loop holds it
+    (plan_change's change)."""
+    return plan_change(loop, change, modes, fine, pointing).change
+
+
+def plan_change(
+    loop: ClosedLoop,
+    change: np.ndarray,
+    modes: int,
+    fine: np.ndarray | None = None,
+    pointing: np.ndarray | None = None,
+) -> PlannedChange:
     """The part of a wavefront change (Noll, waves) the mirror can make from where the loop holds it.
 
     Voltages within REALISABLE_FRACTION of the safety limits, by least squares of the mirror's
     change (dm_to_zernike, in waves) against: `change` in Noll 4..modes, `fine` (or no change) in
     the finer modes up to the reference's N, no change beyond N (the mirror's finer shapes cost
     Strehl like any other); the modes the loop's SVD drops are used at the cost the loop's
-    saturated step gives them, so the loop lands where this plans.  With `pointing` (Noll 2, 3 in
-    waves) tip/tilt are held there too.  Returns the Noll change j = 1..N those voltages make, tip/tilt
-    included (piston 0): the loop holds what they make rather than spend volts on tilt.
+    saturated step gives them, away from rest (unseen.rest_volts), so the loop lands where this
+    plans, and only where the room they make is worth UNSEEN_WORTH_STREHL (else they stay at rest).
+    With `pointing` (Noll 2, 3 in waves) tip/tilt are held there too, and the plan without them says
+    what that costs.  Returns the Noll change j = 1..N those voltages make, tip/tilt included (piston
+    0): the loop holds what they make rather than spend volts on tilt.
     """
     fitted = dm_to_zernike(loop)
     n = loop.modal.n_modes
@@ -61,16 +91,37 @@ def realisable(
             "max_neighbour_delta_v": f * lim.max_neighbour_delta_v,
         }
     )
-    dropped = DROPPED_MODE_WEIGHT * np.linalg.norm(fitted[3:], 2) * loop.control.dropped
-    others = now - loop.channels.get("loop")
-    first = 3  # Noll 4 on; with `pointing`, tip/tilt too
+    rest = rest_volts(lim, len(now))
     if pointing is not None:
-        first = 1
         want[1:3] = np.asarray(pointing, float)[:2] - loop.reference[1:3]
-    a = np.vstack([fitted[first:], dropped])
-    target = np.concatenate([fitted[first:] @ now + want[first:], dropped @ others])
-    q, r = np.linalg.qr(a)
-    v = constrained_lstsq(r, q.T @ target, inner, mirror.neighbours, start=now)
+    goal = fitted @ now + want
+
+    def plan(first: int, weight: float) -> tuple[np.ndarray, float]:
+        """Volts within `inner` fitting Noll first+1.. with the unseen modes at `weight` x the strongest
+        mode's cost from rest, and the squared shortfall (waves^2) in those modes."""
+        dropped = weight * np.linalg.norm(fitted[3:], 2) * loop.control.dropped
+        q, r = np.linalg.qr(np.vstack([fitted[first:], dropped]))
+        target = q.T @ np.concatenate([goal[first:], dropped @ rest])
+        v = constrained_lstsq(r, target, inner, mirror.neighbours, start=now)
+        return v, float(np.sum((fitted[first:] @ v - goal[first:]) ** 2))
+
+    first = 3 if pointing is None else 1  # Noll 4 on; with `pointing`, tip/tilt too
+    v, missed = plan(first, DROPPED_MODE_WEIGHT)
+    room: float | None = None
+    if np.abs(unseen_part(loop.control.dropped, v, rest)).max(initial=0.0) > UNSEEN_SLACK_V:
+        held, missed_held = plan(first, 1.0)
+        room = marechal_share(missed_held - missed)
+        if room < UNSEEN_WORTH_STREHL:
+            v, missed, room = held, missed_held, None  # the room they made is not worth the stroke
+    cost = None
+    if pointing is not None:  # the shortfall in Noll 4 on, held against free
+        free = plan(3, DROPPED_MODE_WEIGHT)[1]
+        cost = marechal_share(float(np.sum((fitted[3:] @ v - goal[3:]) ** 2)) - free)
     out = fitted[:n] @ (v - now)
     out[0] = 0.0  # piston: nothing to see
-    return out
+    return PlannedChange(out, room, cost)
+
+
+def marechal_share(extra_waves2: float) -> float:
+    """The share of the Strehl ratio an extra squared wavefront error (waves^2) costs (Marechal), 0 when none."""
+    return float(1.0 - np.exp(-((2 * np.pi) ** 2) * max(extra_waves2, 0.0)))

@@ -66,6 +66,7 @@ def render_html(record: RunRecord, figures: dict[str, bytes]) -> str:
         rejected=sum(i.rejected for i in r.iterations),
         registration=None if r.registration is None else r.registration.summary(),
         diversity=None if r.diversity_check is None else r.diversity_check.summary(),
+        pointing_cost=next((i.pointing_cost_strehl for i in reversed(r.iterations) if not i.rejected), None),
         missing=record.missing,
         figures={name: base64.b64encode(png).decode() for name, png in figures.items()},
         coefficients=_coefficient_rows(record),
