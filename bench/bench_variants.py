@@ -72,6 +72,10 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         {"sim": {"focal": {"mirror_scale": 0.9}}},
         "the focal path images the mirror at 0.9 of the WFS's scale: diversity and tilt probes 0.9 (not counted)",
     ),
+    "weak-tilt-plate": (
+        {"sim": {"mirror": {"plate": "free", "tilt_share": 0.15}}},
+        "a free-edge plate that keeps 15 % of its own tip/tilt: little tilt stroke, coma with tilt",
+    ),
 }
 
 

@@ -42,6 +42,14 @@ class BimorphSettings(BaseModel):
         description="clamped: the surface held at 0 on the rim; free: a free-edge plate on a three-point "
         "mount (the free-space solution, piston and tip/tilt taken out)",
     )
+    tilt_share: float = Field(
+        1.0,
+        ge=0.0,
+        le=1.0,
+        description="share of each influence function's own tip/tilt (its best plane over the beam) kept: a "
+        "mount that leaves the plate little tilt stroke (0.1), so that its coma-like shapes come with the tilt "
+        "they cannot shed",
+    )
     ring_gains: tuple[float, ...] = Field(
         (), description="strength of each ring's segments relative to the first ring's (empty: all equal)"
     )
@@ -169,7 +177,13 @@ class BimorphMirror:
         scale[: layout.n_segmented] *= gains
         for k in range(layout.n_segmented, layout.n_electrodes):
             scale[k] = s.solid_um_per_v / np.abs(w[k]).max()
-        return w * scale[:, None, None] * inside  # (E, N, N) micrometres per volt
+        w = w * scale[:, None, None] * inside  # (E, N, N) micrometres per volt
+        if s.tilt_share < 1.0:  # take (1 - share) of each function's best plane over the beam out
+            disc = np.hypot(x, y) < layout.aperture_diameter_mm / 2
+            basis = np.stack([x[disc], y[disc]], axis=1)
+            tilt = np.linalg.lstsq(np.column_stack([np.ones(disc.sum()), basis]), w[:, disc].T, rcond=None)[0][1:]
+            w -= (1.0 - s.tilt_share) * (tilt[0][:, None, None] * x + tilt[1][:, None, None] * y) * inside
+        return w
 
     @property
     def n_electrodes(self) -> int:

@@ -37,7 +37,8 @@ class Camera:
 
     def render(self, delta: np.ndarray) -> np.ndarray:
         c = self.aberration.copy()
-        c[:3] += delta
+        n = min(len(c), len(delta))
+        c[:n] += np.asarray(delta, float)[:n]
         w = np.tensordot(c, self.basis, 1)
         field = self.pupil.amplitude * np.exp(2j * np.pi * w)
         e = self.propagator(torch.as_tensor(field, dtype=torch.complex64))

@@ -10,7 +10,8 @@ from aoctl.config import Config
 from aoctl.control.calibrate import Calibration, write_config
 from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop
-from aoctl.control.planning import realisable
+from aoctl.control.planning import realisable, tilt_probes
+from aoctl.control.registration import MIN_PROBE_WAVES, PROBE_WAVES, RegistrationError, check_stroke, probe_stroke
 from aoctl.control.report import read_run
 from aoctl.control.unseen import measure_unseen
 from aoctl.core.errors import InputError
@@ -19,6 +20,7 @@ from aoctl.devices import open_devices
 from aoctl.lock import FileLock
 from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
+from sim.bimorph import BimorphSettings
 from sim.settings import FocalSettings
 from tests.bench_rig import config
 
@@ -510,3 +512,32 @@ def test_a_focal_path_that_sees_the_mirror_scaled_is_told(tmp_path):
     result = calibrated_afresh(cfg, tmp_path / "run")
     assert 0.87 < result.diversity_check.scale < 0.94
     assert any("diversity at the focal camera" in w for w in result.warnings)
+
+
+@pytest.mark.slow  # ~12 s: an interaction matrix of its own
+def test_a_mirror_without_tilt_stroke_is_refused_registration_before_any_probe(tmp_path):
+    """A plate that keeps none of its own tip/tilt: the registration says so from the interaction matrix,
+    naming the cause and the way round it, before it asks the loop for a probe it cannot make."""
+    cfg = config()
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"mirror": BimorphSettings(tilt_share=0.0)})})
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        assert np.abs(probe_stroke(tilt_probes(loop, loop.reference, 25, PROBE_WAVES))).max() < MIN_PROBE_WAVES
+        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
+                          tmp_path / "run", truth=dev.truth)  # fmt: skip
+        with pytest.raises(RegistrationError, match="little tilt stroke of its own.*register_focal = false"):
+            cal.run()
+        assert np.allclose(loop.reference, 0.0)  # nothing was left on the loop
+
+
+def test_the_tilt_probes_are_what_the_mirror_makes(rig):
+    _, dev, loop = rig
+    probes = tilt_probes(loop, loop.reference, 25, PROBE_WAVES)
+    assert np.allclose(probe_stroke(probes), PROBE_WAVES, rtol=0.02)  # the tests' plate makes them as asked
+    assert max(np.abs(p[3:]).max() for p in probes) < 0.02  # and pure
+    assert check_stroke(probes) > 0.95 * PROBE_WAVES
+    weak = [p * 0.1 for p in probes]
+    with pytest.raises(RegistrationError, match="at most 0.050 waves of tip/tilt"):
+        check_stroke(weak)

@@ -26,7 +26,16 @@ from .calibration_result import Acquisition
 from .calibration_settings import CalibrationSettings
 from .frame_stack import BORDER_PX, aligned_mean
 from .loop import ClosedLoop
-from .registration import PROBES, CanonicalFrames, FocalRegistration, measure
+from .planning import tilt_probes
+from .registration import (
+    PROBE_WAVES,
+    PROBES,
+    CanonicalFrames,
+    FocalRegistration,
+    RegistrationError,
+    check_stroke,
+    measure,
+)
 from .run_record import Notes, RunRecorder
 from .settle import grab_settled
 from .strehl import estimate_strehl
@@ -38,6 +47,10 @@ LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exp
 # at M = 16 the registration's shear read 0.025 on the bench, over the 0.02 at which frames are mapped
 # pixel for pixel, and the resampled frames' Strehl read 0.016 low
 PROBE_FRAMES = 64
+# A registration that fails on probes carrying more than this many waves of other modes per wave of tilt (a plate
+# whose tilt comes with coma) says so: not tuned; the weak-tilt plate's probes carry 0.68-0.72 (bench variant seeds
+# 121, 122), the default and free plates' 0.001-0.014 (seeds 100, 101)
+COUPLED_SHARE = 0.1
 CANCELLED = "calibration cancelled; the previous reference is restored"
 MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
 
@@ -153,14 +166,14 @@ class DiversityAcquisition:
         `reference` plus tip/tilt probes; the reference is restored after.  RegistrationError if poor."""
         c = self.config
         exposure_set = [not c.auto_exposure]
-        probes = [0]
+        taken = [0]
 
         def image_at(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             self.check_abort()
-            self.step_progress("registering the focal camera: tip/tilt probes", probes[0], PROBES)
-            probes[0] += 1
+            self.step_progress("registering the focal camera: tip/tilt probes", taken[0], PROBES)
+            taken[0] += 1
             r = reference.copy()
-            r[:3] += delta
+            r[: len(delta)] += delta
             self.loop.set_reference(r)
             self.loop.converge()
             tilt = self.loop.modal.coefficients(self.loop.measure())[1:3]  # what the mirror made, as the WFS sees
@@ -169,9 +182,22 @@ class DiversityAcquisition:
                 exposure_set[0] = True
             return np.mean([self.grab() for _ in range(max(c.frames_per_plane, PROBE_FRAMES))], axis=0), tilt
 
+        probes = tilt_probes(self.loop, reference, c.modes, PROBE_WAVES)
+        least = check_stroke(probes)
+        if least < 0.95 * PROBE_WAVES:
+            log.info("registration probes of %.3f waves: what this mirror makes of %g", least, PROBE_WAVES)
+        companion = max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in probes)
         try:
-            reg = measure(image_at, self.camera.frame_shape, time.time())
+            reg = measure(image_at, self.camera.frame_shape, time.time(), probes)
             self.step_progress("registering the focal camera: tip/tilt probes", PROBES, PROBES)
+        except RegistrationError as error:
+            if companion <= COUPLED_SHARE:
+                raise
+            raise RegistrationError(
+                f"{error}; but this mirror makes its tip/tilt only with {companion:.2f} waves of other shapes (coma) "
+                "per wave, which move the spot as well: without registration, register_focal = false and a focal "
+                "camera aligned to the WFS at calibration.pixel_scale"
+            ) from error
         finally:
             self.loop.set_reference(reference)
         self.loop.converge()

@@ -13,6 +13,7 @@ import numpy as np
 
 from .constrained_fit import constrained_lstsq
 from .loop import DROPPED_MODE_WEIGHT, ClosedLoop
+from .registration import PROBE_ORDER
 from .unseen import rest_volts, unseen_part
 
 REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use (docs/decisions.md)
@@ -125,3 +126,17 @@ def plan_change(
 def marechal_share(extra_waves2: float) -> float:
     """The share of the Strehl ratio an extra squared wavefront error (waves^2) costs (Marechal), 0 when none."""
     return float(1.0 - np.exp(-((2 * np.pi) ** 2) * max(extra_waves2, 0.0)))
+
+
+def tilt_probes(loop: ClosedLoop, reference: np.ndarray, modes: int, waves: float) -> list[np.ndarray]:
+    """The reference changes (Noll j = 1..N, waves) that make `waves` of Noll 2 and 3 each way (PROBE_ORDER),
+    as far as the mirror can within its limits from `reference` (the loop on it), Noll 4 on held as well as
+    it can be: a mirror whose tilt comes only with coma makes the coma too, and the loop is asked for what
+    it can make rather than for a pure tilt it would not."""
+    reference = np.asarray(reference, float)
+    out = []
+    for j, sign in PROBE_ORDER:
+        pointing = reference[1:3].copy()
+        pointing[j - 1] += sign * waves
+        out.append(plan_change(loop, np.zeros(modes), modes, fine=reference[modes:], pointing=pointing).change)
+    return out

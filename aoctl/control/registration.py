@@ -23,7 +23,11 @@ from calibration.preprocess import background_level
 from .frame_stack import BORDER_PX
 
 PROBE_WAVES = 0.5  # Noll 2/3 amplitude of the probes: a 2 lambda/D move, well inside any focal frame
-PROBES = 5  # images measure() takes: the base, then +- PROBE_WAVES of Noll 2 and of Noll 3
+PROBES = 5  # images measure() takes: the base, then the probes in PROBE_ORDER
+PROBE_ORDER = ((1, 1.0), (1, -1.0), (2, 1.0), (2, -1.0))  # (Noll index from 0, sign): +- Noll 2, then +- Noll 3
+# The least probe registration asks of a mirror that cannot make PROBE_WAVES within its limits: not tuned, a 0.4
+# lambda/D move (1.6 px at 0.25 lambda F/D per pixel), where a 64-frame mean's wander is 0.025 lambda/D
+MIN_PROBE_WAVES = 0.1
 # A registration is refused beyond these: the + and - probes not symmetric about the base (the image did
 # not move rigidly: saturation, clipping, a spot lost), or the map not a rotation (a shear: the camera does
 # not see the beam the WFS sees)
@@ -157,29 +161,62 @@ def _scale_uncertainty(tilts: np.ndarray, moves: np.ndarray, a: np.ndarray) -> f
     return math.sqrt(total) / scale
 
 
+def pure_probes(waves: float = PROBE_WAVES) -> list[np.ndarray]:
+    """The four probes of a mirror with tilt stroke of its own: `waves` of Noll 2 and 3 each way (PROBE_ORDER),
+    as Noll j = 1..3 changes (waves)."""
+    out = []
+    for j, sign in PROBE_ORDER:
+        delta = np.zeros(3)
+        delta[j] = sign * waves
+        out.append(delta)
+    return out
+
+
+def probe_stroke(probes: list[np.ndarray]) -> np.ndarray:
+    """(4,) waves: the tilt each probe (PROBE_ORDER) makes in its own direction."""
+    return np.array([sign * float(p[j]) for p, (j, sign) in zip(probes, PROBE_ORDER, strict=True)])
+
+
+def check_stroke(probes: list[np.ndarray]) -> float:
+    """The least tilt (waves) of the planned `probes` (planning.tilt_probes); RegistrationError naming the
+    cause where it is below MIN_PROBE_WAVES: the mirror has too little tilt stroke to register with."""
+    least = float(np.min(probe_stroke(probes)))
+    if least < MIN_PROBE_WAVES:
+        raise RegistrationError(
+            f"focal registration: this mirror makes at most {max(least, 0.0):.3f} waves of tip/tilt within its "
+            f"safety limits from where the loop holds it (its interaction matrix says so), and the probes need "
+            f"{MIN_PROBE_WAVES:g}: it has little tilt stroke of its own. Without registration: register_focal = "
+            "false, and a focal camera aligned to the WFS at calibration.pixel_scale"
+        )
+    return least
+
+
 def measure(
-    image_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], frame_shape: tuple[int, int], now: float
+    image_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    frame_shape: tuple[int, int],
+    now: float,
+    probes: list[np.ndarray] | None = None,
 ) -> FocalRegistration:
     """Register from `image_at(delta)`: the focal image (camera px) with the loop holding the base reference
     plus `delta` (Noll j = 1, 2, 3 in waves; the base at zeros), and the tip/tilt (Noll 2, 3, waves) the WFS
-    measured there.  The spot's motion is fitted against what the WFS saw the mirror make, not against what
-    was asked (a loop that has not fully converged still registers right).  RegistrationError when the spot
-    did not move rigidly or the map is not a rotation."""
-    image, tilt0 = image_at(np.zeros(3))
+    measured there; `probes` (PROBE_ORDER; default pure_probes()) the changes asked.  The spot's motion is fitted
+    against what the WFS saw the mirror make, not against what was asked (a loop that has not fully
+    converged still registers right).  RegistrationError when the spot did not move rigidly or the map is
+    not a rotation."""
+    probes = pure_probes() if probes is None else probes
+    probe = float(np.min(np.abs(probe_stroke(probes))))
+    image, tilt0 = image_at(np.zeros_like(probes[0]))
     base = spot_centre(image)
     moves, tilts = [], []
-    for j in (1, 2):  # Noll 2, 3 (0-based)
-        for sign in (1.0, -1.0):
-            delta = np.zeros(3)
-            delta[j] = sign * PROBE_WAVES
-            image, tilt = image_at(delta)
-            moves.append(spot_centre(image)[::-1] - base[::-1])  # (d col, d row)
-            tilts.append(np.asarray(tilt, float) - tilt0)
+    for delta in probes:
+        image, tilt = image_at(delta)
+        moves.append(spot_centre(image)[::-1] - base[::-1])  # (d col, d row)
+        tilts.append(np.asarray(tilt, float) - tilt0)
     moves, tilts = np.array(moves), np.array(tilts)  # (4, 2) each
-    if np.linalg.matrix_rank(tilts, tol=0.1 * PROBE_WAVES) < 2:
+    if np.linalg.matrix_rank(tilts, tol=0.1 * probe) < 2:
         made = float(np.abs(tilts).max(initial=0.0))
         raise RegistrationError(
-            f"focal registration: the WFS saw at most {made:.3f} waves of the {PROBE_WAVES} waves tip/tilt probes: "
+            f"focal registration: the WFS saw at most {made:.3f} waves of the {probe:g} waves tip/tilt probes: "
             "is the loop closed, and can this mirror make tip/tilt? (without: register_focal = false, and an "
             "aligned focal camera at calibration.pixel_scale)"
         )
