@@ -76,6 +76,10 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         {"sim": {"mirror": {"plate": "free", "tilt_share": 0.15}}},
         "a free-edge plate that keeps 15 % of its own tip/tilt: little tilt stroke, coma with tilt",
     ),
+    "weak-tilt-plate-unregistered": (
+        {"sim": {"mirror": {"plate": "free", "tilt_share": 0.15}}, "calibration": {"register_focal": False}},
+        "the weak-tilt plate without registration (an aligned focal camera), the pointing rule in force",
+    ),
 }
 
 
@@ -103,6 +107,7 @@ def run(name: str, index: int, iterations: int, seed_base: int = 100) -> dict:
         def note_volts(item) -> None:
             peak_v.append(float(np.abs(devices.channels.total()).max()))
 
+        start = loop.reference.copy()
         result, _ = run_calibration(devices, loop, config, reconstruct, progress=note_volts)
         limit = result.fitting_limit_strehl
         true = [r.true_strehl for r in result.iterations]
@@ -116,6 +121,12 @@ def run(name: str, index: int, iterations: int, seed_base: int = 100) -> dict:
             "estimated_strehl": [r.strehl for r in result.iterations],
             "rejected": [r.rejected for r in result.iterations],
             "fitting_limit_strehl": limit,
+            "fitting_limit_held_strehl": result.fitting_limit_held_strehl,
+            "fitting_limit_free_strehl": result.fitting_limit_free_strehl,
+            "pointing_cost_strehl": [r.pointing_cost_strehl for r in result.iterations],
+            "unseen_peak_v": [None if r.unseen is None else r.unseen.peak_v for r in result.iterations],
+            "pointing_moved_lambda_d": [4.0 * float(np.linalg.norm(np.subtract(r.reference[1:3], start[1:3])))
+                                        for r in result.iterations],
             "gap_at_4": None if len(true) < 4 else limit - true[3],
             "within_0.02_by_4": len(true) >= 4 and max(true[:4]) >= limit - 0.02 and true[3] >= limit - 0.02,
             "modes_kept": loop.control.modes_kept,

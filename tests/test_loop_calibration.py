@@ -10,7 +10,7 @@ from aoctl.config import Config
 from aoctl.control.calibrate import Calibration, write_config
 from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop
-from aoctl.control.planning import realisable, tilt_probes
+from aoctl.control.planning import plan_change, realisable, tilt_probes
 from aoctl.control.registration import MIN_PROBE_WAVES, PROBE_WAVES, RegistrationError, check_stroke, probe_stroke
 from aoctl.control.report import read_run
 from aoctl.control.unseen import measure_unseen
@@ -541,3 +541,27 @@ def test_the_tilt_probes_are_what_the_mirror_makes(rig):
     weak = [p * 0.1 for p in probes]
     with pytest.raises(RegistrationError, match="at most 0.050 waves of tip/tilt"):
         check_stroke(weak)
+
+
+@pytest.mark.slow  # an interaction matrix of its own
+def test_a_pointing_budget_buys_what_holding_the_spot_costs_on_a_plate_whose_tilt_comes_with_coma():
+    cfg = config()
+    weak = BimorphSettings(plate="free", tilt_share=0.15)
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"mirror": weak})})
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        ask = np.zeros(25)
+        ask[[6, 7]] = [0.15, -0.1]  # coma, which this plate makes only with tilt
+        start = loop.reference[1:3].copy()
+        held = plan_change(loop, ask, 25, pointing=start)
+        budget = 0.25 / 4  # 0.25 lambda/D in waves of Noll 2, 3
+        loose = plan_change(loop, ask, 25, pointing=start, budget_waves=budget)
+        free = plan_change(loop, ask, 25)
+        # held: tilt weighs like any mode in the plan's least squares, so 0.02 waves (0.08 lambda/D) are left
+        assert np.linalg.norm(held.change[1:3]) < 0.03 and held.pointing_cost_strehl > 0.01
+        assert np.linalg.norm(free.change[1:3]) > budget  # left free, the spot would move further
+        assert np.linalg.norm(loose.change[1:3]) <= budget * 1.05
+        assert loose.pointing_cost_strehl < 0.1 * held.pointing_cost_strehl
+        assert free.pointing_cost_strehl is None

@@ -73,6 +73,7 @@ __all__ = [
 # (drivers/heartbeat.py): one that hangs longer leaves the mirror to the controller's watchdog
 RECONSTRUCTION_LEASE_S = 600.0
 POINTING_TESTED_LD = 1.0  # planes this far (lambda F/D) from their mean position are reconstructed as co-pointed
+LAMBDA_D_PER_WAVE = 4.0  # the focal spot moves 4 lambda/D per wave (RMS) of Noll 2 or 3
 
 
 @dataclass
@@ -349,7 +350,14 @@ class Calibration:
         change[: c.modes] = -g * state.estimate[: c.modes]
         if c.realisable_update:
             pointing = initial[1:3] if c.hold_pointing else None
-            planned = plan_change(self.loop, change, c.modes, fine=initial[c.modes :], pointing=pointing)
+            planned = plan_change(
+                self.loop,
+                change,
+                c.modes,
+                fine=initial[c.modes :],
+                pointing=pointing,
+                budget_waves=c.pointing_budget_lambda_d / LAMBDA_D_PER_WAVE,
+            )
             change, self._room_strehl = planned.change, planned.room_strehl
             self._pointing_cost = planned.pointing_cost_strehl
         reference = state.reference + change

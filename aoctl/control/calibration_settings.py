@@ -51,6 +51,14 @@ class CalibrationSettings(BaseModel):
         description="keep the focal spot where it was (the reference's tip/tilt stays); False lets the tip/tilt "
         "the mirror makes along with a correction move it, for a higher Strehl where the mirror is at its limits",
     )
+    pointing_budget_lambda_d: float = Field(
+        0.25,
+        ge=0.0,
+        le=5.0,
+        description="with hold_pointing, how far (lambda/D) the focal spot's commanded position may move from where "
+        "it was at the start, only where holding it exactly would cost Strehl (a mirror whose tilt comes with "
+        "its coma); 0: held exactly",
+    )
     auto_exposure: bool = Field(
         True, description="set the focal exposure per plane so its peak sits near 60 % of full scale"
     )

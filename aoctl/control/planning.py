@@ -21,6 +21,9 @@ REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use
 # much Strehl (Marechal, of the planned change's shortfall); and it counts as moving them above this many volts
 UNSEEN_WORTH_STREHL = 0.001
 UNSEEN_SLACK_V = 1.0
+# With hold_pointing and a budget, the pointing moves only where holding it exactly costs this much Strehl (as
+# UNSEEN_WORTH_STREHL): on a mirror whose tilt it does not need, the spot stays put (docs/decisions.md)
+POINTING_WORTH_STREHL = 0.001
 
 
 def dm_to_zernike(loop: ClosedLoop) -> np.ndarray:
@@ -62,6 +65,7 @@ def plan_change(
     modes: int,
     fine: np.ndarray | None = None,
     pointing: np.ndarray | None = None,
+    budget_waves: float = 0.0,
 ) -> PlannedChange:
     """The part of a wavefront change (Noll, waves) the mirror can make from where the loop holds it.
 
@@ -72,8 +76,10 @@ def plan_change(
     saturated step gives them, away from rest (unseen.rest_volts), so the loop lands where this
     plans, and only where the room they make is worth UNSEEN_WORTH_STREHL (else they stay at rest).
     With `pointing` (Noll 2, 3 in waves) tip/tilt are held there too, and the plan without them says
-    what that costs.  Returns the Noll change j = 1..N those voltages make, tip/tilt included (piston
-    0): the loop holds what they make rather than spend volts on tilt.
+    what holding them costs; where that is POINTING_WORTH_STREHL or more they are held within
+    `budget_waves` of it (RMS of Noll 2, 3: 4 lambda/D per wave) in the free plan's direction.
+    Returns the Noll change j = 1..N those voltages make, tip/tilt included (piston 0): the loop
+    holds what they make rather than spend volts on tilt.
     """
     fitted = dm_to_zernike(loop)
     n = loop.modal.n_modes
@@ -93,8 +99,6 @@ def plan_change(
         }
     )
     rest = rest_volts(lim, len(now))
-    if pointing is not None:
-        want[1:3] = np.asarray(pointing, float)[:2] - loop.reference[1:3]
     goal = fitted @ now + want
 
     def plan(first: int, weight: float) -> tuple[np.ndarray, float]:
@@ -106,18 +110,34 @@ def plan_change(
         v = constrained_lstsq(r, target, inner, mirror.neighbours, start=now)
         return v, float(np.sum((fitted[first:] @ v - goal[first:]) ** 2))
 
-    first = 3 if pointing is None else 1  # Noll 4 on; with `pointing`, tip/tilt too
-    v, missed = plan(first, DROPPED_MODE_WEIGHT)
-    room: float | None = None
-    if np.abs(unseen_part(loop.control.dropped, v, rest)).max(initial=0.0) > UNSEEN_SLACK_V:
+    def solve(first: int) -> tuple[np.ndarray, float | None]:
+        """plan()'s volts, the unseen modes moved only where their room is worth it; and what it bought."""
+        v, missed = plan(first, DROPPED_MODE_WEIGHT)
+        if np.abs(unseen_part(loop.control.dropped, v, rest)).max(initial=0.0) <= UNSEEN_SLACK_V:
+            return v, None
         held, missed_held = plan(first, 1.0)
         room = marechal_share(missed_held - missed)
-        if room < UNSEEN_WORTH_STREHL:
-            v, missed, room = held, missed_held, None  # the room they made is not worth the stroke
-    cost = None
-    if pointing is not None:  # the shortfall in Noll 4 on, held against free
-        free = plan(3, DROPPED_MODE_WEIGHT)[1]
-        cost = marechal_share(float(np.sum((fitted[3:] @ v - goal[3:]) ** 2)) - free)
+        return (held, None) if room < UNSEEN_WORTH_STREHL else (v, room)  # room not worth the stroke: held
+
+    def shortfall(v: np.ndarray) -> float:
+        """The squared shortfall (waves^2) in Noll 4 on."""
+        return float(np.sum((fitted[3:] @ v - goal[3:]) ** 2))
+
+    if pointing is None:
+        v, room = solve(3)  # Noll 4 on
+        cost = None
+    else:  # tip/tilt held at `pointing`; within the budget where holding them exactly costs Strehl
+        held_at = np.asarray(pointing, float)[:2]
+        goal[1:3] += held_at - loop.reference[1:3]
+        v, room = solve(1)
+        free_v, _ = plan(3, DROPPED_MODE_WEIGHT)
+        cost = marechal_share(shortfall(v) - shortfall(free_v))
+        if budget_waves > 0 and cost >= POINTING_WORTH_STREHL:
+            moved = fitted[1:3] @ (free_v - now) + loop.reference[1:3] - held_at
+            size = float(np.linalg.norm(moved))
+            goal[1:3] += moved if size <= budget_waves else moved * budget_waves / size
+            v, room = solve(1)
+            cost = marechal_share(shortfall(v) - shortfall(free_v))
     out = fitted[:n] @ (v - now)
     out[0] = 0.0  # piston: nothing to see
     return PlannedChange(out, room, cost)
