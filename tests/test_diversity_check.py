@@ -4,7 +4,14 @@ import numpy as np
 import pytest
 import torch
 
-from aoctl.control.diversity_check import DIVERSITY_TOLERANCE, measure_diversity, second_moments, symmetric_planes
+from aoctl.control.diversity_check import (
+    DIVERSITY_TOLERANCE,
+    DiversityCheck,
+    measure_diversity,
+    second_moments,
+    symmetric_planes,
+    wfs_scale,
+)
 from aoctl.core.optics.imaging import PhaseDiversityModel
 
 
@@ -83,3 +90,19 @@ def test_the_diversity_of_planes_made_by_other_code_is_measured(model, scale):
     c[5] = 0.06  # Noll 6, as the frames carry it
     check = measure_diversity(fft_planes(0.06, scale * configured), configured, c, model)
     assert abs(check.scale - scale) < 0.03, check.scale
+
+
+def test_the_advice_follows_from_where_the_diversity_was_lost():
+    """Planes the mirror did not make (the WFS saw them short too) are not the relay optics' fault; planes the
+    WFS saw made and the focal camera sees scaled are."""
+    d = np.array([-0.5, 0.0, 0.5])
+    short = wfs_scale(np.array([-0.4, 0.03, 0.47]), d)
+    assert short == pytest.approx(0.87)
+    at_limits = DiversityCheck(scale=0.865, configured_waves=0.5, wfs_scale=short)
+    assert not at_limits.within_tolerance and not at_limits.made_by_mirror and not at_limits.focal_path_off
+    stop = DiversityCheck(scale=0.91, configured_waves=0.5, wfs_scale=1.002)
+    assert stop.made_by_mirror and stop.focal_path_off and stop.relative == pytest.approx(0.908, abs=1e-3)
+    assert "0.910 x the configured +-0.5 waves, 1.002 x at the WFS" in stop.summary()
+    unknown = DiversityCheck(scale=0.91, configured_waves=0.5)
+    assert unknown.made_by_mirror and unknown.focal_path_off  # no WFS figure: as before
+    assert wfs_scale(None, d) is None and wfs_scale(np.zeros(2), np.array([0.0, 0.5])) is None

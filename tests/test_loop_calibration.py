@@ -510,8 +510,10 @@ def test_a_focal_path_that_sees_the_mirror_scaled_is_told(tmp_path):
     base = config(seed=3, iterations=1)
     cfg = base.model_copy(update={"sim": base.sim.model_copy(update={"focal": FocalSettings(mirror_scale=0.9)})})
     result = calibrated_afresh(cfg, tmp_path / "run")
-    assert 0.87 < result.diversity_check.scale < 0.94
-    assert any("diversity at the focal camera" in w for w in result.warnings)
+    check = result.diversity_check
+    assert 0.87 < check.scale < 0.94 and abs(check.wfs_scale - 1) < 0.02  # the mirror made it; the focal path
+    assert any("diversity at the focal camera" in w and "relay optics" in w for w in result.warnings)
+    assert not any("the mirror did not make the diversity" in w for w in result.warnings)
 
 
 @pytest.mark.slow  # ~12 s: an interaction matrix of its own

@@ -118,7 +118,7 @@ class DiversityAcquisition:
         c = self.config
         if c.register_focal and self.registration is None:
             self.register(reference)
-        frames, exposures = [], []
+        frames, exposures, wfs_defocus = [], [], []
         true_strehl = long_frames = long_exposure = None
         try:
             for k, alpha in enumerate(c.diversity):
@@ -129,6 +129,7 @@ class DiversityAcquisition:
                 self.loop.set_reference(r)
                 self.loop.converge()
                 self._note_parked(alpha)
+                wfs_defocus.append(float(self.loop.modal.coefficients(self.loop.measure())[3]))
                 if c.auto_exposure:
                     self.expose(k)
                 exposures.append(self.camera.settings.exposure_s)
@@ -159,6 +160,7 @@ class DiversityAcquisition:
             long_frames=long_frames,
             long_exposure_s=long_exposure,
             true_strehl=true_strehl,
+            wfs_defocus=np.array(wfs_defocus),
         )
 
     def register(self, reference: np.ndarray) -> FocalRegistration:

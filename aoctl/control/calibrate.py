@@ -45,7 +45,7 @@ from .calibration_result import (
     StrehlEstimate,
 )
 from .calibration_settings import CalibrationSettings
-from .diversity_check import DiversityCheck, measure_diversity
+from .diversity_check import DiversityCheck, measure_diversity, wfs_scale
 from .loop import ClosedLoop
 from .orientation import OrientationCheck, check_orientation
 from .planning import plan_change
@@ -161,15 +161,23 @@ class Calibration:
         except ValueError as e:
             self.notes.warn(f"the diversity could not be measured: {e}")
             return None
-        self.diversity_check = check
         if check is not None:
+            check = check.model_copy(update={"wfs_scale": wfs_scale(acq.wfs_defocus, np.asarray(c.diversity))})
             log.info("%s", check.summary())
-            if not check.within_tolerance:
+            if not check.made_by_mirror:
                 self.notes.warn(
-                    f"{check.summary()}: the focal camera's pupil is not the WFS's view of the mirror (a relay "
-                    "magnification or a stop); the registered pixel scale is off by about as much, and the "
-                    "reconstruction assumes the configured diversity: check the focal path's relay optics"
+                    f"{check.summary()}: the mirror did not make the diversity the reconstruction assumes (at its "
+                    "safety limits, or the loop not converged on the planes): a smaller diversity, or a reference "
+                    "nearer what the mirror can hold"
                 )
+            if check.focal_path_off:
+                self.notes.warn(
+                    f"{check.summary()}: the focal camera sees {check.relative:.3f} x the defocus the WFS saw made, "
+                    "so its pupil is not the WFS's view of the mirror (a relay magnification or a stop); the "
+                    "registered pixel scale is off by about as much, and the reconstruction assumes the configured "
+                    "diversity: check the focal path's relay optics"
+                )
+        self.diversity_check = check
         return check
 
     def unseen(self) -> UnseenVolts | None:

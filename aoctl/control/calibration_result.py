@@ -166,3 +166,4 @@ class Acquisition(BaseModel):
     long_frames: np.ndarray | None = None  # (M, H, W) the in-focus plane at long_exposure_s
     long_exposure_s: float | None = None
     true_strehl: float | None = None  # the truth's (a simulator), while the in-focus frames were taken
+    wfs_defocus: np.ndarray | None = None  # (K,) Noll 4 (waves) the WFS measured with the loop on each plane

@@ -32,15 +32,48 @@ class DiversityCheck(BaseModel):
 
     scale: float = Field(description="the real diversity over the configured one (1: as configured)")
     configured_waves: float = Field(description="the configured diversity, waves of Z_4 (the planes' +-)")
+    wfs_scale: float | None = Field(
+        None,
+        description="the diversity the WFS saw the mirror make over the configured one (None: not measured): "
+        "what tells a mirror that did not make the planes from a focal path that sees them scaled",
+    )
 
     @property
     def within_tolerance(self) -> bool:
         return abs(self.scale - 1.0) <= DIVERSITY_TOLERANCE
 
+    @property
+    def made_by_mirror(self) -> bool:
+        """The WFS saw the mirror make the configured diversity (True where it was not measured)."""
+        return self.wfs_scale is None or abs(self.wfs_scale - 1.0) <= DIVERSITY_TOLERANCE
+
+    @property
+    def relative(self) -> float:
+        """What the focal camera saw over what the WFS saw made (the scale alone where the WFS's is unknown)."""
+        return self.scale if self.wfs_scale is None else self.scale / self.wfs_scale
+
+    @property
+    def focal_path_off(self) -> bool:
+        """The focal camera sees the mirror's defocus scaled against the WFS: a relay magnification or a stop."""
+        return abs(self.relative - 1.0) > DIVERSITY_TOLERANCE
+
     def summary(self) -> str:
-        return f"diversity at the focal camera {self.scale:.3f} x the configured +-{self.configured_waves:g} waves" + (
-            "" if self.within_tolerance else f" (more than {DIVERSITY_TOLERANCE:.0%} off)"
+        at_wfs = "" if self.wfs_scale is None else f", {self.wfs_scale:.3f} x at the WFS"
+        return (
+            f"diversity at the focal camera {self.scale:.3f} x the configured +-{self.configured_waves:g} waves{at_wfs}"
+            + ("" if self.within_tolerance else f" (more than {DIVERSITY_TOLERANCE:.0%} off)")
         )
+
+
+def wfs_scale(wfs_defocus: np.ndarray | None, diversity: np.ndarray) -> float | None:
+    """The diversity the WFS saw made (its Noll 4 on the planes at -a and +a, waves) over the configured
+    one; None without those planes or a measurement."""
+    planes = symmetric_planes(diversity)
+    if wfs_defocus is None or planes is None or len(wfs_defocus) != len(diversity):
+        return None
+    minus, _, plus = planes
+    d = np.asarray(diversity, float)
+    return float((wfs_defocus[plus] - wfs_defocus[minus]) / (d[plus] - d[minus]))
 
 
 def second_moments(images: np.ndarray) -> np.ndarray:

@@ -198,11 +198,11 @@ def measure(
     probes: list[np.ndarray] | None = None,
 ) -> FocalRegistration:
     """Register from `image_at(delta)`: the focal image (camera px) with the loop holding the base reference
-    plus `delta` (Noll j = 1, 2, 3 in waves; the base at zeros), and the tip/tilt (Noll 2, 3, waves) the WFS
-    measured there; `probes` (PROBE_ORDER; default pure_probes()) the changes asked.  The spot's motion is fitted
-    against what the WFS saw the mirror make, not against what was asked (a loop that has not fully
-    converged still registers right).  RegistrationError when the spot did not move rigidly or the map is
-    not a rotation."""
+    plus `delta` (Noll j = 1.. in waves, as long as the probes; the base at zeros), and the tip/tilt (Noll
+    2, 3, waves) the WFS measured there; `probes` (PROBE_ORDER; default pure_probes()) the changes asked.
+    The spot's motion is fitted against what the WFS saw the mirror make, not against what was asked (a
+    loop that has not fully converged still registers right).  RegistrationError when the spot did not
+    move rigidly or the map is not a rotation."""
     probes = pure_probes() if probes is None else probes
     probe = float(np.min(np.abs(probe_stroke(probes))))
     image, tilt0 = image_at(np.zeros_like(probes[0]))
