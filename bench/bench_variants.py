@@ -135,6 +135,7 @@ def run(name: str, index: int, iterations: int, seed_base: int = 100) -> dict:
             "parked": loop.parked(),
             "registration": None if reg is None else reg.summary(),
             "diversity_scale": None if result.diversity_check is None else result.diversity_check.scale,
+            "diversity_wfs_scale": None if result.diversity_check is None else result.diversity_check.wfs_scale,
             "warnings": result.warnings,
             "seconds": time.perf_counter() - t0,
         }  # fmt: skip
