@@ -76,7 +76,8 @@ def test_state_attributes_and_events_follow_the_daemon(bench):
     finally:
         ao.unsubscribe_event(eid)
     ao.MirrorSafe()
-    assert state_is(ao, DevState.STANDBY) and not ao.LoopRunning
+    # State is computed afresh; a polled attribute's read comes from the polling buffer, up to a period old
+    assert state_is(ao, DevState.STANDBY) and wait_until(lambda: not ao.LoopRunning, 30)
 
 
 def test_writes_are_refused_unless_allowed_and_bad_values_change_nothing(bench):
