@@ -167,9 +167,7 @@ class DiversityAcquisition:
         """Measure the focal camera against the mirror (aoctl/control/registration.py) with the loop on
         `reference` plus tip/tilt probes; the reference is restored after.  RegistrationError if poor."""
         c = self.config
-        given = np.asarray(reference, float)[: self.loop.modal.n_modes]
-        reference = np.zeros(self.loop.modal.n_modes)
-        reference[: len(given)] = given  # as set_reference pads it: the probes span every mode
+        reference = self.loop.padded(reference)  # the probes span every mode of the reference
         exposure_set = [not c.auto_exposure]
         taken = [0]
 

@@ -145,10 +145,15 @@ class ClosedLoop:
         return self._fit[1]
 
     # --- the reference -----------------------------------------------------------------
-    def set_reference(self, coefficients: np.ndarray) -> None:
+    def padded(self, coefficients: np.ndarray) -> np.ndarray:
+        """Noll coefficients (waves) as the reference holds them: N = modal.n_modes, zeros beyond those given."""
         c = np.zeros(self.modal.n_modes)
         given = np.asarray(coefficients, float)[: self.modal.n_modes]
         c[: len(given)] = given
+        return c
+
+    def set_reference(self, coefficients: np.ndarray) -> None:
+        c = self.padded(coefficients)
         self.reference = c
         self._reference_slopes = self.modal.slopes_per_wave @ c  # once per change, not per frame
 
@@ -156,9 +161,7 @@ class ClosedLoop:
         """Why a reference (Noll, waves) is beyond what the WFS can measure, or None: a spot it asks for would
         sit outside its centroid window (half window_px from the flat-wavefront position), where the loop
         goes blind and runs away along whatever it no longer sees."""
-        c = np.zeros(self.modal.n_modes)
-        given = np.asarray(coefficients, float)[: self.modal.n_modes]
-        c[: len(given)] = given
+        c = self.padded(coefficients)
         inside = np.tile(np.hypot(*self.modal.sub.pupil_yx.T) <= 1.0, 2)  # lenslet centre in the beam
         worst = float(np.abs(self.modal.slopes_per_wave[inside] @ c).max(initial=0.0))
         half = self.wfs.geometry.window_px / 2

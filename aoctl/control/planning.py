@@ -153,9 +153,7 @@ def tilt_probes(loop: ClosedLoop, reference: np.ndarray, modes: int, waves: floa
     as far as the mirror can within its limits from `reference` (the loop on it), Noll 4 on held as well as
     it can be: a mirror whose tilt comes only with coma makes the coma too, and the loop is asked for what
     it can make rather than for a pure tilt it would not."""
-    given = np.asarray(reference, float)[: loop.modal.n_modes]
-    reference = np.zeros(loop.modal.n_modes)
-    reference[: len(given)] = given  # as set_reference pads it
+    reference = loop.padded(reference)
     out = []
     for j, sign in PROBE_ORDER:
         pointing = reference[1:3].copy()
