@@ -11,13 +11,17 @@ refused with the increment), TriggerMode/TriggerSource (Software, or a hardware 
 Every frame carries the camera's time stamp and block id; a gap in the block ids counts as
 dropped frames, a failed grab as an incomplete one (never passed on).  Tested against
 pylon's camera emulation (`PYLON_CAMEMU=N`).  A hardware trigger line is tested only at the
-SDK boundary: the emulation has none.
+SDK boundary: the emulation has none.  `play` shows given pixels on an emulated camera (pylon's
+image-file playback), for the simulated bench's frames to travel through the real stack (sim/playback.py).
 """
 
 from __future__ import annotations
 
 import logging
 import math
+import os
+import shutil
+import tempfile
 from typing import Any, Literal
 
 import numpy as np
@@ -82,6 +86,7 @@ class PylonCamera(Camera):
         self._last_block: int | None = None
         self._tick_s = 1e-9  # the time stamp's tick (ns on USB3 and the emulation)
         self._exposure_s: float | None = None  # as the camera applied it
+        self._playback_dir: str | None = None  # where `play` writes the image the emulation shows
 
     # --- open / close ------------------------------------------------------------------
     def _find(self, pylon):
@@ -136,6 +141,9 @@ class PylonCamera(Camera):
         if self._claim is not None:
             self._claim.release()
             self._claim = None
+        if self._playback_dir is not None:
+            shutil.rmtree(self._playback_dir, ignore_errors=True)
+            self._playback_dir = None
 
     # --- features ----------------------------------------------------------------------
     def _node(self, *names: str):
@@ -205,6 +213,36 @@ class PylonCamera(Camera):
                 self._cam.ExecuteSoftwareTrigger()
         except Exception as e:  # noqa: BLE001
             raise self._lost(e) from None
+
+    def play(self, pixels: np.ndarray) -> None:
+        """Emulated cameras only: the frames grabbed next show `pixels` (the frame's shape, ADU of the pixel
+        format), through pylon's image-file playback (ImageFilename); DeviceFault on a real camera."""
+        import cv2
+
+        self._check_open()
+        node = self._cam.GetNodeMap().GetNode("ImageFilename")
+        _, genicam = _pylon()
+        if node is None or not genicam.IsAvailable(node):
+            raise DeviceFault(f"Basler camera {self.serial} is not an emulated camera: it has no image playback")
+        pixels = np.asarray(pixels)
+        top = 2**self.bit_depth - 1
+        if pixels.shape != self.frame_shape or pixels.min() < 0 or pixels.max() > top:
+            raise OutOfRange(f"Basler camera {self.serial}: playback needs a {self.frame_shape} frame in "
+                             f"[0, {top}] ADU, not {pixels.shape} in [{pixels.min()}, {pixels.max()}]")  # fmt: skip
+        if self._playback_dir is None:
+            self._playback_dir = tempfile.mkdtemp(prefix=f"aoctl-pylon-{self.serial}-")
+        path = os.path.join(self._playback_dir, "frame.png")
+        # the emulation maps the 16-bit file's full scale onto the pixel format's
+        image = np.round(pixels).astype(np.uint16) << (16 - self.bit_depth)
+        if not cv2.imwrite(path + ".new.png", image):
+            raise DeviceFault(f"Basler camera {self.serial}: could not write the playback image {path}")
+        os.replace(path + ".new.png", path)
+        if self._cam.IsGrabbing():  # the file is read when set, and only while the camera is not streaming
+            self._cam.StopGrabbing()
+        self._node("TestImageSelector").SetValue("Off")
+        self._node("ImageFileMode").SetValue("On")
+        node.SetValue(path)
+        self._last_block = None  # a new stream numbers its blocks from 0
 
     def _lost(self, e: Exception) -> DeviceError:
         if self._cam is not None and self._cam.IsCameraDeviceRemoved():

@@ -131,3 +131,63 @@ def test_aoctl_grab_writes_frames_at_the_cameras_bit_depth_with_what_it_reported
     assert data.images.shape == (1, 3, 48, 64) and 0 < data.images.max() <= 4095  # 12 bits, not rescaled
     assert main(args) == 2 and "not an empty directory" in capsys.readouterr().err  # nothing overwritten
     assert main(["grab", "--camera", "nope", "--count", "1", "-o", str(tmp_path / "x")]) == 2
+
+
+@pytest.mark.parametrize("pixel_format", ["Mono8", "Mono12", "Mono16"])
+def test_an_emulated_camera_plays_given_pixels_back_exactly(pixel_format):
+    rng = np.random.default_rng(1)
+    with camera(pixel_format=pixel_format) as cam:
+        cam.configure(roi=Roi(width=96, height=64))
+        for _ in range(2):  # a second image replaces the first
+            shown = rng.integers(0, 2**cam.bit_depth, (64, 96))
+            cam.play(shown)
+            frame = cam.grab()
+            assert np.array_equal(frame.pixels, shown) and frame.device_timestamp is not None
+        with pytest.raises(OutOfRange, match=r"playback needs a \(64, 96\) frame"):
+            cam.play(np.zeros((64, 95)))
+        with pytest.raises(OutOfRange, match="playback needs"):
+            cam.play(np.full((64, 96), 2**cam.bit_depth))
+
+
+def test_a_simulated_cameras_frames_come_through_pylon_unchanged():
+    from aoctl.devices import open_devices
+    from sim.playback import PlayedCamera
+    from tests.bench_rig import config
+
+    with open_devices(config()) as dev:
+        rendered = dev.focal_camera
+        made = []
+        grab = rendered.grab
+        rendered.grab = lambda timeout_s=2.0: made.append(grab(timeout_s)) or made[-1]
+        with PlayedCamera(rendered, camera(pixel_format="Mono12")) as played:
+            played.configure(exposure_s=0.002)
+            frames = [played.grab() for _ in range(3)]
+            assert played.status()["through"]["serial"] == SERIAL
+        assert len(made) == 3
+        for got, want in zip(frames, made, strict=True):
+            assert np.array_equal(got.pixels, want.pixels) and got.bit_depth == 12 and got.exposure_s == 0.002
+            assert got.device_timestamp is not None  # pylon's stamp, not the simulator's
+        assert frames[0].pixels.max() > 100  # the spot, not an empty frame
+
+
+@pytest.mark.slow  # a whole (two-iteration) calibration
+def test_a_calibration_runs_on_simulated_frames_played_through_an_emulated_camera(tmp_path):
+    from aoctl.control.calibrate import Calibration
+    from aoctl.devices import open_devices
+    from aoctl.session import build_loop, build_reconstructor
+    from sim.playback import PlayedCamera
+    from tests.bench_rig import config
+
+    cfg = config()
+    assert cfg.calibration.register_focal and cfg.calibration.auto_exposure  # both work through the stack
+    with open_devices(cfg) as dev, PlayedCamera(dev.focal_camera, camera(pixel_format="Mono12")) as focal:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge(40)
+        cal = Calibration(loop, focal, build_reconstructor(cfg, (128, 128)), cfg.calibration, tmp_path / "run",
+                          truth=dev.truth)  # fmt: skip
+        result = cal.run()
+        through = focal.status()["through"]
+    assert result.initial_true_strehl < 0.6 < result.iterations[-1].true_strehl
+    assert through["frames"] == focal.status()["frames"] > 10  # every frame came through pylon
+    assert through["dropped"] == 0 and through["incomplete"] == 0
