@@ -53,6 +53,7 @@ class Faults:
         self.mirror_naks_after: int | None = None
         self.mirror_disconnect_after: int | None = None
         self.saturate: dict[str, float] = {}
+        self.unplugged: set[str] = set()  # cameras ("wfs", "focal") off their bus until plugged back
 
     def camera_timeout(self, camera: str, frames: int = 1) -> None:
         with self._lock:

@@ -91,6 +91,8 @@ class _SimCamera(Camera):
 
     def _acquire(self, timeout_s: float) -> np.ndarray:
         b = self.bench
+        if self.role in b.faults.unplugged:  # as a GigE Vision driver says it once the camera stops answering
+            raise DeviceDisconnected(f"simulated {self.role} camera is gone (unplugged)")
         if b.faults.take_camera_timeout(self.role):
             b.advance(min(timeout_s, 0.05))
             raise DeviceTimeout(f"simulated {self.role} camera: no frame within {timeout_s} s (injected)")

@@ -42,6 +42,7 @@ def daemon(running_daemon):
     f = d.bench.faults
     f.camera_timeouts.clear()
     f.saturate.clear()
+    f.unplugged.clear()
     f.mirror_naks_after = f.mirror_disconnect_after = None
     d.server.holder = None
     s.runner.thaw("test clean-up")
@@ -392,6 +393,32 @@ def test_controller_nak_stops_the_loop_and_the_daemon_survives(daemon):
         c.request("loop.start")
         assert c.request("status")["fault"] is None
         c.request("loop.stop")
+
+
+def test_a_wfs_camera_lost_mid_loop_stops_it_holds_the_mirror_and_the_loop_closes_again_once_it_is_back(daemon):
+    faults = daemon.bench.faults
+    with daemon.client() as c:
+        c.request("loop.start")
+        assert wait_until(lambda: c.request("status")["loop"]["steps"] > 5, 20)
+        faults.unplugged.add("wfs")
+        assert wait_until(lambda: not c.request("status")["loop"]["running"], 30.0)  # stopped at once, no retries
+        status = c.request("status")
+        assert "DeviceDisconnected" in status["fault"] and "wfs camera is gone" in status["fault"]
+        held = np.array(c.request("mirror.get")["applied_v"])
+        assert np.abs(held).max() > 0  # the loop's last command, not the safe state
+        time.sleep(0.5)
+        assert np.array_equal(c.request("mirror.get")["applied_v"], held)  # held: nothing ramps or steps
+        c.request("loop.start")  # the camera still gone: the first step stops the loop again
+        assert wait_until(lambda: c.request("status")["fault"] is not None and
+                          not c.request("status")["loop"]["running"], 30.0)  # fmt: skip
+        assert np.array_equal(c.request("mirror.get")["applied_v"], held)
+        faults.unplugged.discard("wfs")
+        c.request("loop.start")
+        steps = c.request("status")["loop"]["steps"]
+        assert wait_until(lambda: c.request("status")["loop"]["steps"] > steps + 5, 20)
+        status = c.request("status")
+        c.request("loop.stop")
+    assert status["fault"] is None and status["loop"]["running"] and status["loop"]["residual_rms_px"] < 0.1
 
 
 @pytest.mark.slow  # a fresh daemon, its interaction matrix and a one-iteration calibration
