@@ -7,7 +7,11 @@ the frames per second and the CPU per frame, against the stack's own trigger-ret
 on the same open camera (the driver's overhead as a ratio), with the driver's dropped and
 incomplete counts.
 
-    python bench/camera_stacks.py --frames 300 --roi 128
+    python bench/camera_stacks.py --frames 300 --roi 128 [--pixel-formats Mono8 Mono16] [--loop-steps 100]
+
+Each pixel format a camera has is measured (the others are said and skipped).  `--loop-steps` adds
+the loop's frame to command with the WFS camera on pylon's emulation (the simulated bench's frames
+played through it); Aravis's fake camera cannot show the bench's spots, so it has no such row.
 """
 
 from __future__ import annotations
@@ -61,7 +65,7 @@ def _aravis_raw(cam):
     def grab():
         cam._cam.software_trigger()
         buffer = cam._stream.timeout_pop_buffer(2_000_000)
-        np.frombuffer(buffer.get_data(), np.uint16).copy()
+        np.frombuffer(buffer.get_data(), np.uint8 if cam.bit_depth == 8 else np.uint16).copy()
         cam._stream.push_buffer(buffer)
 
     return grab
@@ -78,24 +82,74 @@ def measure(camera, frames: int, raw) -> dict:
             "pixel_format": s.get("pixel_format")}  # fmt: skip
 
 
+def frame_to_command(steps: int) -> dict:
+    """The loop on the default simulated bench with its WFS camera played through pylon's emulation
+    (sim/playback.py, Mono12 at the WFS's 1024 px): per step, the grab through the stack (trigger to
+    numpy), the loop's delivery-to-command latency, and their sum; the playback itself (writing the
+    image, restarting the stream) comes before the exposure and is left out."""
+    from aoctl.config import Config
+    from aoctl.devices import open_devices
+    from aoctl.session import build_loop
+    from drivers.pylon_camera import PylonCamera, PylonCameraOptions
+    from sim.playback import PlayedCamera
+
+    cfg = Config()
+    with open_devices(cfg) as dev:
+        wfs = PlayedCamera(dev.wfs_camera, PylonCamera(PylonCameraOptions(pixel_format="Mono12")))
+        grabs = []
+        own = wfs.stack.grab
+
+        def timed(timeout_s: float = 2.0):
+            t = time.perf_counter()
+            frame = own(timeout_s)
+            grabs.append(time.perf_counter() - t)
+            return frame
+
+        wfs.stack.grab = timed
+        with wfs:
+            dev.wfs_camera = wfs
+            loop = build_loop(dev, cfg)
+            loop.measure_interaction_matrix()
+            loop.converge()
+            grabs.clear()
+            latency = []
+            for _ in range(steps):
+                loop.step()
+                latency.append(loop.stats.latency_s)
+            residual = loop.stats.residual_rms_px
+    g, lat = np.array(grabs[-steps:]) * 1e3, np.array(latency) * 1e3
+    total = g + lat
+    return {"stack": "pylon emulation (playback)", "pixel_format": "Mono12", "steps": steps,
+            "grab_ms": float(np.median(g)), "latency_ms": float(np.median(lat)), "total_ms": float(np.median(total)),
+            "total_p99_ms": float(np.percentile(total, 99)), "residual_rms_px": residual}  # fmt: skip
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--roi", type=int, default=128, help="a square ROI this many pixels across")
+    parser.add_argument("--pixel-formats", nargs="+", default=["Mono8", "Mono10", "Mono12", "Mono16"],
+                        help="each one the camera has is measured")  # fmt: skip
+    parser.add_argument("--loop-steps", type=int, default=0, help="also the loop's frame to command (WFS via pylon)")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
     os.environ.setdefault("PYLON_CAMEMU", "1")
     from drivers.camera import CameraSettings, Roi
+    from drivers.errors import OutOfRange
 
     settings = CameraSettings(exposure_s=0.001, roi=Roi(x=0, y=0, width=args.roi, height=args.roi))
     rows = []
-    try:
-        from drivers.pylon_camera import PylonCamera, PylonCameraOptions
+    for fmt in args.pixel_formats:
+        try:
+            from drivers.pylon_camera import PylonCamera, PylonCameraOptions
 
-        camera = PylonCamera(PylonCameraOptions(), settings)
-        rows.append({"stack": "pylon emulation", **measure(camera, args.frames, _pylon_raw)})
-    except Exception as e:  # noqa: BLE001 - a stack that is not here is said, the other measured
-        print(f"pylon: {e}")
+            camera = PylonCamera(PylonCameraOptions(pixel_format=fmt), settings)
+            rows.append({"stack": "pylon emulation", **measure(camera, args.frames, _pylon_raw)})
+        except OutOfRange as e:
+            print(f"pylon: {e}")
+        except Exception as e:  # noqa: BLE001 - a stack that is not here is said, the other measured
+            print(f"pylon: {e}")
+            break
     if shutil.which("arv-fake-gv-camera-0.8"):
         from drivers.aravis_camera import AravisCamera, AravisCameraOptions
 
@@ -103,8 +157,13 @@ def main() -> None:
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
         try:
             time.sleep(1.0)
-            camera = AravisCamera(AravisCameraOptions(serial_number="BENCH1"), settings)
-            rows.append({"stack": "Aravis, fake GigE Vision camera", **measure(camera, args.frames, _aravis_raw)})
+            for fmt in args.pixel_formats:
+                camera = AravisCamera(AravisCameraOptions(serial_number="BENCH1", pixel_format=fmt), settings)
+                try:
+                    rows.append({"stack": "Aravis, fake GigE Vision camera", **measure(camera, args.frames,
+                                                                                         _aravis_raw)})  # fmt: skip
+                except OutOfRange as e:
+                    print(f"aravis: {e}")
         except Exception as e:  # noqa: BLE001
             print(f"aravis: {e}")
         finally:
@@ -122,6 +181,15 @@ def main() -> None:
               f"{d['fps']:.0f}/s, {d['cpu_ms']:.2f} ms | {o['median']:.2f} / {o['p99']:.2f} ms, {o['fps']:.0f}/s, "
               f"{o['cpu_ms']:.2f} ms | {d['median'] / o['median']:.2f} | "
               f"{r['dropped']}, {r['incomplete']} |")  # fmt: skip
+    if args.loop_steps:
+        r = frame_to_command(args.loop_steps)
+        with args.out.open("a") as f:
+            f.write(json.dumps(r) + "\n")
+        print(
+            f"\nloop, WFS through {r['stack']} ({r['pixel_format']}, 1024 px), {r['steps']} steps: grab "
+            f"{r['grab_ms']:.1f} ms + delivery to command {r['latency_ms']:.1f} ms = {r['total_ms']:.1f} ms "
+            f"(p99 {r['total_p99_ms']:.1f}); residual {r['residual_rms_px']:.3f} px"
+        )
 
 
 if __name__ == "__main__":
