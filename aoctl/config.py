@@ -47,7 +47,9 @@ class MirrorSettings(_Section):
 class CameraDeviceSettings(_Section):
     """[wfs_camera] / [focal_camera]: driver, its options, and the starting camera settings."""
 
-    driver: str = Field("sim", description="sim | opencv | replay | genicam | an 'aoctl.cameras' entry point")
+    driver: str = Field(
+        "sim", description="sim | opencv | replay | genicam | pylon | aravis | an 'aoctl.cameras' entry point"
+    )
     options: dict = Field(default_factory=dict, description="driver options (drivers/cameras.py)")
     settings: CameraSettings = CameraSettings()
 

@@ -25,8 +25,9 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .camera import MONO_BITS, Camera, CameraSettings, RawFrame, mono_format
+from .camera import MONO_BITS, CameraSettings, RawFrame, mono_format
 from .errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, OutOfRange
+from .machine_vision import MachineVisionCamera
 from .ownership import DeviceClaim
 
 log = logging.getLogger("aoctl.drivers.aravis")
@@ -105,25 +106,16 @@ def unpack(data: bytes | np.ndarray, pixel_format: str, shape: tuple[int, int]) 
     return np.array(out.reshape(shape), copy=True)
 
 
-class AravisCamera(Camera):
+class AravisCamera(MachineVisionCamera):
     """A GigE Vision or USB3 Vision camera; frames are cropped by the camera itself (hardware ROI)."""
 
-    hardware_roi = True
+    stack = "aravis"
 
     def __init__(self, options: AravisCameraOptions, settings: CameraSettings | None = None) -> None:
-        super().__init__(settings)
-        self.options = options
-        self.bit_depth = MONO_BITS.get(options.pixel_format or "Mono12", 12)
-        self.pixel_format = options.pixel_format
-        self.sensor_shape = (0, 0)
-        self.serial: str | None = None
-        self.dropped = 0
-        self.incomplete = 0
+        super().__init__(options, settings)
         self.reopened = 0
         self._cam = None
         self._stream = None
-        self._claim: DeviceClaim | None = None
-        self._last_id: int | None = None
         self._exposure_s: float | None = None
         self._lost = threading.Event()  # set from Aravis's "control-lost" signal (its own thread)
 
@@ -190,9 +182,7 @@ class AravisCamera(Camera):
     def _do_close(self) -> None:
         self._stop()
         self._cam = None
-        if self._claim is not None:
-            self._claim.release()
-            self._claim = None
+        self._release_claim()
 
     def _stop(self) -> None:
         cam, self._stream = self._cam, None
@@ -324,9 +314,7 @@ class AravisCamera(Camera):
             raise DeviceTimeout(f"camera {self.serial}: no frame within {timeout_s:g} s")
         try:
             frame_id = int(buffer.get_frame_id())  # an incomplete frame has its id too: it is not also a dropped one
-            if self._last_id is not None and frame_id > self._last_id + 1:
-                self.dropped += frame_id - self._last_id - 1
-            self._last_id = frame_id
+            self._count_frame_id(frame_id)
             if buffer.get_status() != ar.BufferStatus.SUCCESS:
                 self.incomplete += 1
                 raise DeviceFault(f"camera {self.serial}: incomplete frame ({buffer.get_status().value_nick})")
@@ -337,9 +325,7 @@ class AravisCamera(Camera):
             self._stream.push_buffer(buffer)
 
     def status(self) -> dict[str, Any]:
-        return {**super().status(), "stack": "aravis", "serial": self.serial, "dropped": self.dropped,
-                "incomplete": self.incomplete, "reopened": self.reopened,
-                "pixel_format": self.pixel_format, "binning": self.options.binning}  # fmt: skip
+        return {**super().status(), "reopened": self.reopened}
 
 
 def _line(e: Exception) -> str:

@@ -115,7 +115,14 @@ class Camera(Device):
             if r.x + r.width > cols or r.y + r.height > rows:
                 raise OutOfRange(f"ROI {r.width}x{r.height}+{r.x}+{r.y} exceeds the {cols}x{rows} sensor")
         if self.is_open:
-            self._configure(new)
+            try:
+                self._configure(new)
+            except BaseException:  # refused part-way (an ROI's size set, its offset not): back to the old
+                try:
+                    self._configure(self._settings)
+                except Exception:  # noqa: BLE001 - the first refusal is the one to tell
+                    pass
+                raise
         self._settings = new
         return new
 

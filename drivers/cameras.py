@@ -1,10 +1,8 @@
-"""Camera drivers: OpenCV capture devices, a replay camera for recorded frames, GenICam via harvesters."""
+"""Camera drivers: OpenCV capture devices and a replay camera for recorded frames (GenICam: genicam_camera.py)."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -139,74 +137,3 @@ class ReplayCamera(Camera):
         frame = self._frames[self._next]
         self._next += 1
         return frame
-
-
-class GenICamCameraOptions(BaseModel):
-    """A GenICam (GigE Vision / USB3 Vision) camera through harvesters and a GenTL producer (.cti)."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    producer: str = Field(description="path of the GenTL producer .cti file")
-    serial_number: str | None = None
-    bit_depth: int = 12
-    exposure_node: str = "ExposureTime"  # microseconds in the SFNC
-    gain_node: str = "Gain"
-
-
-class GenICamCamera(Camera):
-    """Needs the optional extra `pip install aoctl[genicam]` and a vendor's GenTL producer."""
-
-    def __init__(self, config: GenICamCameraOptions, settings: CameraSettings | None = None) -> None:
-        super().__init__(settings)
-        self.config = config
-        self.bit_depth = config.bit_depth
-        self.sensor_shape = (0, 0)
-        self._h = self._ia = None
-
-    def _open_device(self) -> None:
-        try:
-            from harvesters.core import Harvester
-        except ImportError:
-            raise DeviceError("GenICam cameras need harvesters: pip install 'aoctl[genicam]'") from None
-        if not os.path.isfile(self.config.producer):
-            raise InputError(f"{self.config.producer}: no such GenTL producer (.cti) file")
-        h = Harvester()
-        h.add_file(self.config.producer)
-        h.update()
-        query = {"serial_number": self.config.serial_number} if self.config.serial_number else 0
-        try:
-            self._ia = h.create(query)
-        except Exception as e:  # noqa: BLE001 - harvesters raises many kinds; one line for the user
-            h.reset()
-            raise DeviceDisconnected(f"GenICam camera not found ({e})") from None
-        self._h = h
-        node = self._ia.remote_device.node_map
-        self.sensor_shape = (int(node.Height.value), int(node.Width.value))
-        self._ia.start()
-
-    def _do_close(self) -> None:
-        if self._ia is not None:
-            self._ia.stop()
-            self._ia.destroy()
-        if self._h is not None:
-            self._h.reset()
-        self._h = self._ia = None
-
-    def _configure(self, settings: CameraSettings) -> None:
-        if self._ia is None:
-            return
-        node = self._ia.remote_device.node_map
-        getattr(node, self.config.exposure_node).value = settings.exposure_s * 1e6
-        getattr(node, self.config.gain_node).value = float(settings.gain)
-        node.TriggerMode.value = "On" if settings.trigger == "hardware" else "Off"
-
-    def _acquire(self, timeout_s: float) -> np.ndarray:
-        try:
-            with self._ia.fetch(timeout=timeout_s) as buffer:
-                c = buffer.payload.components[0]
-                return c.data.reshape(c.height, c.width).copy()
-        except Exception as e:  # noqa: BLE001
-            raise DeviceTimeout(f"GenICam camera: no frame within {timeout_s} s ({type(e).__name__})") from None
-
-    def status(self) -> dict[str, Any]:
-        return {**super().status(), "producer": self.config.producer}

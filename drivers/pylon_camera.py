@@ -22,13 +22,14 @@ import math
 import os
 import shutil
 import tempfile
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .camera import MONO_BITS, Camera, CameraSettings, RawFrame, mono_format
+from .camera import MONO_BITS, CameraSettings, RawFrame, mono_format
 from .errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, OutOfRange
+from .machine_vision import MachineVisionCamera
 from .ownership import DeviceClaim
 
 log = logging.getLogger("aoctl.drivers.pylon")
@@ -68,22 +69,14 @@ def list_cameras() -> list[dict[str, str]]:
     ]  # fmt: skip
 
 
-class PylonCamera(Camera):
+class PylonCamera(MachineVisionCamera):
     """A Basler camera; frames are cropped by the camera itself (hardware ROI)."""
 
-    hardware_roi = True
+    stack = "pylon"
 
     def __init__(self, options: PylonCameraOptions, settings: CameraSettings | None = None) -> None:
-        super().__init__(settings)
-        self.options = options
-        self.bit_depth = MONO_BITS.get(options.pixel_format or "Mono12", 12)
-        self.sensor_shape = (0, 0)
+        super().__init__(options, settings)
         self._cam = None
-        self._claim: DeviceClaim | None = None
-        self.serial: str | None = None
-        self.dropped = 0
-        self.incomplete = 0
-        self._last_block: int | None = None
         self._tick_s = 1e-9  # the time stamp's tick (ns on USB3 and the emulation)
         self._exposure_s: float | None = None  # as the camera applied it
         self._playback_dir: str | None = None  # where `play` writes the image the emulation shows
@@ -138,9 +131,7 @@ class PylonCamera(Camera):
                 cam.DestroyDevice()
             except Exception as e:  # noqa: BLE001 - a camera gone mid-close must still release its claim
                 log.warning("Basler camera %s: close: %s", self.serial, str(e).splitlines()[0])
-        if self._claim is not None:
-            self._claim.release()
-            self._claim = None
+        self._release_claim()
         if self._playback_dir is not None:
             shutil.rmtree(self._playback_dir, ignore_errors=True)
             self._playback_dir = None
@@ -198,7 +189,7 @@ class PylonCamera(Camera):
         self._node("TriggerSource").SetValue(
             "Software" if settings.trigger == "software" else self.options.trigger_line
         )
-        self._last_block = None
+        self._last_id = None
 
     # --- frames ------------------------------------------------------------------------
     def _start(self) -> None:
@@ -242,7 +233,7 @@ class PylonCamera(Camera):
         self._node("TestImageSelector").SetValue("Off")
         self._node("ImageFileMode").SetValue("On")
         node.SetValue(path)
-        self._last_block = None  # a new stream numbers its blocks from 0
+        self._last_id = None  # a new stream numbers its blocks from 0
 
     def _lost(self, e: Exception) -> DeviceError:
         if self._cam is not None and self._cam.IsCameraDeviceRemoved():
@@ -265,16 +256,9 @@ class PylonCamera(Camera):
                 self.incomplete += 1
                 raise DeviceFault(f"Basler camera {self.serial}: incomplete frame ({result.GetErrorDescription()})")
             block = int(result.BlockID)
-            if self._last_block is not None and block > self._last_block + 1:
-                self.dropped += block - self._last_block - 1
-            self._last_block = block
+            self._count_frame_id(block)
             pixels = np.array(result.GetArray(), copy=True)
             # the exposure the camera applied at the last configure (read back then, not once per frame)
             return RawFrame(pixels, self._exposure_s, float(result.TimeStamp) * self._tick_s, block)
         finally:
             result.Release()
-
-    def status(self) -> dict[str, Any]:
-        return {**super().status(), "stack": "pylon", "serial": self.serial, "dropped": self.dropped,
-                "incomplete": self.incomplete, "pixel_format": getattr(self, "pixel_format", None),
-                "binning": self.options.binning}  # fmt: skip

@@ -103,12 +103,12 @@ def _hv(transport: str) -> Callable[[dict, ElectrodeLayout], MirrorDriver]:
 
 def _camera(kind: str) -> Callable[[dict], Camera]:
     def make(options: dict) -> Camera:
-        from . import aravis_camera, cameras, pylon_camera
+        from . import aravis_camera, cameras, genicam_camera, pylon_camera
 
         model, cls = {
             "opencv": (cameras.OpenCVCameraOptions, cameras.OpenCVCamera),
             "replay": (cameras.ReplayCameraOptions, cameras.ReplayCamera),
-            "genicam": (cameras.GenICamCameraOptions, cameras.GenICamCamera),
+            "genicam": (genicam_camera.GenICamCameraOptions, genicam_camera.GenICamCamera),
             "pylon": (pylon_camera.PylonCameraOptions, pylon_camera.PylonCamera),
             "aravis": (aravis_camera.AravisCameraOptions, aravis_camera.AravisCamera),
         }[kind]

@@ -34,23 +34,6 @@ def add_parser(sub) -> None:
     p.add_argument("--json", action="store_true", help="one JSON document on stdout")
 
 
-def _genicam(producers: list[str]) -> list[dict[str, str]]:
-    from harvesters.core import Harvester
-
-    h = Harvester()
-    try:
-        for path in producers:
-            h.add_file(path, check_existence=True)
-        h.update()
-        return [
-            {"stack": "genicam", "vendor": d.vendor, "model": d.model, "serial": d.serial_number,
-             "user_id": d.user_defined_name, "interface": d.tl_type}
-            for d in h.device_info_list
-        ]  # fmt: skip
-    finally:
-        h.reset()
-
-
 def find(producers: list[str]) -> tuple[list[dict[str, str]], list[dict[str, str]]]:
     """(cameras found, stacks missing or not asked, each with what to do)."""
     cameras, missing = [], []
@@ -68,7 +51,9 @@ def find(producers: list[str]) -> tuple[list[dict[str, str]], list[dict[str, str
         elif not producers:
             missing.append({"stack": stack, "why": "no GenTL producer given", "install": "aoctl cameras --cti FILE"})
         else:
-            cameras += _genicam(producers)
+            from drivers.genicam_camera import list_cameras as genicam_cameras
+
+            cameras += genicam_cameras(producers)
     return cameras, missing
 
 

@@ -53,8 +53,8 @@ def read_npz(path: str | os.PathLike, what: str = "an .npz file") -> dict[str, n
     if not head.startswith(b"PK"):
         kind = "empty" if not head else "not a zip archive"
         raise InputError(f"{p}: not {what} ({kind}; an .npz is the zip archive numpy.savez writes)")
-    try:
-        with np.load(p, allow_pickle=False) as z:
+    try:  # numpy opens a path itself and leaves it open when the archive is broken: open it here
+        with p.open("rb") as f, np.load(f, allow_pickle=False) as z:
             return {key: z[key] for key in z.files}
     except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as e:
         raise InputError(f"{p}: not a readable .npz archive ({type(e).__name__}: {str(e).splitlines()[0]})") from None
