@@ -21,7 +21,9 @@ import json
 import os
 import shutil
 import subprocess
+import threading
 import time
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -69,6 +71,48 @@ def _aravis_raw(cam):
         cam._stream.push_buffer(buffer)
 
     return grab
+
+
+def _genicam_raw(cam):
+    """One frame by harvesters' own calls on the driver's open camera: fetch, copy, queue back (the camera
+    free runs: no trigger, and none of the driver's letting go of frames that began before the call)."""
+
+    def grab():
+        buffer = cam._ia.fetch(timeout=2.0)
+        np.array(buffer.payload.components[0].data, copy=True)
+        buffer.queue()
+
+    return grab
+
+
+@contextmanager
+def loop_running():
+    """The default simulated bench's loop stepping on a thread of its own (its WFS frames rendered by the
+    simulator: more CPU than a camera's), for the cameras to be measured beside it; yields its step count."""
+    from aoctl.config import Config
+    from aoctl.devices import open_devices
+    from aoctl.session import build_loop
+
+    cfg = Config()
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        stop = threading.Event()
+        steps = [0]
+
+        def run():
+            while not stop.is_set():
+                loop.step()
+                steps[0] += 1
+
+        thread = threading.Thread(target=run, daemon=True)
+        thread.start()
+        try:
+            yield steps
+        finally:
+            stop.set()
+            thread.join()
 
 
 def measure(camera, frames: int, raw) -> dict:
@@ -131,8 +175,37 @@ def main() -> None:
     parser.add_argument("--pixel-formats", nargs="+", default=["Mono8", "Mono10", "Mono12", "Mono16"],
                         help="each one the camera has is measured")  # fmt: skip
     parser.add_argument("--loop-steps", type=int, default=0, help="also the loop's frame to command (WFS via pylon)")
+    parser.add_argument("--with-loop", action="store_true", help="the cameras measured with the loop running")
     parser.add_argument("--out", type=Path, default=OUT)
     args = parser.parse_args()
+    with loop_running() if args.with_loop else nullcontext([0]) as loop_steps:
+        t0 = time.perf_counter()
+        rows = stacks(args)
+        loop_rate = loop_steps[0] / (time.perf_counter() - t0)
+    if args.with_loop:
+        print(f"the loop ran beside them at {loop_rate:.0f} steps/s")
+    print("| stack | ROI | driver: grab median / p99, frames/s, CPU per frame | the stack's own loop | "
+          "driver / own (median) | dropped, incomplete |")  # fmt: skip
+    print("|---|---|---|---|---|---|")
+    for r in rows:
+        d, o = r["driver"], r["own"]
+        print(f"| {r['stack']} ({r['pixel_format']}) | {args.roi} px | {d['median']:.2f} / {d['p99']:.2f} ms, "
+              f"{d['fps']:.0f}/s, {d['cpu_ms']:.2f} ms | {o['median']:.2f} / {o['p99']:.2f} ms, {o['fps']:.0f}/s, "
+              f"{o['cpu_ms']:.2f} ms | {d['median'] / o['median']:.2f} | "
+              f"{r['dropped']}, {r['incomplete']} |")  # fmt: skip
+    if args.loop_steps:
+        r = frame_to_command(args.loop_steps)
+        with args.out.open("a") as f:
+            f.write(json.dumps(r) + "\n")
+        print(
+            f"\nloop, WFS through {r['stack']} ({r['pixel_format']}, 1024 px), {r['steps']} steps: grab "
+            f"{r['grab_ms']:.1f} ms + delivery to command {r['latency_ms']:.1f} ms = {r['total_ms']:.1f} ms "
+            f"(p99 {r['total_p99_ms']:.1f}); residual {r['residual_rms_px']:.3f} px"
+        )
+
+
+def stacks(args) -> list[dict]:
+    """Each stack here, in each of `args.pixel_formats` its camera has; the rows, also appended to args.out."""
     os.environ.setdefault("PYLON_CAMEMU", "1")
     from drivers.camera import CameraSettings, Roi
     from drivers.errors import OutOfRange
@@ -169,27 +242,22 @@ def main() -> None:
         finally:
             fake.kill()
             fake.wait()
+    try:
+        import genicam
+
+        from drivers.genicam_camera import GenICamCamera, GenICamCameraOptions
+
+        viky = str(Path(genicam.__file__).parent / "viky.cti")  # the producer genicam ships: Mono8 only
+        camera = GenICamCamera(GenICamCameraOptions(producer=viky, serial_number="0", exposure_node="",
+                                                    gain_node=""), settings)  # fmt: skip
+        rows.append({"stack": "GenTL, genicam's simulated producer", **measure(camera, args.frames, _genicam_raw)})
+    except Exception as e:  # noqa: BLE001
+        print(f"genicam: {e}")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     with args.out.open("a") as f:
-        f.writelines(json.dumps({**r, "roi": args.roi, "frames": args.frames}) + "\n" for r in rows)
-    print("| stack | ROI | driver: grab median / p99, frames/s, CPU per frame | the stack's own loop | "
-          "driver / own (median) | dropped, incomplete |")  # fmt: skip
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        d, o = r["driver"], r["own"]
-        print(f"| {r['stack']} ({r['pixel_format']}) | {args.roi} px | {d['median']:.2f} / {d['p99']:.2f} ms, "
-              f"{d['fps']:.0f}/s, {d['cpu_ms']:.2f} ms | {o['median']:.2f} / {o['p99']:.2f} ms, {o['fps']:.0f}/s, "
-              f"{o['cpu_ms']:.2f} ms | {d['median'] / o['median']:.2f} | "
-              f"{r['dropped']}, {r['incomplete']} |")  # fmt: skip
-    if args.loop_steps:
-        r = frame_to_command(args.loop_steps)
-        with args.out.open("a") as f:
-            f.write(json.dumps(r) + "\n")
-        print(
-            f"\nloop, WFS through {r['stack']} ({r['pixel_format']}, 1024 px), {r['steps']} steps: grab "
-            f"{r['grab_ms']:.1f} ms + delivery to command {r['latency_ms']:.1f} ms = {r['total_ms']:.1f} ms "
-            f"(p99 {r['total_p99_ms']:.1f}); residual {r['residual_rms_px']:.3f} px"
-        )
+        f.writelines(json.dumps({**r, "roi": args.roi, "frames": args.frames, "with_loop": args.with_loop}) + "\n"
+                     for r in rows)  # fmt: skip
+    return rows
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
@@ -113,7 +113,6 @@ class AravisCamera(MachineVisionCamera):
 
     def __init__(self, options: AravisCameraOptions, settings: CameraSettings | None = None) -> None:
         super().__init__(options, settings)
-        self.reopened = 0
         self._cam = None
         self._stream = None
         self._exposure_s: float | None = None
@@ -323,9 +322,6 @@ class AravisCamera(MachineVisionCamera):
             return RawFrame(pixels, self._exposure_s, float(buffer.get_timestamp()) * 1e-9, frame_id)
         finally:
             self._stream.push_buffer(buffer)
-
-    def status(self) -> dict[str, Any]:
-        return {**super().status(), "reopened": self.reopened}
 
 
 def _line(e: Exception) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from aoctl.core.files import IMAGE_SUFFIXES, read_image, read_npz
 
 from .camera import Camera, CameraSettings
 from .errors import DeviceDisconnected, DeviceError, DeviceTimeout
+from .ownership import DeviceClaim
 
 
 class OpenCVCameraOptions(BaseModel):
@@ -25,17 +27,37 @@ class OpenCVCameraOptions(BaseModel):
     set_properties: bool = Field(True, description="push exposure and gain to the device")
 
 
+def v4l2_node(source: int | str) -> str | None:
+    """The V4L2 device node an OpenCV source names (an index, or a /dev path with its symlinks resolved);
+    None for files, URLs and pipelines, which no other process can take from us."""
+    if isinstance(source, int):
+        return f"/dev/video{source}"
+    return os.path.realpath(source) if source.startswith("/dev/") else None
+
+
 class OpenCVCamera(Camera):
-    """Any source cv2.VideoCapture opens; colour frames are converted to grey."""
+    """Any source cv2.VideoCapture opens; colour frames are converted to grey.  A V4L2 device is claimed by
+    its node (drivers/ownership.py): two processes never drive one camera."""
 
     def __init__(self, config: OpenCVCameraOptions, settings: CameraSettings | None = None) -> None:
         super().__init__(settings)
         self.config = config
         self.bit_depth = config.bit_depth
         self._cap = None
+        self._claim: DeviceClaim | None = None
         self.sensor_shape = (0, 0)
 
     def _open_device(self) -> None:
+        node = v4l2_node(self.config.source)
+        if node is not None:
+            self._claim = DeviceClaim.by_name(f"camera-v4l2-{node}", f"camera {node}")
+        try:
+            self._open_capture()
+        except BaseException:
+            self._do_close()
+            raise
+
+    def _open_capture(self) -> None:
         import cv2
 
         src = self.config.source
@@ -54,6 +76,9 @@ class OpenCVCamera(Camera):
         if self._cap is not None:
             self._cap.release()
             self._cap = None
+        if self._claim is not None:
+            self._claim.release()
+            self._claim = None
 
     def _configure(self, settings: CameraSettings) -> None:
         import cv2

@@ -101,7 +101,8 @@ class PylonCamera(MachineVisionCamera):
         pylon, genicam = _pylon()
         info = self._find(pylon)
         self.serial = info.GetSerialNumber()
-        self._claim = DeviceClaim.by_name(f"camera-pylon-{self.serial}", f"Basler camera {self.serial}")
+        if self._claim is None:  # opened again after it was gone: the claim was kept
+            self._claim = DeviceClaim.by_name(f"camera-pylon-{self.serial}", f"Basler camera {self.serial}")
         try:
             self._cam = pylon.InstantCamera(pylon.TlFactory.GetInstance().CreateDevice(info))
             self._cam.Open()
@@ -121,7 +122,7 @@ class PylonCamera(MachineVisionCamera):
             self._do_close()
             raise
 
-    def _do_close(self) -> None:
+    def _drop_device(self) -> None:
         cam, self._cam = self._cam, None
         if cam is not None:
             try:
@@ -131,6 +132,9 @@ class PylonCamera(MachineVisionCamera):
                 cam.DestroyDevice()
             except Exception as e:  # noqa: BLE001 - a camera gone mid-close must still release its claim
                 log.warning("Basler camera %s: close: %s", self.serial, str(e).splitlines()[0])
+
+    def _do_close(self) -> None:
+        self._drop_device()
         self._release_claim()
         if self._playback_dir is not None:
             shutil.rmtree(self._playback_dir, ignore_errors=True)
@@ -198,6 +202,7 @@ class PylonCamera(MachineVisionCamera):
             self._cam.StartGrabbing(pylon.GrabStrategy_OneByOne)
 
     def trigger(self) -> None:
+        self._ensure_open()
         self._start()
         try:
             if self._cam.WaitForFrameTriggerReady(1000, 0):  # 0: return on timeout
@@ -237,11 +242,14 @@ class PylonCamera(MachineVisionCamera):
 
     def _lost(self, e: Exception) -> DeviceError:
         if self._cam is not None and self._cam.IsCameraDeviceRemoved():
-            return DeviceDisconnected(f"Basler camera {self.serial} is gone ({str(e).splitlines()[0]})")
+            self._gone.set()
+            return DeviceDisconnected(f"Basler camera {self.serial} is gone ({str(e).splitlines()[0]}); "
+                                      "the next grab opens it again")  # fmt: skip
         return DeviceFault(f"Basler camera {self.serial}: {str(e).splitlines()[0]}")
 
     def _acquire(self, timeout_s: float) -> RawFrame:
         pylon, _ = _pylon()
+        self._ensure_open()
         self._start()
         try:
             result = self._cam.RetrieveResult(max(1, int(timeout_s * 1000)), pylon.TimeoutHandling_Return)
@@ -249,7 +257,8 @@ class PylonCamera(MachineVisionCamera):
             raise self._lost(e) from None
         if result is None or not result.IsValid():
             if self._cam.IsCameraDeviceRemoved():
-                raise DeviceDisconnected(f"Basler camera {self.serial} is gone")
+                self._gone.set()
+                raise DeviceDisconnected(f"Basler camera {self.serial} is gone; the next grab opens it again")
             raise DeviceTimeout(f"Basler camera {self.serial}: no frame within {timeout_s:g} s")
         try:
             if not result.GrabSucceeded():

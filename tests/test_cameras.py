@@ -113,3 +113,19 @@ def test_config_opens_the_simulated_bench_and_refuses_bad_devices(tmp_path):
         open_devices(mixed)
     with pytest.raises(InputError, match="missing"):
         open_devices(mixed.model_copy(update={"allow_simulated_with_real": True}))
+
+
+def test_a_v4l2_camera_is_claimed_by_its_node_and_a_file_source_is_nobodys(tmp_path):
+    from drivers.cameras import v4l2_node
+    from drivers.ownership import DeviceBusy, DeviceClaim
+
+    assert v4l2_node(7) == "/dev/video7" and v4l2_node(str(tmp_path / "x.avi")) is None
+    with DeviceClaim.by_name("camera-v4l2-/dev/video7", "camera /dev/video7"):
+        with pytest.raises(DeviceBusy, match="camera /dev/video7 is held"):
+            OpenCVCamera(OpenCVCameraOptions(source=7)).open()
+    # free again, and no such camera here: said, and the claim let go with it
+    cam = OpenCVCamera(OpenCVCameraOptions(source=7))
+    with pytest.raises(DeviceDisconnected, match="cannot open camera source 7"):
+        cam.open()
+    assert cam._claim is None
+    DeviceClaim.by_name("camera-v4l2-/dev/video7", "camera /dev/video7").release()  # nobody kept it

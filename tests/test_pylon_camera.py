@@ -191,3 +191,41 @@ def test_a_calibration_runs_on_simulated_frames_played_through_an_emulated_camer
     assert result.initial_true_strehl < 0.6 < result.iterations[-1].true_strehl
     assert through["frames"] == focal.status()["frames"] > 10  # every frame came through pylon
     assert through["dropped"] == 0 and through["incomplete"] == 0
+
+
+class _Removed:
+    """pylon's camera object as it behaves once the camera is unplugged: removed, and every grab raises
+    (the emulation cannot be unplugged; this is the SDK's edge, the rest is the real stack)."""
+
+    def __init__(self, cam):
+        self._cam = cam
+
+    def IsCameraDeviceRemoved(self):  # noqa: N802 - pylon's name
+        return True
+
+    def RetrieveResult(self, *args):  # noqa: N802
+        raise RuntimeError("Device has been removed from the PC")
+
+    def __getattr__(self, name):
+        return getattr(self._cam, name)
+
+
+def test_a_camera_gone_is_said_and_opened_again_with_its_settings_once_it_answers(monkeypatch):
+    with camera(pixel_format="Mono12") as cam:
+        cam.configure(roi=Roi(width=64, height=48))
+        cam.grab()
+        cam._cam = _Removed(cam._cam)
+        with pytest.raises(DeviceDisconnected, match="is gone .*the next grab opens it again"):
+            cam.grab()
+        real_find = cam._find
+        monkeypatch.setattr(cam, "_find", lambda pylon: (_ for _ in ()).throw(DeviceDisconnected("no camera")))
+        with pytest.raises(DeviceDisconnected, match="pylon camera 0815-0000 is gone; waiting for it to answer"):
+            cam.grab()  # still away
+        with pytest.raises(DeviceBusy):
+            camera().open()  # the claim is kept while it is away
+        monkeypatch.setattr(cam, "_find", real_find)
+        frame = cam.grab()  # back: opened again, its settings with it
+        assert frame.pixels.shape == (48, 64) and frame.pixels.max() <= 4095
+        assert cam.status()["reopened"] == 1
+    with camera() as again:  # and let go on close
+        assert again.grab().pixels.size
