@@ -18,11 +18,26 @@ Each check takes a factory returning a fresh, unopened device and fails with an 
 that says what the driver did; `run` closes every device the check made, whatever happened.
 The mirror checks write voltages within +-60 V (and 150 V behind the safety layer): run them on
 an emulator or a mirror that tolerates that.
+
+The fault checks also take `fault(device)`, a context manager inside which the device fails as
+the lab's own can (its emulator stops answering, its cable is pulled, the camera is killed):
+
+    @pytest.mark.parametrize("check", MIRROR_FAULT_CHECKS)
+    def test_acme_mirror_faults(check):
+        run_fault(check, lambda: acme_aoctl.make_mirror(...), emulator_silent)
+
+A fault must give a DeviceError within FAULT_BOUND_S (not a hang, not another exception), and
+the device must work again once the fault is over.  The lifecycle and frame checks follow what
+python-microscope's device test mixins check: idempotent open and close, reopening, frames whose
+shape and dtype follow the settings.
 """
 
 from __future__ import annotations
 
+import threading
+import time
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 
 import numpy as np
 
@@ -34,6 +49,9 @@ from .safety import SafeMirror, SafetyLimits
 
 MirrorFactory = Callable[[], MirrorDriver]
 CameraFactory = Callable[[], Camera]
+Fault = Callable[[Device], AbstractContextManager]  # inside it, the device fails
+FAULT_BOUND_S = 60.0  # a call on a failed device must end (raise) within this; generous: it catches hangs
+BACK_TRIES = 20  # grabs (0.5 s apart) a camera may take to deliver again once its fault is over
 LIMITS = SafetyLimits(min_v=-200, max_v=200, max_neighbour_delta_v=150, max_step_v=40, step_interval_s=0)
 
 
@@ -50,6 +68,28 @@ def run(check: Callable[[Callable[[], Device]], None], make: Callable[[], Device
     finally:
         for device in made:
             device.close()
+
+
+def run_fault(check: Callable[[Callable[[], Device], Fault], None], make: Callable[[], Device], fault: Fault) -> None:
+    """check(factory, fault), every device the factory made closed afterwards."""
+    run(lambda tracked: check(tracked, fault), make)
+
+
+def _error_within(call: Callable[[], object], bound_s: float = FAULT_BOUND_S) -> BaseException | None:
+    """What `call` raised (None if it returned); AssertionError if it did not end within bound_s."""
+    out: list[BaseException | None] = [None]
+
+    def target() -> None:
+        try:
+            call()
+        except BaseException as e:  # noqa: BLE001 - whatever it raised is the answer
+            out[0] = e
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    thread.join(bound_s)
+    assert not thread.is_alive(), f"a call on the failed device hung for more than {bound_s:g} s"
+    return out[0]
 
 
 def _allowed(n: int, seed: int) -> np.ndarray:
@@ -116,12 +156,53 @@ def mirror_behind_the_safety_layer_ramps_and_ends_safe(make: MirrorFactory) -> N
         m.close()
 
 
+def mirror_opens_and_closes_in_any_order(make: MirrorFactory) -> None:
+    m = make()
+    n = m.n_electrodes
+    m.close()  # closing a closed driver: nothing
+    m.open()
+    m.open()  # opening an open one: nothing
+    assert m.is_open, "open() twice left the driver closed"
+    v = _allowed(n, 11)
+    m.write(v)
+    assert np.abs(m.read_back() - m.quantize(v)).max() <= 1e-9 + m.resolution_v
+    m.close()
+    m.close()
+    assert not m.is_open and _raises(NotOpen, lambda: m.write(v)), "write() after close() must raise NotOpen"
+    m.status()  # a closed driver still describes itself
+    m.safety_report()
+    m.open()  # and opens again
+    try:
+        w = _allowed(n, 12)
+        m.write(w)
+        assert np.abs(m.read_back() - m.quantize(w)).max() <= 1e-9 + m.resolution_v, "reopened, it did not hold"
+    finally:
+        m.close()
+
+
 MIRROR_CHECKS = (
     mirror_describes_itself_before_it_is_opened,
     mirror_holds_what_it_was_sent,
     mirror_refuses_bad_vectors_and_keeps_what_it_held,
     mirror_behind_the_safety_layer_ramps_and_ends_safe,
+    mirror_opens_and_closes_in_any_order,
 )
+
+
+def mirror_whose_link_fails_is_said_and_works_once_it_is_back(make: MirrorFactory, fault: Fault) -> None:
+    m = make()
+    with SafeMirror(m, LIMITS) as safe:
+        safe.apply(_allowed(m.n_electrodes, 21))
+        with fault(m):
+            error = _error_within(lambda: safe.apply(_allowed(m.n_electrodes, 22)))
+        assert isinstance(error, DeviceError), f"a write on a failed link gave {error!r}, not a DeviceError"
+    with SafeMirror(m, LIMITS) as again:  # the link back: opened again, it works
+        v = _allowed(m.n_electrodes, 23)
+        again.apply(v)
+        assert np.abs(m.read_back() - m.quantize(v)).max() <= 1e-9 + m.resolution_v, "after the fault, not held"
+
+
+MIRROR_FAULT_CHECKS = (mirror_whose_link_fails_is_said_and_works_once_it_is_back,)
 
 
 # --- cameras -----------------------------------------------------------------------------
@@ -161,8 +242,67 @@ def camera_applies_its_settings_and_refuses_an_roi_beyond_the_sensor(make: Camer
         assert cam.settings == before, "a refused setting changed the camera"
 
 
+def camera_opens_and_closes_in_any_order(make: CameraFactory) -> None:
+    cam = make()
+    cam.close()  # closing a closed camera: nothing
+    cam.open()
+    cam.open()  # opening an open one: nothing
+    rows, cols = cam.sensor_shape
+    cam.configure(roi={"x": 0, "y": 0, "width": cols // 2, "height": rows // 2})
+    assert cam.grab().pixels.shape == (rows // 2, cols // 2)
+    cam.close()
+    cam.close()
+    assert not cam.status()["open"] and _raises(NotOpen, cam.grab), "grab() after close() must raise NotOpen"
+    cam.open()  # and opens again, with the settings it had
+    try:
+        assert cam.grab().pixels.shape == (rows // 2, cols // 2), "reopened, the camera lost its ROI"
+    finally:
+        cam.close()
+
+
+def camera_frames_follow_their_settings(make: CameraFactory) -> None:
+    cam = make()
+    with cam:
+        rows, cols = cam.sensor_shape
+        dtype = np.uint8 if cam.bit_depth <= 8 else np.uint16
+        for roi in (None, {"x": 0, "y": 0, "width": cols // 4 * 2, "height": rows // 4 * 2}):
+            cam.configure(roi=roi)
+            for exposure_s in (0.001, 0.004):
+                cam.configure(exposure_s=exposure_s)
+                f = cam.grab()
+                assert f.pixels.shape == cam.frame_shape, f"a {f.pixels.shape} frame, {cam.frame_shape} set"
+                assert f.pixels.dtype == dtype, f"{f.pixels.dtype} pixels from a {cam.bit_depth}-bit camera"
+                assert f.bit_depth == cam.bit_depth and int(f.pixels.max()) <= 2**cam.bit_depth - 1
+                assert abs(f.exposure_s - exposure_s) <= 0.1 * exposure_s + 1e-5, (
+                    f"exposure {exposure_s} s set, {f.exposure_s} s reported"
+                )
+
+
 CAMERA_CHECKS = (
     camera_refuses_to_grab_before_it_is_opened,
     camera_gives_numbered_frames_of_its_sensor_and_bit_depth,
     camera_applies_its_settings_and_refuses_an_roi_beyond_the_sensor,
+    camera_opens_and_closes_in_any_order,
+    camera_frames_follow_their_settings,
 )
+
+
+def camera_that_stops_is_said_and_delivers_again_once_it_is_back(make: CameraFactory, fault: Fault) -> None:
+    cam = make()
+    with cam:
+        cam.grab()
+        with fault(cam):
+            error = _error_within(lambda: cam.grab(timeout_s=1.0))
+        assert isinstance(error, DeviceError), f"a grab from a stopped camera gave {error!r}, not a DeviceError"
+        for _ in range(BACK_TRIES):  # a driver may take a few grabs to open it again
+            try:
+                frame = cam.grab(timeout_s=2.0)
+                break
+            except DeviceError:
+                time.sleep(0.5)
+        else:
+            raise AssertionError(f"the camera delivered nothing in {BACK_TRIES} grabs after its fault was over")
+        assert frame.pixels.shape == cam.frame_shape
+
+
+CAMERA_FAULT_CHECKS = (camera_that_stops_is_said_and_delivers_again_once_it_is_back,)

@@ -28,8 +28,9 @@ class SimMirror(MirrorDriver):
         self._disconnected = False
 
     def _do_open(self) -> None:
-        if self._disconnected:
+        if self._disconnected and self.bench.faults.mirror_disconnect_after is not None:
             raise DeviceDisconnected("simulated HV controller: disconnected")
+        self._disconnected = False  # the fault disarmed: plugged back
 
     def _do_close(self) -> None:
         pass

@@ -129,6 +129,11 @@ class HVFirmware:
         with self.lock:
             self._plan += [mode] * times
 
+    def behave(self) -> None:
+        """Drop the misbehaviours still planned."""
+        with self.lock:
+            self._plan.clear()
+
     def raise_fault(self, bit: int, now: float, persists: bool = True) -> None:
         """A fault condition appears (over-temperature, interlock...): latch it, disarm, ramp to safe."""
         with self.lock:

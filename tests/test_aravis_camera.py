@@ -7,6 +7,7 @@ The fake camera binds GigE Vision's port on 127.0.0.1, so one runs at a time."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -17,6 +18,7 @@ import time
 import numpy as np
 import pytest
 
+from drivers import testkit
 from drivers.aravis_camera import AravisCamera, AravisCameraOptions, list_cameras, unpack
 from drivers.camera import CameraSettings, Roi
 from drivers.errors import DeviceDisconnected, DeviceError, DeviceFault, DeviceTimeout, OutOfRange
@@ -155,6 +157,14 @@ def test_the_config_and_aoctl_cameras_name_it_like_any_driver(fake_camera, capsy
 
 
 @needs_stack
+@pytest.mark.slow
+@pytest.mark.parametrize("check", testkit.CAMERA_CHECKS, ids=lambda c: c.__name__)
+def test_the_driver_kit_passes(fake_camera, check):
+    settings = CameraSettings(exposure_s=0.002)
+    testkit.run(check, lambda: AravisCamera(AravisCameraOptions(serial_number=SERIAL), settings))
+
+
+@needs_stack
 @pytest.mark.slow  # seconds of GigE Vision timeouts; last of the camera tests: it kills the module's fake camera
 def test_a_camera_that_drops_off_the_network_is_said_and_opened_again_when_back(fake_camera):
     fake = fake_camera
@@ -179,6 +189,30 @@ def test_a_camera_that_drops_off_the_network_is_said_and_opened_again_when_back(
         finally:
             back.kill()
             back.wait()
+
+
+@needs_stack
+@pytest.mark.slow  # its own fake camera, after the module's
+def test_the_driver_kits_camera_that_stops_is_the_fake_camera_killed_and_restarted():
+    fake = [start_fake("AOCTLKIT")]
+
+    @contextlib.contextmanager
+    def killed(cam):
+        fake[0].kill()
+        fake[0].wait()
+        try:
+            yield
+        finally:
+            fake[0] = start_fake("AOCTLKIT")
+
+    settings = CameraSettings(exposure_s=0.002, roi=Roi(x=0, y=0, width=256, height=192))
+    try:
+        for check in testkit.CAMERA_FAULT_CHECKS:
+            testkit.run_fault(check, lambda: AravisCamera(AravisCameraOptions(serial_number="AOCTLKIT"), settings),
+                              killed)  # fmt: skip
+    finally:
+        fake[0].kill()
+        fake[0].wait()
 
 
 @needs_stack

@@ -68,6 +68,73 @@ def test_every_mirror_keeps_the_contract(name, check):
         testkit.run(check, factory)
 
 
+# --- the mirrors' faults: each a context giving a factory and the fault to inject ------------
+@contextlib.contextmanager
+def sim_mirror_unplugged() -> Iterator[tuple[Callable[[], MirrorDriver], testkit.Fault]]:
+    bench = SimulatedBench(layout=LAYOUT)
+
+    @contextlib.contextmanager
+    def unplugged(mirror):
+        bench.faults.mirror_disconnect_after = mirror.commands
+        try:
+            yield
+        finally:
+            bench.faults.mirror_disconnect_after = None
+
+    yield (lambda: SimMirror(bench)), unplugged
+
+
+@contextlib.contextmanager
+def hv_serial_silent() -> Iterator[tuple[Callable[[], MirrorDriver], testkit.Fault]]:
+    with EmulatedHVController(N, latency_s=0.002) as emu:
+
+        @contextlib.contextmanager
+        def silent(mirror):
+            emu.misbehave("no_reply", 10_000)  # every request lost on the line
+            try:
+                yield
+            finally:
+                emu.behave()
+
+        yield (lambda: HVController(HVControllerOptions(port=emu.port, timeout_s=0.2), LAYOUT)), silent
+
+
+@contextlib.contextmanager
+def hv_usb_unplugged() -> Iterator[tuple[Callable[[], MirrorDriver], testkit.Fault]]:
+    backend = EngineBackend(HVControllerEngine(N))
+
+    def make() -> MirrorDriver:
+        transport = UsbTransport(VID, PID, backend=backend)
+        return HVController(HVControllerOptions(transport="usb", timeout_s=0.05), LAYOUT, transport=transport)
+
+    @contextlib.contextmanager
+    def unplugged(mirror):
+        backend.unplugged = True
+        try:
+            yield
+        finally:
+            backend.unplugged = False
+
+    yield make, unplugged
+
+
+MIRROR_FAULTS: dict[str, Callable[[], contextlib.AbstractContextManager]] = {
+    "sim-unplugged": sim_mirror_unplugged,
+    "hv-serial-pty-silent": hv_serial_silent,
+    "hv-usb-fake-unplugged": hv_usb_unplugged,
+}
+SLOW_FAULTS = {"hv-serial-pty-silent"}  # seconds of the driver's timeouts and retries
+
+
+@pytest.mark.parametrize("check", testkit.MIRROR_FAULT_CHECKS, ids=lambda c: c.__name__)
+@pytest.mark.parametrize(
+    "name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW_FAULTS else n for n in sorted(MIRROR_FAULTS)]
+)
+def test_every_mirror_survives_its_faults(name, check):
+    with MIRROR_FAULTS[name]() as (factory, fault):
+        testkit.run_fault(check, factory, fault)
+
+
 # --- the cameras --------------------------------------------------------------------------
 def _grey_frames(n: int, shape: tuple[int, int], top: int, dtype) -> list[np.ndarray]:
     return [np.full(shape, (i + 1) * top // (n + 1), dtype) for i in range(n)]
@@ -96,6 +163,23 @@ CAMERAS: dict[str, Callable] = {
 @pytest.mark.parametrize("name", sorted(CAMERAS))
 def test_every_camera_keeps_the_contract(name, check, tmp_path):
     testkit.run(check, lambda: CAMERAS[name](tmp_path))
+
+
+@pytest.mark.parametrize("role", ["wfs", "focal"])
+def test_a_simulated_camera_unplugged_is_said_and_delivers_again(role):
+    bench = SimulatedBench()
+    make = (lambda: SimShackHartmannCamera(bench)) if role == "wfs" else (lambda: SimFocalCamera(bench))
+
+    @contextlib.contextmanager
+    def unplugged(camera):
+        bench.faults.unplugged.add(role)
+        try:
+            yield
+        finally:
+            bench.faults.unplugged.discard(role)
+
+    for check in testkit.CAMERA_FAULT_CHECKS:
+        testkit.run_fault(check, make, unplugged)
 
 
 def test_the_kit_closes_what_a_failing_check_opened():

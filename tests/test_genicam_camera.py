@@ -25,6 +25,7 @@ except ImportError:
         raise
     pytest.skip("harvesters not installed (pip install 'aoctl[genicam]')", allow_module_level=True)
 
+from drivers import testkit
 from drivers.camera import CameraSettings, Roi
 from drivers.errors import DeviceDisconnected, DeviceFault, OutOfRange
 from drivers.genicam_camera import GenICamCamera, GenICamCameraOptions, list_cameras
@@ -116,3 +117,13 @@ def test_the_config_names_it_and_aoctl_cameras_asks_the_producer(capsys):
     assert main(["cameras", "--json", "--cti", VIKY]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert {"0", "1", "2"} <= {c["serial"] for c in doc["cameras"] if c["stack"] == "genicam"}
+
+
+LIFECYCLE = (testkit.camera_refuses_to_grab_before_it_is_opened, testkit.camera_opens_and_closes_in_any_order)
+
+
+@pytest.mark.parametrize("check", LIFECYCLE, ids=lambda c: c.__name__)
+def test_the_driver_kits_lifecycle_checks_pass(check):
+    """The kit's other checks set exposures, which this producer's cameras cannot: those are refusals above."""
+    testkit.run(check, lambda: GenICamCamera(GenICamCameraOptions(producer=VIKY, serial_number="1", exposure_node="",
+                                                                  gain_node="")))  # fmt: skip

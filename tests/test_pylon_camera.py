@@ -19,6 +19,7 @@ except ImportError:
         raise
     pytest.skip("pypylon not installed (pip install 'aoctl[pylon]')", allow_module_level=True)
 
+from drivers import testkit
 from drivers.camera import CameraSettings, Roi
 from drivers.errors import DeviceDisconnected, OutOfRange
 from drivers.ownership import DeviceBusy
@@ -229,3 +230,8 @@ def test_a_camera_gone_is_said_and_opened_again_with_its_settings_once_it_answer
         assert cam.status()["reopened"] == 1
     with camera() as again:  # and let go on close
         assert again.grab().pixels.size
+
+
+@pytest.mark.parametrize("check", testkit.CAMERA_CHECKS, ids=lambda c: c.__name__)
+def test_the_driver_kit_passes(check):
+    testkit.run(check, lambda: PylonCamera(PylonCameraOptions(serial_number=SERIAL)))
