@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from aoctl import __version__
 from aoctl.core.errors import AoctlError, InputError, describe_validation_error
 
-from . import calibrate, cameras, daemon, grab, train
+from . import calibrate, cameras, check_bench, daemon, grab, train
 from .common import say, with_flags
 
 if TYPE_CHECKING:
@@ -129,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     calibrate.add_report_parser(sub)
     cameras.add_parser(sub)
     grab.add_parser(sub)
+    check_bench.add_parser(sub)
     daemon.add_parsers(sub)
     return parser
 
@@ -332,6 +333,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace, object], int]] = {
     "report": lambda args, config: calibrate.cmd_report(args),
     "serve": daemon.cmd_serve,
     "cameras": cameras.cmd_cameras,
+    "check-bench": check_bench.cmd_check_bench,
     "grab": grab.cmd_grab,
 }
 

@@ -48,7 +48,7 @@ from .calibration_settings import CalibrationSettings
 from .diversity_check import DiversityCheck, measure_diversity, wfs_scale
 from .loop import ClosedLoop
 from .orientation import OrientationCheck, check_orientation
-from .planning import plan_change
+from .planning import LAMBDA_D_PER_WAVE, plan_change
 from .registration import FocalRegistration, RegistrationError
 from .run_record import Notes, RunRecorder, new_run_dir, write_config
 from .strehl import focus_image
@@ -73,7 +73,6 @@ __all__ = [
 # (drivers/heartbeat.py): one that hangs longer leaves the mirror to the controller's watchdog
 RECONSTRUCTION_LEASE_S = 600.0
 POINTING_TESTED_LD = 1.0  # planes this far (lambda F/D) from their mean position are reconstructed as co-pointed
-LAMBDA_D_PER_WAVE = 4.0  # the focal spot moves 4 lambda/D per wave (RMS) of Noll 2 or 3
 
 
 @dataclass

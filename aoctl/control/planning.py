@@ -24,6 +24,7 @@ UNSEEN_SLACK_V = 1.0
 # With hold_pointing and a budget, the pointing moves only where holding it exactly costs this much Strehl (as
 # UNSEEN_WORTH_STREHL): on a mirror whose tilt it does not need, the spot stays put (docs/decisions.md)
 POINTING_WORTH_STREHL = 0.001
+LAMBDA_D_PER_WAVE = 4.0  # the focal spot moves 4 lambda/D per wave (RMS) of Noll 2 or 3
 
 
 def dm_to_zernike(loop: ClosedLoop) -> np.ndarray:
@@ -77,7 +78,7 @@ def plan_change(
     plans, and only where the room they make is worth UNSEEN_WORTH_STREHL (else they stay at rest).
     With `pointing` (Noll 2, 3 in waves) tip/tilt are held there too, and the plan without them says
     what holding them costs; where that is POINTING_WORTH_STREHL or more they are held within
-    `budget_waves` of it (RMS of Noll 2, 3: 4 lambda/D per wave) in the free plan's direction.
+    `budget_waves` of it (RMS of Noll 2, 3: LAMBDA_D_PER_WAVE) in the free plan's direction.
     Returns the Noll change j = 1..N those voltages make, tip/tilt included (piston 0): the loop
     holds what they make rather than spend volts on tilt.
     """
