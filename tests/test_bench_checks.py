@@ -146,3 +146,20 @@ def test_a_plate_with_little_tilt_stroke_of_its_own_fails_the_tip_tilt_check():
     assert not stroke["tip/tilt stroke"].passed and min(tilt) < bench_checks.MIN_PROBE_WAVES
     assert "register_focal = false, or a tip/tilt mount" in stroke["tip/tilt stroke"].says
     assert stroke["defocus stroke"].passed  # a bimorph's own: curvature
+
+
+def test_aoctl_check_bench_prints_a_line_per_check_and_exits_by_them(tmp_path, capsys):
+    from aoctl.cli.main import main
+    from tests.daemon_rig import write_config
+
+    cfg = write_config(tmp_path)
+    assert main(["--config", str(cfg), "check-bench", "--json"]) == 0
+    report = bench_checks.BenchReport.model_validate_json(capsys.readouterr().out)
+    assert report.passed and len(report.checks) == 8
+    weak = tmp_path / "weak.toml"  # the plate without tip/tilt stroke of its own, as above
+    text = cfg.read_text().replace("[mirror.safety]\n", "[mirror.safety]\nmin_v = -150.0\nmax_v = 150.0\n")
+    weak.write_text(text + '\n[sim.mirror]\nplate = "free"\ntilt_share = 0.0\n')
+    assert main(["--config", str(weak), "check-bench"]) == 1
+    lines = capsys.readouterr().out.splitlines()
+    assert any(line.startswith("FAIL") and "tip/tilt stroke" in line for line in lines)
+    assert lines[-1].startswith("a check failed")
