@@ -80,6 +80,26 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         {"sim": {"mirror": {"plate": "free", "tilt_share": 0.15}}, "calibration": {"register_focal": False}},
         "the weak-tilt plate without registration (an aligned focal camera), the pointing rule in force",
     ),
+    "piezo-hysteresis-creep": (
+        {"sim": {"mirror": {"piezo": {"hysteresis_v": 4.0, "creep_fraction": 0.1, "creep_tau_s": 5.0}}}},
+        "piezo play of 4 V and 10 % of each step arriving late (5 s)",
+    ),
+    "layout-8-12-12-16": (
+        {
+            "mirror": {
+                "layout": {
+                    "rings": [
+                        {"inner_mm": 0, "outer_mm": 25, "count": 8},
+                        {"inner_mm": 25, "outer_mm": 40, "count": 12, "angle0_deg": 15},
+                        {"inner_mm": 40, "outer_mm": 50, "count": 12},
+                        {"inner_mm": 50, "outer_mm": 60, "count": 16, "angle0_deg": 12},
+                    ],
+                    "solid": 1,
+                }
+            }
+        },
+        "another 48-segment layout: 8, 12, 12 segments over the aperture and 16 on the rim",
+    ),
 }
 
 
