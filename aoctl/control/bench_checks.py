@@ -1,4 +1,5 @@
-"""Checks of a bench before a calibration trusts it: the mirror and both cameras together.
+"""Checks of a bench before a calibration trusts it, the mirror and both cameras together: a procedure
+(it drives the mirror through its channels and the loop, and leaves both as it found them).
 
 What the independent benches showed matters, measured on the devices as they are (the driver
 kit, drivers/testkit.py, checks each device alone):
