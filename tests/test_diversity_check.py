@@ -7,6 +7,7 @@ import torch
 from aoctl.control.diversity_check import (
     DIVERSITY_TOLERANCE,
     DiversityCheck,
+    focal_path_advice,
     measure_diversity,
     second_moments,
     symmetric_planes,
@@ -106,3 +107,18 @@ def test_the_advice_follows_from_where_the_diversity_was_lost():
     unknown = DiversityCheck(scale=0.91, configured_waves=0.5)
     assert unknown.made_by_mirror and unknown.focal_path_off  # no WFS figure: as before
     assert wfs_scale(None, d) is None and wfs_scale(np.zeros(2), np.array([0.0, 0.5])) is None
+
+
+def test_the_advice_names_the_registration_where_its_probes_carried_coma():
+    """Bench variant weak-tilt-plate, seed 313: probes with 0.7 waves of coma per wave of tilt registered
+    0.215 lambda F/D per pixel on a 0.25 camera, and the diversity then read 0.877 x with no stop or relay."""
+    from aoctl.control.acquisition import COUPLED_SHARE
+
+    check = DiversityCheck(scale=0.877, configured_waves=0.5, wfs_scale=1.0)
+    assert check.focal_path_off
+    coupled = focal_path_advice(check, 0.7, COUPLED_SHARE)
+    assert "0.877 x" in coupled and "0.70 waves of coma" in coupled and "register_focal = false" in coupled
+    assert "relay" not in coupled
+    for rigid in (0.01, None):  # probes of pure tilt, or no registration: the optics
+        advice = focal_path_advice(check, rigid, COUPLED_SHARE)
+        assert "check the focal path's relay optics" in advice and "coma" not in advice

@@ -204,6 +204,14 @@ class DiversityAcquisition:
         finally:
             self.loop.set_reference(reference)
         self.loop.converge()
+        reg = reg.model_copy(update={"companion_share": companion})
+        if companion > COUPLED_SHARE:
+            self.notes.warn(
+                f"{reg.summary()}: measured with tip/tilt probes that carried {companion:.2f} waves of other shapes "
+                "(coma) per wave of tilt, which move the spot as well: the pixel scale and turn are those of the "
+                "spot's moves, and may not be the optics'. Compare the scale with the focal path's lambda F/D per "
+                "pixel"
+            )
         self.registration = reg
         self.canonical = CanonicalFrames(reg, self.shape, c.pixel_scale)
         log.info("%s (%s)", reg.summary(), "pixel for pixel" if self.canonical.exact else "resampled")

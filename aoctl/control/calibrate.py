@@ -34,7 +34,7 @@ from aoctl.core.progress import StepCallback, silent
 from calibration.dataset import PhaseDiversitySet
 from drivers.truth import BenchTruth
 
-from .acquisition import CANCELLED, DiversityAcquisition, model_shape
+from .acquisition import CANCELLED, COUPLED_SHARE, DiversityAcquisition, model_shape
 from .calibration_policy import BestSoFar, converged, damping_after, update_gain
 from .calibration_result import (
     Acquisition,
@@ -45,7 +45,7 @@ from .calibration_result import (
     StrehlEstimate,
 )
 from .calibration_settings import CalibrationSettings
-from .diversity_check import DiversityCheck, measure_diversity, wfs_scale
+from .diversity_check import DiversityCheck, focal_path_advice, measure_diversity, wfs_scale
 from .loop import ClosedLoop
 from .orientation import OrientationCheck, check_orientation
 from .planning import LAMBDA_D_PER_WAVE, plan_change
@@ -170,12 +170,9 @@ class Calibration:
                     "nearer what the mirror can hold"
                 )
             if check.focal_path_off:
-                self.notes.warn(
-                    f"{check.summary()}: the focal camera sees {check.relative:.3f} x the defocus the WFS saw made, "
-                    "so its pupil is not the WFS's view of the mirror (a relay magnification or a stop); the "
-                    "registered pixel scale is off by about as much, and the reconstruction assumes the configured "
-                    "diversity: check the focal path's relay optics"
-                )
+                reg = self.acquisition.registration
+                coupled = None if reg is None else reg.companion_share
+                self.notes.warn(f"{check.summary()}: {focal_path_advice(check, coupled, COUPLED_SHARE)}")
         self.diversity_check = check
         return check
 

@@ -65,6 +65,26 @@ class DiversityCheck(BaseModel):
         )
 
 
+def focal_path_advice(check: DiversityCheck, coupled_share: float | None, coupled_limit: float) -> str:
+    """What to check where the focal camera sees the mirror's defocus scaled against the WFS (`focal_path_off`):
+    the registration's pixel scale where its probes carried coma (`coupled_share` above `coupled_limit`, waves
+    per wave of tilt: the frames are resampled through that scale, which scales the measured diversity
+    alike), else the focal path's relay optics."""
+    seen = f"the focal camera sees {check.relative:.3f} x the defocus the WFS saw made"
+    if coupled_share is not None and coupled_share > coupled_limit:
+        return (
+            f"{seen}, measured through the registered pixel scale, and the registration's probes carried "
+            f"{coupled_share:.2f} waves of coma per wave of tilt, which moves the spot more than the tilt alone: that "
+            "scale is the likelier cause. Set calibration.pixel_scale from the focal path's optics and "
+            "register_focal = false, then see whether this stays"
+        )
+    return (
+        f"{seen}, so its pupil is not the WFS's view of the mirror (a relay magnification or a stop); the "
+        "registered pixel scale is off by about as much, and the reconstruction assumes the configured "
+        "diversity: check the focal path's relay optics"
+    )
+
+
 def wfs_scale(wfs_defocus: np.ndarray | None, diversity: np.ndarray) -> float | None:
     """The diversity the WFS saw made (its Noll 4 on the planes at -a and +a, waves) over the configured
     one; None without those planes or a measurement."""

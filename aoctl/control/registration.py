@@ -59,6 +59,12 @@ class FocalRegistration(BaseModel):
         description="the standard error of pixel_scale from the probes' misfit, as a share of it (None: measured "
         "before it was kept)",
     )
+    companion_share: float | None = Field(
+        None,
+        description="waves of other modes (coma) per wave of tilt the probes carried (None: not recorded); above "
+        "COUPLED_SHARE (acquisition.py) the spot moved with the coma as well, so the pixel scale and turn are "
+        "the moves', not the optics'",
+    )
     time: float = Field(0.0, description="when it was measured, s since the epoch")
 
     @property
