@@ -27,7 +27,9 @@ from sim.settings import BenchSettings, WfsSettings
 from tests.bench_rig import config
 
 
-@pytest.mark.parametrize("offset", [(0.0, 0.0), (13.3, -20.7), pytest.param((-31.0, 8.4), marks=pytest.mark.slow)])
+@pytest.mark.parametrize(
+    "offset", [(13.3, -20.7)] + [pytest.param(o, marks=pytest.mark.slow) for o in ((0.0, 0.0), (-31.0, 8.4))]
+)
 def test_the_wfs_beam_and_lattice_are_found_where_the_simulator_put_them(offset):
     bench = SimulatedBench(BenchSettings(wfs=WfsSettings(beam_offset_px=offset, bias_adu=30.0)))
     with SimShackHartmannCamera(bench) as cam:

@@ -136,6 +136,7 @@ def test_kill_9_of_the_daemon_mid_writes_keeps_the_last_acknowledged_reference(t
     assert k in (acknowledged[-1], acknowledged[-1] + 1)  # the last acknowledged, or the one being written
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_an_unreadable_state_stops_the_start_and_is_left_untouched(tmp_path):
     cfg = write_config(tmp_path)
     state = tmp_path / "state" / "state.json"

@@ -108,6 +108,7 @@ def test_two_cameras_of_one_producer_in_one_process_and_each_claimed_by_its_seri
         GenICamCamera(GenICamCameraOptions(producer="/nowhere/x.cti")).open()
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_the_config_names_it_and_aoctl_cameras_asks_the_producer(capsys):
     from aoctl.cli.main import main
 
@@ -122,6 +123,7 @@ def test_the_config_names_it_and_aoctl_cameras_asks_the_producer(capsys):
 LIFECYCLE = (testkit.camera_refuses_to_grab_before_it_is_opened, testkit.camera_opens_and_closes_in_any_order)
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 @pytest.mark.parametrize("check", LIFECYCLE, ids=lambda c: c.__name__)
 def test_the_driver_kits_lifecycle_checks_pass(check):
     """The kit's other checks set exposures, which this producer's cameras cannot: those are refusals above."""

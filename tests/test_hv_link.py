@@ -57,7 +57,11 @@ def test_a_slow_controller_with_jitter_stays_in_sync(latency_s):
         assert audit(emu, m.driver) == []
 
 
-@pytest.mark.parametrize("mode", ["late", "wrong_seq", "duplicate", "garbled", "short", "no_reply", "apply_silently"])
+@pytest.mark.parametrize(
+    "mode",
+    ["late", "duplicate", "no_reply"]
+    + [pytest.param(m, marks=pytest.mark.slow) for m in ("wrong_seq", "garbled", "short", "apply_silently")],
+)  # the slow ones: 1.4 s each, the README's command stays under 3 min
 def test_stray_late_and_broken_replies_never_desynchronise_the_link(mode):
     with EmulatedHVController(N, latency_s=0.02, baudrate=115200) as emu:
         emu.late_s = 0.7  # beyond the host's timeout: it retries, then the late reply arrives

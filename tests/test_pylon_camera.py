@@ -150,6 +150,7 @@ def test_an_emulated_camera_plays_given_pixels_back_exactly(pixel_format):
             cam.play(np.full((64, 96), 2**cam.bit_depth))
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_a_simulated_cameras_frames_come_through_pylon_unchanged():
     from aoctl.devices import open_devices
     from sim.playback import PlayedCamera
@@ -211,6 +212,7 @@ class _Removed:
         return getattr(self._cam, name)
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_a_camera_gone_is_said_and_opened_again_with_its_settings_once_it_answers(monkeypatch):
     with camera(pixel_format="Mono12") as cam:
         cam.configure(roi=Roi(width=64, height=48))
@@ -232,6 +234,7 @@ def test_a_camera_gone_is_said_and_opened_again_with_its_settings_once_it_answer
         assert again.grab().pixels.size
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 @pytest.mark.parametrize("check", testkit.CAMERA_CHECKS, ids=lambda c: c.__name__)
 def test_the_driver_kit_passes(check):
     testkit.run(check, lambda: PylonCamera(PylonCameraOptions(serial_number=SERIAL)))
