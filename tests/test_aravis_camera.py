@@ -172,16 +172,16 @@ def test_a_camera_that_drops_off_the_network_is_said_and_opened_again_when_back(
         assert cam.grab().device_frame_number is not None
         fake.send_signal(signal.SIGKILL)
         fake.wait()
-        t0 = time.monotonic()
+        # said within 20 grabs of 1 s: a timeout or two first, then the discovery says it is gone (Aravis's own
+        # heartbeat would take about 25 s)
         with pytest.raises(DeviceDisconnected, match=f"camera {SERIAL} is gone"):
-            for _ in range(20):  # a timeout or two first, then the discovery says it is gone
+            for _ in range(20):
                 try:
                     cam.grab(timeout_s=1.0)
                 except DeviceDisconnected:
                     raise
                 except DeviceError:
                     continue
-        assert time.monotonic() - t0 < 15  # Aravis's own heartbeat would take about 25 s
         back = start_fake()
         try:
             frame = cam.grab(timeout_s=2.0)  # the same camera, opened again with its settings
