@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -20,6 +22,7 @@ def loaded_by(module: str) -> list[str]:
     return json.loads(out.stdout)
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_the_reconstruction_loads_no_application_driver_or_simulator():
     loaded = loaded_by("calibration.reconstruct")
     assert "calibration.reconstruct" in loaded
@@ -27,6 +30,7 @@ def test_the_reconstruction_loads_no_application_driver_or_simulator():
     assert above == []
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_the_control_layer_loads_no_simulator():
     loaded = loaded_by("aoctl.control.calibrate")
     assert "aoctl.control.loop" in loaded

@@ -1,6 +1,7 @@
 """The constrained fit: the best volts the safety limits allow for a linear target."""
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -25,6 +26,7 @@ def test_constrained_fit_on_two_electrodes_is_the_exact_optimum():
     assert np.allclose(v, [300.0, 100.0], atol=0.01)
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 2**31 - 1))
 def test_constrained_fit_is_allowed_and_no_allowed_direction_improves_it(seed):

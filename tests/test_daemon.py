@@ -145,6 +145,7 @@ def test_reference_is_saved_before_the_reply_and_has_a_history(daemon):
             c.request("reference.restore", back=0)
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_a_shot_freezes_the_mirror_for_its_window_then_the_loop_resumes(daemon):
     mirror, runner = daemon.system.devices.mirror, daemon.system.runner
     with daemon.client() as c:
@@ -590,6 +591,7 @@ def test_without_curve_no_client_can_learn_the_holders_routing_id_and_become_it(
         assert daemon.system.loop.config.gain != 0.1
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_an_idle_daemon_sends_heartbeats_and_describes_itself(daemon):
     beats = Listener(daemon.config, ["heartbeat"], count=3, timeout_s=10.0).join(30)
     assert len(beats) == 3 and [b["seq"] for b in beats] == list(range(beats[0]["seq"], beats[0]["seq"] + 3))

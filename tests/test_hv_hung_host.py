@@ -52,6 +52,7 @@ def test_a_hung_control_path_ends_at_safe_though_the_heartbeat_thread_lives():
         assert audit_outputs(emu.outputs, CAL.to_volts, -250, 250, 150, 50 + CAL.lsb_v, pairs) == []
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_a_control_path_that_vouches_keeps_the_mirror_where_it_put_it():
     """Renewals every 0.1 s against a 3 s lease: the watchdog never fires while the path speaks, even idle."""
     lim = limits(lease_s=3.0)

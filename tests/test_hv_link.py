@@ -59,8 +59,11 @@ def test_a_slow_controller_with_jitter_stays_in_sync(latency_s):
 
 @pytest.mark.parametrize(
     "mode",
-    ["late", "duplicate", "no_reply"]
-    + [pytest.param(m, marks=pytest.mark.slow) for m in ("wrong_seq", "garbled", "short", "apply_silently")],
+    ["no_reply"]
+    + [
+        pytest.param(m, marks=pytest.mark.slow)
+        for m in ("late", "duplicate", "wrong_seq", "garbled", "short", "apply_silently")
+    ],  # fmt: skip
 )  # the slow ones: 1.4 s each, the README's command stays under 3 min
 def test_stray_late_and_broken_replies_never_desynchronise_the_link(mode):
     with EmulatedHVController(N, latency_s=0.02, baudrate=115200) as emu:
@@ -161,6 +164,7 @@ def test_watchdog_ramps_to_safe_when_the_host_goes_silent(caplog):
         assert "watchdog expired" in caplog.text
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_heartbeats_keep_an_idle_link_armed():
     with EmulatedHVController(N, latency_s=0.02) as emu:
         hv = driver(emu, watchdog_s=1.5)
@@ -216,6 +220,7 @@ def test_open_ramps_an_unsafe_held_state_to_safe_in_small_steps():
         assert all(b <= a + 600 / 65535 for a, b in zip(excess, excess[1:], strict=False))  # never worse
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_an_unconfirmed_write_leaves_the_state_unknown_until_read_back():
     with EmulatedHVController(N) as emu:
         hv = driver(emu, retries=0, watchdog_s=10.0)

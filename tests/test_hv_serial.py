@@ -60,6 +60,7 @@ def test_transient_faults_are_retried(emulator, mode):
         assert np.allclose(hv.read_back(), 10.0, atol=0.01)
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_unanswered_set_raises_and_says_it_was_not_applied(emulator):
     with driver(emulator, retries=1) as hv:
         hv.write(np.full(N, 5.0))

@@ -61,6 +61,7 @@ def test_a_signal_mid_ramp_ends_at_safe_within_the_limits(signum, after_vectors,
         assert audit(emu) == []
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 @pytest.mark.parametrize("transport", ["serial", "usb"])
 def test_after_sigkill_the_controller_watchdog_reaches_safe_by_itself(transport):
     watchdog_s = 0.8

@@ -32,6 +32,7 @@ def test_usb_bulk_round_trip_in_packets(fake):
     assert fake.claimed == set()
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_usb_retries_and_timeouts(fake):
     with controller(fake, retries=1) as hv:
         fake.engine.misbehave("no_reply", times=1)

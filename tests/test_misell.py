@@ -102,6 +102,7 @@ def test_stages_are_named_in_the_order_they_run():
     assert HybridOptions(misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs"]
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_the_stages_search_on_a_coarse_model_and_end_on_the_full_one():
     """At 30 modes (256-px model) the stages' starts run on 128 px; what they return is
     the full model's optimum, so its objective is the full model's at its coefficients."""

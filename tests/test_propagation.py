@@ -102,6 +102,7 @@ def test_twin_image_ambiguity_and_diversity_resolves_it():
     assert np.abs(i2[0] - i1[0]).max() > 0.05 * peak
 
 
+@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_batched_float32_matches_float64_and_is_differentiable():
     rng = np.random.default_rng(2)
     a = sample_coefficients(10, 4, rng)
