@@ -168,7 +168,6 @@ def test_no_mode_within_the_matrix_noise_is_integrated(rig):
         loop.update_control()
 
 
-@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_volts_another_channel_puts_on_the_unseen_modes_go_back_to_rest(rig):
     """150 V of the plate's null pattern on the flat channel (a flat file made elsewhere) is stroke the
     sensors never see: the running loop takes it back to rest, and the focus does not change."""
@@ -462,7 +461,6 @@ def test_realisable_changes_stay_within_what_the_mirror_can_make(rig):
     assert realisable(loop, huge, 25)[10] < 5.0
 
 
-@pytest.mark.slow  # seconds: the README's command stays under 3 min
 def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
     """A change beyond reach is cut to what the mirror makes within its limits; the loop, given the
     reference moved by it, makes that change at the WFS (it lands where the plan did)."""
