@@ -17,11 +17,13 @@ from calibration.settings import ReconstructionSettings
 from drivers.camera import CameraSettings
 from drivers.mirror import ElectrodeLayout
 from drivers.safety_limits import SafetyLimits
+from drivers.tiptilt import TipTiltLimits
 from drivers.wfs_geometry import WfsGeometry
 from sim.settings import BenchSettings
 
 from .control.calibration_settings import CalibrationSettings
 from .control.loop_settings import LoopSettings
+from .control.tiptilt import TipTiltServoSettings
 from .core.config_file import config_document
 from .core.errors import InputError, describe_validation_error
 from .daemon.settings import DaemonSettings
@@ -54,6 +56,15 @@ class CameraDeviceSettings(_Section):
     settings: CameraSettings = CameraSettings()
 
 
+class TipTiltSettings(TipTiltServoSettings):
+    """[tiptilt]: a tip/tilt mount in the common path, if the lab has one (docs/devices.md): the loop hands it
+    the tilt, so the mirror spends no stroke on it and the focal spot is held at no cost to the mirror."""
+
+    driver: str = Field("", description="'' (none) | sim | an 'aoctl.tiptilt' entry point")
+    options: dict = Field(default_factory=dict, description="driver options")
+    limits: TipTiltLimits = TipTiltLimits()
+
+
 class Config(_Section):
     allow_simulated_with_real: bool = Field(
         False, description="open simulated devices beside real ones (status and telemetry say which)"
@@ -66,6 +77,7 @@ class Config(_Section):
     mirror: MirrorSettings = MirrorSettings()
     wfs_camera: CameraDeviceSettings = CameraDeviceSettings()
     focal_camera: CameraDeviceSettings = CameraDeviceSettings()
+    tiptilt: TipTiltSettings = TipTiltSettings()
     sim: BenchSettings = BenchSettings()
     daemon: DaemonSettings = DaemonSettings()
 

@@ -18,14 +18,15 @@ from dataclasses import dataclass, field
 
 from drivers.camera import Camera
 from drivers.channels import MirrorChannels
-from drivers.registry import DriverContext, make_camera, make_mirror, opened
+from drivers.registry import DriverContext, make_camera, make_mirror, make_tiptilt, opened
 from drivers.safety import SafeMirror
+from drivers.tiptilt import TipTiltMount
 from drivers.truth import BenchTruth
 
 from .config import CameraDeviceSettings, Config
 from .core.errors import InputError
 
-ROLES = ("mirror", "wfs_camera", "focal_camera")
+ROLES = ("mirror", "wfs_camera", "focal_camera")  # and "tiptilt" where a mount is configured
 log = logging.getLogger("aoctl.devices")
 
 
@@ -39,6 +40,7 @@ class Devices:
     bench: object | None = None  # the SimulatedBench itself, for tests and benchmarks (faults, drift)
     simulated: tuple[str, ...] = ()  # the roles of ROLES that are simulated
     _stack: ExitStack = field(default_factory=ExitStack, repr=False)
+    tiptilt: TipTiltMount | None = None  # the tip/tilt mount, where [tiptilt] names one
 
     def close(self) -> None:
         self._stack.close()
@@ -54,6 +56,8 @@ def simulated_roles(config: Config) -> tuple[str, ...]:
     """The device roles `config` simulates; InputError if it mixes them with real ones unasked, or
     names a real mirror without its electrode layout."""
     drivers = {role: getattr(config, role).driver for role in ROLES}
+    if config.tiptilt.driver:
+        drivers["tiptilt"] = config.tiptilt.driver
     sims = tuple(role for role, name in drivers.items() if name == "sim")
     reals = [f"{role} ({name})" for role, name in drivers.items() if name != "sim"]
     if sims and reals and not config.allow_simulated_with_real:
@@ -75,7 +79,7 @@ def open_devices(config: Config) -> Devices:
     The simulator's truth, or one a driver package offers through its DriverContext, goes to
     Devices.truth (drivers.truth: None on hardware)."""
     sims = simulated_roles(config)
-    if sims and len(sims) < len(ROLES):
+    if sims and len(sims) < len(ROLES) + bool(config.tiptilt.driver):
         log.warning("simulated devices beside real ones (allow_simulated_with_real): %s", ", ".join(sims))
     bench = None
     if sims:
@@ -113,8 +117,16 @@ def open_devices(config: Config) -> Devices:
 
         wfs = camera(config.wfs_camera, "wfs")
         focal = camera(config.focal_camera, "focal")
+        mount = None
+        t = config.tiptilt
+        if t.driver == "sim":
+            from sim.devices import SimTipTiltMount
+
+            mount = enter(SimTipTiltMount(bench, t.limits), t.driver)
+        elif t.driver:
+            mount = enter(make_tiptilt(t.driver, t.options, t.limits, context.for_role("tiptilt")), t.driver)
         truth = bench if bench is not None else context.truth
-        return Devices(mirror, MirrorChannels(mirror), wfs, focal, truth, bench, sims, stack)
+        return Devices(mirror, MirrorChannels(mirror), wfs, focal, truth, bench, sims, stack, tiptilt=mount)
     except BaseException:
         stack.close()
         raise

@@ -23,6 +23,7 @@ from .control.calibrate import (
     write_config,
 )
 from .control.loop import REFERENCE_MODES, ClosedLoop
+from .control.tiptilt import TipTiltServo
 from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 from .control.wfs_pupil import find_pupil
 from .core.errors import InputError
@@ -44,7 +45,8 @@ def build_loop(devices: Devices, config: Config) -> ClosedLoop:
         sub = grid_subapertures(config.wfs, shape)
     wfs = ShackHartmann(sub, config.wfs, saturation=float(2**cam.bit_depth - 1))
     modal = ModalReconstructor(sub, config.wfs, REFERENCE_MODES)
-    return ClosedLoop(devices.channels, cam, wfs, modal, config.loop)
+    servo = None if devices.tiptilt is None else TipTiltServo(devices.tiptilt, config.tiptilt)
+    return ClosedLoop(devices.channels, cam, wfs, modal, config.loop, servo)
 
 
 def focal_model_shape(devices: Devices, config: Config) -> tuple[int, int]:

@@ -100,6 +100,14 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         },
         "another 48-segment layout: 8, 12, 12 segments over the aperture and 16 on the rim",
     ),
+    "weak-tilt-plate-mount": (
+        {"sim": {"mirror": {"plate": "free", "tilt_share": 0.15}}, "tiptilt": {"driver": "sim"}},
+        "the weak-tilt plate with a tip/tilt mount (axes turned 12 deg) holding the pointing and making the probes",
+    ),
+    "free-plate-mount-mirrored": (
+        {"sim": {"mirror": {"plate": "free"}, "focal": {"flip_x": True}}, "tiptilt": {"driver": "sim"}},
+        "a free-edge plate with a tip/tilt mount, the focal camera mirrored",
+    ),
 }
 
 

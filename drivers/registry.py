@@ -6,6 +6,8 @@ A driver package declares, in its pyproject.toml,
     acme-hv = "acme_aoctl:make_mirror"        # (options: dict, layout[, context=]) -> MirrorDriver
     [project.entry-points."aoctl.cameras"]
     acme-cam = "acme_aoctl:make_camera"       # (options: dict[, context=]) -> Camera
+    [project.entry-points."aoctl.tiptilt"]
+    acme-tt = "acme_aoctl:make_tiptilt"       # (options: dict, limits[, context=]) -> TipTiltMount
 
 and `driver = "acme-hv"` in config.toml selects it.  A factory that takes a `context` keyword gets a
 DriverContext: the device's role, the mirror's layout, a dict shared by every factory of one opening
@@ -29,9 +31,10 @@ from aoctl.core.errors import AoctlError, InputError, describe_validation_error
 from .camera import Camera
 from .errors import DeviceError
 from .mirror import ElectrodeLayout, MirrorDriver
+from .tiptilt import TipTiltLimits, TipTiltMount
 from .truth import BenchTruth
 
-MIRROR_GROUP, CAMERA_GROUP = "aoctl.mirrors", "aoctl.cameras"
+MIRROR_GROUP, CAMERA_GROUP, TIPTILT_GROUP = "aoctl.mirrors", "aoctl.cameras", "aoctl.tiptilt"
 
 
 class DriverFailed(DeviceError):
@@ -42,7 +45,7 @@ class DriverFailed(DeviceError):
 class DriverContext:
     """What a factory may know beyond its options: one per device, `shared` and the truth per opening."""
 
-    role: str  # "mirror", "wfs" or "focal"
+    role: str  # "mirror", "wfs", "focal" or "tiptilt"
     layout: ElectrodeLayout
     shared: dict = field(default_factory=dict)
     _truth: list = field(default_factory=list)  # shared by the contexts of one opening
@@ -148,6 +151,15 @@ def make_camera(name: str, options: dict, context: DriverContext | None = None) 
     if not isinstance(camera, Camera):
         raise InputError(f"driver {name!r} did not return a Camera")
     return camera
+
+
+def make_tiptilt(name: str, options: dict, limits: TipTiltLimits, context: DriverContext | None = None) -> TipTiltMount:
+    """A lab's tip/tilt mount from its entry point (no mount driver ships built in: their protocols vary
+    by maker); the factory gets the configured limits, which the mount then enforces."""
+    mount = _call(_lookup(name, {}, TIPTILT_GROUP), name, context, options, limits)
+    if not isinstance(mount, TipTiltMount):
+        raise InputError(f"driver {name!r} did not return a TipTiltMount")
+    return mount
 
 
 def opened(device, name: str):

@@ -53,7 +53,7 @@ class Faults:
         self.mirror_naks_after: int | None = None
         self.mirror_disconnect_after: int | None = None
         self.saturate: dict[str, float] = {}
-        self.unplugged: set[str] = set()  # cameras ("wfs", "focal") off their bus until plugged back
+        self.unplugged: set[str] = set()  # devices ("wfs", "focal", "tiptilt") off their bus until plugged back
 
     def camera_timeout(self, camera: str, frames: int = 1) -> None:
         with self._lock:
@@ -89,6 +89,7 @@ class SimulatedBench:
         self._drift_amp = _protocol_like(max(DRIFT_MODES) + 1, ab.drift_rms_waves, self.rng)[list(DRIFT_MODES)]
         self.dm = BimorphMirror(s.mirror, self.layout)
         self.volts = np.zeros(self.dm.n_electrodes)
+        self.mount_urad = np.zeros(2)  # where the tip/tilt mount stands (sim.devices.SimTipTiltMount), urad
         self._t_sim = 0.0
         self._t0 = time.monotonic()
         self.faults = Faults()
@@ -175,6 +176,19 @@ class SimulatedBench:
         c[idx] += self._drift_amp * np.sin(2 * np.pi * t / period + self._drift_phase)
         return c
 
+    def set_mount(self, position_urad: np.ndarray) -> None:
+        with self._lock:
+            self.mount_urad = np.array(position_urad, float)
+        self.advance(self.settings.mount.settle_s)
+
+    def mount_coefficients(self) -> np.ndarray:
+        """Noll coefficients (waves) the tip/tilt mount puts on both paths: tip and tilt only."""
+        m = self.settings.mount
+        t = np.deg2rad(m.rotation_deg)
+        c = np.zeros(self.n_modes)
+        c[1:3] = m.waves_per_urad * (np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]) @ self.mount_urad)
+        return c
+
     def ncpa_coefficients(self) -> np.ndarray:
         c = np.zeros(self.n_modes)
         c[: len(self.ncpa)] = self.ncpa
@@ -186,13 +200,13 @@ class SimulatedBench:
     # --- truth -------------------------------------------------------------------------
     def wfs_wavefront(self) -> np.ndarray:
         """What the WFS sees at its sample points (L, m, m), waves."""
-        state = np.concatenate([self.common_coefficients(), self._effective_volts()])
+        state = np.concatenate([self.common_coefficients() + self.mount_coefficients(), self._effective_volts()])
         w = self._wfs_matrix @ torch.as_tensor(state, dtype=torch.float32)
         return w.view(self.wfs.sample_x.shape)
 
     def focus_wavefront(self, jitter: bool = False) -> np.ndarray:
         """The focus path's wavefront (N, N) in waves on the focal pupil grid: common + DM + NCPA."""
-        c = self.common_coefficients() + self.ncpa_coefficients()
+        c = self.common_coefficients() + self.mount_coefficients() + self.ncpa_coefficients()
         w = np.tensordot(c, self._focal_zernike, 1) + np.tensordot(self._effective_volts(), self._focal_dm, 1)
         j = self.settings.focal.jitter_lambda_d
         if jitter and j > 0:  # pointing jitter: a wavefront a * x (x in pupil radii) moves the spot 2a lambda/D

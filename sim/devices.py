@@ -10,6 +10,7 @@ import numpy as np
 from drivers.camera import Camera, CameraSettings, RawFrame
 from drivers.errors import DeviceDisconnected, DeviceFault, DeviceTimeout
 from drivers.mirror import MirrorDriver
+from drivers.tiptilt import TipTiltLimits, TipTiltMount
 
 from .bench import SimulatedBench
 
@@ -57,6 +58,36 @@ class SimMirror(MirrorDriver):
         if self._disconnected:
             raise DeviceDisconnected("simulated HV controller: link lost")
         return self.bench.volts.copy()
+
+
+class SimTipTiltMount(TipTiltMount):
+    """The tip/tilt mount on the simulated bench (its optics: [sim.mount])."""
+
+    simulated = True
+    role = "tiptilt"
+
+    def __init__(self, bench: SimulatedBench, limits: TipTiltLimits | None = None) -> None:
+        super().__init__(limits)
+        self.bench = bench
+
+    def _do_open(self) -> None:
+        self._check_plugged()
+
+    def _do_close(self) -> None:
+        pass
+
+    def _check_plugged(self) -> None:
+        if self.role in self.bench.faults.unplugged:
+            raise DeviceDisconnected("simulated tip/tilt mount: link lost (unplugged)")
+
+    def _move(self, position: np.ndarray) -> None:
+        self._check_plugged()
+        self.bench.set_mount(position)
+
+    def position(self) -> np.ndarray:
+        self._check_open()
+        self._check_plugged()
+        return self.bench.mount_urad.copy()
 
 
 class _SimCamera(Camera):

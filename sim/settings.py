@@ -84,6 +84,18 @@ class TimingSettings(_Section):
     dm_settle_s: float = Field(0.01, ge=0, description="mirror settling time after a command, s")
 
 
+class MountSettings(_Section):
+    """The simulated tip/tilt mount (sim.devices.SimTipTiltMount), in the common path before the mirror."""
+
+    waves_per_urad: float = Field(
+        0.004, gt=0, description="Noll 2/3 waves RMS of wavefront tilt per urad of the mount's axes (both paths)"
+    )
+    rotation_deg: float = Field(
+        12.0, ge=-180, le=180, description="the mount's axes turned from the WFS's x and y: the loop measures it"
+    )
+    settle_s: float = Field(0.005, ge=0, description="settling time after a move, s")
+
+
 class BenchSettings(_Section):
     seed: int = Field(0, ge=0, description="draws the aberrations and the noise")
     mirror: BimorphSettings = BimorphSettings()
@@ -91,3 +103,4 @@ class BenchSettings(_Section):
     wfs: WfsSettings = WfsSettings()
     focal: FocalSettings = FocalSettings()
     timing: TimingSettings = TimingSettings()
+    mount: MountSettings = MountSettings()

@@ -57,9 +57,15 @@ def print_result(result, plots, as_json: bool, seconds: float) -> None:
 
 def pointing_line(result) -> str | None:
     """What the pointing rule cost: the fitting limit with the spot held and free (a simulator's truth), and
-    the last update's plan's own figure (any bench); None when there is neither."""
+    the last update's plan's own figure (any bench); with a tip/tilt mount, what it did.  None when there is
+    nothing to say."""
     cost = next((i.pointing_cost_strehl for i in reversed(result.iterations) if not i.rejected), None)
-    parts = []
+    mount = result.tiptilt
+    parts = [] if mount is None else [mount.line()]
+    if mount is not None and mount.measured:
+        if result.fitting_limit_free_strehl is not None:
+            parts.append(f"fitting limit {result.fitting_limit_free_strehl:.3f}, the spot held by the mount")
+        return f"pointing: {'; '.join(parts)}"
     if result.fitting_limit_held_strehl is not None:
         parts.append(
             f"fitting limit {result.fitting_limit_held_strehl:.3f} with the focal spot held, "

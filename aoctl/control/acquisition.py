@@ -28,6 +28,8 @@ from .frame_stack import BORDER_PX, aligned_mean
 from .loop import ClosedLoop
 from .planning import tilt_probes
 from .registration import (
+    MIN_PROBE_WAVES,
+    PROBE_ORDER,
     PROBE_WAVES,
     PROBES,
     CanonicalFrames,
@@ -35,6 +37,7 @@ from .registration import (
     RegistrationError,
     check_stroke,
     measure,
+    pure_probes,
 )
 from .run_record import Notes, RunRecorder
 from .settle import grab_settled
@@ -185,10 +188,7 @@ class DiversityAcquisition:
                 exposure_set[0] = True
             return np.mean([self.grab() for _ in range(max(c.frames_per_plane, PROBE_FRAMES))], axis=0), tilt
 
-        probes = tilt_probes(self.loop, reference, c.modes, PROBE_WAVES)
-        least = check_stroke(probes)
-        if least < 0.95 * PROBE_WAVES:
-            log.info("registration probes of %.3f waves: what this mirror makes of %g", least, PROBE_WAVES)
+        probes = self._probes(reference)
         companion = max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in probes)
         try:
             reg = measure(image_at, self.camera.frame_shape, time.time(), probes)
@@ -221,6 +221,30 @@ class DiversityAcquisition:
             self.notes.warn(f"the focal camera changed since the last calibration's registration: {changed}")
         self.recorder.registration(reg)
         return reg
+
+    def _probes(self, reference: np.ndarray) -> list[np.ndarray]:
+        """The registration's probes from `reference`: pure tip/tilt made by the tip/tilt mount where it holds
+        the tilt (as large as its limits allow, up to PROBE_WAVES), else what the mirror makes of them within
+        its limits.  RegistrationError naming the device when they would be under MIN_PROBE_WAVES."""
+        c = self.config
+        if self.loop.mount_holds_tilt:
+            fit = self.loop.modal_fit_matrix()
+            directions = [sign * np.eye(2)[j - 1] for j, sign in PROBE_ORDER]
+            room = min(self.loop.tiptilt.reach_waves(fit, directions))
+            if room < MIN_PROBE_WAVES:
+                raise RegistrationError(
+                    f"focal registration: the tip/tilt mount can move the beam by at most {room:.3f} waves of tip/"
+                    f"tilt within its limits ([tiptilt.limits]) from where it stands, and the probes need "
+                    f"{MIN_PROBE_WAVES:g}: recentre the mount or widen its limits"
+                )
+            waves = min(PROBE_WAVES, room)
+            log.info("registration probes of %.3f waves, made by the tip/tilt mount", waves)
+            return pure_probes(waves)
+        probes = tilt_probes(self.loop, reference, c.modes, PROBE_WAVES)
+        least = check_stroke(probes)
+        if least < 0.95 * PROBE_WAVES:
+            log.info("registration probes of %.3f waves: what this mirror makes of %g", least, PROBE_WAVES)
+        return probes
 
     def grab(self) -> np.ndarray:
         """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle); a cancel

@@ -254,6 +254,7 @@ class Calibration:
             fitting_limit_unlimited_strehl=self._fitting_limit(within_limits=False),
             fitting_limit_held_strehl=self._fitting_limit(within_limits=True, hold_pointing=True),
             fitting_limit_free_strehl=self._fitting_limit(within_limits=True, hold_pointing=False),
+            tiptilt=None if self.loop.tiptilt is None else self.loop.tiptilt.summary(),
         )
         self.recorder.result(result)
         return result
@@ -352,7 +353,14 @@ class Calibration:
         g = update_gain(k, state.damping, c)
         change = np.zeros_like(state.reference)
         change[: c.modes] = -g * state.estimate[: c.modes]
-        if c.realisable_update:
+        if c.realisable_update and self.loop.mount_holds_tilt:
+            # the tip/tilt mount holds the pointing: the mirror's plan is the free one, and the tilt it makes
+            # stays off the reference, where the mount takes it away (aoctl/control/tiptilt.py)
+            planned = plan_change(self.loop, change, c.modes, fine=initial[c.modes :])
+            change, self._room_strehl = planned.change, planned.room_strehl
+            change[1:3] = 0.0
+            self._pointing_cost = 0.0
+        elif c.realisable_update:
             pointing = initial[1:3] if c.hold_pointing else None
             planned = plan_change(
                 self.loop,
@@ -407,6 +415,7 @@ class Calibration:
             return None
         mirror = self.loop.channels.mirror
         hold = self.config.hold_pointing if hold_pointing is None else hold_pointing
+        hold = hold and not self.loop.mount_holds_tilt  # a mount holds the spot at no cost to the mirror
         if within_limits:
             return self.truth.fitting_limit_strehl(mirror.limits, mirror.neighbours, hold_pointing=hold)
         return self.truth.fitting_limit_strehl(None, None, hold_pointing=hold)

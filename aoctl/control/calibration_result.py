@@ -15,6 +15,7 @@ from aoctl.core.estimate import StrehlEstimate
 from .diversity_check import DiversityCheck
 from .orientation import OrientationCheck
 from .registration import FocalRegistration
+from .tiptilt import TipTiltSummary
 from .unseen import UnseenVolts
 
 
@@ -91,6 +92,9 @@ class CalibrationResult(BaseModel):
     )
     fitting_limit_free_strehl: float | None = Field(
         None, description="simulated bench only: the fit within the safety limits with the focal spot free to move"
+    )
+    tiptilt: TipTiltSummary | None = Field(
+        None, description="the tip/tilt mount that held the pointing, where the lab has one ([tiptilt])"
     )
     truth_available: bool = Field(
         False,

@@ -28,6 +28,7 @@ from .interaction import InteractionMeasurement
 from .loop_policy import parked, settled
 from .loop_settings import LoopSettings
 from .settle import grab_settled
+from .tiptilt import TipTiltServo
 from .unseen import rest_volts, unseen_part
 from .wfs import Measurement, ModalReconstructor, ShackHartmann
 
@@ -43,6 +44,7 @@ DROPPED_LEAK = 0.1
 # Noll modes of the reference: more than the calibration corrects, so that a reference moved by what the
 # mirror makes (its finer shapes included) is one the loop can reach
 REFERENCE_MODES = 45
+TIPTILT_POKES = "interaction matrix: tip/tilt mount"  # the step its measurement reports
 
 
 @dataclass(frozen=True)
@@ -79,8 +81,10 @@ class ClosedLoop:
         wfs: ShackHartmann,
         modal: ModalReconstructor,
         config: LoopSettings,
+        tiptilt: TipTiltServo | None = None,
     ) -> None:
         self.channels, self.camera, self.wfs, self.modal, self.config = channels, camera, wfs, modal, config
+        self.tiptilt = tiptilt  # a tip/tilt mount takes the tilt off the mirror once its interaction is measured
         self.interaction: np.ndarray | None = None
         self.interaction_noise: np.ndarray | None = None  # (2S, E) half the difference of its two passes
         self.control: ControlMatrix | None = None
@@ -99,16 +103,40 @@ class ClosedLoop:
 
     def measure_interaction_matrix(self, step_progress: StepCallback = silent) -> np.ndarray:
         """Push-pull pokes of each electrode (and then each mirror mode) on top of the current command
-        (aoctl/control/interaction.py): (2S, E) px per volt, with its noise; the control matrix follows."""
+        (aoctl/control/interaction.py): (2S, E) px per volt, with its noise; then the tip/tilt mount's two axes
+        where there is one (aoctl/control/tiptilt.py); the control matrix follows."""
         measurement = InteractionMeasurement(self.channels, self.measure, self.wfs.sub.count, self.config)
         measured = measurement.run(step_progress)
+        if self.tiptilt is not None:
+            step_progress(TIPTILT_POKES, 0, 1)
+            self.tiptilt.measure_interaction(lambda: self.measure().stacked())
+            step_progress(TIPTILT_POKES, 1, 1)
         self.interaction, self.interaction_noise = measured.matrix, measured.noise
         self.update_control()
         return self.interaction
 
+    @property
+    def mount_holds_tilt(self) -> bool:
+        """A tip/tilt mount with a measured interaction takes the tilt off the mirror."""
+        return self.tiptilt is not None and self.tiptilt.interaction is not None
+
+    def mirror_view(self, slopes: np.ndarray | None) -> np.ndarray | None:
+        """(2S, ...) slopes as the mirror's control sees them: with the mount's directions projected out where
+        the mount holds the tilt (rows of non-finite values stay so)."""
+        if slopes is None or not self.mount_holds_tilt:
+            return slopes
+        bad = ~np.all(np.isfinite(slopes), axis=tuple(range(1, np.ndim(slopes))))
+        out = self.tiptilt.project_out(np.nan_to_num(slopes))
+        out[bad] = np.nan
+        return out
+
     def update_control(self) -> None:
-        """The control matrix from the interaction matrix and the loop config (zonal or modal)."""
-        self.control = control_matrix(self.interaction, self.config, self.modal_fit_matrix(), self.interaction_noise)
+        """The control matrix from the interaction matrix and the loop config (zonal or modal); with a mount
+        that holds the tilt, of the mirror's response less what the mount makes."""
+        self.control = control_matrix(
+            self.mirror_view(self.interaction), self.config, self.modal_fit_matrix(),
+            self.mirror_view(self.interaction_noise),
+        )  # fmt: skip
         self._saturated_fit = None
         note = self.noise_note()
         if note:
@@ -192,6 +220,10 @@ class ClosedLoop:
         slopes, valid = m.stacked()
         error = np.where(valid, slopes - self.reference_slopes(), 0.0)
         rms = float(np.sqrt(np.mean(error[valid] ** 2))) if valid.any() else float("nan")
+        full_error = error
+        if self.mount_holds_tilt:  # the mount takes its share; the mirror the rest
+            self.tiptilt.step(error)
+            error = self.mirror_view(error)
         mirror = self.channels.mirror
         held = self.channels.get("loop")
         others = self.channels.total() - held
@@ -220,7 +252,7 @@ class ClosedLoop:
         s.steps += 1
         s.residual_rms_px = rms
         s.valid_subapertures = int(m.valid.sum())
-        s.residual_rms_waves = float(wavefront_rms(self.modal.fit(error, valid)))
+        s.residual_rms_waves = float(wavefront_rms(self.modal.fit(full_error, valid)))
         s.history.append(rms)
         return rms
 
@@ -252,7 +284,7 @@ class ClosedLoop:
         """(2S, E) the interaction matrix with the dropped modes' columns taken out: what a dropped mode
         seems to do is (mostly) noise, so no fit may use it to move the slopes; it only ever makes room."""
         dropped = self.control.dropped
-        d = np.nan_to_num(self.interaction)
+        d = np.nan_to_num(self.mirror_view(self.interaction))
         return d - (d @ dropped.T) @ dropped
 
     def parked(self) -> bool:

@@ -105,6 +105,14 @@ class CameraStatus(_Result):
     focal: CameraCounts
 
 
+class TipTiltStatus(_Result):
+    measured: bool = Field(description="its interaction is measured: it holds the tilt (else the mirror does)")
+    position_urad: list[float] | None = Field(description="where it was last driven, urad (x, y); null: not yet")
+    moves: int
+    saturations: int = Field(description="loop steps whose mount position was clipped at its limits")
+    limits_urad: dict[str, list[float]]
+
+
 class StatusResult(_Result):
     daemon: DaemonInfo
     loop: LoopStatus
@@ -117,6 +125,7 @@ class StatusResult(_Result):
     shot: ShotStatus | None = Field(description="while the mirror is frozen for a shot")
     telemetry: TelemetryCounts
     cameras: CameraStatus = Field(description="each camera's frame counts, as its driver reports them")
+    tiptilt: TipTiltStatus | None = Field(None, description="the tip/tilt mount ([tiptilt]); null: none configured")
     control: ControlInfo
 
 

@@ -135,6 +135,7 @@ class Matrices(BaseModel):
     interaction: np.ndarray  # (2S, E) px / V
     control: np.ndarray  # (E, 2S) V / px
     noise: np.ndarray | None = None  # (2S, E) px / V, the interaction matrix's noise (older files: None)
+    tiptilt: np.ndarray | None = None  # (2S, 2) px / urad, the tip/tilt mount's (None: no mount measured)
     modes_kept: int
     time: float
 
@@ -203,6 +204,7 @@ class StateStore:
                 modes_kept=int(z["modes_kept"]),
                 time=float(z["time"]),
                 noise=z["noise"].astype(float) if "noise" in z else None,
+                tiptilt=z["tiptilt"].astype(float) if "tiptilt" in z else None,
             )
         except InputError as e:
             raise InputError(f"{e}; move it away and measure again") from None
@@ -212,7 +214,10 @@ class StateStore:
             raise InputError(f"{p}: matrix shapes {m.interaction.shape} and {m.control.shape} do not match")
         if m.noise is not None and m.noise.shape != m.interaction.shape:
             raise InputError(f"{p}: noise matrix {m.noise.shape} does not match the interaction matrix")
-        for name, matrix in (("interaction", m.interaction), ("control", m.control), ("noise", m.noise)):
+        if m.tiptilt is not None and m.tiptilt.shape != (m.interaction.shape[0], 2):
+            raise InputError(f"{p}: tip/tilt matrix {m.tiptilt.shape} does not match the interaction matrix")
+        matrices = (("interaction", m.interaction), ("control", m.control), ("noise", m.noise), ("tiptilt", m.tiptilt))
+        for name, matrix in matrices:
             if matrix is not None and not np.all(np.isfinite(matrix)):
                 raise InputError(f"{p}: the {name} matrix holds non-finite values; move it away and measure again")
         return m
@@ -257,13 +262,21 @@ class StateStore:
             self._save_state()
 
     def set_matrices(
-        self, interaction: np.ndarray, control: np.ndarray, modes_kept: int, noise: np.ndarray | None = None
+        self,
+        interaction: np.ndarray,
+        control: np.ndarray,
+        modes_kept: int,
+        noise: np.ndarray | None = None,
+        tiptilt: np.ndarray | None = None,
     ) -> None:
-        m = Matrices(interaction=interaction, control=control, modes_kept=modes_kept, time=time.time(), noise=noise)
+        m = Matrices(
+            interaction=interaction, control=control, modes_kept=modes_kept, time=time.time(), noise=noise,
+            tiptilt=tiptilt,
+        )  # fmt: skip
 
         def write(f) -> None:
             buf = io.BytesIO()
-            extra = {} if m.noise is None else {"noise": m.noise}
+            extra = {name: a for name, a in (("noise", m.noise), ("tiptilt", m.tiptilt)) if a is not None}
             np.savez(buf, interaction=m.interaction, control=m.control, modes_kept=m.modes_kept, time=m.time, **extra)
             f.write(buf.getvalue())
 

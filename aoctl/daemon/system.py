@@ -90,8 +90,31 @@ class AOSystem:
             return
         self.loop.interaction = m.interaction
         self.loop.interaction_noise = m.noise
+        self._restore_tiptilt(m.tiptilt)
         self.loop.update_control()
         log.info("restored the interaction matrix of %s", time.ctime(m.time))
+
+    def _restore_tiptilt(self, saved: np.ndarray | None) -> None:
+        """The mount's saved interaction onto the servo; without it (or without a mount) the mirror holds the
+        tilt, and an event says so where that changed."""
+        servo = self.loop.tiptilt
+        if servo is None:
+            if saved is not None:
+                self.telemetry.event(
+                    "state", "the saved matrices hold a tip/tilt mount's, and no [tiptilt] mount is configured: "
+                    "the mirror holds the tilt; measure the interaction matrix again", "warning",
+                )  # fmt: skip
+            return
+        if saved is None:
+            self.telemetry.event(
+                "state", "the tip/tilt mount's interaction is not in the saved matrices: the mirror holds the tilt "
+                "until the interaction matrix is measured again (interaction.measure)", "warning",
+            )  # fmt: skip
+            return
+        try:
+            servo.set_interaction(saved)
+        except ValueError as e:
+            self.telemetry.event("state", f"saved tip/tilt interaction unusable ({e}); measure it again", "warning")
 
     def _loop_driven_by(self) -> str | None:
         """The running job that closes the loop with steps of its own (an interaction matrix pokes instead)."""

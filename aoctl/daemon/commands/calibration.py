@@ -44,7 +44,8 @@ class CalibrationCommands:
 
         p.loop.measure_interaction_matrix(step_progress=progress)
         c = p.loop.control
-        p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept, p.loop.interaction_noise)
+        mount = None if p.loop.tiptilt is None else p.loop.tiptilt.interaction
+        p.state.set_matrices(p.loop.interaction, c.matrix, c.modes_kept, p.loop.interaction_noise, mount)
         note = p.loop.noise_note()
         if note:
             p.telemetry.event("loop", note, "warning")

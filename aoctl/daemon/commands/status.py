@@ -64,6 +64,7 @@ class StatusCommands:
             "shot": None if shot is None else {"id": shot["id"], "remaining_s": max(0.0, shot["until"] - time.time())},
             "telemetry": {"sent": p.telemetry.sent, "dropped": p.telemetry.dropped},
             "cameras": {"wfs": _camera(p.devices.wfs_camera), "focal": _camera(p.devices.focal_camera)},
+            "tiptilt": None if p.loop.tiptilt is None else p.loop.tiptilt.memory_status(),
         }
 
     def heartbeat(self) -> dict[str, Any]:
