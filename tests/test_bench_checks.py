@@ -148,6 +148,23 @@ def test_a_plate_with_little_tilt_stroke_of_its_own_fails_the_tip_tilt_check():
     assert stroke["defocus stroke"].passed  # a bimorph's own: curvature
 
 
+def test_the_same_plate_with_a_tip_tilt_mount_passes_the_tip_tilt_check_by_the_mounts_stroke():
+    cfg = config()
+    safety = cfg.mirror.safety.model_copy(update={"min_v": -150.0, "max_v": 150.0})
+    cfg = cfg.model_copy(update={
+        "sim": cfg.sim.model_copy(update={"mirror": BimorphSettings(plate="free", tilt_share=0.0)}),
+        "mirror": cfg.mirror.model_copy(update={"safety": safety}),
+        "tiptilt": cfg.tiptilt.model_copy(update={"driver": "sim"}),
+    })  # fmt: skip
+    dev, loop = _bench(cfg)
+    with dev:
+        tilt, _, checks = bench_checks.strokes(loop, cfg.calibration)
+    stroke = by_name(checks)["tip/tilt stroke"]
+    # +-1000 urad at 0.004 waves per urad, the axes turned 12 deg: about 4 waves each way, from where it stands
+    assert stroke.passed and 3.5 < min(tilt) < 4.2
+    assert stroke.says.startswith("the tip/tilt mount makes")
+
+
 def test_aoctl_check_bench_prints_a_line_per_check_and_exits_by_them(tmp_path, capsys):
     from aoctl.cli.main import main
     from tests.daemon_rig import write_config

@@ -29,6 +29,8 @@ class StubLoop:
         self.converges = 0
         self.fail_converge = False
         self.control = None  # no interaction matrix: nothing to say about unseen modes
+        self.tiptilt = None  # no tip/tilt mount: the mirror holds the pointing
+        self.mount_holds_tilt = False
 
     def set_reference(self, coefficients) -> None:
         self.reference = np.array(coefficients, float)

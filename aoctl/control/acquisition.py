@@ -29,7 +29,6 @@ from .loop import ClosedLoop
 from .planning import tilt_probes
 from .registration import (
     MIN_PROBE_WAVES,
-    PROBE_ORDER,
     PROBE_WAVES,
     PROBES,
     CanonicalFrames,
@@ -37,6 +36,7 @@ from .registration import (
     RegistrationError,
     check_stroke,
     measure,
+    probe_directions,
     pure_probes,
 )
 from .run_record import Notes, RunRecorder
@@ -229,8 +229,7 @@ class DiversityAcquisition:
         c = self.config
         if self.loop.mount_holds_tilt:
             fit = self.loop.modal_fit_matrix()
-            directions = [sign * np.eye(2)[j - 1] for j, sign in PROBE_ORDER]
-            room = min(self.loop.tiptilt.reach_waves(fit, directions))
+            room = min(self.loop.tiptilt.reach_waves(fit, probe_directions()))
             if room < MIN_PROBE_WAVES:
                 raise RegistrationError(
                     f"focal registration: the tip/tilt mount can move the beam by at most {room:.3f} waves of tip/"

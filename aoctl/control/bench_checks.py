@@ -28,7 +28,7 @@ from drivers.camera import Camera, Frame
 from .calibration_settings import CalibrationSettings
 from .loop import ClosedLoop
 from .planning import LAMBDA_D_PER_WAVE, plan_change, tilt_probes
-from .registration import MIN_PROBE_WAVES, probe_stroke
+from .registration import MIN_PROBE_WAVES, probe_directions, probe_stroke
 from .settle import grab_settled
 
 SEEN_RATIO = 5.0  # the diversity's change against frame-to-frame noise (RMS ratio) a camera must see
@@ -124,7 +124,12 @@ def _made(waves: float) -> str:
 def strokes(loop: ClosedLoop, settings: CalibrationSettings) -> tuple[list[float], list[float], list[BenchCheck]]:
     """Tip/tilt (registration's probes) and defocus (waves, each way) the mirror can make within its limits
     from where the loop holds it, and the checks against what registration and the diversity need."""
-    tilt = probe_stroke(tilt_probes(loop, loop.reference, settings.modes, ASK_WAVES))
+    if loop.mount_holds_tilt:  # the mount makes the tilt (aoctl/control/tiptilt.py), from where it stands
+        tilt = np.minimum(loop.tiptilt.reach_waves(loop.modal_fit_matrix(), probe_directions()), ASK_WAVES)
+        maker = "the tip/tilt mount"
+    else:
+        tilt = probe_stroke(tilt_probes(loop, loop.reference, settings.modes, ASK_WAVES))
+        maker = "the mirror"
     defocus = []
     for sign in (1.0, -1.0):
         ask = np.zeros(4)
@@ -136,7 +141,7 @@ def strokes(loop: ClosedLoop, settings: CalibrationSettings) -> tuple[list[float
         BenchCheck(
             name="tip/tilt stroke", passed=least_tilt >= MIN_PROBE_WAVES or not settings.register_focal,
             figure=least_tilt, limit=MIN_PROBE_WAVES, unit="waves",
-            says=f"the mirror makes {_made(least_tilt)} ({least_tilt * LAMBDA_D_PER_WAVE:.2f} lambda/D) of tip/tilt "
+            says=f"{maker} makes {_made(least_tilt)} ({least_tilt * LAMBDA_D_PER_WAVE:.2f} lambda/D) of tip/tilt "
             f"each way within its limits; focal registration needs {MIN_PROBE_WAVES:g}"
             + ("" if least_tilt >= MIN_PROBE_WAVES else " (register_focal = false, or a tip/tilt mount)"),
         ),

@@ -178,6 +178,11 @@ def pure_probes(waves: float = PROBE_WAVES) -> list[np.ndarray]:
     return out
 
 
+def probe_directions() -> list[np.ndarray]:
+    """The unit (Noll 2, Noll 3) direction of each probe, in PROBE_ORDER."""
+    return [sign * np.eye(2)[j - 1] for j, sign in PROBE_ORDER]
+
+
 def probe_stroke(probes: list[np.ndarray]) -> np.ndarray:
     """(4,) waves: the tilt each probe (PROBE_ORDER) makes in its own direction."""
     return np.array([sign * float(p[j]) for p, (j, sign) in zip(probes, PROBE_ORDER, strict=True)])
