@@ -159,3 +159,27 @@ def test_the_mounts_interaction_is_saved_with_the_matrices_and_checked_on_load(t
              tiptilt=np.zeros((7, 2)))  # fmt: skip
     with pytest.raises(InputError, match="tip/tilt matrix"):
         StateStore(tmp_path).load()
+
+
+@pytest.mark.slow  # two daemons and an interaction matrix (about 30 s on an idle 2-core machine)
+def test_the_daemon_measures_saves_and_restores_the_mounts_interaction(tmp_path):
+    from tests.daemon_rig import ThreadDaemon, write_config
+
+    path = write_config(tmp_path, extra='\n[tiptilt]\ndriver = "sim"\n')
+    d = ThreadDaemon(path)
+    try:
+        with d.client() as c:
+            assert c.request("status")["tiptilt"]["measured"] is False
+            assert c.wait_job(c.request("interaction.measure")["job"])["state"] == "done"
+            status = c.request("status")["tiptilt"]
+            assert status["measured"] is True and status["moves"] >= 5  # 2 axes x 2 signs, and back
+            saved = d.system.state.matrices.tiptilt
+            assert saved is not None and saved.shape == (d.system.loop.interaction.shape[0], 2)
+    finally:
+        d.stop()
+    again = ThreadDaemon(path)  # a restart: the saved mount's interaction is the servo's again
+    try:
+        assert again.system.loop.mount_holds_tilt
+        assert np.array_equal(again.system.loop.tiptilt.interaction, saved)
+    finally:
+        again.stop()
