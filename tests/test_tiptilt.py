@@ -183,3 +183,31 @@ def test_the_daemon_measures_saves_and_restores_the_mounts_interaction(tmp_path)
         assert np.array_equal(again.system.loop.tiptilt.interaction, saved)
     finally:
         again.stop()
+
+
+@pytest.mark.slow  # an interaction matrix, registration and two iterations (about 40 s on an idle 2-core machine)
+def test_a_plate_without_tilt_of_its_own_registers_and_calibrates_with_the_mount(tmp_path):
+    """A plate that keeps none of its own tip/tilt is refused registration by itself (tests/
+    test_loop_calibration.py); with a mount the probes are the mount's, pure tilt: the mirrored camera and its
+    0.25 lambda F/D per pixel are found, and the calibration raises the Strehl with the spot held by the mount."""
+    from aoctl.control.calibrate import Calibration
+    from aoctl.session import build_reconstructor
+    from sim.settings import FocalSettings
+
+    cfg = weak_tilt_config()
+    cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={
+        "mirror": BimorphSettings(plate="free", tilt_share=0.0), "focal": FocalSettings(flip_x=True),
+    })})  # fmt: skip
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
+                          tmp_path / "run", truth=dev.truth)  # fmt: skip
+        result = cal.run()
+    reg = result.registration
+    assert reg.flipped and abs(reg.pixel_scale / 0.25 - 1) < 0.02 and abs(reg.rotation_deg) < 1.0
+    assert reg.companion_share == 0.0  # pure tilt: the mount's
+    assert result.tiptilt is not None and result.tiptilt.measured
+    assert result.fitting_limit_held_strehl == result.fitting_limit_free_strehl  # the mount holds it at no cost
+    assert max(r.true_strehl for r in result.iterations) > result.initial_true_strehl + 0.2
