@@ -247,11 +247,9 @@ class GenICamCamera(MachineVisionCamera):
             raise OutOfRange(f"GenICam camera {self.serial}: {what} {value} must lie in [{lo}, {hi}] in steps of {inc}")
         node.value = int(value)
 
-    def _control(self, node_name: str, key: str, value: float, set_it) -> None:
-        """Set a control the camera has; where it has none (node_name ''), refuse any change from open."""
-        if node_name:
-            set_it()
-        elif not math.isclose(value, self._fixed[key]):
+    def _refuse_missing(self, key: str, value: float) -> None:
+        """A control the camera has no node for (its option ''): refuse any change from what it was at open."""
+        if not math.isclose(value, self._fixed[key]):
             raise OutOfRange(f"GenICam camera {self.serial} has no {key.split('_')[0]} control "
                              f"({key} stays {self._fixed[key]:g})")  # fmt: skip
 
@@ -261,16 +259,14 @@ class GenICamCamera(MachineVisionCamera):
         o = self.options
         self._ia.stop()  # geometry and trigger change only while the camera is not streaming
         self._exposure_s = None
-        self._control(
-            o.exposure_node,
-            "exposure_s",
-            settings.exposure_s,
-            lambda: setattr(
-                self, "_exposure_s", self._set_float(o.exposure_node, settings.exposure_s * 1e6, "exposure (us)") * 1e-6
-            ),
-        )
-        self._control(o.gain_node, "gain", settings.gain,
-                      lambda: self._set_float(o.gain_node, 20 * math.log10(settings.gain), "gain (dB)"))  # fmt: skip
+        if o.exposure_node:
+            self._exposure_s = self._set_float(o.exposure_node, settings.exposure_s * 1e6, "exposure (us)") * 1e-6
+        else:
+            self._refuse_missing("exposure_s", settings.exposure_s)
+        if o.gain_node:
+            self._set_float(o.gain_node, 20 * math.log10(settings.gain), "gain (dB)")
+        else:
+            self._refuse_missing("gain", settings.gain)
         rows, cols = self.sensor_shape
         roi = settings.roi
         x, y, w, h = (0, 0, cols, rows) if roi is None else (roi.x, roi.y, roi.width, roi.height)

@@ -177,6 +177,7 @@ def test_volts_another_channel_puts_on_the_unseen_modes_go_back_to_rest(rig):
     before = dev.bench.true_strehl()
     limits = dev.channels.mirror.command_limits
     assert measure_unseen(loop.control.dropped, dev.channels.total(), limits).peak_v < 5.0
+    loop_volts = dev.channels.get("loop").copy()
     try:
         dev.channels.set("flat", 150.0 * null)
         for _ in range(40):  # the loop running on (converge may stop sooner: nothing it sees has changed)
@@ -188,7 +189,10 @@ def test_volts_another_channel_puts_on_the_unseen_modes_go_back_to_rest(rig):
         assert seen.modes == len(loop.control.dropped) and seen.peak_v < 3.0, seen
         assert abs(dev.bench.true_strehl() - before) < 0.01
     finally:
+        # the loop's counter-volts go with the flat channel's pattern: the module's bench as it was before
         dev.channels.set("flat", np.zeros(len(null)))
+        dev.channels.set("loop", loop_volts)
+        loop.converge(20)
 
 
 @pytest.mark.slow  # a loop run to the limits on the bench: the README's command stays under 3 min

@@ -15,6 +15,9 @@ from sim.bimorph import BimorphSettings
 from tests import bench_rig
 
 WAVES_PER_URAD, TURN_DEG = 0.004, 12.0  # sim.settings.MountSettings' defaults
+# a bench with an interaction matrix of its own (10-20 s each): CI's slow set, so the README's command stays
+# under 3 min
+SLOW = pytest.mark.slow
 
 
 def weak_tilt_config(**tiptilt) -> Config:
@@ -48,6 +51,7 @@ def test_limits_refuse_and_clip():
     assert reach(lim, np.zeros(2), np.array([1.0, -1.0])) == pytest.approx(50.0)  # y runs out first
 
 
+@SLOW
 def test_the_mount_refuses_a_position_beyond_its_limits_and_applies_nothing(rig):
     dev, _ = rig
     mount = dev.tiptilt
@@ -59,6 +63,7 @@ def test_the_mount_refuses_a_position_beyond_its_limits_and_applies_nothing(rig)
     assert np.array_equal(dev.bench.mount_urad, before)
 
 
+@SLOW
 def test_the_measured_interaction_finds_the_mounts_gain_and_turn(rig):
     """The mount's axes are turned 12 deg from the WFS's and make 0.004 waves per urad: measured through the
     WFS, not configured."""
@@ -69,6 +74,7 @@ def test_the_measured_interaction_finds_the_mounts_gain_and_turn(rig):
     assert np.abs(measured - expected).max() < 0.03 * WAVES_PER_URAD
 
 
+@SLOW
 def test_the_mount_makes_the_reference_tilt_and_the_mirror_spends_nothing_on_it(rig):
     """Half a wave of tip on a plate that makes little of it: the mount moves the beam, the mirror's volts stay
     where they were (what its plate would need is several times its stroke for that tilt)."""
@@ -92,6 +98,7 @@ def test_the_mount_makes_the_reference_tilt_and_the_mirror_spends_nothing_on_it(
         loop.converge()
 
 
+@SLOW
 def test_a_mount_at_its_limits_is_clipped_and_counted_never_driven_beyond(rig):
     dev, loop = rig
     start_ref = loop.reference.copy()
@@ -111,6 +118,7 @@ def test_a_mount_at_its_limits_is_clipped_and_counted_never_driven_beyond(rig):
         loop.converge()
 
 
+@SLOW
 def test_a_lost_mount_stops_the_step_with_a_device_error(rig):
     dev, loop = rig
     dev.bench.faults.unplugged.add("tiptilt")
@@ -122,6 +130,7 @@ def test_a_lost_mount_stops_the_step_with_a_device_error(rig):
     loop.converge()
 
 
+@SLOW
 def test_without_its_interaction_the_mirror_holds_the_tilt():
     """A mount configured but not measured (a daemon restarted on older matrices): the loop runs as before it."""
     cfg = weak_tilt_config()
