@@ -9,7 +9,7 @@ from aoctl.control.diversity_check import (
     DiversityCheck,
     focal_path_advice,
     measure_diversity,
-    second_moments,
+    offset_free_moments,
     symmetric_planes,
     wfs_scale,
 )
@@ -42,25 +42,57 @@ def test_the_real_diversity_is_measured(model, scale):
 
 
 def test_the_estimate_need_not_be_exact(model):
-    """The aberration's own terms cancel in the symmetric second difference: a zero estimate measures the
-    same diversity as the true one, within 2 %."""
+    """The aberration's own terms cancel in the symmetric second difference of plain moments; within the
+    moments' window and with the border's mean taken off the flux they nearly do: a zero estimate measures
+    the same diversity as the true one within 4 % (plain moments: 1.4 %, but a camera's background moved those
+    by -30 to +15 %, below)."""
     c = np.zeros(25)
     c[[4, 6, 10]] = [0.08, -0.06, 0.05]
     configured = np.array([-0.5, 0.0, 0.5])
     frames = planes(model, c, configured)
     exact = measure_diversity(frames, configured, c, model).scale
-    assert abs(measure_diversity(frames, configured, np.zeros(25), model).scale - exact) < 0.02
+    assert abs(measure_diversity(frames, configured, np.zeros(25), model).scale - exact) < 0.04
+
+
+def camera_planes(model, coefficients, diversity, seed=0, peak_adu=3000.0, background_e=20.0, read_noise_e=3.0):
+    """One 12-bit frame per plane: photon noise, a background, read noise, whole ADU, the focused plane's peak at
+    `peak_adu`; then the background taken off as the calibration takes it (the border's median)."""
+    from calibration.preprocess import background_level
+
+    with torch.no_grad():
+        img = model.intensity(coefficients[None], diversity)[0].double().numpy()
+    rng = np.random.default_rng(seed)
+    e = img / img[list(diversity).index(0.0)].max() * peak_adu
+    raw = np.clip(np.floor(rng.poisson(e + background_e) + rng.normal(0, read_noise_e, e.shape) + 0.5), 0, 4095)
+    return np.stack([p - background_level(p, 4) for p in raw])
+
+
+@pytest.mark.parametrize("scale", [0.9, 1.0, 1.1])
+def test_a_cameras_background_and_read_noise_leave_the_measurement_within_its_tolerance(model, scale):
+    """Single 12-bit frames: the border's median rounds the background by up to half an ADU, which every pixel
+    carries; weighed by r^2 over the whole frame that moved the plain moments' diversity by -30 to +15 % on
+    HCIPy's frames (docs/decisions.md).  The offset-free moments stay within the check's tolerance."""
+    configured = np.array([-0.5, 0.0, 0.5])
+    for seed in range(4):
+        c = np.zeros(25)
+        c[3:] = np.random.default_rng(10 + seed).normal(0, 0.04, 22)
+        check = measure_diversity(camera_planes(model, c, scale * configured, seed), configured, c, model)
+        assert abs(check.scale / scale - 1) < DIVERSITY_TOLERANCE * 0.6, (seed, check.scale)
 
 
 def test_moments_and_planes():
-    img = np.zeros((1, 9, 9))
-    img[0, 4, [2, 6]] = 1.0  # two points 2 px either side of the centroid
-    assert second_moments(img)[0] == pytest.approx(4.0)
+    img = np.zeros((1, 33, 33))
+    img[0, 16, [12, 20]] = 1.0  # two points 4 px either side of the centroid
+    wide = offset_free_moments(img, 1e6)[0]  # a window wider than the frame: the plain moment less its mean r^2
+    yy, xx = np.mgrid[0:33, 0:33]
+    assert wide == pytest.approx(16.0 - np.mean((yy - 16) ** 2 + (xx - 16) ** 2))
+    # a constant adds nothing to the numerator, and the border's mean takes it off the flux
+    assert offset_free_moments(img + 5.0, 8.0)[0] == pytest.approx(offset_free_moments(img, 8.0)[0])
     assert symmetric_planes([-0.5, 0.0, 0.5]) == (0, 1, 2)
     assert symmetric_planes([0.0, 0.5, -0.5]) == (2, 0, 1)
     assert symmetric_planes([-0.5, 0.5]) is None  # no focused plane: nothing to measure against
     with pytest.raises(ValueError, match="no light"):
-        second_moments(np.zeros((1, 4, 4)))
+        offset_free_moments(np.zeros((1, 16, 16)), 4.0)
 
 
 def fft_planes(astig_waves: float, diversity: np.ndarray, photons: float = 2e6, seed: int = 0) -> np.ndarray:

@@ -7,9 +7,14 @@ moment is quadratic in the defocus added to a fixed wavefront:
     <r^2>(alpha) = A + B alpha + C alpha^2,   C proportional to (the real defocus per alpha)^2,
 
 so the symmetric second difference of the planes at -alpha, 0, +alpha gives C with the fixed
-aberration's terms cancelled.  Compared with the same statistic of the model's planes (rendered
-for the current estimate at the configured diversity: same frame, pixels and truncation), it
-gives the ratio of the real diversity to the configured one.
+aberration's terms cancelled.  The model's planes, rendered for the current estimate at the
+configured diversity scaled by s (same frame, pixels and statistic), give the same difference as a
+function of s; the s at which it matches the data's is the real diversity over the configured one.
+
+The moments are taken within a smooth window about each spot, less the window's own mean r^2
+(`offset_free_moments`): a constant left in the frame by the background estimate then adds nothing.
+Plain moments of the whole frame weigh every pixel by r^2, and on 12-bit camera frames the median
+background's rounding alone moved the measured diversity by -30 to +15 % (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -19,6 +24,8 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from aoctl.core.optics.imaging import PhaseDiversityModel
+
+from .frame_stack import BORDER_PX
 
 # Warn when the measured diversity differs from the configured one by more than this share.  Not
 # tuned: the measurement scatters by 0.5-1 % between runs on the simulated benches (BENCHMARKS.md)
@@ -96,20 +103,6 @@ def wfs_scale(wfs_defocus: np.ndarray | None, diversity: np.ndarray) -> float | 
     return float((wfs_defocus[plus] - wfs_defocus[minus]) / (d[plus] - d[minus]))
 
 
-def second_moments(images: np.ndarray) -> np.ndarray:
-    """Second moments (K,) px^2 about each image's own centroid of background-free images (K, H, W)."""
-    img = np.asarray(images, float)
-    h, w = img.shape[-2:]
-    yy, xx = np.mgrid[0:h, 0:w]
-    flux = img.sum(axis=(-2, -1))
-    if np.any(flux <= 0):
-        raise ValueError("a plane has no light above its background")
-    cy = (img * yy).sum(axis=(-2, -1)) / flux
-    cx = (img * xx).sum(axis=(-2, -1)) / flux
-    r2 = (yy[None] - cy[:, None, None]) ** 2 + (xx[None] - cx[:, None, None]) ** 2
-    return (img * r2).sum(axis=(-2, -1)) / flux
-
-
 def symmetric_planes(diversity: np.ndarray) -> tuple[int, int, int] | None:
     """Indices (minus, zero, plus) of planes at -a, 0, +a in `diversity` (waves), or None."""
     d = np.asarray(diversity, float)
@@ -121,12 +114,59 @@ def symmetric_planes(diversity: np.ndarray) -> tuple[int, int, int] | None:
     return None
 
 
+# The moments' window: a super-Gaussian exp(-(r/R)^4 / 2) with R this many lambda/D beyond the geometric radius
+# of the largest diversity plane (2 x the defocus's largest slope), within the frame.  Not tuned
+WINDOW_MARGIN_LAMBDA_D = 4.0
+CENTRE_PASSES = 3  # the window's centre: the windowed centroid, found again this many times from the brightest pixel
+SCALES = np.linspace(0.4, 1.8, 29)  # the diversity scales the model is rendered at to match the data's
+
+
+def window_radius_px(diversity_waves: float, pixel_scale: float, shape: tuple[int, int]) -> float:
+    """R (px) of the moments' window for planes at +-`diversity_waves` of Z_4: their geometric spot radius
+    (a wave of Z_4 slopes by up to 4 sqrt(3) waves per pupil radius: 2 lambda/D each) plus the margin."""
+    geometric = 2 * 4 * np.sqrt(3) * abs(diversity_waves)
+    return min((geometric + WINDOW_MARGIN_LAMBDA_D) / pixel_scale, min(shape) / 2)
+
+
+def border_mean(image: np.ndarray, border: int = BORDER_PX) -> float:
+    """The mean of a frame's outer `border` pixels: unbiased for integer camera data, where a median rounds
+    by up to half a count."""
+    f = np.asarray(image, float)
+    edge = [f[:border], f[-border:], f[border:-border, :border], f[border:-border, -border:]]
+    return float(np.mean(np.concatenate([e.ravel() for e in edge])))
+
+
+def offset_free_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
+    """(K,) px^2: sum w (r^2 - k) I / sum w I for each image (K, H, W), r from the spot's windowed centroid,
+    w = exp(-(r/R)^4 / 2), k = sum w r^2 / sum w, so that a constant added to an image changes only the
+    denominator, whose flux is taken less the frame's border mean.  ValueError when a plane has no light in
+    its window."""
+    img = np.asarray(images, float)
+    h, w = img.shape[-2:]
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = np.empty(len(img))
+    for k, f in enumerate(img):
+        f = f - border_mean(f)  # for the flux below; the model's planes take the same, their halo included
+        cy, cx = np.unravel_index(np.argmax(f), f.shape)
+        for _ in range(CENTRE_PASSES):
+            wt = np.exp(-0.5 * (((yy - cy) ** 2 + (xx - cx) ** 2) / radius_px**2) ** 2)
+            flux = float((wt * f).sum())
+            if not flux > 0:
+                raise ValueError("a plane has no light above its background")
+            cy, cx = float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux
+        r2 = (yy - cy) ** 2 + (xx - cx) ** 2
+        wt = np.exp(-0.5 * (r2 / radius_px**2) ** 2)
+        level = float((wt * r2).sum() / wt.sum())
+        out[k] = float((wt * (r2 - level) * f).sum()) / float((wt * f).sum())
+    return out
+
+
 def measure_diversity(
     images: np.ndarray, diversity: np.ndarray, estimate: np.ndarray, model: PhaseDiversityModel
 ) -> DiversityCheck | None:
     """The real diversity over the configured one from background-free planes (K, H, W) taken at
-    `diversity` (waves of Z_4), against the model's planes for `estimate` (Noll, waves); None without
-    planes at -a, 0, +a."""
+    `diversity` (waves of Z_4), against the model's planes for `estimate` (Noll, waves) at that diversity
+    scaled by each of SCALES; None without planes at -a, 0, +a."""
     planes = symmetric_planes(diversity)
     if planes is None:
         return None
@@ -135,12 +175,18 @@ def measure_diversity(
     c = np.zeros((1, model.n_modes))
     given = np.asarray(estimate, float)[: model.n_modes]
     c[0, : len(given)] = given
-    with torch.no_grad():
-        rendered = model.intensity(c, d)[0].double().cpu().numpy()
-    m_data = second_moments(np.asarray(images, float)[[minus, zero, plus]])
-    m_model = second_moments(rendered)
+    data = np.asarray(images, float)[[minus, zero, plus]]
+    radius = window_radius_px(float(SCALES[-1] * d[2]), model.pixel_scale, data.shape[-2:])
     curvature = lambda m: m[0] + m[2] - 2 * m[1]  # noqa: E731 - 2 C a^2
-    ratio = curvature(m_data) / curvature(m_model)
-    if not ratio > 0:
+    seen = curvature(offset_free_moments(data, radius))
+    if not seen > 0:
         raise ValueError("the defocused planes are no wider than the focused one: no diversity seen")
-    return DiversityCheck(scale=float(np.sqrt(ratio)), configured_waves=float(d[2]))
+    with torch.no_grad():
+        rendered = [model.intensity(c, s * d)[0].double().cpu().numpy() for s in SCALES]
+    made = np.array([curvature(offset_free_moments(r, radius)) for r in rendered])
+    rising = np.all(np.diff(made) > 0)
+    if rising and made[0] <= seen <= made[-1]:
+        scale = float(np.interp(seen, made, SCALES))
+    else:  # beyond the rendered range (or a model whose statistic does not rise): the quadratic law from 1
+        scale = float(np.sqrt(seen / np.interp(1.0, SCALES, made)))
+    return DiversityCheck(scale=scale, configured_waves=float(d[2]))
