@@ -10,8 +10,10 @@ import numpy as np
 import pytest
 
 from aoctl.config import Config
+from aoctl.core.errors import InputError
 from aoctl.devices import open_devices
 from drivers import testkit
+from drivers.errors import OutOfRange
 from drivers.mirror import ElectrodeLayout
 from drivers.registry import DriverContext, DriverFailed, make_camera, make_mirror
 
@@ -41,6 +43,14 @@ def make_camera(options, context=None):
 
 def make_old_style_camera(options):
     return SimFocalCamera(SimulatedBench())
+
+
+def make_tiptilt(options, limits, context=None):
+    from sim.devices import SimTipTiltMount
+
+    if options.get("wrong"):
+        return object()
+    return SimTipTiltMount(_bench(context), limits)
 '''
 
 ENTRY_POINTS = """
@@ -50,6 +60,9 @@ acme-hv = acme_aoctl:make_mirror
 [aoctl.cameras]
 acme-cam = acme_aoctl:make_camera
 acme-old = acme_aoctl:make_old_style_camera
+
+[aoctl.tiptilt]
+acme-tt = acme_aoctl:make_tiptilt
 """
 
 
@@ -107,3 +120,19 @@ def test_the_kit_runs_on_a_plugged_in_driver(acme, check):
     else:
         testkit.run(check, lambda: make_camera("acme-cam", {}, context))
     assert isinstance(context.truth.true_strehl(), float) and np.isfinite(context.truth.true_strehl())
+
+
+def test_a_plugged_in_tip_tilt_mount_gets_its_limits_and_shares_the_bench(acme):
+    base = acme_config()
+    limits = {"x_urad": [-200.0, 200.0], "y_urad": [-50.0, 50.0]}
+    config = base.model_copy(update={"tiptilt": base.tiptilt.model_validate({"driver": "acme-tt", "limits": limits})})
+    with open_devices(config) as devices:
+        mount = devices.tiptilt
+        assert mount.bench is devices.mirror.driver.bench and mount.limits.y_urad == (-50.0, 50.0)
+        mount.move_to(np.array([100.0, -50.0]))
+        assert np.array_equal(mount.position(), [100.0, -50.0])
+        with pytest.raises(OutOfRange, match="y -60.0 urad is outside"):
+            mount.move_to(np.array([0.0, -60.0]))
+    wrong = config.model_copy(update={"tiptilt": config.tiptilt.model_copy(update={"options": {"wrong": True}})})
+    with pytest.raises(InputError, match="did not return a TipTiltMount"):
+        open_devices(wrong)
