@@ -15,14 +15,15 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers import testkit
+from drivers import testkit, tiptilt_testkit
 from drivers.camera import Camera
 from drivers.cameras import OpenCVCamera, OpenCVCameraOptions, ReplayCamera, ReplayCameraOptions
 from drivers.hv_controller import HVController, HVControllerOptions
 from drivers.mirror import ElectrodeLayout, MirrorDriver
+from drivers.tiptilt import TipTiltLimits
 from drivers.transports import UsbTransport
 from sim.bench import SimulatedBench
-from sim.devices import SimFocalCamera, SimMirror, SimShackHartmannCamera
+from sim.devices import SimFocalCamera, SimMirror, SimShackHartmannCamera, SimTipTiltMount
 from sim.hv_emulator import EmulatedHVController, HVControllerEngine
 from sim.usb_backend import PID, VID, EngineBackend
 
@@ -193,3 +194,36 @@ def test_the_kit_closes_what_a_failing_check_opened():
     with pytest.raises(AssertionError, match="wrong"):
         testkit.run(failing, lambda: SimMirror(SimulatedBench(layout=LAYOUT)))
     assert len(made) == 1 and not made[0].is_open
+
+
+@pytest.mark.parametrize("check", tiptilt_testkit.MOUNT_CHECKS, ids=lambda c: c.__name__)
+def test_the_simulated_tip_tilt_mount_keeps_the_contract(check):
+    bench = SimulatedBench()
+    testkit.run(check, lambda: SimTipTiltMount(bench, TipTiltLimits(x_urad=(-300.0, 500.0), y_urad=(-100.0, 100.0))))
+
+
+def test_the_simulated_tip_tilt_mount_unplugged_is_said_and_works_again():
+    bench = SimulatedBench()
+
+    @contextlib.contextmanager
+    def unplugged(mount):
+        bench.faults.unplugged.add("tiptilt")
+        try:
+            yield
+        finally:
+            bench.faults.unplugged.discard("tiptilt")
+
+    for check in tiptilt_testkit.MOUNT_FAULT_CHECKS:
+        testkit.run_fault(check, lambda: SimTipTiltMount(bench), unplugged)
+
+
+def test_the_mount_kit_finds_a_mount_that_moves_beyond_its_limits():
+    """A driver that clips a refused position instead of refusing it (the base class bypassed) fails the kit."""
+
+    class Clipping(SimTipTiltMount):
+        def move_to(self, position):
+            self._move(self.limits.clip(np.nan_to_num(np.asarray(position, float))))
+            self.moves += 1
+
+    with pytest.raises(AssertionError, match="1.01"):
+        testkit.run(tiptilt_testkit.mount_refuses_beyond_its_limits_and_stays, lambda: Clipping(SimulatedBench()))
