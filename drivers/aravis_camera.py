@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import logging
 import math
-import threading
 from typing import Literal
 
 import numpy as np
@@ -116,7 +115,7 @@ class AravisCamera(MachineVisionCamera):
         self._cam = None
         self._stream = None
         self._exposure_s: float | None = None
-        self._lost = threading.Event()  # set from Aravis's "control-lost" signal (its own thread)
+        # the base's `_gone` is also set from Aravis's "control-lost" signal, on its own thread
 
     # --- open / close ------------------------------------------------------------------
     def _find(self, ar) -> tuple[str, str]:
@@ -159,9 +158,8 @@ class AravisCamera(MachineVisionCamera):
             self._do_close()
             raise DeviceFault(f"camera {self.serial}: {_line(e)}") from None
         self._cam = cam
-        self._lost.clear()
         try:
-            cam.get_device().connect("control-lost", lambda *_: self._lost.set())
+            cam.get_device().connect("control-lost", lambda *_: self._gone.set())
             self._select_format()
             b = self.options.binning
             if b != 1:
@@ -185,7 +183,7 @@ class AravisCamera(MachineVisionCamera):
 
     def _stop(self) -> None:
         cam, self._stream = self._cam, None
-        if cam is not None and not self._lost.is_set():
+        if cam is not None and not self._gone.is_set():
             try:
                 cam.stop_acquisition()
             except Exception as e:  # noqa: BLE001 - a camera gone mid-stop must still be let go
@@ -270,24 +268,15 @@ class AravisCamera(MachineVisionCamera):
     def _failure(self, e: Exception) -> DeviceError:
         # a control request that timed out: a camera off the network is told at once by discovery, where
         # Aravis's own heartbeat takes it about 25 s to say "control lost"
-        if not self._lost.is_set() and "timeout" in _line(e).lower() and not self._present():
-            self._lost.set()
-        if self._lost.is_set():
+        if not self._gone.is_set() and "timeout" in _line(e).lower() and not self._present():
+            self._gone.set()
+        if self._gone.is_set():
             return DeviceDisconnected(f"camera {self.serial} is gone ({_line(e)}); the next grab opens it again")
         return DeviceFault(f"camera {self.serial}: {_line(e)}")
 
-    def _ensure_open(self) -> None:
-        """After a lost camera: open it again (same serial, same settings) if it answers, else say it is gone."""
-        if self._cam is not None and not self._lost.is_set():
-            return
-        self._stream = self._cam = None  # a lost camera is not told to stop: each request would time out
-        try:
-            self._open_device()
-            self._configure(self._settings)
-        except DeviceDisconnected:
-            raise DeviceDisconnected(f"camera {self.serial} is gone; waiting for it to answer again") from None
-        self.reopened += 1
-        log.warning("camera %s: opened again after it was lost", self.serial)
+    def _drop_device(self) -> None:
+        """A lost camera is let go without being told to stop: each request to it would time out."""
+        self._stream = self._cam = None
 
     def trigger(self) -> None:
         self._ensure_open()
@@ -306,9 +295,9 @@ class AravisCamera(MachineVisionCamera):
         except Exception as e:  # noqa: BLE001
             raise self._failure(e) from None
         if buffer is None:
-            if not self._lost.is_set() and not self._present():
-                self._lost.set()
-            if self._lost.is_set():
+            if not self._gone.is_set() and not self._present():
+                self._gone.set()
+            if self._gone.is_set():
                 raise DeviceDisconnected(f"camera {self.serial} is gone; the next grab opens it again")
             raise DeviceTimeout(f"camera {self.serial}: no frame within {timeout_s:g} s")
         try:
