@@ -1,6 +1,8 @@
 """The coarse simulated bench the loop and calibration tests run on (a coarser lenslet array, more light,
 no drift, two iterations of one frame per plane), for speed."""
 
+import tempfile
+
 from aoctl.config import Config
 from aoctl.control.calibrate import CalibrationSettings
 from aoctl.control.loop import LoopSettings
@@ -9,6 +11,9 @@ from drivers.wfs_geometry import WfsGeometry
 from sim.settings import AberrationSettings, BenchSettings, WfsSettings
 
 PITCH = 272.0  # um: 18 lenslets across instead of 37
+# every calibration on the rig keeps its last registration here, not in the checkout's runs/: a test's mirrored
+# camera left there made the README's `aoctl calibrate` warn that the camera was "no longer mirrored"
+RUN_ROOT = tempfile.mkdtemp(prefix="aoctl-test-runs-")
 
 
 def config(seed=0, ncpa=0.15, **cal) -> Config:
@@ -24,6 +29,6 @@ def config(seed=0, ncpa=0.15, **cal) -> Config:
             "wfs": WfsGeometry(pitch_um=PITCH),
             "loop": LoopSettings(gain=0.6, max_steps=15),
             "mirror": base.mirror.model_copy(update={"safety": SafetyLimits(step_interval_s=0)}),
-            "calibration": CalibrationSettings(**{"iterations": 2, "frames_per_plane": 1, **cal}),
+            "calibration": CalibrationSettings(**{"iterations": 2, "frames_per_plane": 1, "run_root": RUN_ROOT, **cal}),
         }
     )
