@@ -13,15 +13,21 @@ from aoctl.core.errors import InputError
 BORDER_FRACTION = 1.0 / 16.0  # width of the peripheral background frame, fraction of the side
 
 
-def background_level(frames: np.ndarray, border: int | None = None) -> float:
-    """Median (counts) of the peripheral ring `border` pixels wide of frames (..., H, W), all frames
-    pooled; by default 1/16 of the shorter side.  The one background estimate of recorded frames."""
+def border_pixels(frames: np.ndarray, border: int | None = None) -> np.ndarray:
+    """The pixels (flat) of the peripheral ring `border` pixels wide of frames (..., H, W), all frames
+    pooled; by default 1/16 of the shorter side."""
     f = np.asarray(frames)
     h, w = f.shape[-2:]
     b = border if border is not None else max(1, int(round(min(h, w) * BORDER_FRACTION)))
     b = min(b, (min(h, w) - 1) // 2) if min(h, w) > 2 else 1
     edge = [f[..., :b, :], f[..., -b:, :], f[..., b:-b, :b], f[..., b:-b, -b:]]
-    return float(np.median(np.concatenate([e.ravel() for e in edge])))
+    return np.concatenate([e.ravel() for e in edge])
+
+
+def background_level(frames: np.ndarray, border: int | None = None) -> float:
+    """Median (counts) of the border ring of frames (..., H, W) (border_pixels).  The one background
+    estimate of recorded frames."""
+    return float(np.median(border_pixels(frames, border)))
 
 
 def centre_on_mass(frame: np.ndarray) -> np.ndarray:

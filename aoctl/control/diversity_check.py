@@ -24,6 +24,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field
 
 from aoctl.core.optics.imaging import PhaseDiversityModel
+from calibration.preprocess import border_pixels
 
 from .frame_stack import BORDER_PX
 
@@ -129,11 +130,9 @@ def window_radius_px(diversity_waves: float, pixel_scale: float, shape: tuple[in
 
 
 def border_mean(image: np.ndarray, border: int = BORDER_PX) -> float:
-    """The mean of a frame's outer `border` pixels: unbiased for integer camera data, where a median rounds
-    by up to half a count."""
-    f = np.asarray(image, float)
-    edge = [f[:border], f[-border:], f[border:-border, :border], f[border:-border, -border:]]
-    return float(np.mean(np.concatenate([e.ravel() for e in edge])))
+    """The mean of a frame's outer `border` pixels: unbiased for integer camera data, where a median (the
+    background_level the calibration takes off) rounds by up to half a count."""
+    return float(np.mean(border_pixels(np.asarray(image, float), border)))
 
 
 def offset_free_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
