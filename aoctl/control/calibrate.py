@@ -353,15 +353,11 @@ class Calibration:
         g = update_gain(k, state.damping, c)
         change = np.zeros_like(state.reference)
         change[: c.modes] = -g * state.estimate[: c.modes]
-        if c.realisable_update and self.loop.mount_holds_tilt:
-            # the tip/tilt mount holds the pointing: the mirror's plan is the free one, and the tilt it makes
-            # stays off the reference, where the mount takes it away (aoctl/control/tiptilt.py)
-            planned = plan_change(self.loop, change, c.modes, fine=initial[c.modes :])
-            change, self._room_strehl = planned.change, planned.room_strehl
-            change[1:3] = 0.0
-            self._pointing_cost = 0.0
-        elif c.realisable_update:
-            pointing = initial[1:3] if c.hold_pointing else None
+        if c.realisable_update:
+            # a tip/tilt mount holds the pointing (aoctl/control/tiptilt.py): the mirror's plan is the free one,
+            # and the tilt it makes stays off the reference, where the mount takes it away
+            mount = self.loop.mount_holds_tilt
+            pointing = initial[1:3] if c.hold_pointing and not mount else None
             planned = plan_change(
                 self.loop,
                 change,
@@ -371,7 +367,9 @@ class Calibration:
                 budget_waves=c.pointing_budget_lambda_d / LAMBDA_D_PER_WAVE,
             )
             change, self._room_strehl = planned.change, planned.room_strehl
-            self._pointing_cost = planned.pointing_cost_strehl
+            self._pointing_cost = 0.0 if mount else planned.pointing_cost_strehl
+            if mount:
+                change[1:3] = 0.0
         reference = state.reference + change
         if not c.realisable_update:
             reference[:3] = 0.0
