@@ -26,7 +26,7 @@ from .calibration_result import Acquisition
 from .calibration_settings import CalibrationSettings
 from .frame_stack import BORDER_PX, aligned_mean
 from .loop import ClosedLoop
-from .planning import tilt_probes
+from .planning import mount_probe_reach, tilt_probes
 from .registration import (
     MIN_PROBE_WAVES,
     PROBE_WAVES,
@@ -36,7 +36,6 @@ from .registration import (
     RegistrationError,
     check_stroke,
     measure,
-    probe_directions,
     pure_probes,
 )
 from .run_record import Notes, RunRecorder
@@ -228,8 +227,7 @@ class DiversityAcquisition:
         its limits.  RegistrationError naming the device when they would be under MIN_PROBE_WAVES."""
         c = self.config
         if self.loop.mount_holds_tilt:
-            fit = self.loop.modal_fit_matrix()
-            room = min(self.loop.tiptilt.reach_waves(fit, probe_directions()))
+            room = min(mount_probe_reach(self.loop))
             if room < MIN_PROBE_WAVES:
                 raise RegistrationError(
                     f"focal registration: the tip/tilt mount can move the beam by at most {room:.3f} waves of tip/"

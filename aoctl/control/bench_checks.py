@@ -27,8 +27,8 @@ from drivers.camera import Camera, Frame
 
 from .calibration_settings import CalibrationSettings
 from .loop import ClosedLoop
-from .planning import LAMBDA_D_PER_WAVE, plan_change, tilt_probes
-from .registration import MIN_PROBE_WAVES, probe_directions, probe_stroke
+from .planning import LAMBDA_D_PER_WAVE, mount_probe_reach, plan_change, tilt_probes
+from .registration import MIN_PROBE_WAVES, probe_stroke
 from .settle import grab_settled
 
 SEEN_RATIO = 5.0  # the diversity's change against frame-to-frame noise (RMS ratio) a camera must see
@@ -125,7 +125,7 @@ def strokes(loop: ClosedLoop, settings: CalibrationSettings) -> tuple[list[float
     """Tip/tilt (registration's probes) and defocus (waves, each way) the mirror can make within its limits
     from where the loop holds it, and the checks against what registration and the diversity need."""
     if loop.mount_holds_tilt:  # the mount makes the tilt (aoctl/control/tiptilt.py), from where it stands
-        tilt = np.minimum(loop.tiptilt.reach_waves(loop.modal_fit_matrix(), probe_directions()), ASK_WAVES)
+        tilt = np.minimum(mount_probe_reach(loop), ASK_WAVES)
         maker = "the tip/tilt mount"
     else:
         tilt = probe_stroke(tilt_probes(loop, loop.reference, settings.modes, ASK_WAVES))

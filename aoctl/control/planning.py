@@ -13,7 +13,7 @@ import numpy as np
 
 from .constrained_fit import constrained_lstsq
 from .loop import DROPPED_MODE_WEIGHT, ClosedLoop
-from .registration import PROBE_ORDER
+from .registration import PROBE_ORDER, probe_directions
 from .unseen import rest_volts, unseen_part
 
 REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use (docs/decisions.md)
@@ -161,3 +161,9 @@ def tilt_probes(loop: ClosedLoop, reference: np.ndarray, modes: int, waves: floa
         pointing[j - 1] += sign * waves
         out.append(plan_change(loop, np.zeros(modes), modes, fine=reference[modes:], pointing=pointing).change)
     return out
+
+
+def mount_probe_reach(loop: ClosedLoop) -> list[float]:
+    """The waves of Noll 2 and 3 each way (PROBE_ORDER) the loop's tip/tilt mount can make from where it stands
+    within its limits: what tilt_probes says of the mirror, for a loop whose mount holds the tilt."""
+    return loop.tiptilt.reach_waves(loop.modal_fit_matrix(), probe_directions())

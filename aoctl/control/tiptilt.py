@@ -104,17 +104,17 @@ class TipTiltServo:
         """(2S, ...) slopes with what the mount can make taken out: what the mirror is left with."""
         return slopes - self.interaction @ (self._solve @ slopes)
 
-    def step(self, error: np.ndarray, gain: float | None = None) -> np.ndarray:
+    def step(self, error: np.ndarray) -> None:
         """One integrator step on the slope error (2S,) px (measured - reference): the mount moves to take
-        out what of it its axes make, clipped to its limits.  Returns the position reached (urad)."""
-        g = self.settings.gain if gain is None else gain
-        now = self.mount.position()
-        wanted = now - g * (self._solve @ error)
+        out what of it its axes make, clipped to its limits.  The integrator's state is the position last
+        commanded, as the mirror's is its command: no read of the mount on the loop's path."""
+        last = self.mount.last_position
+        now = self.mount.position() if last is None else last
+        wanted = now - self.settings.gain * (self._solve @ error)
         allowed = self.limits.clip(wanted)
         if not np.allclose(allowed, wanted):
             self.saturations += 1
         self.mount.move_to(allowed)
-        return allowed
 
     def tilt_per_urad(self, fit: np.ndarray) -> np.ndarray:
         """(2, 2) Noll 2, 3 waves per urad of each axis, from `fit` (M, 2S) slopes -> Noll 2.. (the loop's
@@ -147,6 +147,3 @@ class TipTiltServo:
             "saturations": self.saturations,
             "limits_urad": {"x": list(self.limits.x_urad), "y": list(self.limits.y_urad)},
         }
-
-    def status(self) -> dict:
-        return {**self.mount.status(), "measured": self.interaction is not None, "saturations": self.saturations}
