@@ -26,7 +26,7 @@ from .calibration_result import Acquisition
 from .calibration_settings import CalibrationSettings
 from .frame_stack import BORDER_PX, aligned_mean
 from .loop import ClosedLoop
-from .planning import mount_probe_reach, tilt_probes
+from .planning import mount_probe_reach, shape_probes, tilt_probes
 from .registration import (
     MIN_PROBE_WAVES,
     PROBE_WAVES,
@@ -40,6 +40,7 @@ from .registration import (
 )
 from .run_record import Notes, RunRecorder
 from .settle import grab_settled
+from .shape_registration import MIN_SHAPE_WAVES, SHAPE_PROBE_ORDER, SHAPE_PROBE_WAVES, measure_by_shapes
 from .strehl import estimate_strehl
 
 log = logging.getLogger("aoctl.calibration")
@@ -49,8 +50,8 @@ LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exp
 # at M = 16 the registration's shear read 0.025 on the bench, over the 0.02 at which frames are mapped
 # pixel for pixel, and the resampled frames' Strehl read 0.016 low
 PROBE_FRAMES = 64
-# A registration that fails on probes carrying more than this many waves of other modes per wave of tilt (a plate
-# whose tilt comes with coma) says so: not tuned; the weak-tilt plate's probes carry 0.68-0.72 (bench variant seeds
+# Tilt probes carrying more than this many waves of other modes per wave of tilt (a plate whose tilt comes with
+# coma) register by shapes instead: not tuned; the weak-tilt plate's probes carry 0.68-0.72 (bench variant seeds
 # 121, 122), the default and free plates' 0.001-0.014 (seeds 100, 101)
 COUPLED_SHARE = 0.1
 CANCELLED = "calibration cancelled; the previous reference is restored"
@@ -166,51 +167,56 @@ class DiversityAcquisition:
         )
 
     def register(self, reference: np.ndarray) -> FocalRegistration:
-        """Measure the focal camera against the mirror (aoctl/control/registration.py) with the loop on
-        `reference` plus tip/tilt probes; the reference is restored after.  RegistrationError if poor."""
+        """Measure the focal camera against the mirror with the loop on `reference` plus tip/tilt probes
+        (registration.py), and shape probes where the mirror's tip/tilt comes with more than COUPLED_SHARE of
+        other shapes (shape_registration.py); the reference is restored after.  RegistrationError if poor."""
         c = self.config
         reference = self.loop.padded(reference)  # the probes span every mode of the reference
         exposure_set = [not c.auto_exposure]
         taken = [0]
+        probes = self._probes(reference)
+        companion = max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in probes)
+        by_shapes = companion > COUPLED_SHARE
+        if by_shapes:
+            shapes, signs = self._shape_probes(reference)
+        what = "registering the focal camera: " + ("tip/tilt and shape probes" if by_shapes else "tip/tilt probes")
+        total = PROBES + (shapes.shape[0] * shapes.shape[1] if by_shapes else 0)
 
         def image_at(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            """The focal image (a mean of frames) with the loop on the reference + `delta`, and the Noll
+            coefficients j = 1..N the WFS saw there: what the mirror made."""
             self.check_abort()
-            self.step_progress("registering the focal camera: tip/tilt probes", taken[0], PROBES)
+            self.step_progress(what, taken[0], total)
             taken[0] += 1
             r = reference.copy()
             r[: len(delta)] += delta
             self.loop.set_reference(r)
             self.loop.converge()
-            tilt = self.loop.modal.coefficients(self.loop.measure())[1:3]  # what the mirror made, as the WFS sees
+            made = self.loop.modal.coefficients(self.loop.measure())
             if not exposure_set[0]:  # one exposure for every probe: the base's
                 self.expose(self.focus)
                 exposure_set[0] = True
-            return np.mean([self.grab() for _ in range(max(c.frames_per_plane, PROBE_FRAMES))], axis=0), tilt
+            return np.mean([self.grab() for _ in range(max(c.frames_per_plane, PROBE_FRAMES))], axis=0), made
 
-        probes = self._probes(reference)
-        companion = max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in probes)
         try:
-            reg = measure(image_at, self.camera.frame_shape, time.time(), probes)
-            self.step_progress("registering the focal camera: tip/tilt probes", PROBES, PROBES)
-        except RegistrationError as error:
-            if companion <= COUPLED_SHARE:
-                raise
-            raise RegistrationError(
-                f"{error}; but this mirror makes its tip/tilt only with {companion:.2f} waves of other shapes (coma) "
-                "per wave, which move the spot as well: without registration, register_focal = false and a focal "
-                "camera aligned to the WFS at calibration.pixel_scale"
-            ) from error
+            if by_shapes:
+                log.info("tip/tilt probes carry %.2f waves of other shapes per wave: registering by shapes", companion)
+                reg = measure_by_shapes(
+                    image_at, self.camera.frame_shape, time.time(), probes, shapes, signs, self._shape_defocus(),
+                    c.pixel_scale,
+                )  # fmt: skip
+            else:
+
+                def tilt_at(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                    image, made = image_at(delta)
+                    return image, made[1:3]
+
+                reg = measure(tilt_at, self.camera.frame_shape, time.time(), probes)
+            self.step_progress(what, total, total)
         finally:
             self.loop.set_reference(reference)
         self.loop.converge()
         reg = reg.model_copy(update={"companion_share": companion})
-        if companion > COUPLED_SHARE:
-            self.notes.warn(
-                f"{reg.summary()}: measured with tip/tilt probes that carried {companion:.2f} waves of other shapes "
-                "(coma) per wave of tilt, which move the spot as well: the pixel scale and turn are those of the "
-                "spot's moves, and may not be the optics'. Compare the scale with the focal path's lambda F/D per "
-                "pixel"
-            )
         self.registration = reg
         self.canonical = CanonicalFrames(reg, self.shape, c.pixel_scale)
         log.info("%s (%s)", reg.summary(), "pixel for pixel" if self.canonical.exact else "resampled")
@@ -242,6 +248,25 @@ class DiversityAcquisition:
         if least < 0.95 * PROBE_WAVES:
             log.info("registration probes of %.3f waves: what this mirror makes of %g", least, PROBE_WAVES)
         return probes
+
+    def _shape_defocus(self) -> float:
+        """The shape probes' defocus (waves of Z_4): the largest diversity plane's, which the mirror makes anyway."""
+        return float(np.max(np.abs(self.config.diversity)))
+
+    def _shape_probes(self, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The shape registration's probes (planning.shape_probes) and their planes' defocus signs;
+        RegistrationError naming the mirror where one would make under MIN_SHAPE_WAVES of its astigmatism."""
+        probes, signs = shape_probes(self.loop, reference, self.config.modes, SHAPE_PROBE_WAVES, self._shape_defocus())
+        order = SHAPE_PROBE_ORDER
+        made = min(sign * float(p[j]) for plane in probes for p, (j, sign) in zip(plane, order, strict=True))
+        if made < MIN_SHAPE_WAVES:
+            raise RegistrationError(
+                f"focal registration: this mirror's tip/tilt comes with coma, and it makes at most "
+                f"{max(made, 0.0):.3f} waves of astigmatism within its safety limits from where the loop holds it, "
+                f"where the shape probes need {MIN_SHAPE_WAVES:g}. Without registration: register_focal = false, "
+                "and a focal camera aligned to the WFS at calibration.pixel_scale"
+            )
+        return probes, signs
 
     def grab(self) -> np.ndarray:
         """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle); a cancel

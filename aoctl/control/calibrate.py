@@ -171,7 +171,7 @@ class Calibration:
                 )
             if check.focal_path_off:
                 reg = self.acquisition.registration
-                coupled = None if reg is None else reg.companion_share
+                coupled = None if reg is None or reg.method == "shapes" else reg.companion_share  # the scale's cause
                 self.notes.warn(f"{check.summary()}: {focal_path_advice(check, coupled, COUPLED_SHARE)}")
         self.diversity_check = check
         return check

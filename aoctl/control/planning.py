@@ -14,6 +14,7 @@ import numpy as np
 from .constrained_fit import constrained_lstsq
 from .loop import DROPPED_MODE_WEIGHT, ClosedLoop
 from .registration import PROBE_ORDER, probe_directions
+from .shape_registration import SHAPE_PROBE_ORDER
 from .unseen import rest_volts, unseen_part
 
 REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use (docs/decisions.md)
@@ -167,3 +168,24 @@ def mount_probe_reach(loop: ClosedLoop) -> list[float]:
     """The waves of Noll 2 and 3 each way (PROBE_ORDER) the loop's tip/tilt mount can make from where it stands
     within its limits: what tilt_probes says of the mirror, for a loop whose mount holds the tilt."""
     return loop.tiptilt.reach_waves(loop.modal_fit_matrix(), probe_directions())
+
+
+def shape_probes(
+    loop: ClosedLoop, reference: np.ndarray, modes: int, waves: float, defocus_waves: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The shape registration's probes (shape_registration.py): reference changes (P, 4, N) making `waves` of
+    Noll 6 and 5 each way (SHAPE_PROBE_ORDER) on planes at +`defocus_waves` and -`defocus_waves` of Z_4, as far
+    as the mirror can within its limits from `reference` (the loop on it), the pointing and the other modes
+    held; and the planes' defocus signs (P,)."""
+    reference = loop.padded(reference)
+    signs = np.array([1.0, -1.0])
+    out = []
+    for sign in signs:
+        plane = []
+        for j, probe_sign in SHAPE_PROBE_ORDER:
+            change = np.zeros(modes)
+            change[3] = sign * defocus_waves
+            change[j] = probe_sign * waves
+            plane.append(plan_change(loop, change, modes, fine=reference[modes:], pointing=reference[1:3]).change)
+        out.append(plane)
+    return np.array(out), signs

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -65,6 +66,11 @@ class FocalRegistration(BaseModel):
         "COUPLED_SHARE (acquisition.py) the spot moved with the coma as well, so the pixel scale and turn are "
         "the moves', not the optics'",
     )
+    method: Literal["tilt", "shapes"] = Field(
+        "tilt",
+        description="what measured the map: tilt, the spot's moves on tip/tilt probes; shapes, its stretch "
+        "on astigmatism probes (shape_registration.py), the tilt probes choosing only the turn's half",
+    )
     time: float = Field(0.0, description="when it was measured, s since the epoch")
 
     @property
@@ -107,6 +113,7 @@ class FocalRegistration(BaseModel):
         return (
             f"focal camera: {'mirrored, ' if self.flipped else ''}turned {self.rotation_deg:+.1f} deg, "
             f"{self.pixel_scale:.3f} lambda F/D per pixel, spot at ({row:.1f}, {col:.1f}) px"
+            + (" (by shape probes)" if self.method == "shapes" else "")
         )
 
     def differs_from(self, other: FocalRegistration) -> str | None:

@@ -1,0 +1,230 @@
+"""Registration by the spot's shape, for a mirror whose tip/tilt comes with coma.
+
+A bimorph that keeps little tip/tilt of its own makes its tilt with coma, and the coma moves and skews
+the spot as well: the tilt probes' map is then not the camera's (registration.py refuses it as skewed or
+not rigid).  Astigmatism such a mirror makes easily, and on a defocused plane astigmatism stretches the
+spot along its own axes: at defocus d, a waves of Noll 6 (cos 2 theta) widen the spot along x and narrow
+it along y in proportion to d a, Noll 5 (sin 2 theta) along the diagonals.  The spin-2 part of the spot's
+second moments, (<X^2 - Y^2>, <2 X Y>), therefore turns by twice the camera's turn, changes handedness
+with a mirrored camera, and scales as 1 / pixel_scale^2:
+
+    R = Rot(2 theta) F (s_model / s)^2 R_model,   F = diag(1, -1) for a mirrored camera, else 1,
+
+with R (2, 2) the camera's response (px^2 per wave of Noll 6, Noll 5, as the WFS saw them made) and
+R_model the model's, rendered for the same probes within the same window at pixel scale s_model.  Probes
+of both signs on planes of both defocus signs cancel what is common to them: the geometric moments'
+terms in the unknown aberration are odd in d or free of a, so only the window's truncation is left of it.
+
+A spin-2 shape fixes the turn modulo 180 deg.  The spot's moves on the tilt probes choose the half: they
+follow the Zernike tilt the WFS saw made (the core moves with it), not the wavefront's mean gradient,
+which on a plate whose tilt comes with coma is nearly nothing (docs/decisions.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from aoctl.core.optics.imaging import PhaseDiversityModel
+
+from .diversity_check import border_mean
+from .registration import FocalRegistration, RegistrationError, spot_centre
+
+SHAPE_PROBE_WAVES = 0.3  # Noll 5/6 amplitude of the shape probes: not tuned, a quarter of the usual stroke
+MIN_SHAPE_WAVES = 0.1  # the least astigmatism a shape probe may make (waves): below it, refused by name
+SHAPE_PROBE_ORDER = ((5, 1.0), (5, -1.0), (4, 1.0), (4, -1.0))  # (Noll index from 0, sign): +- Noll 6, +- Noll 5
+# A shape registration is refused beyond this: the camera's spin-2 response not a turned (and mirrored) scaled
+# copy of the model's, as a share of its size (registration.MAX_SHEAR's job).  Not tuned
+MAX_SHAPE_MISFIT = 0.1
+# The moments' window: registration.WINDOW_MARGIN_LAMBDA_D's super-Gaussian with this margin beyond the
+# defocused spot's geometric radius, within the frame.  Chosen on the default bench, seed 5 (the pixel scale
+# read 0.264 at 4 lambda/D, 0.255 at 10, for 0.25: the window truncates the halo the unknown aberration makes)
+WINDOW_MARGIN_LAMBDA_D = 10.0
+# The tilt probes' moves must choose the turn's half clearly: the cosine between the moves and those the chosen
+# turn predicts from the WFS's mean gradient, at least this.  Not tuned
+MIN_BRANCH_COSINE = 0.5
+SCALE_RANGE = (1 / 3, 3.0)  # the pixel scales, over the configured one, a shape registration may find
+SCALE_PASSES = 4  # the pixel scale: the model rendered at the last estimate this many times
+CENTRE_PASSES = 3
+
+
+def spin2_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
+    """(K, 2) px^2: (<X^2 - Y^2>, <2 X Y>) of each image (K, H, W) about its windowed centroid, X along
+    columns, weighted by w = exp(-(r/R)^4 / 2) with R = `radius_px`, the frame's border mean taken off.
+    ValueError when an image has no light in its window."""
+    img = np.asarray(images, float)
+    h, w = img.shape[-2:]
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = np.empty((len(img), 2))
+    for k, f in enumerate(img):
+        f = f - border_mean(f)
+        cy, cx = np.unravel_index(np.argmax(f), f.shape)
+        for _ in range(CENTRE_PASSES + 1):
+            wt = np.exp(-0.5 * (((yy - cy) ** 2 + (xx - cx) ** 2) / radius_px**2) ** 2)
+            flux = float((wt * f).sum())
+            if not flux > 0:
+                raise ValueError("a shape probe's frame has no light above its background")
+            cy, cx = float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux
+        x, y = xx - cx, yy - cy
+        out[k] = [float((wt * f * (x * x - y * y)).sum()) / flux, float((wt * f * 2 * x * y).sum()) / flux]
+    return out
+
+
+def response(moments: np.ndarray, made: np.ndarray, defocus_signs: np.ndarray) -> np.ndarray:
+    """(2, 2) px^2 per wave: columns the spin-2 moments' change per wave of Noll 6 and Noll 5 the WFS saw made,
+    from probes in SHAPE_PROBE_ORDER on each defocus plane (moments (P, 4, 2), made (P, 4, N) Noll j = 1..N,
+    defocus_signs (P,) +-1): each plane's +- difference, signed by its defocus and averaged over planes."""
+    columns = []
+    for pair in ((0, 1), (2, 3)):
+        j = SHAPE_PROBE_ORDER[pair[0]][0]
+        per_plane = []
+        for plane, sign in enumerate(defocus_signs):
+            plus, minus = pair
+            amount = made[plane, plus, j] - made[plane, minus, j]
+            per_plane.append(sign * (moments[plane, plus] - moments[plane, minus]) / amount)
+        columns.append(np.mean(per_plane, axis=0))
+    return np.column_stack(columns)
+
+
+def model_response(made: np.ndarray, defocus_signs: np.ndarray, shape: tuple[int, int], pixel_scale: float,
+                   radius_px: float) -> np.ndarray:  # fmt: skip
+    """response() of the model's images for the probes the WFS saw made (no other aberration), rendered at
+    `pixel_scale` (lambda F/D per px) in frames of `shape`, in px^2 per wave."""
+    p, k, n = made.shape
+    model = PhaseDiversityModel(n, 128, shape, pixel_scale)
+    with torch.no_grad():
+        c = torch.as_tensor(made.reshape(p * k, n), dtype=torch.float32)
+        images = model.intensity(c, np.zeros(1))[:, 0].double().cpu().numpy()
+    return response(spin2_moments(images, radius_px).reshape(p, k, 2), made, defocus_signs)
+
+
+def window_radius_px(defocus_waves: float, pixel_scale: float, shape: tuple[int, int]) -> float:
+    """R (px) of the moments' window on planes at +-`defocus_waves` of Z_4: their geometric spot radius (2 x 4
+    sqrt(3) lambda/D per wave) plus WINDOW_MARGIN_LAMBDA_D, within the frame."""
+    geometric = 2 * 4 * math.sqrt(3) * abs(defocus_waves)
+    return min((geometric + WINDOW_MARGIN_LAMBDA_D) / pixel_scale, min(shape) / 2)
+
+
+def _rotation(angle_rad: float) -> np.ndarray:
+    return np.array([[math.cos(angle_rad), -math.sin(angle_rad)], [math.sin(angle_rad), math.cos(angle_rad)]])
+
+
+class ShapeFit:
+    """The camera's turn (mod 180 deg), mirroring and pixel scale from the shape probes' responses: `seen`
+    (camera px^2 per wave) against `model` (px^2 per wave at `model_scale` lambda F/D per px)."""
+
+    def __init__(self, seen: np.ndarray, model: np.ndarray, model_scale: float) -> None:
+        q = seen @ np.linalg.inv(model)  # Rot(2 theta) F (model_scale / s)^2
+        self.flipped = bool(np.linalg.det(q) < 0)
+        turned = q @ (np.diag([1.0, -1.0]) if self.flipped else np.eye(2))  # Rot(2 theta) x size
+        size = max(math.sqrt(abs(np.linalg.det(q))), 1e-12)  # a spot that did not stretch: a scale out of range
+        self.pixel_scale = model_scale / math.sqrt(size)
+        twice = math.atan2(turned[1, 0] - turned[0, 1], turned[0, 0] + turned[1, 1])
+        self.turn_deg = math.degrees(twice) / 2
+        nearest = size * _rotation(twice)
+        self.misfit = float(np.linalg.norm(turned - nearest) / np.linalg.norm(nearest))
+        # each axis's own scale (s ~ size^-1/2): half their spread, a rough standard error of the mean's
+        singular = np.maximum(np.linalg.svd(q, compute_uv=False), 1e-12)
+        self.scale_uncertainty = float(abs(singular[1] ** -0.5 - singular[0] ** -0.5) / 2 * math.sqrt(size))
+
+    def transform(self, half_turn: bool) -> np.ndarray:
+        """(2, 2) camera px per lambda/D (FocalRegistration.transform) for the turn, or the turn + 180 deg."""
+        rot = _rotation(math.radians(self.turn_deg + (180.0 if half_turn else 0.0)))
+        return rot @ (np.diag([-1.0, 1.0]) if self.flipped else np.eye(2)) / self.pixel_scale
+
+
+def fit_shapes(
+    images: np.ndarray, made: np.ndarray, defocus_signs: np.ndarray, defocus_waves: float, start_scale: float
+) -> ShapeFit:
+    """The ShapeFit of the shape probes' camera frames `images` (P, 4, H, W), in SHAPE_PROBE_ORDER on planes of
+    defocus sign `defocus_signs` (P,), for the probes the WFS saw made (`made` (P, 4, N), Noll j = 1..N,
+    waves); the model rendered at the scale found SCALE_PASSES times from `start_scale`, the window fixed in
+    camera px (from `start_scale`) for data and model alike."""
+    p, k, h, w = images.shape
+    radius = window_radius_px(defocus_waves, start_scale, (h, w))
+    seen = response(spin2_moments(images.reshape(p * k, h, w), radius).reshape(p, k, 2), made, defocus_signs)
+    scale, fit = start_scale, None
+    for _ in range(SCALE_PASSES):
+        fit = ShapeFit(seen, model_response(made, defocus_signs, (h, w), scale, radius), scale)
+        scale = fit.pixel_scale
+        if not SCALE_RANGE[0] <= scale / start_scale <= SCALE_RANGE[1]:
+            break  # measure_by_shapes refuses it: a model rendered there has nothing to say
+    return fit
+
+
+def branch(fit: ShapeFit, moves: np.ndarray, tilts: np.ndarray) -> tuple[bool, float]:
+    """Which half of the turn the tilt probes' spot moves (px, (d col, d row), (4, 2)) choose: True for the
+    turn + 180 deg; and the cosine between the moves and those the chosen turn predicts from the tilts the
+    WFS saw made (Noll 2, 3 in waves, (4, 2))."""
+    predicted = tilts @ (4.0 * fit.transform(False)).T  # px: 4 lambda/D per wave
+    dot = float(np.sum(predicted * moves))
+    cosine = dot / max(float(np.linalg.norm(predicted) * np.linalg.norm(moves)), 1e-12)
+    return dot < 0, abs(cosine)
+
+
+def measure_by_shapes(
+    image_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+    frame_shape: tuple[int, int],
+    now: float,
+    tilt_probes: list[np.ndarray],
+    shape_probes: np.ndarray,
+    defocus_signs: np.ndarray,
+    defocus_waves: float,
+    start_scale: float,
+) -> FocalRegistration:
+    """Register from `image_at(delta)`: the focal image (camera px) with the loop holding the base reference
+    plus `delta` (Noll j = 1.., waves; the base at zeros), and the Noll coefficients j = 1..N (waves) the WFS
+    measured there.  The base and `tilt_probes` (registration.PROBE_ORDER) give the spot's place and the
+    turn's half; `shape_probes` (P, 4, N: SHAPE_PROBE_ORDER on planes of defocus sign `defocus_signs`, at
+    +-`defocus_waves`) the turn, mirroring and pixel scale, from `start_scale` (lambda F/D per px).
+    RegistrationError when the shapes do not fit a turned camera or the tilt probes do not choose the half."""
+    image, made0 = image_at(np.zeros(3))
+    base = spot_centre(image)
+    moves, tilts = [], []
+    for delta in tilt_probes:
+        image, made = image_at(delta)
+        moves.append(spot_centre(image)[::-1] - base[::-1])  # (d col, d row)
+        tilts.append(np.asarray(made[1:3], float) - made0[1:3])
+    p, k, _ = shape_probes.shape
+    images, mades = [], []
+    for delta in shape_probes.reshape(p * k, -1):
+        image, made = image_at(delta)
+        images.append(image)
+        mades.append(made)
+    images = np.array(images, float).reshape(p, k, *images[0].shape)
+    mades = np.array(mades, float).reshape(p, k, -1)
+    try:
+        fit = fit_shapes(images, mades, np.asarray(defocus_signs, float), defocus_waves, start_scale)
+    except ValueError as error:
+        raise RegistrationError(f"focal registration by shape probes: {error}: is the spot on the camera?") from error
+    if not SCALE_RANGE[0] <= fit.pixel_scale / start_scale <= SCALE_RANGE[1]:
+        raise RegistrationError(
+            f"focal registration by shape probes: the spot stretched under astigmatism as a camera at "
+            f"{fit.pixel_scale:.3g} lambda F/D per pixel would see it, against {start_scale:g} configured: did "
+            "the focal camera see the mirror's shapes at all?"
+        )
+    if fit.misfit > MAX_SHAPE_MISFIT:
+        raise RegistrationError(
+            f"focal registration by shape probes: the spot's stretch under astigmatism is not a turned copy of the "
+            f"model's (misfit {fit.misfit:.2f}, limit {MAX_SHAPE_MISFIT}): is it saturated or clipped, or does the "
+            "focal camera see another pupil than the WFS?"
+        )
+    half, cosine = branch(fit, np.array(moves), np.array(tilts))
+    if cosine < MIN_BRANCH_COSINE:
+        raise RegistrationError(
+            f"focal registration by shape probes: the spot's moves on the tip/tilt probes do not say which way up "
+            f"the camera is (cosine {cosine:.2f} with the moves the turn predicts, needs {MIN_BRANCH_COSINE}): "
+            "without registration, register_focal = false and a focal camera aligned to the WFS"
+        )
+    return FocalRegistration(
+        px_per_wave=tuple(map(tuple, (4.0 * fit.transform(half)).tolist())),
+        centre_px=(float(base[0]), float(base[1])),
+        frame_shape=(int(frame_shape[0]), int(frame_shape[1])),
+        asymmetry=fit.misfit,
+        scale_uncertainty=fit.scale_uncertainty,
+        method="shapes",
+        time=now,
+    )
