@@ -109,10 +109,14 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         "a free-edge plate with a tip/tilt mount, the focal camera mirrored",
     ),
     "weak-tilt-plate-mirrored-turned": (
-        {"sim": {"mirror": {"plate": "free", "tilt_share": 0.15}, "focal": {"flip_x": True, "rotation_deg": 120.0,
-                                                                           "pixel_scale": 0.3}}},
+        {
+            "sim": {
+                "mirror": {"plate": "free", "tilt_share": 0.15},
+                "focal": {"flip_x": True, "rotation_deg": 120.0, "pixel_scale": 0.3},
+            }
+        },
         "the weak-tilt plate without a mount, the focal camera mirrored, turned 120 deg, at 0.3 lambda F/D per px",
-    ),  # fmt: skip
+    ),
 }
 
 
