@@ -117,6 +117,10 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         },
         "the weak-tilt plate without a mount, the focal camera mirrored, turned 120 deg, at 0.3 lambda F/D per px",
     ),
+    "no-tilt-plate-turned": (
+        {"sim": {"mirror": {"plate": "free", "tilt_share": 0.0}, "focal": {"rotation_deg": -90.0}}},
+        "a free-edge plate with none of its own tip/tilt, no mount, the focal camera turned -90 deg",
+    ),
 }
 
 

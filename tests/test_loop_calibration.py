@@ -11,7 +11,7 @@ from aoctl.control.calibrate import Calibration, write_config
 from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop
 from aoctl.control.planning import plan_change, realisable, tilt_probes
-from aoctl.control.registration import MIN_PROBE_WAVES, PROBE_WAVES, RegistrationError, check_stroke, probe_stroke
+from aoctl.control.registration import MIN_PROBE_WAVES, PROBE_WAVES, probe_stroke
 from aoctl.control.report import read_run
 from aoctl.control.unseen import measure_unseen
 from aoctl.core.errors import InputError
@@ -520,10 +520,11 @@ def test_a_focal_path_that_sees_the_mirror_scaled_is_told(tmp_path):
     assert not any("the mirror did not make the diversity" in w for w in result.warnings)
 
 
-@pytest.mark.slow  # ~12 s: an interaction matrix of its own
-def test_a_mirror_without_tilt_stroke_is_refused_registration_before_any_probe(tmp_path):
-    """A plate that keeps none of its own tip/tilt: the registration says so from the interaction matrix,
-    naming the cause and the way round it, before it asks the loop for a probe it cannot make."""
+@pytest.mark.slow  # ~1 min: an interaction matrix and a calibration of its own
+def test_a_mirror_without_tilt_stroke_registers_by_shapes_and_calibrates(tmp_path):
+    """A plate that keeps none of its own tip/tilt: the plan says so before any tilt probe, and the registration
+    goes by shapes (astigmatism and coma, which it makes), finds the aligned camera, and the calibration raises
+    the Strehl with its first update."""
     cfg = config()
     cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={"mirror": BimorphSettings(tilt_share=0.0)})})
     with open_devices(cfg) as dev:
@@ -533,9 +534,11 @@ def test_a_mirror_without_tilt_stroke_is_refused_registration_before_any_probe(t
         assert np.abs(probe_stroke(tilt_probes(loop, loop.reference, 25, PROBE_WAVES))).max() < MIN_PROBE_WAVES
         cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
                           tmp_path / "run", truth=dev.truth)  # fmt: skip
-        with pytest.raises(RegistrationError, match="little tilt stroke of its own.*register_focal = false"):
-            cal.run()
-        assert np.allclose(loop.reference, 0.0)  # nothing was left on the loop
+        result = cal.run()
+    reg = result.registration
+    assert reg.method == "shapes" and not reg.flipped and abs(reg.rotation_deg) < 1.0
+    assert abs(reg.pixel_scale / 0.25 - 1) < 0.03
+    assert result.iterations[0].true_strehl > result.initial_true_strehl + 0.2
 
 
 def test_the_tilt_probes_are_what_the_mirror_makes(rig):
@@ -543,10 +546,7 @@ def test_the_tilt_probes_are_what_the_mirror_makes(rig):
     probes = tilt_probes(loop, loop.reference, 25, PROBE_WAVES)
     assert np.allclose(probe_stroke(probes), PROBE_WAVES, rtol=0.02)  # the tests' plate makes them as asked
     assert max(np.abs(p[3:]).max() for p in probes) < 0.02  # and pure
-    assert check_stroke(probes) > 0.95 * PROBE_WAVES
-    weak = [p * 0.1 for p in probes]
-    with pytest.raises(RegistrationError, match="at most 0.050 waves of tip/tilt"):
-        check_stroke(weak)
+    assert probe_stroke(probes).min() > 0.95 * PROBE_WAVES
 
 
 @pytest.mark.slow  # an interaction matrix of its own

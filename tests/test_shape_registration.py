@@ -1,12 +1,12 @@
-"""Registration by shape probes (aoctl/control/shape_registration.py): a mirror whose tip/tilt comes with coma
-registers the focal camera from the spot's stretch under astigmatism on defocused planes, the tilt probes
-choosing only which way up the camera is."""
+"""Registration by shape probes (aoctl/control/shape_registration.py): a mirror whose tip/tilt is weak or comes
+with coma registers the focal camera from the spot's stretch under astigmatism on defocused planes, coma
+probes choosing which way up the camera is."""
 
 import numpy as np
 import pytest
 
-from aoctl.control.registration import PROBE_ORDER, CanonicalFrames, RegistrationError
-from aoctl.control.shape_registration import SHAPE_PROBE_ORDER, measure_by_shapes
+from aoctl.control.registration import CanonicalFrames, RegistrationError
+from aoctl.control.shape_registration import COMA_PROBE_ORDER, SHAPE_PROBE_ORDER, measure_by_shapes
 from tests.focal_rig import SHAPE, Camera
 
 ABERRATION = np.r_[0, 0, 0, 0.05, -0.04, 0.03, 0.02, -0.03, 0.01, 0.0, 0.02, 0, 0, 0, 0]
@@ -23,13 +23,13 @@ def shape_probes(astigmatism: float = 0.3) -> np.ndarray:
     return out
 
 
-def coupled_tilt_probes(tilt: float = 0.1, coma_per_tilt: float = 0.7) -> list[np.ndarray]:
-    """Tip/tilt probes as a plate whose tilt comes with coma makes them: Noll 8 with Noll 2, Noll 7 with 3."""
+def coma_probes(coma: float = 0.3, tilt_per_coma: float = 0.5) -> list[np.ndarray]:
+    """Coma probes as a plate whose coma comes with tilt makes them: Noll 2 with Noll 8, Noll 3 with Noll 7."""
     out = []
-    for j, sign in PROBE_ORDER:
+    for j, sign in COMA_PROBE_ORDER:
         delta = np.zeros(15)
-        delta[j] = sign * tilt
-        delta[{1: 7, 2: 6}[j]] = -sign * coma_per_tilt * tilt  # against the tilt: the mean gradient nearly 0
+        delta[j] = sign * coma
+        delta[{7: 1, 6: 2}[j]] = sign * tilt_per_coma * coma
         out.append(delta)
     return out
 
@@ -45,43 +45,42 @@ def seen_by(cam: Camera):
 )
 def test_flip_turn_and_pixel_scale_come_from_the_shapes_where_tilt_comes_with_coma(turn, flip, scale):
     cam = Camera(turn, flip, scale, ABERRATION)
-    reg = measure_by_shapes(seen_by(cam), SHAPE, 0.0, coupled_tilt_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
+    reg = measure_by_shapes(seen_by(cam), SHAPE, 0.0, coma_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
     assert reg.method == "shapes" and reg.flipped == flip
     assert abs((reg.rotation_deg - turn + 180) % 360 - 180) < 1.0
     assert abs(reg.pixel_scale / scale - 1) < 0.03 and reg.asymmetry < 0.05 and reg.shear < 1e-9
     assert "by shape probes" in reg.summary()
 
 
-def test_the_turns_half_follows_the_zernike_tilt_not_the_mean_gradient():
-    # the probes' coma cancels the mean gradient of their tilt (sqrt(8)/2 per wave against 1): the core still
-    # moves with the Zernike tilt, and a camera turned 180 deg is told from an aligned one
+def test_a_camera_turned_half_a_turn_is_told_from_an_aligned_one_by_the_coma_alone():
+    # the astigmatism's stretch is the same either way up; the coma's flare is not, and needs no tilt at all
     for turn in (0.0, 180.0):
         cam = Camera(turn, False, 0.25, ABERRATION)
-        probes = coupled_tilt_probes(tilt=0.2, coma_per_tilt=2 / np.sqrt(8))
-        reg = measure_by_shapes(seen_by(cam), SHAPE, 0.0, probes, shape_probes(), SIGNS, DEFOCUS, 0.25)
+        pure = coma_probes(tilt_per_coma=0.0)
+        reg = measure_by_shapes(seen_by(cam), SHAPE, 0.0, pure, shape_probes(), SIGNS, DEFOCUS, 0.25)
         assert abs((reg.rotation_deg - turn + 180) % 360 - 180) < 1.0
 
 
 def test_frames_registered_by_shapes_map_a_mirrored_camera_pixel_for_pixel():
     cam = Camera(0.0, True, 0.25, ABERRATION)
-    reg = measure_by_shapes(seen_by(cam), SHAPE, 0.0, coupled_tilt_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
+    reg = measure_by_shapes(seen_by(cam), SHAPE, 0.0, coma_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
     assert CanonicalFrames(reg, SHAPE, 0.25).exact
 
 
-def test_a_spot_that_does_not_stretch_or_move_is_refused_by_name():
+def test_a_spot_that_does_not_stretch_or_flare_is_refused_by_name():
     cam = Camera(aberration=ABERRATION)
     still = lambda delta: (cam.render(np.zeros(3)), np.pad(np.asarray(delta, float), (0, 15 - len(delta))))  # noqa: E731
     with pytest.raises(RegistrationError, match="see the mirror's shapes"):
-        measure_by_shapes(still, SHAPE, 0.0, coupled_tilt_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
+        measure_by_shapes(still, SHAPE, 0.0, coma_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
 
-    def no_tilt(delta):  # the shapes seen, the tilt probes' light not moved
-        d = np.asarray(delta, float).copy()
-        d[1:3] = 0.0
+    def no_coma(delta):  # the astigmatism seen, the coma probes' shapes not
+        made = np.pad(np.asarray(delta, float), (0, 15 - len(delta)))
+        d = made.copy()
         d[6:8] = 0.0
-        return cam.render(d), np.pad(np.asarray(delta, float), (0, 15 - len(delta)))
+        return cam.render(d), made
 
     with pytest.raises(RegistrationError, match="which way up"):
-        measure_by_shapes(no_tilt, SHAPE, 0.0, coupled_tilt_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
+        measure_by_shapes(no_coma, SHAPE, 0.0, coma_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
 
 
 def test_a_stretch_that_is_no_turned_copy_of_the_models_is_refused():
@@ -94,7 +93,7 @@ def test_a_stretch_that_is_no_turned_copy_of_the_models_is_refused():
         return cam.render(d), made
 
     with pytest.raises(RegistrationError, match="not a turned copy"):
-        measure_by_shapes(skewed, SHAPE, 0.0, coupled_tilt_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
+        measure_by_shapes(skewed, SHAPE, 0.0, coma_probes(), shape_probes(), SIGNS, DEFOCUS, 0.25)
 
 
 @pytest.mark.slow  # ~1 min: an interaction matrix and a calibration of its own

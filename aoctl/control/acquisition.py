@@ -26,7 +26,7 @@ from .calibration_result import Acquisition
 from .calibration_settings import CalibrationSettings
 from .frame_stack import BORDER_PX, aligned_mean
 from .loop import ClosedLoop
-from .planning import mount_probe_reach, shape_probes, tilt_probes
+from .planning import coma_probes, mount_probe_reach, shape_probes, tilt_probes
 from .registration import (
     MIN_PROBE_WAVES,
     PROBE_WAVES,
@@ -34,13 +34,13 @@ from .registration import (
     CanonicalFrames,
     FocalRegistration,
     RegistrationError,
-    check_stroke,
     measure,
+    probe_stroke,
     pure_probes,
 )
 from .run_record import Notes, RunRecorder
 from .settle import grab_settled
-from .shape_registration import MIN_SHAPE_WAVES, SHAPE_PROBE_ORDER, SHAPE_PROBE_WAVES, measure_by_shapes
+from .shape_registration import MIN_SHAPE_WAVES, SHAPE_PROBE_WAVES, measure_by_shapes, shape_stroke
 from .strehl import estimate_strehl
 
 log = logging.getLogger("aoctl.calibration")
@@ -56,6 +56,15 @@ PROBE_FRAMES = 64
 COUPLED_SHARE = 0.1
 CANCELLED = "calibration cancelled; the previous reference is restored"
 MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
+
+
+def _companion_share(probes: list[np.ndarray]) -> float | None:
+    """Waves of other modes (Noll 4 on) per wave of tip/tilt the probes carry at the most; None where one has no
+    tilt to speak of."""
+    tilt = min(float(np.linalg.norm(p[1:3])) for p in probes)
+    if tilt < 1e-6:
+        return None
+    return max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in probes)
 
 
 def model_shape(camera, config: CalibrationSettings) -> tuple[int, int]:
@@ -168,19 +177,22 @@ class DiversityAcquisition:
 
     def register(self, reference: np.ndarray) -> FocalRegistration:
         """Measure the focal camera against the mirror with the loop on `reference` plus tip/tilt probes
-        (registration.py), and shape probes where the mirror's tip/tilt comes with more than COUPLED_SHARE of
-        other shapes (shape_registration.py); the reference is restored after.  RegistrationError if poor."""
+        (registration.py), or shape probes where the mirror makes under MIN_PROBE_WAVES of tip/tilt or makes it
+        with more than COUPLED_SHARE of other shapes (shape_registration.py); the reference is restored after.
+        RegistrationError if poor."""
         c = self.config
         reference = self.loop.padded(reference)  # the probes span every mode of the reference
         exposure_set = [not c.auto_exposure]
         taken = [0]
         probes = self._probes(reference)
-        companion = max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in probes)
-        by_shapes = companion > COUPLED_SHARE
+        companion = _companion_share(probes)
+        by_shapes = not self.loop.mount_holds_tilt and (
+            companion is None or companion > COUPLED_SHARE or float(np.min(probe_stroke(probes))) < MIN_PROBE_WAVES
+        )
         if by_shapes:
-            shapes, signs = self._shape_probes(reference)
-        what = "registering the focal camera: " + ("tip/tilt and shape probes" if by_shapes else "tip/tilt probes")
-        total = PROBES + (shapes.shape[0] * shapes.shape[1] if by_shapes else 0)
+            comas, shapes, signs = self._shape_probes(reference)
+        what = "registering the focal camera: " + ("shape probes" if by_shapes else "tip/tilt probes")
+        total = 1 + len(comas) + shapes.shape[0] * shapes.shape[1] if by_shapes else PROBES
 
         def image_at(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
             """The focal image (a mean of frames) with the loop on the reference + `delta`, and the Noll
@@ -200,9 +212,8 @@ class DiversityAcquisition:
 
         try:
             if by_shapes:
-                log.info("tip/tilt probes carry %.2f waves of other shapes per wave: registering by shapes", companion)
                 reg = measure_by_shapes(
-                    image_at, self.camera.frame_shape, time.time(), probes, shapes, signs, self._shape_defocus(),
+                    image_at, self.camera.frame_shape, time.time(), comas, shapes, signs, self._shape_defocus(),
                     c.pixel_scale,
                 )  # fmt: skip
             else:
@@ -244,8 +255,8 @@ class DiversityAcquisition:
             log.info("registration probes of %.3f waves, made by the tip/tilt mount", waves)
             return pure_probes(waves)
         probes = tilt_probes(self.loop, reference, c.modes, PROBE_WAVES)
-        least = check_stroke(probes)
-        if least < 0.95 * PROBE_WAVES:
+        least = float(np.min(probe_stroke(probes)))
+        if MIN_PROBE_WAVES <= least < 0.95 * PROBE_WAVES:
             log.info("registration probes of %.3f waves: what this mirror makes of %g", least, PROBE_WAVES)
         return probes
 
@@ -253,20 +264,22 @@ class DiversityAcquisition:
         """The shape probes' defocus (waves of Z_4): the largest diversity plane's, which the mirror makes anyway."""
         return float(np.max(np.abs(self.config.diversity)))
 
-    def _shape_probes(self, reference: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The shape registration's probes (planning.shape_probes) and their planes' defocus signs;
-        RegistrationError naming the mirror where one would make under MIN_SHAPE_WAVES of its astigmatism."""
-        probes, signs = shape_probes(self.loop, reference, self.config.modes, SHAPE_PROBE_WAVES, self._shape_defocus())
-        order = SHAPE_PROBE_ORDER
-        made = min(sign * float(p[j]) for plane in probes for p, (j, sign) in zip(plane, order, strict=True))
-        if made < MIN_SHAPE_WAVES:
+    def _shape_probes(self, reference: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+        """The shape registration's coma probes, shape probes and their planes' defocus signs (planning.py);
+        RegistrationError naming the mirror where one would make under MIN_SHAPE_WAVES of its own mode."""
+        c = self.config
+        comas = coma_probes(self.loop, reference, c.modes, SHAPE_PROBE_WAVES)
+        shapes, signs = shape_probes(self.loop, reference, c.modes, SHAPE_PROBE_WAVES, self._shape_defocus())
+        least = shape_stroke(comas, shapes)
+        if least < MIN_SHAPE_WAVES:
             raise RegistrationError(
-                f"focal registration: this mirror's tip/tilt comes with coma, and it makes at most "
-                f"{max(made, 0.0):.3f} waves of astigmatism within its safety limits from where the loop holds it, "
-                f"where the shape probes need {MIN_SHAPE_WAVES:g}. Without registration: register_focal = false, "
+                f"focal registration: this mirror has little tip/tilt of its own, and its shape probes make at most "
+                f"{max(least, 0.0):.3f} waves of astigmatism or coma within its safety limits from where the loop "
+                f"holds it, where they need {MIN_SHAPE_WAVES:g}. Without registration: register_focal = false, "
                 "and a focal camera aligned to the WFS at calibration.pixel_scale"
             )
-        return probes, signs
+        log.info("registering by shapes: the mirror's tip/tilt is weak or comes with other shapes")
+        return comas, shapes, signs
 
     def grab(self) -> np.ndarray:
         """Pixels of the next focal frame exposed after the mirror settled (aoctl.control.settle); a cancel

@@ -14,7 +14,7 @@ import numpy as np
 from .constrained_fit import constrained_lstsq
 from .loop import DROPPED_MODE_WEIGHT, ClosedLoop
 from .registration import PROBE_ORDER, probe_directions
-from .shape_registration import SHAPE_PROBE_ORDER
+from .shape_registration import COMA_PROBE_ORDER, SHAPE_PROBE_ORDER
 from .unseen import rest_volts, unseen_part
 
 REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use (docs/decisions.md)
@@ -189,3 +189,17 @@ def shape_probes(
             plane.append(plan_change(loop, change, modes, fine=reference[modes:], pointing=reference[1:3]).change)
         out.append(plane)
     return np.array(out), signs
+
+
+def coma_probes(loop: ClosedLoop, reference: np.ndarray, modes: int, waves: float) -> list[np.ndarray]:
+    """The shape registration's in-focus coma probes: reference changes (Noll j = 1..N, waves) making `waves` of
+    Noll 8 and 7 each way (COMA_PROBE_ORDER) as far as the mirror can within its limits from `reference`, the
+    other modes held and the pointing free: a plate whose coma comes with tilt makes the tilt too, which only
+    moves the spot."""
+    reference = loop.padded(reference)
+    out = []
+    for j, sign in COMA_PROBE_ORDER:
+        change = np.zeros(modes)
+        change[j] = sign * waves
+        out.append(plan_change(loop, change, modes, fine=reference[modes:]).change)
+    return out

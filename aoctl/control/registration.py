@@ -26,8 +26,9 @@ from .frame_stack import BORDER_PX
 PROBE_WAVES = 0.5  # Noll 2/3 amplitude of the probes: a 2 lambda/D move, well inside any focal frame
 PROBES = 5  # images measure() takes: the base, then the probes in PROBE_ORDER
 PROBE_ORDER = ((1, 1.0), (1, -1.0), (2, 1.0), (2, -1.0))  # (Noll index from 0, sign): +- Noll 2, then +- Noll 3
-# The least probe registration asks of a mirror that cannot make PROBE_WAVES within its limits: not tuned, a 0.4
-# lambda/D move (1.6 px at 0.25 lambda F/D per pixel), where a 64-frame mean's wander is 0.025 lambda/D
+# The least tilt probe registration asks of a mirror that cannot make PROBE_WAVES within its limits (under it, it
+# goes by shapes, shape_registration.py): not tuned, a 0.4 lambda/D move (1.6 px at 0.25 lambda F/D per pixel),
+# where a 64-frame mean's wander is 0.025 lambda/D
 MIN_PROBE_WAVES = 0.1
 # A registration is refused beyond these: the + and - probes not symmetric about the base (the image did
 # not move rigidly: saturation, clipping, a spot lost), or the map not a rotation (a shear: the camera does
@@ -62,9 +63,9 @@ class FocalRegistration(BaseModel):
     )
     companion_share: float | None = Field(
         None,
-        description="waves of other modes (coma) per wave of tilt the probes carried (None: not recorded); above "
-        "COUPLED_SHARE (acquisition.py) the spot moved with the coma as well, so the pixel scale and turn are "
-        "the moves', not the optics'",
+        description="waves of other modes (coma) per wave of tilt the tip/tilt probes carried (None: not recorded, "
+        "or probes with no tilt); above COUPLED_SHARE (acquisition.py) the spot moves with the coma as well, and "
+        "the registration goes by shapes",
     )
     method: Literal["tilt", "shapes"] = Field(
         "tilt",
@@ -193,20 +194,6 @@ def probe_directions() -> list[np.ndarray]:
 def probe_stroke(probes: list[np.ndarray]) -> np.ndarray:
     """(4,) waves: the tilt each probe (PROBE_ORDER) makes in its own direction."""
     return np.array([sign * float(p[j]) for p, (j, sign) in zip(probes, PROBE_ORDER, strict=True)])
-
-
-def check_stroke(probes: list[np.ndarray]) -> float:
-    """The least tilt (waves) of the planned `probes` (planning.tilt_probes); RegistrationError naming the
-    cause where it is below MIN_PROBE_WAVES: the mirror has too little tilt stroke to register with."""
-    least = float(np.min(probe_stroke(probes)))
-    if least < MIN_PROBE_WAVES:
-        raise RegistrationError(
-            f"focal registration: this mirror makes at most {max(least, 0.0):.3f} waves of tip/tilt within its "
-            f"safety limits from where the loop holds it (its interaction matrix says so), and the probes need "
-            f"{MIN_PROBE_WAVES:g}: it has little tilt stroke of its own. Without registration: register_focal = "
-            "false, and a focal camera aligned to the WFS at calibration.pixel_scale"
-        )
-    return least
 
 
 def measure(

@@ -2,22 +2,24 @@
 
 A bimorph that keeps little tip/tilt of its own makes its tilt with coma, and the coma moves and skews
 the spot as well: the tilt probes' map is then not the camera's (registration.py refuses it as skewed or
-not rigid).  Astigmatism such a mirror makes easily, and on a defocused plane astigmatism stretches the
-spot along its own axes: at defocus d, a waves of Noll 6 (cos 2 theta) widen the spot along x and narrow
-it along y in proportion to d a, Noll 5 (sin 2 theta) along the diagonals.  The spin-2 part of the spot's
-second moments, (<X^2 - Y^2>, <2 X Y>), therefore turns by twice the camera's turn, changes handedness
-with a mirrored camera, and scales as 1 / pixel_scale^2:
+not rigid), and a plate with no tilt of its own has no tilt probes at all. Astigmatism such a mirror
+makes easily, and on a defocused plane astigmatism stretches the spot along its own axes: at defocus d, a
+waves of Noll 6 (cos 2 theta) widen the spot along x and narrow it along y in proportion to d a, Noll 5
+(sin 2 theta) along the diagonals. The spin-2 part of the spot's second moments, (<X^2 - Y^2>, <2 X Y>),
+therefore turns by twice the camera's turn, changes handedness with a mirrored camera, and scales as 1 /
+pixel_scale^2:
 
     R = Rot(2 theta) F (s_model / s)^2 R_model,   F = diag(1, -1) for a mirrored camera, else 1,
 
 with R (2, 2) the camera's response (px^2 per wave of Noll 6, Noll 5, as the WFS saw them made) and
 R_model the model's, rendered for the same probes within the same window at pixel scale s_model.  Probes
 of both signs on planes of both defocus signs cancel what is common to them: the geometric moments'
-terms in the unknown aberration are odd in d or free of a, so only the window's truncation is left of it.
+terms in the unknown aberration are free of d or free of a, so only the window's truncation is left of it.
 
-A spin-2 shape fixes the turn modulo 180 deg.  The spot's moves on the tilt probes choose the half: they
-follow the Zernike tilt the WFS saw made (the core moves with it), not the wavefront's mean gradient,
-which on a plate whose tilt comes with coma is nearly nothing (docs/decisions.md).
+A spin-2 shape fixes the turn modulo 180 deg.  Coma probes on the in-focus plane choose the half: the
+flare of Noll 8 and 7 points along x and y, and the spin-1 third moment (<X r^2>, <Y r^2>) turns once with
+the camera, against the model's rendered for the coma the WFS saw made.  Neither needs the mirror's own
+tip/tilt: a plate with none registers too (docs/decisions.md).
 """
 
 from __future__ import annotations
@@ -33,9 +35,10 @@ from aoctl.core.optics.imaging import PhaseDiversityModel
 from .diversity_check import border_mean
 from .registration import FocalRegistration, RegistrationError, spot_centre
 
-SHAPE_PROBE_WAVES = 0.3  # Noll 5/6 amplitude of the shape probes: not tuned, a quarter of the usual stroke
+SHAPE_PROBE_WAVES = 0.3  # Noll 5/6 and 7/8 amplitude of the shape and coma probes: not tuned
 MIN_SHAPE_WAVES = 0.1  # the least astigmatism a shape probe may make (waves): below it, refused by name
 SHAPE_PROBE_ORDER = ((5, 1.0), (5, -1.0), (4, 1.0), (4, -1.0))  # (Noll index from 0, sign): +- Noll 6, +- Noll 5
+COMA_PROBE_ORDER = ((7, 1.0), (7, -1.0), (6, 1.0), (6, -1.0))  # +- Noll 8 (x), +- Noll 7 (y), on the in-focus plane
 # A shape registration is refused beyond this: the camera's spin-2 response not a turned (and mirrored) scaled
 # copy of the model's, as a share of its size (registration.MAX_SHEAR's job).  Not tuned
 MAX_SHAPE_MISFIT = 0.1
@@ -43,12 +46,26 @@ MAX_SHAPE_MISFIT = 0.1
 # defocused spot's geometric radius, within the frame.  Chosen on the default bench, seed 5 (the pixel scale
 # read 0.264 at 4 lambda/D, 0.255 at 10, for 0.25: the window truncates the halo the unknown aberration makes)
 WINDOW_MARGIN_LAMBDA_D = 10.0
-# The tilt probes' moves must choose the turn's half clearly: the cosine between the moves and those the chosen
-# turn predicts from the WFS's mean gradient, at least this.  Not tuned
+# The coma probes must choose the turn's half clearly: the cosine between their spin-1 response and the one the
+# chosen turn predicts from the model's, at least this.  Not tuned
 MIN_BRANCH_COSINE = 0.5
+MIN_FLARE_SHARE = 0.3  # and its size within this share and its inverse of the model's.  Not tuned
 SCALE_RANGE = (1 / 3, 3.0)  # the pixel scales, over the configured one, a shape registration may find
 SCALE_PASSES = 4  # the pixel scale: the model rendered at the last estimate this many times
 CENTRE_PASSES = 3
+
+
+def _windowed_centre(f: np.ndarray, yy: np.ndarray, xx: np.ndarray, radius_px: float):
+    """(window, row, col, flux) of a background-free image: the windowed centroid, found CENTRE_PASSES times
+    from the brightest pixel, and the window about it.  ValueError when there is no light in the window."""
+    cy, cx = np.unravel_index(np.argmax(f), f.shape)
+    for _ in range(CENTRE_PASSES + 1):
+        wt = np.exp(-0.5 * (((yy - cy) ** 2 + (xx - cx) ** 2) / radius_px**2) ** 2)
+        flux = float((wt * f).sum())
+        if not flux > 0:
+            raise ValueError("a shape probe's frame has no light above its background")
+        cy, cx = float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux
+    return wt, cy, cx, flux
 
 
 def spin2_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
@@ -61,16 +78,36 @@ def spin2_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
     out = np.empty((len(img), 2))
     for k, f in enumerate(img):
         f = f - border_mean(f)
-        cy, cx = np.unravel_index(np.argmax(f), f.shape)
-        for _ in range(CENTRE_PASSES + 1):
-            wt = np.exp(-0.5 * (((yy - cy) ** 2 + (xx - cx) ** 2) / radius_px**2) ** 2)
-            flux = float((wt * f).sum())
-            if not flux > 0:
-                raise ValueError("a shape probe's frame has no light above its background")
-            cy, cx = float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux
+        wt, cy, cx, flux = _windowed_centre(f, yy, xx, radius_px)
         x, y = xx - cx, yy - cy
         out[k] = [float((wt * f * (x * x - y * y)).sum()) / flux, float((wt * f * 2 * x * y).sum()) / flux]
     return out
+
+
+def spin1_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
+    """(K, 2) px^3: (<X r^2>, <Y r^2>) of each image (K, H, W) about its windowed centroid, weighted and
+    background-free as spin2_moments: the direction a comatic flare points, turned with the camera."""
+    img = np.asarray(images, float)
+    h, w = img.shape[-2:]
+    yy, xx = np.mgrid[0:h, 0:w]
+    out = np.empty((len(img), 2))
+    for k, f in enumerate(img):
+        f = f - border_mean(f)
+        wt, cy, cx, flux = _windowed_centre(f, yy, xx, radius_px)
+        x, y = xx - cx, yy - cy
+        r2 = x * x + y * y
+        out[k] = [float((wt * f * x * r2).sum()) / flux, float((wt * f * y * r2).sum()) / flux]
+    return out
+
+
+def coma_response(moments: np.ndarray, made: np.ndarray) -> np.ndarray:
+    """(2, 2) px^3 per wave: columns the spin-1 moments' change per wave of Noll 8 and Noll 7 the WFS saw made,
+    from coma probes in COMA_PROBE_ORDER (moments (4, 2), made (4, N) Noll j = 1..N)."""
+    columns = []
+    for plus, minus in ((0, 1), (2, 3)):
+        j = COMA_PROBE_ORDER[plus][0]
+        columns.append((moments[plus] - moments[minus]) / (made[plus, j] - made[minus, j]))
+    return np.column_stack(columns)
 
 
 def response(moments: np.ndarray, made: np.ndarray, defocus_signs: np.ndarray) -> np.ndarray:
@@ -89,16 +126,29 @@ def response(moments: np.ndarray, made: np.ndarray, defocus_signs: np.ndarray) -
     return np.column_stack(columns)
 
 
+def model_images(made: np.ndarray, shape: tuple[int, int], pixel_scale: float) -> np.ndarray:
+    """(K, H, W) the model's images of the wavefronts the WFS saw made (`made` (K, N), Noll j = 1..N in
+    waves, no other aberration) at `pixel_scale` (lambda F/D per px) in frames of `shape`."""
+    model = PhaseDiversityModel(made.shape[-1], 128, shape, pixel_scale)
+    with torch.no_grad():
+        c = torch.as_tensor(made, dtype=torch.float32)
+        return model.intensity(c, np.zeros(1))[:, 0].double().cpu().numpy()
+
+
 def model_response(made: np.ndarray, defocus_signs: np.ndarray, shape: tuple[int, int], pixel_scale: float,
                    radius_px: float) -> np.ndarray:  # fmt: skip
-    """response() of the model's images for the probes the WFS saw made (no other aberration), rendered at
-    `pixel_scale` (lambda F/D per px) in frames of `shape`, in px^2 per wave."""
+    """response() of the model's images (model_images) of the shape probes the WFS saw made, px^2 per wave."""
     p, k, n = made.shape
-    model = PhaseDiversityModel(n, 128, shape, pixel_scale)
-    with torch.no_grad():
-        c = torch.as_tensor(made.reshape(p * k, n), dtype=torch.float32)
-        images = model.intensity(c, np.zeros(1))[:, 0].double().cpu().numpy()
+    images = model_images(made.reshape(p * k, n), shape, pixel_scale)
     return response(spin2_moments(images, radius_px).reshape(p, k, 2), made, defocus_signs)
+
+
+def shape_stroke(coma_probes: list[np.ndarray], shape_probes: np.ndarray) -> float:
+    """The least wave of its own mode any planned probe makes (COMA_PROBE_ORDER, SHAPE_PROBE_ORDER)."""
+    made = [sign * float(p[j]) for p, (j, sign) in zip(coma_probes, COMA_PROBE_ORDER, strict=True)]
+    for plane in shape_probes:
+        made += [sign * float(p[j]) for p, (j, sign) in zip(plane, SHAPE_PROBE_ORDER, strict=True)]
+    return min(made)
 
 
 def window_radius_px(defocus_waves: float, pixel_scale: float, shape: tuple[int, int]) -> float:
@@ -155,21 +205,23 @@ def fit_shapes(
     return fit
 
 
-def branch(fit: ShapeFit, moves: np.ndarray, tilts: np.ndarray) -> tuple[bool, float]:
-    """Which half of the turn the tilt probes' spot moves (px, (d col, d row), (4, 2)) choose: True for the
-    turn + 180 deg; and the cosine between the moves and those the chosen turn predicts from the tilts the
-    WFS saw made (Noll 2, 3 in waves, (4, 2))."""
-    predicted = tilts @ (4.0 * fit.transform(False)).T  # px: 4 lambda/D per wave
-    dot = float(np.sum(predicted * moves))
-    cosine = dot / max(float(np.linalg.norm(predicted) * np.linalg.norm(moves)), 1e-12)
-    return dot < 0, abs(cosine)
+def branch(fit: ShapeFit, seen: np.ndarray, model: np.ndarray) -> tuple[bool, float, float]:
+    """Which half of the turn the coma probes choose, True for the turn + 180 deg, from their spin-1 response
+    `seen` (camera px^3 per wave, coma_response) against the model's rendered at the fit's pixel scale
+    (`model`): a vector moment, so the camera's is Rot(theta) F the model's, F = diag(-1, 1) for a mirrored
+    camera.  And the cosine between the two, and the size of the seen response over the model's."""
+    predicted = fit.transform(False) * fit.pixel_scale @ model
+    dot = float(np.sum(predicted * seen))
+    size = float(np.linalg.norm(predicted))
+    cosine = dot / max(size * float(np.linalg.norm(seen)), 1e-12)
+    return dot < 0, abs(cosine), float(np.linalg.norm(seen)) / max(size, 1e-12)
 
 
 def measure_by_shapes(
     image_at: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
     frame_shape: tuple[int, int],
     now: float,
-    tilt_probes: list[np.ndarray],
+    coma_probes: list[np.ndarray],
     shape_probes: np.ndarray,
     defocus_signs: np.ndarray,
     defocus_waves: float,
@@ -177,30 +229,29 @@ def measure_by_shapes(
 ) -> FocalRegistration:
     """Register from `image_at(delta)`: the focal image (camera px) with the loop holding the base reference
     plus `delta` (Noll j = 1.., waves; the base at zeros), and the Noll coefficients j = 1..N (waves) the WFS
-    measured there.  The base and `tilt_probes` (registration.PROBE_ORDER) give the spot's place and the
-    turn's half; `shape_probes` (P, 4, N: SHAPE_PROBE_ORDER on planes of defocus sign `defocus_signs`, at
-    +-`defocus_waves`) the turn, mirroring and pixel scale, from `start_scale` (lambda F/D per px).
-    RegistrationError when the shapes do not fit a turned camera or the tilt probes do not choose the half."""
-    image, made0 = image_at(np.zeros(3))
+    measured there.  The base gives the spot's place; `shape_probes` (P, 4, N: SHAPE_PROBE_ORDER on planes of
+    defocus sign `defocus_signs`, at +-`defocus_waves`) the turn modulo 180 deg, the mirroring and the pixel
+    scale, from `start_scale` (lambda F/D per px); `coma_probes` (COMA_PROBE_ORDER, in focus) the turn's half.
+    RegistrationError when the shapes do not fit a turned camera or the coma does not choose the half."""
+    image, _ = image_at(np.zeros(3))
     base = spot_centre(image)
-    moves, tilts = [], []
-    for delta in tilt_probes:
-        image, made = image_at(delta)
-        moves.append(spot_centre(image)[::-1] - base[::-1])  # (d col, d row)
-        tilts.append(np.asarray(made[1:3], float) - made0[1:3])
+    comas, coma_made = zip(*(image_at(delta) for delta in coma_probes), strict=True)
     p, k, _ = shape_probes.shape
-    images, mades = [], []
-    for delta in shape_probes.reshape(p * k, -1):
-        image, made = image_at(delta)
-        images.append(image)
-        mades.append(made)
-    images = np.array(images, float).reshape(p, k, *images[0].shape)
-    mades = np.array(mades, float).reshape(p, k, -1)
+    shots = [image_at(delta) for delta in shape_probes.reshape(p * k, -1)]
+    images = np.array([i for i, _ in shots], float).reshape(p, k, *image.shape)
+    mades = np.array([m for _, m in shots], float).reshape(p, k, -1)
+    coma_made = np.array(coma_made, float)
     try:
         fit = fit_shapes(images, mades, np.asarray(defocus_signs, float), defocus_waves, start_scale)
+        in_range = SCALE_RANGE[0] <= fit.pixel_scale / start_scale <= SCALE_RANGE[1]
+        if in_range:
+            radius = window_radius_px(0.0, fit.pixel_scale, image.shape)
+            seen = coma_response(spin1_moments(np.array(comas, float), radius), coma_made)
+            model = coma_response(spin1_moments(model_images(coma_made, image.shape, fit.pixel_scale), radius),
+                                  coma_made)  # fmt: skip
     except ValueError as error:
         raise RegistrationError(f"focal registration by shape probes: {error}: is the spot on the camera?") from error
-    if not SCALE_RANGE[0] <= fit.pixel_scale / start_scale <= SCALE_RANGE[1]:
+    if not in_range:
         raise RegistrationError(
             f"focal registration by shape probes: the spot stretched under astigmatism as a camera at "
             f"{fit.pixel_scale:.3g} lambda F/D per pixel would see it, against {start_scale:g} configured: did "
@@ -212,11 +263,11 @@ def measure_by_shapes(
             f"model's (misfit {fit.misfit:.2f}, limit {MAX_SHAPE_MISFIT}): is it saturated or clipped, or does the "
             "focal camera see another pupil than the WFS?"
         )
-    half, cosine = branch(fit, np.array(moves), np.array(tilts))
-    if cosine < MIN_BRANCH_COSINE:
+    half, cosine, share = branch(fit, seen, model)
+    if cosine < MIN_BRANCH_COSINE or not MIN_FLARE_SHARE <= share <= 1 / MIN_FLARE_SHARE:
         raise RegistrationError(
-            f"focal registration by shape probes: the spot's moves on the tip/tilt probes do not say which way up "
-            f"the camera is (cosine {cosine:.2f} with the moves the turn predicts, needs {MIN_BRANCH_COSINE}): "
+            f"focal registration by shape probes: the spot's flare under coma does not say which way up the camera "
+            f"is (cosine {cosine:.2f} with the model's, needs {MIN_BRANCH_COSINE}; {share:.2f} of its size): "
             "without registration, register_focal = false and a focal camera aligned to the WFS"
         )
     return FocalRegistration(
