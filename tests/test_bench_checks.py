@@ -130,9 +130,10 @@ def test_a_camera_that_ignores_its_exposure_fails(sound):
     assert len(asked) >= 3
 
 
-def test_a_plate_with_little_tilt_stroke_of_its_own_fails_the_tip_tilt_check():
+def test_a_plate_with_little_tilt_stroke_of_its_own_is_checked_for_the_shape_probes():
     """A free plate with none of its own tip/tilt (tilt_share 0: what it makes comes only from the pupil's crop
-    of its bending) behind limits of +-150 V: under 0.1 waves of tilt, as on the independent bench."""
+    of its bending) behind limits of +-150 V: under 0.1 waves of tilt, as on the independent bench, so the
+    registration goes by shapes, which it makes; behind limits of +-4 V it makes too little of those as well."""
     cfg = config()
     safety = cfg.mirror.safety.model_copy(update={"min_v": -150.0, "max_v": 150.0})
     cfg = cfg.model_copy(update={
@@ -143,9 +144,20 @@ def test_a_plate_with_little_tilt_stroke_of_its_own_fails_the_tip_tilt_check():
     with dev:
         tilt, defocus, checks = bench_checks.strokes(loop, cfg.calibration)
     stroke = by_name(checks)
-    assert not stroke["tip/tilt stroke"].passed and min(tilt) < bench_checks.MIN_PROBE_WAVES
-    assert "register_focal = false, or a tip/tilt mount" in stroke["tip/tilt stroke"].says
+    assert min(tilt) < bench_checks.MIN_PROBE_WAVES
+    registration = stroke["registration stroke"]
+    assert registration.passed and registration.figure > 0.95 * bench_checks.SHAPE_PROBE_WAVES
+    assert "goes by shapes" in registration.says
     assert stroke["defocus stroke"].passed  # a bimorph's own: curvature
+    tight = cfg.mirror.safety.model_copy(update={"min_v": -4.0, "max_v": 4.0})
+    cfg = cfg.model_copy(update={  # pokes within the limits
+        "mirror": cfg.mirror.model_copy(update={"safety": tight}), "loop": cfg.loop.model_copy(update={"poke_v": 2.0}),
+    })  # fmt: skip
+    dev, loop = _bench(cfg)
+    with dev:
+        _, _, checks = bench_checks.strokes(loop, cfg.calibration)
+    registration = by_name(checks)["registration stroke"]
+    assert not registration.passed and registration.figure < bench_checks.MIN_SHAPE_WAVES
 
 
 def test_the_same_plate_with_a_tip_tilt_mount_passes_the_tip_tilt_check_by_the_mounts_stroke():
@@ -159,7 +171,7 @@ def test_the_same_plate_with_a_tip_tilt_mount_passes_the_tip_tilt_check_by_the_m
     dev, loop = _bench(cfg)
     with dev:
         tilt, _, checks = bench_checks.strokes(loop, cfg.calibration)
-    stroke = by_name(checks)["tip/tilt stroke"]
+    stroke = by_name(checks)["registration stroke"]
     # +-1000 urad at 0.004 waves per urad, the axes turned 12 deg: about 4 waves each way, from where it stands
     assert stroke.passed and 3.5 < min(tilt) < 4.2
     assert stroke.says.startswith("the tip/tilt mount makes")
@@ -173,10 +185,11 @@ def test_aoctl_check_bench_prints_a_line_per_check_and_exits_by_them(tmp_path, c
     assert main(["--config", str(cfg), "check-bench", "--json"]) == 0
     report = bench_checks.BenchReport.model_validate_json(capsys.readouterr().out)
     assert report.passed and len(report.checks) == 8
-    weak = tmp_path / "weak.toml"  # the plate without tip/tilt stroke of its own, as above
-    text = cfg.read_text().replace("[mirror.safety]\n", "[mirror.safety]\nmin_v = -150.0\nmax_v = 150.0\n")
+    weak = tmp_path / "weak.toml"  # the plate without tip/tilt stroke of its own behind +-4 V, as above
+    text = cfg.read_text().replace("[mirror.safety]\n", "[mirror.safety]\nmin_v = -4.0\nmax_v = 4.0\n")
+    text = text.replace("[loop]\n", "[loop]\npoke_v = 2.0\n")
     weak.write_text(text + '\n[sim.mirror]\nplate = "free"\ntilt_share = 0.0\n')
     assert main(["--config", str(weak), "check-bench"]) == 1
     lines = capsys.readouterr().out.splitlines()
-    assert any(line.startswith("FAIL") and "tip/tilt stroke" in line for line in lines)
+    assert any(line.startswith("FAIL") and "registration stroke" in line for line in lines)
     assert lines[-1].startswith("a check failed")

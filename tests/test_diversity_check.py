@@ -144,7 +144,7 @@ def test_the_advice_follows_from_where_the_diversity_was_lost():
 def test_the_advice_names_the_registration_where_its_probes_carried_coma():
     """Bench variant weak-tilt-plate, seed 313: probes with 0.7 waves of coma per wave of tilt registered
     0.215 lambda F/D per pixel on a 0.25 camera, and the diversity then read 0.877 x with no stop or relay."""
-    from aoctl.control.acquisition import COUPLED_SHARE
+    from aoctl.control.shape_registration import COUPLED_SHARE
 
     check = DiversityCheck(scale=0.877, configured_waves=0.5, wfs_scale=1.0)
     assert check.focal_path_off

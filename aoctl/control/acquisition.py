@@ -40,7 +40,14 @@ from .registration import (
 )
 from .run_record import Notes, RunRecorder
 from .settle import grab_settled
-from .shape_registration import MIN_SHAPE_WAVES, SHAPE_PROBE_WAVES, measure_by_shapes, shape_stroke
+from .shape_registration import (
+    MIN_SHAPE_WAVES,
+    SHAPE_PROBE_WAVES,
+    companion_share,
+    measure_by_shapes,
+    registers_by_shapes,
+    shape_stroke,
+)
 from .strehl import estimate_strehl
 
 log = logging.getLogger("aoctl.calibration")
@@ -50,21 +57,8 @@ LONG_EXPOSURE_FACTOR = 8.0  # the in-focus plane also at this many times its exp
 # at M = 16 the registration's shear read 0.025 on the bench, over the 0.02 at which frames are mapped
 # pixel for pixel, and the resampled frames' Strehl read 0.016 low
 PROBE_FRAMES = 64
-# Tilt probes carrying more than this many waves of other modes per wave of tilt (a plate whose tilt comes with
-# coma) register by shapes instead: not tuned; the weak-tilt plate's probes carry 0.68-0.72 (bench variant seeds
-# 121, 122), the default and free plates' 0.001-0.014 (seeds 100, 101)
-COUPLED_SHARE = 0.1
 CANCELLED = "calibration cancelled; the previous reference is restored"
 MODEL_SHAPE = (128, 128)  # the focal frames the models see (the shipped networks' input), at pixel_scale
-
-
-def _companion_share(probes: list[np.ndarray]) -> float | None:
-    """Waves of other modes (Noll 4 on) per wave of tip/tilt the probes carry at the most; None where one has no
-    tilt to speak of."""
-    tilt = min(float(np.linalg.norm(p[1:3])) for p in probes)
-    if tilt < 1e-6:
-        return None
-    return max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in probes)
 
 
 def model_shape(camera, config: CalibrationSettings) -> tuple[int, int]:
@@ -185,10 +179,8 @@ class DiversityAcquisition:
         exposure_set = [not c.auto_exposure]
         taken = [0]
         probes = self._probes(reference)
-        companion = _companion_share(probes)
-        by_shapes = not self.loop.mount_holds_tilt and (
-            companion is None or companion > COUPLED_SHARE or float(np.min(probe_stroke(probes))) < MIN_PROBE_WAVES
-        )
+        companion = companion_share(probes)
+        by_shapes = not self.loop.mount_holds_tilt and registers_by_shapes(probes)
         if by_shapes:
             comas, shapes, signs = self._shape_probes(reference)
         what = "registering the focal camera: " + ("shape probes" if by_shapes else "tip/tilt probes")

@@ -27,9 +27,10 @@ from drivers.camera import Camera, Frame
 
 from .calibration_settings import CalibrationSettings
 from .loop import ClosedLoop
-from .planning import LAMBDA_D_PER_WAVE, mount_probe_reach, plan_change, tilt_probes
-from .registration import MIN_PROBE_WAVES, probe_stroke
+from .planning import LAMBDA_D_PER_WAVE, coma_probes, mount_probe_reach, plan_change, shape_probes, tilt_probes
+from .registration import MIN_PROBE_WAVES, PROBE_WAVES, probe_stroke
 from .settle import grab_settled
+from .shape_registration import MIN_SHAPE_WAVES, SHAPE_PROBE_WAVES, registers_by_shapes, shape_stroke
 
 SEEN_RATIO = 5.0  # the diversity's change against frame-to-frame noise (RMS ratio) a camera must see
 SETTLED_SHARE = 0.95  # of a step, the first frame grabbed after the write must show
@@ -136,15 +137,9 @@ def strokes(loop: ClosedLoop, settings: CalibrationSettings) -> tuple[list[float
         ask[3] = sign * ASK_WAVES
         defocus.append(sign * float(plan_change(loop, ask, 4).change[3]))
     need = max(abs(a) for a in settings.diversity)
-    least_tilt, least_defocus = float(np.min(tilt)), float(np.min(defocus))
+    least_defocus = float(np.min(defocus))
     checks = [
-        BenchCheck(
-            name="tip/tilt stroke", passed=least_tilt >= MIN_PROBE_WAVES or not settings.register_focal,
-            figure=least_tilt, limit=MIN_PROBE_WAVES, unit="waves",
-            says=f"{maker} makes {_made(least_tilt)} ({least_tilt * LAMBDA_D_PER_WAVE:.2f} lambda/D) of tip/tilt "
-            f"each way within its limits; focal registration needs {MIN_PROBE_WAVES:g}"
-            + ("" if least_tilt >= MIN_PROBE_WAVES else " (register_focal = false, or a tip/tilt mount)"),
-        ),
+        _registration_stroke(loop, settings, float(np.min(tilt)), maker),
         BenchCheck(
             name="defocus stroke", passed=least_defocus >= need, figure=least_defocus, limit=need, unit="waves",
             says=f"the mirror makes {_made(least_defocus)} of defocus each way within its limits; the diversity "
@@ -154,6 +149,33 @@ def strokes(loop: ClosedLoop, settings: CalibrationSettings) -> tuple[list[float
     return tilt.tolist(), defocus, checks
 
 
+def _registration_stroke(loop: ClosedLoop, settings: CalibrationSettings, least_tilt: float, maker: str) -> BenchCheck:
+    """What the focal registration's probes can make: tip/tilt (the mount's, or the mirror's where it makes it
+    pure enough), else the shape probes' astigmatism and coma (shape_registration.py)."""
+    said = f"{maker} makes {_made(least_tilt)} ({least_tilt * LAMBDA_D_PER_WAVE:.2f} lambda/D) of tip/tilt each way"
+    optional = "" if settings.register_focal else " (register_focal = false: not needed)"
+    by_tilt = loop.mount_holds_tilt or not registers_by_shapes(
+        tilt_probes(loop, loop.reference, settings.modes, PROBE_WAVES)
+    )
+    if by_tilt:
+        passed = least_tilt >= MIN_PROBE_WAVES
+        return BenchCheck(
+            name="registration stroke", passed=passed or not settings.register_focal, figure=least_tilt,
+            limit=MIN_PROBE_WAVES, unit="waves",
+            says=f"{said} within its limits; focal registration by tip/tilt needs {MIN_PROBE_WAVES:g}" + optional,
+        )  # fmt: skip
+    comas = coma_probes(loop, loop.reference, settings.modes, SHAPE_PROBE_WAVES)
+    shapes, _ = shape_probes(loop, loop.reference, settings.modes, SHAPE_PROBE_WAVES, max(map(abs, settings.diversity)))
+    least = shape_stroke(comas, shapes)
+    return BenchCheck(
+        name="registration stroke", passed=least >= MIN_SHAPE_WAVES or not settings.register_focal, figure=least,
+        limit=MIN_SHAPE_WAVES, unit="waves",
+        says=f"{said}, weak or with other shapes: focal registration goes by shapes, whose probes make {least:.3f} "
+        f"of the {SHAPE_PROBE_WAVES:g} waves of astigmatism and coma they ask; they need {MIN_SHAPE_WAVES:g}"
+        + optional,
+    )  # fmt: skip
+
+
 def frames_after_a_write_show_it(loop: ClosedLoop, focal: Camera) -> list[BenchCheck]:
     """A step of every electrode, one plain grab of each camera right after the write, against the same after
     the driver's settling time and WAIT_S more; the share of the step the first frames show."""
@@ -161,8 +183,12 @@ def frames_after_a_write_show_it(loop: ClosedLoop, focal: Camera) -> list[BenchC
     mirror = channels.mirror
     lim = mirror.command_limits
     before = channels.get("calibration")
-    room = min(lim.max_v - lim.safe_v, lim.safe_v - lim.min_v)
-    step = np.full(mirror.n_electrodes, STEP_SHARE * room)
+    now = channels.total()
+    # one step of every electrode alike (their neighbours' differences kept), towards the side with room: a loop
+    # that holds the mirror near a limit is not stepped beyond it
+    up, down = lim.max_v - float(now.max()), float(now.min()) - lim.min_v
+    size = min(STEP_SHARE * min(lim.max_v - lim.safe_v, lim.safe_v - lim.min_v), max(up, down))
+    step = np.full(mirror.n_electrodes, size if up >= down else -size)
     cameras = (("WFS", loop.camera, lambda f: _slopes(loop, f)), ("focal camera", focal, _sharpness))
     out = []
     for name, camera, look in cameras:
@@ -179,7 +205,7 @@ def frames_after_a_write_show_it(loop: ClosedLoop, focal: Camera) -> list[BenchC
         ok = share >= SETTLED_SHARE
         out.append(BenchCheck(
             name=f"the {name} frame after a write", passed=ok, figure=share, limit=SETTLED_SHARE, unit="of the step",
-            says=f"the first frame grabbed after a {STEP_SHARE * room:.0f} V step shows {share:.0%} of it"
+            says=f"the first frame grabbed after a {step[0]:+.1f} V step shows {share:.0%} of it"
             + ("" if ok else ": it was exposed before the mirror settled, or the camera delivers old frames"),
         ))  # fmt: skip
     return out

@@ -34,7 +34,7 @@ from aoctl.core.progress import StepCallback, silent
 from calibration.dataset import PhaseDiversitySet
 from drivers.truth import BenchTruth
 
-from .acquisition import CANCELLED, COUPLED_SHARE, DiversityAcquisition, model_shape
+from .acquisition import CANCELLED, DiversityAcquisition, model_shape
 from .calibration_policy import BestSoFar, converged, damping_after, update_gain
 from .calibration_result import (
     Acquisition,
@@ -51,6 +51,7 @@ from .orientation import OrientationCheck, check_orientation
 from .planning import LAMBDA_D_PER_WAVE, plan_change
 from .registration import FocalRegistration, RegistrationError
 from .run_record import Notes, RunRecorder, new_run_dir, write_config
+from .shape_registration import COUPLED_SHARE
 from .strehl import focus_image
 from .unseen import UnseenVolts, measure_unseen
 

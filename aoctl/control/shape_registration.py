@@ -33,8 +33,12 @@ import torch
 from aoctl.core.optics.imaging import PhaseDiversityModel
 
 from .diversity_check import border_mean
-from .registration import FocalRegistration, RegistrationError, spot_centre
+from .registration import MIN_PROBE_WAVES, FocalRegistration, RegistrationError, probe_stroke, spot_centre
 
+# Tilt probes carrying more than this many waves of other modes per wave of tilt (a plate whose tilt comes with
+# coma) register by shapes: not tuned; the weak-tilt plate's probes carry 0.68-0.72 (bench variant seeds 121,
+# 122), the default and free plates' 0.001-0.014 (seeds 100, 101)
+COUPLED_SHARE = 0.1
 SHAPE_PROBE_WAVES = 0.3  # Noll 5/6 and 7/8 amplitude of the shape and coma probes: not tuned
 MIN_SHAPE_WAVES = 0.1  # the least astigmatism a shape probe may make (waves): below it, refused by name
 SHAPE_PROBE_ORDER = ((5, 1.0), (5, -1.0), (4, 1.0), (4, -1.0))  # (Noll index from 0, sign): +- Noll 6, +- Noll 5
@@ -82,6 +86,21 @@ def spin2_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
         x, y = xx - cx, yy - cy
         out[k] = [float((wt * f * (x * x - y * y)).sum()) / flux, float((wt * f * 2 * x * y).sum()) / flux]
     return out
+
+
+def companion_share(tilt_probes: list[np.ndarray]) -> float | None:
+    """Waves of other modes (Noll 4 on) per wave of tip/tilt the planned tilt probes carry at the most; None
+    where one has no tilt to speak of."""
+    if min(float(np.linalg.norm(p[1:3])) for p in tilt_probes) < 1e-6:
+        return None
+    return max(float(np.linalg.norm(p[3:]) / np.linalg.norm(p[1:3])) for p in tilt_probes)
+
+
+def registers_by_shapes(tilt_probes: list[np.ndarray]) -> bool:
+    """Whether a mirror whose planned tilt probes (planning.tilt_probes) are these registers by shapes: their
+    tilt under MIN_PROBE_WAVES, or carrying more than COUPLED_SHARE of other shapes per wave."""
+    share = companion_share(tilt_probes)
+    return share is None or share > COUPLED_SHARE or float(np.min(probe_stroke(tilt_probes))) < MIN_PROBE_WAVES
 
 
 def spin1_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
