@@ -64,13 +64,13 @@ class FocalRegistration(BaseModel):
     companion_share: float | None = Field(
         None,
         description="waves of other modes (coma) per wave of tilt the tip/tilt probes carried (None: not recorded, "
-        "or probes with no tilt); above COUPLED_SHARE (acquisition.py) the spot moves with the coma as well, and "
+        "or probes with no tilt); above COUPLED_SHARE (shape_registration.py) the spot moves with the coma as well, and "
         "the registration goes by shapes",
     )
     method: Literal["tilt", "shapes"] = Field(
         "tilt",
         description="what measured the map: tilt, the spot's moves on tip/tilt probes; shapes, its stretch "
-        "on astigmatism probes (shape_registration.py), the tilt probes choosing only the turn's half",
+        "under astigmatism on defocused planes and its flare under coma (shape_registration.py)",
     )
     time: float = Field(0.0, description="when it was measured, s since the epoch")
 
