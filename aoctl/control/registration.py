@@ -64,8 +64,8 @@ class FocalRegistration(BaseModel):
     companion_share: float | None = Field(
         None,
         description="waves of other modes (coma) per wave of tilt the tip/tilt probes carried (None: not recorded, "
-        "or probes with no tilt); above COUPLED_SHARE (shape_registration.py) the spot moves with the coma as well, and "
-        "the registration goes by shapes",
+        "or probes with no tilt); above COUPLED_SHARE (shape_registration.py) the spot moves with the coma as "
+        "well, and the registration goes by shapes",
     )
     method: Literal["tilt", "shapes"] = Field(
         "tilt",
