@@ -120,7 +120,6 @@ RETIRED = {
         }.items()
     },
     ("", "dataset"): "the flags of aoctl dataset generate",
-    ("loop", "reference_modes"): "a constant of aoctl/control/loop.py",
     **{
         ("calibration", key): "a constant of aoctl/control/calibration_policy.py"
         for key in ("target_peak", "strehl_exposure_factor", "converged_strehl_change")

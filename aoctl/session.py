@@ -22,7 +22,7 @@ from .control.calibrate import (
     new_run_dir,
     write_config,
 )
-from .control.loop import REFERENCE_MODES, ClosedLoop
+from .control.loop import ClosedLoop
 from .control.tiptilt import TipTiltServo
 from .control.wfs import ModalReconstructor, ShackHartmann, grid_subapertures
 from .control.wfs_pupil import find_pupil
@@ -44,7 +44,7 @@ def build_loop(devices: Devices, config: Config) -> ClosedLoop:
     else:
         sub = grid_subapertures(config.wfs, shape)
     wfs = ShackHartmann(sub, config.wfs, saturation=float(2**cam.bit_depth - 1))
-    modal = ModalReconstructor(sub, config.wfs, REFERENCE_MODES)
+    modal = ModalReconstructor(sub, config.wfs, config.loop.reference_modes)
     servo = None if devices.tiptilt is None else TipTiltServo(devices.tiptilt, config.tiptilt)
     return ClosedLoop(devices.channels, cam, wfs, modal, config.loop, servo)
 
@@ -77,10 +77,11 @@ def calibration_config(config: Config) -> Config:
     """`config` checked for a calibration: at most the reference's modes; without register_focal the simulated
     camera must have the calibration's pixel scale (with it, the scale is measured)."""
     c = config.calibration
-    if c.modes > REFERENCE_MODES:
+    if c.modes > config.loop.reference_modes:
         raise InputError(
-            f"calibration.modes {c.modes} is more than the loop's reference holds ({REFERENCE_MODES} Noll modes, "
-            "aoctl.control.loop.REFERENCE_MODES): a calibration corrects at most those"
+            f"calibration.modes {c.modes} is more than the loop's reference holds ({config.loop.reference_modes} "
+            "Noll modes, [loop] reference_modes): a calibration corrects at most those; raise reference_modes "
+            "above the calibration's modes"
         )
     if not c.register_focal and config.focal_camera.driver == "sim" and config.sim.focal.pixel_scale != c.pixel_scale:
         raise InputError(

@@ -9,6 +9,7 @@ and the run's warnings.  Results append to out/bench/bench_variants.jsonl; a dra
 skipped (the run resumes).
 
     python bench/bench_variants.py [--iterations 5] [--only NAME ...] [--seed-base 200] [--out FILE]
+    python bench/bench_variants.py --set calibration.modes=50 ...   # settings over each variant's, same seeds
     python bench/bench_variants.py --table      # the markdown table of BENCHMARKS.md from the results
 """
 
@@ -30,6 +31,7 @@ from aoctl.config import Config  # noqa: E402
 from aoctl.devices import open_devices  # noqa: E402
 from aoctl.process import ProcessSettings, applied  # noqa: E402
 from aoctl.session import build_loop, build_reconstructor, focal_model_shape, run_calibration  # noqa: E402
+from sim.layouts import dense_plate_layout  # noqa: E402
 
 OUT = ROOT / "out" / "bench" / "bench_variants.jsonl"
 
@@ -121,6 +123,15 @@ VARIANTS: dict[str, tuple[dict, str]] = {
         {"sim": {"mirror": {"plate": "free", "tilt_share": 0.0}, "focal": {"rotation_deg": -90.0}}},
         "a free-edge plate with none of its own tip/tilt, no mount, the focal camera turned -90 deg",
     ),
+    "dense-plate-100-modes": (
+        {
+            "mirror": {"layout": dense_plate_layout().model_dump()},
+            "sim": {"aberrations": {"ncpa_modes": 100}},
+            "loop": {"reference_modes": 120},
+            "calibration": {"modes": 100},
+        },
+        "a 111-electrode plate (sim.layouts), NCPA over Noll 4-100, the calibration on 100 modes (issue 35, item 4)",
+    ),
 }
 
 
@@ -131,11 +142,26 @@ def merge(base: dict, extra: dict) -> dict:
     return out
 
 
-def run(name: str, index: int, iterations: int, seed_base: int = 100) -> dict:
+def overrides(pairs: list[str]) -> dict:
+    """`--set section.key=JSON` pairs as config sections, e.g. calibration.modes=50."""
+    out: dict = {}
+    for pair in pairs:
+        dotted, sep, value = pair.partition("=")
+        if not sep or not dotted:
+            raise SystemExit(f"--set {pair!r}: expected section.key=value")
+        *path, key = dotted.split(".")
+        node = out
+        for part in path:
+            node = node.setdefault(part, {})
+        node[key] = json.loads(value)
+    return out
+
+
+def run(name: str, index: int, iterations: int, seed_base: int = 100, extra: dict | None = None) -> dict:
     sections, what = VARIANTS[name]
     root = tempfile.mkdtemp(prefix=f"aoctl-variant-{name}-")
     base = {"sim": {"seed": seed_base + index}, "calibration": {"iterations": iterations, "run_root": root}}
-    doc = merge(base, sections)
+    doc = merge(merge(base, sections), extra or {})
     config = Config.model_validate(doc)
     t0 = time.perf_counter()
     with open_devices(config) as devices:
@@ -157,6 +183,7 @@ def run(name: str, index: int, iterations: int, seed_base: int = 100) -> dict:
             "variant": name,
             "what": what,
             "seed": seed_base + index,
+            "overrides": extra or {},
             "initial_true_strehl": result.initial_true_strehl,
             "true_strehl": true,
             "estimated_strehl": [r.strehl for r in result.iterations],
@@ -210,22 +237,27 @@ def main() -> None:
     ap.add_argument("--table", action="store_true", help="print the results as BENCHMARKS.md's table")
     ap.add_argument("--out", type=Path, default=OUT, help="results file (a variant already in it is skipped)")
     ap.add_argument("--seed-base", type=int, default=100, help="variant i runs on seed seed_base + i (default 100)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
+                    help="settings over each variant's, e.g. calibration.modes=50 (same seeds)")  # fmt: skip
     args = ap.parse_args()
+    extra = overrides(args.set)
     if args.table:
         print(table(args.out))
         return
     done = set()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.out.exists():
-        done = {json.loads(line)["variant"] for line in args.out.read_text().splitlines() if line.strip()}
+        rows = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
+        done = {r["variant"] for r in rows if r.get("overrides", {}) == extra}
     with applied(ProcessSettings()):
         for index, name in enumerate(VARIANTS):
             if (args.only and name not in args.only) or name in done:
                 continue
             try:
-                row = run(name, index, args.iterations, args.seed_base)
+                row = run(name, index, args.iterations, args.seed_base, extra)
             except Exception as e:  # noqa: BLE001 - a variant that fails is a result too
-                row = {"variant": name, "seed": args.seed_base + index, "error": f"{type(e).__name__}: {e}"}
+                row = {"variant": name, "seed": args.seed_base + index, "overrides": extra,
+                       "error": f"{type(e).__name__}: {e}"}  # fmt: skip
             print(json.dumps({k: row.get(k) for k in ("variant", "true_strehl", "fitting_limit_strehl", "error")}),
                   flush=True)  # fmt: skip
             with args.out.open("a") as f:

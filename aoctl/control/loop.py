@@ -41,9 +41,6 @@ DROPPED_MODE_WEIGHT = 0.002  # at the limits, the SVD's dropped mirror modes may
 # Per step, the share of the command's part in the dropped modes that bleeds back to rest (aoctl/control/unseen.py):
 # the saturated step may move them to make room, nothing else ever moves them back
 DROPPED_LEAK = 0.1
-# Noll modes of the reference: more than the calibration corrects, so that a reference moved by what the
-# mirror makes (its finer shapes included) is one the loop can reach
-REFERENCE_MODES = 45
 TIPTILT_POKES = "interaction matrix: tip/tilt mount"  # the step its measurement reports
 
 

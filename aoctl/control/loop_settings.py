@@ -30,6 +30,14 @@ class LoopSettings(BaseModel):
         "of the slopes (fitted with DM_FIT_MODES) driven through the DM-to-Zernike matrix",
     )
     modal_modes: int = Field(25, ge=3, le=200, description="modal control: the Noll modes the loop corrects")
+    reference_modes: int = Field(
+        45,
+        ge=4,
+        le=200,
+        description="Noll modes the loop's reference holds: more than the calibration corrects, so that a reference "
+        "moved by what the mirror makes (its finer shapes too) is one the loop can reach; a calibration of more "
+        "modes needs more (45 for 25: docs/decisions.md)",
+    )
     converge_rms_px: float = Field(
         0.01, gt=0, description="converged when the RMS slope error (px) is below this, or stops changing"
     )

@@ -38,7 +38,7 @@ INTERNAL = "internal"
 ERROR_CODES = (BAD_REQUEST, UNKNOWN_COMMAND, TOO_LARGE, SCHEMA_MISMATCH, NOT_CONTROLLER, BUSY, NOT_READY, NOT_FOUND,
                OUT_OF_RANGE, DEVICE_ERROR, SHUTTING_DOWN, NOT_AUTHORIZED, INTERNAL, "cancelled")  # fmt: skip
 
-MAX_REFERENCE_MODES = 200  # the schema's bound; the daemon refuses more than its loop's REFERENCE_MODES
+MAX_REFERENCE_MODES = 200  # the schema's bound; the daemon refuses more than its loop's [loop] reference_modes
 Coefficient = Annotated[float, Field(ge=-10.0, le=10.0, description="waves; beyond 10 is a mistake, not an NCPA")]
 Coefficients = Annotated[
     list[Coefficient], Field(max_length=MAX_REFERENCE_MODES, description="Noll coefficients j = 1.., waves")

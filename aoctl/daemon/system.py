@@ -70,7 +70,7 @@ class AOSystem:
         if len(ref) > self.loop.modal.n_modes:
             raise InputError(
                 f"{self.state.state_file}: the saved reference has {len(ref)} modes, the loop holds "
-                f"{self.loop.modal.n_modes} (aoctl.control.loop.REFERENCE_MODES)"
+                f"{self.loop.modal.n_modes} ([loop] reference_modes)"
             )
         beyond = self.loop.out_of_range(np.asarray(ref, float))
         if beyond is not None:
