@@ -235,7 +235,7 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--only", nargs="*", help="variants to run (default: all)")
     ap.add_argument("--table", action="store_true", help="print the results as BENCHMARKS.md's table")
-    ap.add_argument("--out", type=Path, default=OUT, help="results file (a variant already in it is skipped)")
+    ap.add_argument("--out", type=Path, default=OUT, help="results file (a draw already in it is skipped)")
     ap.add_argument("--seed-base", type=int, default=100, help="variant i runs on seed seed_base + i (default 100)")
     ap.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
                     help="settings over each variant's, e.g. calibration.modes=50 (same seeds)")  # fmt: skip
@@ -248,10 +248,10 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     if args.out.exists():
         rows = [json.loads(line) for line in args.out.read_text().splitlines() if line.strip()]
-        done = {r["variant"] for r in rows if r.get("overrides", {}) == extra}
+        done = {(r["variant"], r["seed"]) for r in rows if r.get("overrides", {}) == extra}
     with applied(ProcessSettings()):
         for index, name in enumerate(VARIANTS):
-            if (args.only and name not in args.only) or name in done:
+            if (args.only and name not in args.only) or (name, args.seed_base + index) in done:
                 continue
             try:
                 row = run(name, index, args.iterations, args.seed_base, extra)
