@@ -101,8 +101,8 @@ def test_a_plate_whose_tilt_comes_with_coma_registers_by_shapes_and_calibrates_w
     """Bench variant weak-tilt-plate on the tests' bench, no mount, the focal camera mirrored, turned 120 deg
     and at 0.3 lambda F/D per pixel: the tilt probes carry coma, so the registration goes by shapes, finds
     the camera, and the calibration raises the true Strehl by its first update."""
-    from aoctl.control.shape_registration import COUPLED_SHARE
     from aoctl.control.calibrate import Calibration
+    from aoctl.control.shape_registration import COUPLED_SHARE
     from aoctl.devices import open_devices
     from aoctl.session import build_loop, build_reconstructor
     from sim.bimorph import BimorphSettings
