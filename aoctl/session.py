@@ -57,7 +57,7 @@ def focal_model_shape(devices: Devices, config: Config) -> tuple[int, int]:
 def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[PhaseDiversitySet], FocalEstimate]:
     """data -> the reconstruction of its one sample (coefficients, warnings, each plane's position):
     [reconstruction] settings, with the calibration's modes and method."""
-    from calibration.quality import warnings
+    from calibration.quality import excess, plane_quality, warnings
     from calibration.reconstruct import make_reconstructor, objective_kind, prepared_input
 
     c = config.calibration
@@ -68,7 +68,9 @@ def build_reconstructor(config: Config, shape: tuple[int, int]) -> Callable[[Pha
         inputs, notes = prepared_input(data, objective_kind(settings, data))
         result = run(inputs, 0)[0]
         said = (*notes[0], *warnings(result, data.diversity))
-        return FocalEstimate(result.coefficients, said, result.shift_px)
+        planes = plane_quality(result)
+        unexplained = None if planes is None else tuple(excess(p) for p in planes)
+        return FocalEstimate(result.coefficients, said, result.shift_px, unexplained)
 
     return reconstruct
 

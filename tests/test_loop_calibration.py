@@ -509,14 +509,16 @@ def test_calibration_raises_the_strehl_on_other_seeds(seed, tmp_path):
 @pytest.mark.slow
 def test_a_focal_path_that_sees_the_mirror_scaled_is_told(tmp_path):
     """Through a stop 0.9 of the WFS beam the focal camera sees the mirror's tilt at 0.9 and its defocus at
-    0.81 of what the WFS sees.  The registration's pixel scale takes up the tilt's, so against the registered
-    frames the diversity is 0.9 of the configured one: measured from the planes, and said."""
+    0.81 of what the WFS sees.  The model (the WFS's pupil) leaves 12-22 % of these frames unexplained, where
+    a diversity read from its rendering is off either way (1.044 x behind the same stop on the full bench,
+    docs/decisions.md): the check waits for a fit that explains the planes, and at the end says it found none
+    and what that points to, a stop in the focal path among them; no reading is claimed."""
     base = config(seed=3, iterations=1)
     cfg = base.model_copy(update={"sim": base.sim.model_copy(update={"focal": FocalSettings(mirror_scale=0.9)})})
     result = calibrated_afresh(cfg, tmp_path / "run")
-    check = result.diversity_check
-    assert 0.87 < check.scale < 0.94 and abs(check.wfs_scale - 1) < 0.02  # the mirror made it; the focal path
-    assert any("diversity at the focal camera" in w and "relay optics" in w for w in result.warnings)
+    assert result.diversity_check is None
+    assert any("the diversity was not checked" in w and "a stop in the focal path" in w for w in result.warnings)
+    assert not any(w.startswith("diversity at the focal camera") for w in result.warnings)
     assert not any("the mirror did not make the diversity" in w for w in result.warnings)
 
 

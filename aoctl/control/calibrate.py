@@ -45,7 +45,7 @@ from .calibration_result import (
     StrehlEstimate,
 )
 from .calibration_settings import CalibrationSettings
-from .diversity_check import DiversityCheck, focal_path_advice, measure_diversity, wfs_scale
+from .diversity_check import DIVERSITY_FIT_LINE, DiversityCheck, focal_path_advice, measure_diversity, wfs_scale
 from .loop import ClosedLoop
 from .orientation import OrientationCheck, check_orientation
 from .planning import LAMBDA_D_PER_WAVE, plan_change
@@ -122,6 +122,8 @@ class Calibration:
         self._updates: list[tuple[np.ndarray, np.ndarray]] = []  # (reference change, reconstruction's change)
         self._phase = "start"  # what the acquisition under way is for, as progress names it
         self.plane_shift_px: np.ndarray | None = None
+        self.plane_unexplained: tuple[float, ...] | None = None  # the last estimate's, per plane
+        self._diversity_deferred: float | None = None  # the worst plane's share when the check last had to wait
         self._first: _Measured | None = None  # the start's measurement, once made
         self._results: list[IterationResult] = []  # the iterations done so far
         self._room_strehl: float | None = None  # what the last plan's use of the unseen modes bought
@@ -152,8 +154,15 @@ class Calibration:
 
     def check_diversity(self, acq: Acquisition, estimate: np.ndarray) -> DiversityCheck | None:
         """Measure the diversity the focal camera saw on `acq` (aoctl/control/diversity_check.py); a warning
-        when it is off the configured one.  The result keeps it."""
+        when it is off the configured one.  The result keeps it.  It waits (None) while the estimate leaves more
+        than DIVERSITY_FIT_LINE of a plane's signal unexplained: the model's planes then do not stand for the
+        frames, and the reading is off either way (docs/decisions.md)."""
         c = self.config
+        worst = max(self.plane_unexplained or (0.0,))
+        if worst > DIVERSITY_FIT_LINE:
+            self._diversity_deferred = worst
+            log.info("diversity check deferred: %.1f%% of a plane's signal unexplained", 1e2 * worst)
+            return None
         model = PhaseDiversityModel(c.modes, 128, self.shape, c.pixel_scale)
         images = acq.averaged - acq.backgrounds[:, None, None]
         try:
@@ -216,6 +225,7 @@ class Calibration:
         for line in out.warnings:
             self.notes.warn_once(f"focal reconstruction: {line}")
         self.plane_shift_px = out.shift_px
+        self.plane_unexplained = out.unexplained
         if out.shift_px is not None:
             apart = np.linalg.norm(out.shift_px - out.shift_px.mean(axis=0), axis=1).max() * c.pixel_scale
             if apart > POINTING_TESTED_LD:
@@ -302,6 +312,13 @@ class Calibration:
                 progress(item)
             if c.stop_when_converged and converged(results):
                 break
+        if self.diversity_check is None and self._diversity_deferred is not None:
+            self.notes.warn(
+                f"the diversity was not checked: every estimate left over {DIVERSITY_FIT_LINE:.0%} of a plane's "
+                f"signal unexplained ({self._diversity_deferred:.0%} at the last), so the model's planes do not "
+                "stand for the frames: the calibration's modes fewer than the aberration holds, or optics unlike "
+                "the model (a relay magnification or a stop in the focal path)"
+            )
         return first, state, results
 
     def iteration(self, k: int, state: _RunState, initial: np.ndarray) -> IterationResult:
@@ -328,6 +345,8 @@ class Calibration:
         state.estimate = self.estimate(acq)
         if not rejected:
             self.check_orientation(reference - before_reference, state.estimate - before)
+        if self.diversity_check is None and self._diversity_deferred is not None:
+            self.check_diversity(acq, state.estimate)
         state.best.offer(strehl.value, k, reference)
         return IterationResult(
             iteration=k,

@@ -26,6 +26,7 @@ class FocalEstimate:
     coefficients: np.ndarray  # Noll, waves
     warnings: tuple[str, ...] = ()  # what the reconstruction noticed (masked pixels, poor matches, ...)
     shift_px: np.ndarray | None = None  # (K, 2) each plane's fitted spot position (rows, cols), pixels
+    unexplained: tuple[float, ...] | None = None  # per plane, the signal's share the fit leaves (None: not known)
 
 
 class IterationResult(BaseModel):

@@ -31,6 +31,10 @@ from .frame_stack import BORDER_PX
 # Warn when the measured diversity differs from the configured one by more than this share.  Not
 # tuned: the measurement scatters by 0.5-1 % between runs on the simulated benches (BENCHMARKS.md)
 DIVERSITY_TOLERANCE = 0.05
+# Measure only on planes the estimate explains: with more than this share of a plane's signal unexplained the
+# reading is off either way (0.897-0.944 x on a 100-mode aberration fitted with 25 or 50 modes, 1.044 x behind a
+# 0.9 stop: fits of 9-35 %); converged fits (0.1-1.5 %) read within 1.5 %.  Chosen on those runs (docs/decisions.md)
+DIVERSITY_FIT_LINE = 0.05
 
 
 class DiversityCheck(BaseModel):
