@@ -126,17 +126,40 @@ CENTRE_PASSES = 3  # the window's centre: the windowed centroid, found again thi
 SCALES = np.linspace(0.4, 1.8, 29)  # the diversity scales the model is rendered at to match the data's
 
 
-def window_radius_px(diversity_waves: float, pixel_scale: float, shape: tuple[int, int]) -> float:
+def window_radius_px(
+    diversity_waves: float, pixel_scale: float, shape: tuple[int, int], margin_lambda_d: float = WINDOW_MARGIN_LAMBDA_D
+) -> float:
     """R (px) of the moments' window for planes at +-`diversity_waves` of Z_4: their geometric spot radius
-    (a wave of Z_4 slopes by up to 4 sqrt(3) waves per pupil radius: 2 lambda/D each) plus the margin."""
+    (a wave of Z_4 slopes by up to 4 sqrt(3) waves per pupil radius: 2 lambda/D each) plus the margin
+    (lambda/D), within the frame."""
     geometric = 2 * 4 * np.sqrt(3) * abs(diversity_waves)
-    return min((geometric + WINDOW_MARGIN_LAMBDA_D) / pixel_scale, min(shape) / 2)
+    return min((geometric + margin_lambda_d) / pixel_scale, min(shape) / 2)
 
 
 def border_mean(image: np.ndarray, border: int = BORDER_PX) -> float:
     """The mean of a frame's outer `border` pixels: unbiased for integer camera data, where a median (the
     background_level the calibration takes off) rounds by up to half a count."""
     return float(np.mean(border_pixels(np.asarray(image, float), border)))
+
+
+def window(yy: np.ndarray, xx: np.ndarray, cy: float, cx: float, radius_px: float) -> np.ndarray:
+    """The moments' super-Gaussian window exp(-(r/R)^4 / 2) about (cy, cx) on the pixel grid (yy, xx)."""
+    return np.exp(-0.5 * (((yy - cy) ** 2 + (xx - cx) ** 2) / radius_px**2) ** 2)
+
+
+def windowed_centroid(
+    f: np.ndarray, yy: np.ndarray, xx: np.ndarray, radius_px: float, passes: int, what: str
+) -> tuple[float, float]:
+    """(row, col) px of a background-free image's spot: the centroid within `window`, found `passes` times
+    from the brightest pixel.  ValueError naming `what` when there is no light in the window."""
+    cy, cx = np.unravel_index(np.argmax(f), f.shape)
+    for _ in range(passes):
+        wt = window(yy, xx, cy, cx, radius_px)
+        flux = float((wt * f).sum())
+        if not flux > 0:
+            raise ValueError(f"{what} has no light above its background")
+        cy, cx = float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux
+    return float(cy), float(cx)
 
 
 def offset_free_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
@@ -150,15 +173,9 @@ def offset_free_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
     out = np.empty(len(img))
     for k, f in enumerate(img):
         f = f - border_mean(f)  # for the flux below; the model's planes take the same, their halo included
-        cy, cx = np.unravel_index(np.argmax(f), f.shape)
-        for _ in range(CENTRE_PASSES):
-            wt = np.exp(-0.5 * (((yy - cy) ** 2 + (xx - cx) ** 2) / radius_px**2) ** 2)
-            flux = float((wt * f).sum())
-            if not flux > 0:
-                raise ValueError("a plane has no light above its background")
-            cy, cx = float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux
+        cy, cx = windowed_centroid(f, yy, xx, radius_px, CENTRE_PASSES, "a plane")
         r2 = (yy - cy) ** 2 + (xx - cx) ** 2
-        wt = np.exp(-0.5 * (r2 / radius_px**2) ** 2)
+        wt = window(yy, xx, cy, cx, radius_px)
         level = float((wt * r2).sum() / wt.sum())
         out[k] = float((wt * (r2 - level) * f).sum()) / float((wt * f).sum())
     return out

@@ -32,7 +32,8 @@ import torch
 
 from aoctl.core.optics.imaging import PhaseDiversityModel
 
-from .diversity_check import border_mean
+from .diversity_check import CENTRE_PASSES, border_mean, window, windowed_centroid
+from .diversity_check import window_radius_px as _window_radius_px
 from .registration import MIN_PROBE_WAVES, FocalRegistration, RegistrationError, probe_stroke, spot_centre
 
 # Tilt probes carrying more than this many waves of other modes per wave of tilt (a plate whose tilt comes with
@@ -56,36 +57,41 @@ MIN_BRANCH_COSINE = 0.5
 MIN_FLARE_SHARE = 0.3  # and its size within this share and its inverse of the model's.  Not tuned
 SCALE_RANGE = (1 / 3, 3.0)  # the pixel scales, over the configured one, a shape registration may find
 SCALE_PASSES = 4  # the pixel scale: the model rendered at the last estimate this many times
-CENTRE_PASSES = 3
 
 
 def _windowed_centre(f: np.ndarray, yy: np.ndarray, xx: np.ndarray, radius_px: float):
-    """(window, row, col, flux) of a background-free image: the windowed centroid, found CENTRE_PASSES times
-    from the brightest pixel, and the window about it.  ValueError when there is no light in the window."""
-    cy, cx = np.unravel_index(np.argmax(f), f.shape)
-    for _ in range(CENTRE_PASSES + 1):
-        wt = np.exp(-0.5 * (((yy - cy) ** 2 + (xx - cx) ** 2) / radius_px**2) ** 2)
-        flux = float((wt * f).sum())
-        if not flux > 0:
-            raise ValueError("a shape probe's frame has no light above its background")
-        cy, cx = float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux
-    return wt, cy, cx, flux
+    """(window, row, col, flux) of a background-free image: the window about its windowed centroid
+    (diversity_check.windowed_centroid, CENTRE_PASSES), the flux within it and the centroid it gives.
+    ValueError when there is no light in the window."""
+    what = "a shape probe's frame"
+    cy, cx = windowed_centroid(f, yy, xx, radius_px, CENTRE_PASSES, what)
+    wt = window(yy, xx, cy, cx, radius_px)
+    flux = float((wt * f).sum())
+    if not flux > 0:
+        raise ValueError(f"{what} has no light above its background")
+    return wt, float((wt * f * yy).sum()) / flux, float((wt * f * xx).sum()) / flux, flux
+
+
+def _moments(images: np.ndarray, radius_px: float, terms: Callable[[np.ndarray, np.ndarray], tuple]) -> np.ndarray:
+    """(K, 2) the windowed means of the pair `terms(x, y)` (px from each spot's windowed centroid, x along
+    columns) over each image (K, H, W), weighted by `window`, the frame's border mean taken off.  ValueError
+    when an image has no light in its window."""
+    img = np.asarray(images, float)
+    h, w = img.shape[-2:]
+    yy, xx = np.mgrid[0:h, 0:w]
+    rows = []
+    for f in img:
+        f = f - border_mean(f)
+        wt, cy, cx, flux = _windowed_centre(f, yy, xx, radius_px)
+        rows.append([float((wt * f * t).sum()) / flux for t in terms(xx - cx, yy - cy)])
+    return np.array(rows, float).reshape(len(img), 2)
 
 
 def spin2_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
     """(K, 2) px^2: (<X^2 - Y^2>, <2 X Y>) of each image (K, H, W) about its windowed centroid, X along
     columns, weighted by w = exp(-(r/R)^4 / 2) with R = `radius_px`, the frame's border mean taken off.
     ValueError when an image has no light in its window."""
-    img = np.asarray(images, float)
-    h, w = img.shape[-2:]
-    yy, xx = np.mgrid[0:h, 0:w]
-    out = np.empty((len(img), 2))
-    for k, f in enumerate(img):
-        f = f - border_mean(f)
-        wt, cy, cx, flux = _windowed_centre(f, yy, xx, radius_px)
-        x, y = xx - cx, yy - cy
-        out[k] = [float((wt * f * (x * x - y * y)).sum()) / flux, float((wt * f * 2 * x * y).sum()) / flux]
-    return out
+    return _moments(images, radius_px, lambda x, y: (x * x - y * y, 2 * x * y))
 
 
 def companion_share(tilt_probes: list[np.ndarray]) -> float | None:
@@ -106,17 +112,7 @@ def registers_by_shapes(tilt_probes: list[np.ndarray]) -> bool:
 def spin1_moments(images: np.ndarray, radius_px: float) -> np.ndarray:
     """(K, 2) px^3: (<X r^2>, <Y r^2>) of each image (K, H, W) about its windowed centroid, weighted and
     background-free as spin2_moments: the direction a comatic flare points, turned with the camera."""
-    img = np.asarray(images, float)
-    h, w = img.shape[-2:]
-    yy, xx = np.mgrid[0:h, 0:w]
-    out = np.empty((len(img), 2))
-    for k, f in enumerate(img):
-        f = f - border_mean(f)
-        wt, cy, cx, flux = _windowed_centre(f, yy, xx, radius_px)
-        x, y = xx - cx, yy - cy
-        r2 = x * x + y * y
-        out[k] = [float((wt * f * x * r2).sum()) / flux, float((wt * f * y * r2).sum()) / flux]
-    return out
+    return _moments(images, radius_px, lambda x, y: (x * (x * x + y * y), y * (x * x + y * y)))
 
 
 def coma_response(moments: np.ndarray, made: np.ndarray) -> np.ndarray:
@@ -171,10 +167,9 @@ def shape_stroke(coma_probes: list[np.ndarray], shape_probes: np.ndarray) -> flo
 
 
 def window_radius_px(defocus_waves: float, pixel_scale: float, shape: tuple[int, int]) -> float:
-    """R (px) of the moments' window on planes at +-`defocus_waves` of Z_4: their geometric spot radius (2 x 4
-    sqrt(3) lambda/D per wave) plus WINDOW_MARGIN_LAMBDA_D, within the frame."""
-    geometric = 2 * 4 * math.sqrt(3) * abs(defocus_waves)
-    return min((geometric + WINDOW_MARGIN_LAMBDA_D) / pixel_scale, min(shape) / 2)
+    """R (px) of the moments' window on planes at +-`defocus_waves` of Z_4: diversity_check.window_radius_px
+    with this module's WINDOW_MARGIN_LAMBDA_D."""
+    return _window_radius_px(defocus_waves, pixel_scale, shape, WINDOW_MARGIN_LAMBDA_D)
 
 
 def _rotation(angle_rad: float) -> np.ndarray:
