@@ -32,3 +32,18 @@ def config(seed=0, ncpa=0.15, **cal) -> Config:
             "calibration": CalibrationSettings(**{"iterations": 2, "frames_per_plane": 1, "run_root": RUN_ROOT, **cal}),
         }
     )
+
+
+def calibrated_afresh(cfg: Config, run_dir):
+    """A calibration run on a bench of its own: interaction matrix, loop closed, then `cfg`'s iterations."""
+    from aoctl.control.calibrate import Calibration
+    from aoctl.devices import open_devices
+    from aoctl.session import build_loop, build_reconstructor
+
+    with open_devices(cfg) as dev:
+        loop = build_loop(dev, cfg)
+        loop.measure_interaction_matrix()
+        loop.converge()
+        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
+                          run_dir, truth=dev.truth)  # fmt: skip
+        return cal.run()

@@ -6,7 +6,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from aoctl.config import Config
 from aoctl.control.calibrate import Calibration, write_config
 from aoctl.control.constrained_fit import constrained_lstsq
 from aoctl.control.loop import ClosedLoop
@@ -22,7 +21,7 @@ from aoctl.session import build_loop, build_reconstructor
 from drivers.errors import DeviceTimeout
 from sim.bimorph import BimorphSettings
 from sim.settings import FocalSettings
-from tests.bench_rig import config
+from tests.bench_rig import calibrated_afresh, config
 
 
 def seen_at_wfs(bench, n_modes: int) -> np.ndarray:
@@ -481,17 +480,6 @@ def test_the_loop_makes_the_realisable_change_even_at_the_limits(rig):
     made = seen_at_wfs(dev.bench, 25) - before
     assert dev.mirror.limits.violations(dev.channels.total(), dev.mirror.neighbours) is None
     assert np.sqrt(np.sum((made[3:25] - out[3:25]) ** 2)) < 0.12 * np.sqrt(np.sum(out[3:25] ** 2))  # clipped: 0.15
-
-
-def calibrated_afresh(cfg: Config, run_dir):
-    """A calibration run on a bench of its own: interaction matrix, loop closed, then `cfg`'s iterations."""
-    with open_devices(cfg) as dev:
-        loop = build_loop(dev, cfg)
-        loop.measure_interaction_matrix()
-        loop.converge()
-        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                          run_dir, truth=dev.truth)  # fmt: skip
-        return cal.run()
 
 
 @pytest.mark.slow

@@ -101,10 +101,7 @@ def test_a_plate_whose_tilt_comes_with_coma_registers_by_shapes_and_calibrates_w
     """Bench variant weak-tilt-plate on the tests' bench, no mount, the focal camera mirrored, turned 120 deg
     and at 0.3 lambda F/D per pixel: the tilt probes carry coma, so the registration goes by shapes, finds
     the camera, and the calibration raises the true Strehl by its first update."""
-    from aoctl.control.calibrate import Calibration
     from aoctl.control.shape_registration import COUPLED_SHARE
-    from aoctl.devices import open_devices
-    from aoctl.session import build_loop, build_reconstructor
     from sim.bimorph import BimorphSettings
     from sim.settings import FocalSettings
     from tests import bench_rig
@@ -114,13 +111,7 @@ def test_a_plate_whose_tilt_comes_with_coma_registers_by_shapes_and_calibrates_w
         "mirror": BimorphSettings(plate="free", tilt_share=0.15),
         "focal": FocalSettings(flip_x=True, rotation_deg=120.0, pixel_scale=0.3),
     })})  # fmt: skip
-    with open_devices(cfg) as dev:
-        loop = build_loop(dev, cfg)
-        loop.measure_interaction_matrix()
-        loop.converge()
-        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                          tmp_path / "run", truth=dev.truth)  # fmt: skip
-        result = cal.run()
+    result = bench_rig.calibrated_afresh(cfg, tmp_path / "run")
     reg = result.registration
     assert reg.method == "shapes" and reg.companion_share > COUPLED_SHARE
     assert reg.flipped and abs((reg.rotation_deg - 120.0 + 180) % 360 - 180) < 2.0

@@ -199,21 +199,13 @@ def test_a_plate_without_tilt_of_its_own_registers_and_calibrates_with_the_mount
     """A plate that keeps none of its own tip/tilt is refused registration by itself (tests/
     test_loop_calibration.py); with a mount the probes are the mount's, pure tilt: the mirrored camera and its
     0.25 lambda F/D per pixel are found, and the calibration raises the Strehl with the spot held by the mount."""
-    from aoctl.control.calibrate import Calibration
-    from aoctl.session import build_reconstructor
     from sim.settings import FocalSettings
 
     cfg = weak_tilt_config()
     cfg = cfg.model_copy(update={"sim": cfg.sim.model_copy(update={
         "mirror": BimorphSettings(plate="free", tilt_share=0.0), "focal": FocalSettings(flip_x=True),
     })})  # fmt: skip
-    with open_devices(cfg) as dev:
-        loop = build_loop(dev, cfg)
-        loop.measure_interaction_matrix()
-        loop.converge()
-        cal = Calibration(loop, dev.focal_camera, build_reconstructor(cfg, (128, 128)), cfg.calibration,
-                          tmp_path / "run", truth=dev.truth)  # fmt: skip
-        result = cal.run()
+    result = bench_rig.calibrated_afresh(cfg, tmp_path / "run")
     reg = result.registration
     assert reg.flipped and abs(reg.pixel_scale / 0.25 - 1) < 0.02 and abs(reg.rotation_deg) < 1.0
     assert reg.companion_share == 0.0  # pure tilt: the mount's
