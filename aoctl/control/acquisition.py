@@ -26,7 +26,7 @@ from .calibration_result import Acquisition
 from .calibration_settings import CalibrationSettings
 from .frame_stack import BORDER_PX, aligned_mean
 from .loop import ClosedLoop
-from .planning import coma_probes, mount_probe_reach, shape_probes, tilt_probes
+from .planning import mount_probe_reach, registration_shape_probes, shape_defocus, tilt_probes
 from .registration import (
     MIN_PROBE_WAVES,
     PROBE_WAVES,
@@ -42,7 +42,6 @@ from .run_record import Notes, RunRecorder
 from .settle import grab_settled
 from .shape_registration import (
     MIN_SHAPE_WAVES,
-    SHAPE_PROBE_WAVES,
     companion_share,
     measure_by_shapes,
     registers_by_shapes,
@@ -205,7 +204,7 @@ class DiversityAcquisition:
         try:
             if by_shapes:
                 reg = measure_by_shapes(
-                    image_at, self.camera.frame_shape, time.time(), comas, shapes, signs, self._shape_defocus(),
+                    image_at, self.camera.frame_shape, time.time(), comas, shapes, signs, shape_defocus(c.diversity),
                     c.pixel_scale,
                 )  # fmt: skip
             else:
@@ -252,16 +251,10 @@ class DiversityAcquisition:
             log.info("registration probes of %.3f waves: what this mirror makes of %g", least, PROBE_WAVES)
         return probes
 
-    def _shape_defocus(self) -> float:
-        """The shape probes' defocus (waves of Z_4): the largest diversity plane's, which the mirror makes anyway."""
-        return float(np.max(np.abs(self.config.diversity)))
-
     def _shape_probes(self, reference: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
         """The shape registration's coma probes, shape probes and their planes' defocus signs (planning.py);
         RegistrationError naming the mirror where one would make under MIN_SHAPE_WAVES of its own mode."""
-        c = self.config
-        comas = coma_probes(self.loop, reference, c.modes, SHAPE_PROBE_WAVES)
-        shapes, signs = shape_probes(self.loop, reference, c.modes, SHAPE_PROBE_WAVES, self._shape_defocus())
+        comas, shapes, signs = registration_shape_probes(self.loop, reference, self.config.modes, self.config.diversity)
         least = shape_stroke(comas, shapes)
         if least < MIN_SHAPE_WAVES:
             raise RegistrationError(

@@ -27,7 +27,7 @@ from drivers.camera import Camera, Frame
 
 from .calibration_settings import CalibrationSettings
 from .loop import ClosedLoop
-from .planning import LAMBDA_D_PER_WAVE, coma_probes, mount_probe_reach, plan_change, shape_probes, tilt_probes
+from .planning import LAMBDA_D_PER_WAVE, mount_probe_reach, plan_change, registration_shape_probes, tilt_probes
 from .registration import MIN_PROBE_WAVES, PROBE_WAVES, probe_stroke
 from .settle import grab_settled
 from .shape_registration import MIN_SHAPE_WAVES, SHAPE_PROBE_WAVES, registers_by_shapes, shape_stroke
@@ -164,8 +164,7 @@ def _registration_stroke(loop: ClosedLoop, settings: CalibrationSettings, least_
             limit=MIN_PROBE_WAVES, unit="waves",
             says=f"{said} within its limits; focal registration by tip/tilt needs {MIN_PROBE_WAVES:g}" + optional,
         )  # fmt: skip
-    comas = coma_probes(loop, loop.reference, settings.modes, SHAPE_PROBE_WAVES)
-    shapes, _ = shape_probes(loop, loop.reference, settings.modes, SHAPE_PROBE_WAVES, max(map(abs, settings.diversity)))
+    comas, shapes, _ = registration_shape_probes(loop, loop.reference, settings.modes, settings.diversity)
     least = shape_stroke(comas, shapes)
     return BenchCheck(
         name="registration stroke", passed=least >= MIN_SHAPE_WAVES or not settings.register_focal, figure=least,

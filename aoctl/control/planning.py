@@ -14,7 +14,7 @@ import numpy as np
 from .constrained_fit import constrained_lstsq
 from .loop import DROPPED_MODE_WEIGHT, ClosedLoop
 from .registration import PROBE_ORDER, probe_directions
-from .shape_registration import COMA_PROBE_ORDER, SHAPE_PROBE_ORDER
+from .shape_registration import COMA_PROBE_ORDER, SHAPE_PROBE_ORDER, SHAPE_PROBE_WAVES
 from .unseen import rest_volts, unseen_part
 
 REALISABLE_FRACTION = 1.0  # share of the safety limits a planned change may use (docs/decisions.md)
@@ -203,3 +203,19 @@ def coma_probes(loop: ClosedLoop, reference: np.ndarray, modes: int, waves: floa
         change[j] = sign * waves
         out.append(plan_change(loop, change, modes, fine=reference[modes:]).change)
     return out
+
+
+def shape_defocus(diversity) -> float:
+    """The shape probes' defocus (waves of Z_4): the largest diversity plane's, which the mirror makes anyway."""
+    return float(np.max(np.abs(np.asarray(diversity, float))))
+
+
+def registration_shape_probes(
+    loop: ClosedLoop, reference: np.ndarray, modes: int, diversity
+) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """The shape registration's coma probes (coma_probes), shape probes on the planes at +-shape_defocus and
+    their defocus signs (shape_probes), SHAPE_PROBE_WAVES each: what the registration makes, and what the bench
+    checks measure the stroke of."""
+    comas = coma_probes(loop, reference, modes, SHAPE_PROBE_WAVES)
+    shapes, signs = shape_probes(loop, reference, modes, SHAPE_PROBE_WAVES, shape_defocus(diversity))
+    return comas, shapes, signs
