@@ -13,7 +13,11 @@ default for intensity data (docs/frames.md); its rows read "clean-frames".
     python bench/table1.py --modes 25 --count 100 --variant noisy
     python bench/table1.py --modes 50 100 --count 100 --seed 2026 --methods misell hybrid
     python bench/table1.py --modes 50 --count 100 --seed 2026 --objective frames --methods zero hybrid
+    python bench/table1.py --modes 100 --count 50 --seed 2042 --objective frames --methods hybrid oracle
     python bench/table1.py --summary
+
+`oracle` is the hybrid started from the truth plus 0.1 waves RMS of error (about the paper's
+network's): what the search makes of a first guess as good as a GPU-trained network's.
 """
 
 from __future__ import annotations
@@ -32,13 +36,15 @@ HERE = Path(__file__).resolve().parent
 DATA = HERE / "data"
 RESULTS = HERE.parent / "out" / "bench"
 DEFAULT_OUT = RESULTS / "table1.jsonl"
-METHODS = ("net", "zero", "random", "misell", "hybrid")
+METHODS = ("net", "zero", "random", "misell", "hybrid", "oracle")
+ORACLE_WAVES = 0.1  # the oracle's guess: the truth plus this much error, about the paper's network's
 NAMES = {
     "net": "Net",
     "zero": "L-BFGS (zero init)",
     "random": "L-BFGS (10 x random)",
     "misell": "L-BFGS + Misell, no network",
     "hybrid": "Hybrid",
+    "oracle": f"Hybrid from the truth + {ORACLE_WAVES} waves",
 }
 PAPER = {  # Table 1: mean residual RMS (waves), seconds per sample
     25: {"net": (6.05e-2, 0.05), "zero": (2.45e-1, 3.08), "random": (7.82e-2, 38.43), "hybrid": (1.33e-2, 1.17)},
@@ -66,7 +72,19 @@ def test_set(modes: int, count: int, seed: int, variant: str) -> Path:
     return path
 
 
-def _reconstructor(method: str, modes: int, data):
+def oracle_guesses(truth: np.ndarray, seed: int, waves: float = ORACLE_WAVES) -> np.ndarray:
+    """(S, M) the truth plus an error of `waves` RMS, shaped as the protocol (1 / n_j per mode)."""
+    from calibration.protocol import radial_orders
+
+    rng = np.random.default_rng([seed, 35])
+    error = rng.standard_normal(truth.shape) / np.maximum(radial_orders(truth.shape[1]), 1)
+    error[:, :3] = 0.0
+    error *= waves / np.sqrt(np.sum(error**2, axis=1, keepdims=True))
+    return truth + error
+
+
+def _reconstructor(method: str, modes: int, data, seed: int):
+    """f(inputs, indices) -> reconstructions of those samples."""
     from calibration.hybrid import HybridOptions, HybridReconstructor, NetworkReconstructor
     from calibration.lbfgs import LbfgsReconstructor
     from calibration.network import TrainedNetwork, resolve_model_path
@@ -74,16 +92,19 @@ def _reconstructor(method: str, modes: int, data):
     lbfgs = LbfgsReconstructor(modes, shape=data.shape, pixel_scale=data.pixel_scale)
     if method in ("zero", "random"):
         init, starts = ("zero", 1) if method == "zero" else ("random", 10)
-        return lambda a, lo: lbfgs.reconstruct_batch(a, data.diversity, init, starts, seed=10_000 + lo)
+        return lambda a, idx: lbfgs.reconstruct_batch(a, data.diversity, init, starts, seed=10_000 + idx[0])
     if method == "misell":
         staged = HybridReconstructor(None, lbfgs, data.pixel_scale, HybridOptions(seed=10_000))
-        return lambda a, lo: staged.reconstruct_batch(a, data.diversity, seed_offset=lo)
+        return lambda a, idx: staged.reconstruct_batch(a, data.diversity, seed_offset=idx[0])
     network = TrainedNetwork(resolve_model_path(None, modes))
     if method == "net":
         net = NetworkReconstructor(network, modes, data.pixel_scale)
-        return lambda a, lo: net.reconstruct_batch(a, data.diversity)
+        return lambda a, idx: net.reconstruct_batch(a, data.diversity)
     hybrid = HybridReconstructor(network, lbfgs, data.pixel_scale, HybridOptions(seed=10_000))
-    return lambda a, lo: hybrid.reconstruct_batch(a, data.diversity, seed_offset=lo)
+    if method == "oracle":
+        guesses = oracle_guesses(data.coefficients, seed)
+        return lambda a, idx: hybrid.reconstruct_batch(a, data.diversity, seed_offset=idx[0], guess=guesses[idx])
+    return lambda a, idx: hybrid.reconstruct_batch(a, data.diversity, seed_offset=idx[0])
 
 
 def _done(out: Path) -> set[tuple]:
@@ -129,13 +150,13 @@ def run(args: argparse.Namespace) -> None:
             todo = [i for i in range(args.count) if (*key, i) not in done]
             if not todo:
                 continue
-            rec = _reconstructor(method, modes, data)
+            rec = _reconstructor(method, modes, data, args.seed)
             print(f"{args.variant} {modes} modes, {method}/{args.objective}: {len(todo)} samples", file=sys.stderr)
             t0 = time.time()
             with out.open("a") as f:
                 for lo in range(0, len(todo), args.batch):
                     idx = todo[lo : lo + args.batch]
-                    results = rec(inputs[idx], idx[0])
+                    results = rec(inputs[idx], idx)
                     for i, r in zip(idx, results, strict=True):
                         truth = data.coefficients[i]
                         row = {
@@ -154,6 +175,7 @@ def run(args: argparse.Namespace) -> None:
                             "start": r.start,
                             "stage": r.stage if np.isfinite(r.objective) else None,
                             "matched": matched(r, len(data.diversity)),
+                            "pupil_pixels": r.pupil_pixels,
                         }
                         f.write(json.dumps(row) + "\n")
                     f.flush()

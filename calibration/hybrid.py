@@ -6,13 +6,16 @@ plane, on the recorded frames themselves where there are any (`RecordedFrames.pr
 holds the network's view of them).  Where the refined start still matches the data
 poorly (`quality.matches`), the reconstruction escalates, each stage only for the samples
 still matched poorly and the best objective so far kept:
-1. "misell": a multi-plane Gerchberg-Saxton retrieval seeded with the network's guess
+1. "repoint" (frames): L-BFGS from the guess again, each plane's pointing started where the
+   first answer put it, not at the plane's centroid;
+2. "misell": a multi-plane Gerchberg-Saxton retrieval seeded with the network's guess
    (`misell`), refined by L-BFGS;
-2. "fallback": a few starts scattered around the network's guess, plus zero, as one batch.
+3. "fallback": a few starts scattered around the network's guess, plus zero, as one batch.
 A start outside the basin costs a retry, not a wrong answer; so frame fits escalate at a
 stricter line (`escalate_excess`) than the one that warns.  Every L-BFGS start, the first
 included, runs on a coarser model pupil (`search_pupil_pixels`), which decides the basin at
-a fraction of the cost, and only each sample's best is refined on the full one.  Without a network
+a fraction of the cost, and only each sample's best is refined on the full one; an answer whose
+phase is too steep for the full one's sampling is refined last on a finer one (`sampling`).  Without a network
 (`--method misell`) the first start is zero and the same stages follow.
 """
 
@@ -28,6 +31,7 @@ from .misell import MisellOptions, MisellStart
 from .network import TrainedNetwork
 from .protocol import radial_orders
 from .quality import CHI2_SEARCH, EXCESS_SEARCH, NCC_ACCEPT, matches
+from .sampling import SLOPE_LINE_WAVES, needed_sampling
 
 
 @dataclass(frozen=True)
@@ -44,15 +48,22 @@ class HybridOptions:
     misell_spread_waves: float = 0.5  # RMS per mode of that scatter, times 1/n_j
     fallback_starts: int = 6
     fallback_spread_waves: float = 0.2  # RMS per mode of the scatter, times 1/n_j as the protocol
+    # frames: first a stage from the guess again, each plane's pointing started where the answer so far put it
+    repoint: bool = True
     misell_first: bool = True  # the Misell stage before the scattered starts (False: after them)
     screen_iterations: int = 0  # > 0: several starts run this many iterations, only the best goes on
     search_pupil_pixels: int | None = 128  # model sampling every L-BFGS start runs on (None: the full one)
+    # an answer whose phase changes faster than this per model sample (99th percentile) is refined
+    # on a model fine enough for it (`sampling.needed_sampling`); None: never
+    resolve_slope_waves: float | None = SLOPE_LINE_WAVES
     seed: int = 0
 
     def stages(self, network: bool) -> list[str]:
         """The stages a sample may pass, in order (named in the JSON report)."""
         out = ["network"] if network else []
         out.append("lbfgs")
+        if self.repoint:
+            out.append("repoint")
         later = []
         if self.misell_iterations > 0:
             later.append("misell")
@@ -99,6 +110,7 @@ class HybridReconstructor:
         self.stages = self.options.stages(network is not None)
         coarse = self.options.search_pupil_pixels
         self.search = lbfgs.resampled(coarse) if coarse and coarse < lbfgs.pupil_pixels else lbfgs
+        self._finer: dict[int, LbfgsReconstructor] = {}
         self.misell = None
         if self.options.misell_iterations > 0:
             model = lbfgs.model
@@ -167,12 +179,41 @@ class HybridReconstructor:
         retrieved = self.misell(np.repeat(view[poor], p, axis=0), diversity, start=seeds.reshape(-1, self.n_modes))
         return self._screened(a[poor], diversity, retrieved.reshape(len(poor), p, -1))
 
+    def _repoint_stage(self, a, diversity, guess, poor: list[int], results) -> list[Reconstruction]:
+        """L-BFGS from the guess again, each plane's pointing started where the answer so far put it.
+
+        A strong aberration moves the spot's centroid, where the pointing starts, by its coma and
+        by the light the frame cuts off (2-5 pixels at 0.8-1 wave RMS); on the way from there the
+        pointing finds its place but drags the coefficients into another minimum.  Started again
+        from the guess with that pointing, they are not dragged (docs/decisions.md).
+        """
+        pointing = np.stack([results[i].pointing for i in poor])
+        leads = self.search.reconstruct_starts(a[poor], diversity, guess[poor][:, None], pointing=pointing)
+        return leads if self.search is self.lbfgs else self._finished(a[poor], diversity, leads, self.lbfgs)
+
     def _fallback_stage(self, a, view, diversity, guess, poor: list[int], seed_offset: int) -> list[Reconstruction]:
         """L-BFGS from zero and from starts scattered around the guess."""
         o = self.options
         rngs = [np.random.default_rng([o.seed, seed_offset + i]) for i in poor]
         starts = np.stack([self.fallback_starts(guess[i], rng) for i, rng in zip(poor, rngs, strict=True)])
         return self._screened(a[poor], diversity, starts)
+
+    def resolve(self, data, diversity, results: list[Reconstruction]) -> list[Reconstruction]:
+        """Each answer too steep for the full model's sampling refined on a finer one (`sampling`)."""
+        line = self.options.resolve_slope_waves
+        if line is None:
+            return results
+        pupil = self.lbfgs.model.pupil
+        need = [needed_sampling(r.coefficients, pupil, line) for r in results]
+        for n in sorted(set(need) - {self.lbfgs.pupil_pixels}):
+            which = [i for i, k in enumerate(need) if k == n]
+            if n not in self._finer:
+                self._finer[n] = self.lbfgs.resampled(n)
+            refined = self._finished(data[which], diversity, [results[i] for i in which], self._finer[n])
+            for i, r in zip(which, refined, strict=True):
+                r.stage, r.pupil_pixels = results[i].stage, n
+                results[i] = r
+        return results
 
     def _poor(self, results: list[Reconstruction], n_planes: int) -> list[int]:
         o = self.options
@@ -196,13 +237,19 @@ class HybridReconstructor:
                 first.all_objectives += r.all_objectives
 
     def reconstruct_batch(
-        self, data: np.ndarray | RecordedFrames, diversity, seed_offset: int = 0
+        self, data: np.ndarray | RecordedFrames, diversity, seed_offset: int = 0, guess: np.ndarray | None = None
     ) -> list[Reconstruction]:
+        """Each sample's answer; `guess` (S, n_modes) waves, where given, is the first guess in place of
+        the network's (bench/table1.py's oracle rows: what the search makes of a better one)."""
         t0 = time.perf_counter()
         a = data if isinstance(data, RecordedFrames) else np.asarray(data)
         view = network_view(a)
         n_planes = view.shape[1]
-        if self.network is not None:
+        if guess is not None:
+            guess = np.asarray(guess, float)
+            if guess.shape != (len(view), self.n_modes):
+                raise ValueError(f"a guess must be ({len(view)}, {self.n_modes}), got {guess.shape}")
+        elif self.network is not None:
             guess = self.network.coefficients(view, diversity, self.n_modes, self.pixel_scale)
         else:
             guess = np.zeros((len(view), self.n_modes))
@@ -211,8 +258,15 @@ class HybridReconstructor:
             poor = self._poor(results, n_planes)
             if not poor:
                 break
-            run = self._misell_stage if stage == "misell" else self._fallback_stage
-            self._keep_best(results, poor, run(a, view, diversity, guess, poor, seed_offset), stage)
+            if stage == "repoint":
+                if not isinstance(a, RecordedFrames):
+                    continue  # amplitudes: the NCC places each plane by whole-pixel shifts of its own
+                retried = self._repoint_stage(a, diversity, guess, poor, results)
+            else:
+                run = self._misell_stage if stage == "misell" else self._fallback_stage
+                retried = run(a, view, diversity, guess, poor, seed_offset)
+            self._keep_best(results, poor, retried, stage)
+        results = self.resolve(a, diversity, results)
         seconds = (time.perf_counter() - t0) / len(a)
         for r in results:
             r.seconds = seconds

@@ -139,12 +139,13 @@ class Reconstruction:
     evaluations: int
     start: int = 0
     all_objectives: list[float] = field(default_factory=list)
-    stage: str = "lbfgs"  # the search stage whose start gave this answer (hybrid: lbfgs, misell, fallback)
+    stage: str = "lbfgs"  # the search stage whose start gave this answer (hybrid: lbfgs, repoint, misell, fallback)
     # frames: each plane's fitted tip and tilt, (K, 2) waves of (Z_2, Z_3), and the spot's
     # position it gives, (K, 2) pixels (rows, cols) from pixel (H // 2, W // 2)
     pointing: np.ndarray | None = None
     shift_px: np.ndarray | None = None
     fit: dict | None = None  # frames: per plane flux, background, r2, inside (lists of K floats)
+    pupil_pixels: int | None = None  # where the answer was refined on a finer model than the reconstructor's
 
 
 class LbfgsReconstructor:

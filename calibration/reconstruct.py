@@ -61,7 +61,10 @@ class SampleResult(BaseModel):
     # whether the search ended on a fit that explains its data (quality.matched): False is a
     # possible local minimum, said in warnings; None for the network alone
     matched: bool | None = None
-    stage: str | None = None  # the search stage whose start gave the answer (lbfgs, misell, fallback)
+    stage: str | None = None  # the search stage whose start gave the answer (lbfgs, repoint, misell, fallback)
+    # samples across the model pupil the answer was refined on, where finer than the reconstructor's
+    # (hybrid: its phase too steep for that one, calibration.sampling)
+    pupil_pixels: int | None = None
     warnings: list[str] = []
 
 
@@ -71,7 +74,7 @@ class ReconstructionReport(BaseModel):
     convention: Literal["noll"] = "noll"
     units: Literal["waves"] = "waves"
     method: str
-    stages: list[str] = []  # what the method may run, in order: network, lbfgs, misell, fallback
+    stages: list[str] = []  # what the method may run, in order: network, lbfgs, repoint, misell, fallback
     objective: ObjectiveKind
     modes: int
     results: list[SampleResult]
@@ -96,6 +99,7 @@ def _result(r, truth: np.ndarray | None, notes: list[str], diversity) -> SampleR
         planes=None if planes is None else [PlaneQuality(**p) for p in planes],
         matched=matched(r, len(diversity)),
         stage=r.stage if np.isfinite(r.objective) else None,
+        pupil_pixels=r.pupil_pixels,
         warnings=[*notes, *warnings(r, diversity)],
     )
     if truth is not None:

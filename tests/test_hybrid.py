@@ -158,3 +158,14 @@ def test_the_shipped_high_mode_networks_beat_zero_init_lbfgs_at_their_mode_count
         return np.mean([residual_rms(r.coefficients, t) for r, t in zip(rs, truth, strict=True)])
 
     assert mean_residual(net) < mean_residual(zero)
+
+
+def test_a_given_guess_takes_the_networks_place(shipped, fixed_set):
+    truth, amps = fixed_set
+    hybrid = HybridReconstructor(shipped, LbfgsReconstructor(25), 0.25)
+    rs = hybrid.reconstruct_batch(amps[:3], DIV, guess=truth[:3])
+    assert all(
+        r.stage == "lbfgs" and residual_rms(r.coefficients, t) < 1e-3 for r, t in zip(rs, truth[:3], strict=True)
+    )
+    with pytest.raises(ValueError, match=r"a guess must be \(3, 25\)"):
+        hybrid.reconstruct_batch(amps[:3], DIV, guess=truth[:2])

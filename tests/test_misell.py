@@ -98,8 +98,9 @@ def test_misell_refuses_planes_and_diversity_that_do_not_match():
 
 
 def test_stages_are_named_in_the_order_they_run():
-    assert HybridOptions().stages(network=True) == ["network", "lbfgs", "misell", "fallback"]
-    assert HybridOptions(misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs"]
+    assert HybridOptions().stages(network=True) == ["network", "lbfgs", "repoint", "misell", "fallback"]
+    assert HybridOptions(misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs", "repoint"]
+    assert HybridOptions(repoint=False, misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs"]
 
 
 @pytest.mark.slow  # seconds: the README's command stays under 3 min
