@@ -31,7 +31,7 @@ from .misell import MisellOptions, MisellStart
 from .network import TrainedNetwork
 from .protocol import radial_orders
 from .quality import CHI2_SEARCH, EXCESS_SEARCH, NCC_ACCEPT, matches
-from .sampling import SLOPE_LINE_WAVES, needed_sampling
+from .sampling import SLOPE_LINE_WAVES, needed_sampling, phase_slope
 
 
 @dataclass(frozen=True)
@@ -203,9 +203,11 @@ class HybridReconstructor:
         line = self.options.resolve_slope_waves
         if line is None:
             return results
-        pupil = self.lbfgs.model.pupil
-        need = [needed_sampling(r.coefficients, pupil, line) for r in results]
-        for n in sorted(set(need) - {self.lbfgs.pupil_pixels}):
+        model = self.lbfgs.model
+        wavefronts = model.wavefront(np.stack([r.coefficients for r in results])).double().cpu().numpy()
+        n_pixels = self.lbfgs.pupil_pixels
+        need = [needed_sampling(slope, n_pixels, line) for slope in phase_slope(wavefronts, model.pupil)]
+        for n in sorted(set(need) - {n_pixels}):
             which = [i for i, k in enumerate(need) if k == n]
             if n not in self._finer:
                 self._finer[n] = self.lbfgs.resampled(n)

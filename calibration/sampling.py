@@ -23,31 +23,27 @@ SLOPE_PERCENTILE = 99.0
 SAMPLING_STEP = 64  # finer samplings are multiples of this, for the FFTs' and the caches' sake
 
 
-def phase_slope(coefficients: np.ndarray, pupil: Pupil, percentile: float = SLOPE_PERCENTILE) -> float:
-    """The `percentile` of |grad W| over the pupil, waves per sample of `pupil`, for Noll coefficients (waves)."""
-    a = np.asarray(coefficients, float).ravel()
-    wavefront = np.tensordot(a, pupil.basis(a.size), axes=(0, 0))
-    gy, gx = np.gradient(wavefront)
+def phase_slope(wavefront: np.ndarray, pupil: Pupil, percentile: float = SLOPE_PERCENTILE) -> np.ndarray:
+    """The `percentile` of |grad W| over the pupil, waves per sample, for wavefront maps (..., N, N) in
+    waves on `pupil`'s grid (`Pupil.wavefront`, `PhaseDiversityModel.wavefront`); one value per map."""
+    gy, gx = np.gradient(np.asarray(wavefront, float), axis=(-2, -1))
     # central differences only where both neighbours on each axis lie wholly inside the aperture
     full = pupil.aperture >= 1.0
     interior = full.copy()
     for axis in (0, 1):
         for step in (1, -1):
             interior &= np.roll(full, step, axis=axis)
-    return float(np.percentile(np.hypot(gx, gy)[interior], percentile))
+    return np.percentile(np.hypot(gx, gy)[..., interior], percentile, axis=-1)
 
 
-def needed_sampling(
-    coefficients: np.ndarray, pupil: Pupil, line_waves: float = SLOPE_LINE_WAVES, most: int | None = None
-) -> int:
-    """Pupil samples across at which the answer's phase slope falls to `line_waves` per sample.
+def needed_sampling(slope: float, n_pixels: int, line_waves: float = SLOPE_LINE_WAVES, most: int | None = None) -> int:
+    """Pupil samples across at which a phase slope of `slope` waves per sample at `n_pixels` falls to
+    `line_waves` per sample.
 
-    The pupil's own sampling where it already does; else the next multiple of SAMPLING_STEP
-    above it that does (the slope per sample scales as 1 / N), at most `most` (default 2 N).
+    `n_pixels` itself where it already does; else the next multiple of SAMPLING_STEP above it
+    that does (the slope per sample scales as 1 / N), at most `most` (default 2 N).
     """
-    n = pupil.n_pixels
-    slope = phase_slope(coefficients, pupil)
     if slope <= line_waves:
-        return n
-    wanted = SAMPLING_STEP * math.ceil(n * slope / line_waves / SAMPLING_STEP)
-    return int(min(wanted, most if most is not None else 2 * n))
+        return n_pixels
+    wanted = SAMPLING_STEP * math.ceil(n_pixels * slope / line_waves / SAMPLING_STEP)
+    return int(min(wanted, most if most is not None else 2 * n_pixels))

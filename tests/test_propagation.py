@@ -150,3 +150,10 @@ def test_sampling_of_the_default_model_against_a_finer_grid():
     err = {n: np.sqrt(((images(n) - truth) ** 2).sum(axis=(-2, -1))).mean() for n in (64, 128, 256)}
     assert err[64] > err[128] > err[256]
     assert err[default_pupil_pixels(25)] < 1e-2
+
+
+def test_the_models_wavefront_is_the_pupils():
+    pupil = Pupil(PupilSpec(n_pixels=64))
+    model = PhaseDiversityModel(15, pupil, (32, 32), 0.5, dtype=torch.float64)
+    a = sample_coefficients(15, 2, np.random.default_rng(3))
+    np.testing.assert_allclose(model.wavefront(a).numpy(), pupil.wavefront(a), atol=1e-12)

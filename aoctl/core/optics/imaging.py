@@ -123,6 +123,11 @@ class PhaseDiversityModel:
         phase = 2 * math.pi * alpha[:, None] * self._defocus[None, :]
         return torch.polar(self._amplitude.expand_as(phase), phase)
 
+    def wavefront(self, coefficients: torch.Tensor | np.ndarray) -> torch.Tensor:
+        """Pupil wavefront maps (S, N, N) in waves (zero outside the aperture) for coefficients (S, n_modes)."""
+        n = self.pupil.n_pixels
+        return (self._coefficients(coefficients) @ self._basis).view(-1, n, n)
+
     def focal_field(
         self, coefficients: torch.Tensor, diversity: torch.Tensor, plane_tilt: torch.Tensor | None = None
     ) -> torch.Tensor:
