@@ -149,8 +149,12 @@ class HybridReconstructor:
             f.all_objectives = [o if k != s.start else f.objective for k, o in enumerate(s.all_objectives)]
         return finished
 
-    def _screened(self, data, diversity, starts: np.ndarray) -> list[Reconstruction]:
+    def _screened(
+        self, data, diversity, starts: np.ndarray, pointing: np.ndarray | None = None
+    ) -> list[Reconstruction]:
         """The best of several starts (S, P, M) per sample, ended on the full model sampling.
+
+        `pointing` (frames): each plane's starting tip and tilt, as `reconstruct_starts` takes it.
 
         The starts run on the search model (`search_pupil_pixels`), where a sample's
         basin is decided at a fraction of the cost, and the best of them is then refined
@@ -162,9 +166,10 @@ class HybridReconstructor:
         search = self.search
         if starts.shape[1] > 1 and n > 0:
             short = replace(search.settings, max_iter=n, max_eval=None)
-            leads = self._finished(data, diversity, search.reconstruct_starts(data, diversity, starts, short), search)
+            tried = search.reconstruct_starts(data, diversity, starts, short, pointing=pointing)
+            leads = self._finished(data, diversity, tried, search)
         else:
-            leads = search.reconstruct_starts(data, diversity, starts)
+            leads = search.reconstruct_starts(data, diversity, starts, pointing=pointing)
         return leads if search is self.lbfgs else self._finished(data, diversity, leads, self.lbfgs)
 
     def _misell_stage(self, a, view, diversity, guess, poor: list[int], seed_offset: int) -> list[Reconstruction]:
@@ -188,8 +193,7 @@ class HybridReconstructor:
         from the guess with that pointing, they are not dragged (docs/decisions.md).
         """
         pointing = np.stack([results[i].pointing for i in poor])
-        leads = self.search.reconstruct_starts(a[poor], diversity, guess[poor][:, None], pointing=pointing)
-        return leads if self.search is self.lbfgs else self._finished(a[poor], diversity, leads, self.lbfgs)
+        return self._screened(a[poor], diversity, guess[poor][:, None], pointing)
 
     def _fallback_stage(self, a, view, diversity, guess, poor: list[int], seed_offset: int) -> list[Reconstruction]:
         """L-BFGS from zero and from starts scattered around the guess."""
