@@ -58,11 +58,11 @@ class HybridOptions:
     resolve_slope_waves: float | None = SLOPE_LINE_WAVES
     seed: int = 0
 
-    def stages(self, network: bool) -> list[str]:
-        """The stages a sample may pass, in order (named in the JSON report)."""
+    def stages(self, network: bool, frames: bool = True) -> list[str]:
+        """The stages a sample may pass, in order (named in the JSON report); repoint fits frames only."""
         out = ["network"] if network else []
         out.append("lbfgs")
-        if self.repoint:
+        if self.repoint and frames:
             out.append("repoint")
         later = []
         if self.misell_iterations > 0:

@@ -115,14 +115,14 @@ def pointing_spread(shift_px: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
-def method_stages(settings: ReconstructionOptions) -> list[str]:
-    """The stages `settings`' method may run, in order (the JSON report's `stages`)."""
+def method_stages(settings: ReconstructionOptions, kind: ObjectiveKind) -> list[str]:
+    """The stages `settings`' method may run on the objective `kind`, in order (the JSON report's `stages`)."""
     method = settings.resolved_method()
     if method == "nn":
         return ["network"]
     if method == "lbfgs":
         return ["lbfgs"]
-    return hybrid_options(settings).stages(network=method == "hybrid")
+    return hybrid_options(settings).stages(network=method == "hybrid", frames=kind == "frames")
 
 
 def hybrid_options(settings: ReconstructionOptions) -> HybridOptions:
@@ -211,7 +211,7 @@ def reconstruct_set(
         step_progress(f"reconstructing ({settings.resolved_method()})", hi, data.n_samples)
     return ReconstructionReport(
         method=settings.resolved_method(),
-        stages=method_stages(settings),
+        stages=method_stages(settings, kind),
         objective=kind,
         modes=settings.modes,
         results=results,

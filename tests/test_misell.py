@@ -11,6 +11,8 @@ from calibration.hybrid import HybridOptions, HybridReconstructor
 from calibration.lbfgs import LbfgsReconstructor
 from calibration.misell import MisellOptions, MisellStart, PhaseDifferenceFit
 from calibration.protocol import sample_coefficients
+from calibration.reconstruct import method_stages
+from calibration.settings import ReconstructionOptions
 
 from .conftest import make_amplitudes
 
@@ -101,6 +103,7 @@ def test_stages_are_named_in_the_order_they_run():
     assert HybridOptions().stages(network=True) == ["network", "lbfgs", "repoint", "misell", "fallback"]
     assert HybridOptions(misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs", "repoint"]
     assert HybridOptions(repoint=False, misell_iterations=0, fallback_starts=0).stages(network=False) == ["lbfgs"]
+    assert HybridOptions().stages(network=True, frames=False) == ["network", "lbfgs", "misell", "fallback"]
 
 
 @pytest.mark.slow  # seconds: the README's command stays under 3 min
@@ -157,3 +160,9 @@ def test_a_03_wave_aberration_is_recovered_from_noiseless_intensities_at_high_mo
     assert report.stages[-2:] == ["misell", "fallback"]
     for r in report.results:
         assert r.residual_rms < 1e-2, (method, r.residual_rms)
+
+
+def test_the_report_names_repoint_only_where_frames_are_fitted():
+    options = ReconstructionOptions(method="misell")
+    assert method_stages(options, "frames") == ["lbfgs", "repoint", "misell", "fallback"]
+    assert method_stages(options, "ncc") == ["lbfgs", "misell", "fallback"]
