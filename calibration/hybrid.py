@@ -59,7 +59,8 @@ class HybridOptions:
     seed: int = 0
 
     def stages(self, network: bool, frames: bool = True) -> list[str]:
-        """The stages a sample may pass, in order (named in the JSON report); repoint fits frames only."""
+        """The stages a sample may pass, in order (named in the JSON report).  Repoint fits frames only:
+        on amplitudes the NCC places each plane by whole-pixel shifts of its own."""
         out = ["network"] if network else []
         out.append("lbfgs")
         if self.repoint and frames:
@@ -107,7 +108,6 @@ class HybridReconstructor:
         self.network, self.lbfgs, self.pixel_scale = network, lbfgs, pixel_scale
         self.options = options or HybridOptions()
         self.n_modes = lbfgs.n_modes
-        self.stages = self.options.stages(network is not None)
         coarse = self.options.search_pupil_pixels
         self.search = lbfgs.resampled(coarse) if coarse and coarse < lbfgs.pupil_pixels else lbfgs
         self._finer: dict[int, LbfgsReconstructor] = {}
@@ -260,13 +260,12 @@ class HybridReconstructor:
         else:
             guess = np.zeros((len(view), self.n_modes))
         results = self._screened(a, diversity, guess[:, None])
-        for stage in self.stages[self.stages.index("lbfgs") + 1 :]:
+        stages = self.options.stages(self.network is not None, frames=isinstance(a, RecordedFrames))
+        for stage in stages[stages.index("lbfgs") + 1 :]:
             poor = self._poor(results, n_planes)
             if not poor:
                 break
             if stage == "repoint":
-                if not isinstance(a, RecordedFrames):
-                    continue  # amplitudes: the NCC places each plane by whole-pixel shifts of its own
                 retried = self._repoint_stage(a, diversity, guess, poor, results)
             else:
                 run = self._misell_stage if stage == "misell" else self._fallback_stage
